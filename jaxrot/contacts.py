@@ -1,0 +1,159 @@
+"""Contact generation: neighbour pairs and walls -> a fixed-size set of candidate contacts.
+
+Only geometry and kinematics live here (who may touch whom, the normal, the
+overlap, the relative velocities); what force results is the job of
+`jaxrot.laws`. Candidates come in two blocks of fixed shape:
+
+- pairs, (N, K): row i lists the K neighbour slots of sphere i from the jax-md
+  dense neighbour list. Every pair appears in both rows, so each sphere sums
+  the force on itself and no scatter-add is needed.
+- walls, (N, W): sphere i against each of the W planes.
+
+Vectors are component-major, (3, N, K) and (3, N, W); see `jaxrot.vector`.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxrot.vector import cross, dot, safe_norm
+
+
+def minimum_image(d, box, axis=-1):
+    """The periodic image of displacements d nearest to zero; box None is free space.
+
+    Written with round() so that the image of -d is exactly minus the image of
+    d, which keeps pair forces antisymmetric to the last bit.
+    """
+    if box is None:
+        return d
+    shape = [1] * d.ndim
+    shape[axis] = 3
+    side = jnp.asarray(box, d.dtype).reshape(shape)
+    return d - side * jnp.round(d / side)
+
+
+def displacement_fn(box):
+    """x_i, x_j -> x_ij on (..., 3) arrays, in the form jax-md's neighbour list takes."""
+    box = None if box is None else np.asarray(box)
+    return lambda x_i, x_j, **unused: minimum_image(x_i - x_j, box)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Contacts:
+    """Candidate contacts of sphere i with partner j (a sphere or a wall).
+
+    Attributes (shape S is (N, K) for pairs, (N, W) for walls):
+      normal: (3, *S) unit vector x_hat_ij pointing from j to i.
+      overlap: S, sigma - |x_ij| (R_i - distance for a wall); > 0 in contact.
+      v_ij: (3, *S) relative velocity v_i - v_j of the centres.
+      spin: (3, *S) R_i omega_i + R_j omega_j, the lecture's rotational term.
+      arm: S, lever arm from the centre of i to where F_t acts (R_i, the lecture's).
+      size: S, the smaller radius of the pair, the scale for overlap checks.
+      mask: S, bool, True where the candidate is a real contact (overlap > 0).
+    """
+
+    normal: jax.Array
+    overlap: jax.Array
+    v_ij: jax.Array
+    spin: jax.Array
+    arm: jax.Array
+    size: jax.Array
+    mask: jax.Array
+
+    def surface_velocity(self):
+        """v_ij - x_hat (x_hat . v_ij) + x_hat x (R_i omega_i + R_j omega_j), (3, *S)."""
+        n = self.normal
+        return self.v_ij - n * dot(n, self.v_ij) + cross(n, self.spin)
+
+    def normal_velocity(self):
+        """x_hat . v_ij, negative while approaching, S."""
+        return dot(self.normal, self.v_ij)
+
+
+def _unit(d):
+    """d / |d| for (3, ...) vectors, and 0 where d = 0 (coincident centres)."""
+    r = safe_norm(d)
+    inv = jnp.where(r > 0, 1.0 / jnp.where(r > 0, r, 1.0), 0.0)
+    return d * inv, r
+
+
+def pair_contacts(x, v, omega, radius, idx, box=None) -> Contacts:
+    """Sphere-sphere candidates from a dense neighbour index (N, K); N marks an empty slot.
+
+    Args:
+      x, v, omega: (N, 3).
+      radius: (N,).
+      idx: (N, K) int neighbour indices.
+      box: periodic box edge lengths, or None for free space.
+    """
+    n = x.shape[0]
+    valid = idx < n
+    j = jnp.where(valid, idx, 0)
+    # Gather on component-major (3, N) arrays so every later operation is on (N, K) blocks.
+    x_t, v_t, w_t = x.T, v.T, omega.T
+    d = minimum_image(x_t[:, :, None] - x_t[:, j], box, axis=0)
+    normal, r = _unit(d)
+    r_i = radius[:, None]
+    r_j = radius[j]
+    overlap = r_i + r_j - r
+    return Contacts(
+        normal=normal,
+        overlap=overlap,
+        v_ij=v_t[:, :, None] - v_t[:, j],
+        spin=r_i * w_t[:, :, None] + r_j * w_t[:, j],
+        arm=jnp.broadcast_to(r_i, overlap.shape),
+        size=jnp.minimum(r_i, r_j),
+        mask=valid & (overlap > 0),
+    )
+
+
+def wall_contacts(x, v, omega, radius, points, normals) -> Contacts:
+    """Sphere-plane candidates, (N, W); a wall is infinitely heavy and does not rotate.
+
+    Args:
+      x, v, omega: (N, 3).
+      radius: (N,).
+      points, normals: (W, 3) a point on each plane and its unit normal.
+    """
+    distance = (x @ normals.T) - jnp.sum(points * normals, axis=1)  # (N, W)
+    r_i = radius[:, None]
+    overlap = r_i - distance
+    shape = overlap.shape
+    normal = jnp.broadcast_to(normals.T[:, None, :], (3,) + shape)
+    v_ij = jnp.broadcast_to(v.T[:, :, None], (3,) + shape)
+    spin = jnp.broadcast_to((radius[:, None] * omega).T[:, :, None], (3,) + shape)
+    r_i = jnp.broadcast_to(r_i, shape)
+    return Contacts(
+        normal=normal, overlap=overlap, v_ij=v_ij, spin=spin, arm=r_i, size=r_i, mask=overlap > 0
+    )
+
+
+def remap_pair_history(history, old_idx, new_idx):
+    """Carry per-pair contact state across a change of neighbour slots.
+
+    After a rebuild (or a reallocation to a new capacity) the partner of
+    sphere i in slot k changes; a history-carrying law needs each value to
+    follow its partner. Values of partners that are new to the list start at
+    zero, values of partners that left are dropped.
+
+    Args:
+      history: pytree of arrays (N, K_old, ...).
+      old_idx: (N, K_old) neighbour indices the history was laid out for.
+      new_idx: (N, K_new) neighbour indices to lay it out for.
+    Returns:
+      The pytree with arrays (N, K_new, ...).
+    """
+    n = old_idx.shape[0]
+    same = (new_idx[:, :, None] == old_idx[:, None, :]) & (new_idx[:, :, None] < n)  # (N, K_new, K_old)
+    found = jnp.any(same, axis=-1)
+    source = jnp.argmax(same, axis=-1)
+
+    def remap(h):
+        moved = jnp.take_along_axis(h, source.reshape(source.shape + (1,) * (h.ndim - 2)), axis=1)
+        return jnp.where(found.reshape(found.shape + (1,) * (h.ndim - 2)), moved, 0)
+
+    return jax.tree_util.tree_map(remap, history)

@@ -1,0 +1,81 @@
+"""Contact laws: pure functions from candidate contacts and parameters to forces.
+
+A law is an object with two methods:
+
+- `init_history(pair_shape, n_walls, dtype)`: the per-contact state the law
+  carries between steps, as a pytree of arrays laid out like the candidates
+  ((N, K, ...) for pairs, (N, W, ...) for walls); `()` for history-free laws.
+- `__call__(pairs, walls, params, history) -> (pair_force, pair_f_t, wall_force, wall_f_t, history)`:
+  the force on sphere i of each candidate (3, N, K) / (3, N, W), and its
+  tangential part F_t, from which the torque -arm x_hat x F_t is formed.
+
+The drivers zero non-contacts, sum forces over candidates and remap pair
+history across neighbour-list rebuilds (`jaxrot.contacts.remap_pair_history`),
+so a law only describes the physics of one contact.
+"""
+
+import dataclasses
+
+import jax.numpy as jnp
+
+from jaxrot.contacts import Contacts
+from jaxrot.state import ContactParams
+from jaxrot.vector import safe_norm
+
+
+def spring_dashpot_normal(overlap, v_n, k_n, gamma_n, clamp=False):
+    """Magnitude along x_hat_ij of the lecture's F_n = K xi + gamma xi_dot.
+
+    With xi = x_hat (sigma - |x_ij|) and xi_dot = -x_hat (x_hat . v_ij), the force
+    on i is x_hat (k_n overlap - gamma_n v_n); positive pushes the spheres apart.
+    `clamp` takes max(., 0) so a separating, damped contact never attracts.
+
+    Args:
+      overlap: sigma - |x_ij| [length], only meaningful where > 0.
+      v_n: x_hat . v_ij [length / time].
+    """
+    f_n = k_n * overlap - gamma_n * v_n
+    return jnp.maximum(f_n, 0.0) if clamp else f_n
+
+
+def haff_werner_tangential(v_surf, f_n_abs, gamma_t, mu):
+    """F_t = -v_hat_surf min(gamma_t |v_surf|, mu |F_n|), shape (3, ...).
+
+    Written as -v_surf times gamma_t (sticking, viscous) or mu |F_n| / |v_surf|
+    (sliding), so zero slip has a finite value and gradient. In the sticking
+    branch F_t does not depend on mu: the gradient with respect to mu is zero.
+    """
+    slip = safe_norm(v_surf)
+    cap = mu * f_n_abs
+    sliding = gamma_t * slip > cap  # implies slip > 0, so the division is safe
+    scale = jnp.where(sliding, cap / jnp.where(sliding, slip, 1.0), gamma_t)
+    return -scale * v_surf
+
+
+@dataclasses.dataclass(frozen=True)
+class SpringDashpotHaffWerner:
+    """The lecture's law: spring-dashpot normal force and Haff-Werner friction (LAMMPS gran/hooke).
+
+    Attributes:
+      clamp_normal: clamp the normal force at zero (no attraction).
+      friction: include the tangential force; without it there are no torques.
+    """
+
+    clamp_normal: bool = False
+    friction: bool = True
+
+    def init_history(self, pair_shape, n_walls, dtype):
+        return ()
+
+    def _one_block(self, c: Contacts, p: ContactParams):
+        f_n = spring_dashpot_normal(c.overlap, c.normal_velocity(), p.k_n, p.gamma_n, self.clamp_normal)
+        force = c.normal * f_n
+        if not self.friction:
+            return force, None
+        f_t = haff_werner_tangential(c.surface_velocity(), jnp.abs(f_n), p.gamma_t, p.mu)
+        return force + f_t, f_t
+
+    def __call__(self, pairs: Contacts, walls: Contacts, params: ContactParams, history):
+        pair_force, pair_f_t = self._one_block(pairs, params)
+        wall_force, wall_f_t = self._one_block(walls, params)
+        return pair_force, pair_f_t, wall_force, wall_f_t, history

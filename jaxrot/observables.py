@@ -1,0 +1,60 @@
+"""Quantities measured on a state: energies and momenta."""
+
+import jax.numpy as jnp
+
+from jaxrot import contacts
+from jaxrot.state import ContactParams, State
+
+
+def energy(scene, state: State, params: ContactParams = None):
+    """Energy budget of a state, a dict of scalars.
+
+    kinetic: sum 1/2 m v^2; rotational: sum 1/2 I omega^2; gravitational:
+    -sum m g . x (zero without gravity); elastic: 1/2 k_n overlap^2 summed over
+    sphere-sphere contacts (each once) and sphere-wall contacts (needs params);
+    total: their sum. Damping and friction only remove energy, so in a closed
+    scene the total falls by what they dissipated.
+    """
+    dtype = state.x.dtype
+    mass = jnp.asarray(scene.mass, dtype)
+    inertia = jnp.asarray(scene.inertia, dtype)
+    out = {
+        "kinetic": 0.5 * jnp.sum(mass * jnp.sum(state.v**2, axis=1)),
+        "rotational": 0.5 * jnp.sum(inertia * jnp.sum(state.omega**2, axis=1)),
+        "gravitational": jnp.zeros((), dtype)
+        if scene.gravity is None
+        else -jnp.sum(mass * (state.x @ jnp.asarray(scene.gravity, dtype))),
+    }
+    if params is not None:
+        radius = jnp.asarray(scene.radius, dtype)
+        pairs = contacts.pair_contacts(state.x, state.v, state.omega, radius, state.neighbors.idx, scene.box)
+        walls = contacts.wall_contacts(
+            state.x, state.v, state.omega, radius,
+            jnp.asarray(scene.wall_points, dtype), jnp.asarray(scene.wall_normals, dtype),
+        )
+        k_n = jnp.asarray(params.k_n, dtype)
+        spring = lambda c: jnp.sum(jnp.where(c.mask, 0.5 * k_n * c.overlap**2, 0.0))
+        # every pair sits in both of its spheres' rows
+        out["elastic"] = 0.5 * spring(pairs) + spring(walls)
+    out["total"] = sum(out.values())
+    return out
+
+
+def momentum(scene, state: State):
+    """Total linear momentum sum m v, (3,)."""
+    return jnp.sum(jnp.asarray(scene.mass, state.x.dtype)[:, None] * state.v, axis=0)
+
+
+def angular_momentum(scene, state: State, origin=(0.0, 0.0, 0.0)):
+    """Total angular momentum about `origin`, orbital plus spin: sum m (x - o) x v + I omega, (3,)."""
+    dtype = state.x.dtype
+    mass = jnp.asarray(scene.mass, dtype)[:, None]
+    r = state.x - jnp.asarray(origin, dtype)
+    return jnp.sum(mass * jnp.cross(r, state.v) + jnp.asarray(scene.inertia, dtype)[:, None] * state.omega, axis=0)
+
+
+def contacts_per_sphere(scene, state: State):
+    """Average number of overlapping sphere-sphere pairs per sphere (each pair counted for both)."""
+    radius = jnp.asarray(scene.radius, state.x.dtype)
+    pairs = contacts.pair_contacts(state.x, state.v, state.omega, radius, state.neighbors.idx, scene.box)
+    return jnp.sum(pairs.mask) / scene.n

@@ -1,0 +1,352 @@
+"""Static scene description and host-side validation.
+
+A `Scene` fixes everything that decides shapes and code paths: the number of
+spheres and their radii and masses, the periodic box or free space, the walls,
+gravity, dt, and which physics is switched on. It is validated once, on the
+host, with messages that say what to change; nothing in it is traced.
+"""
+
+import dataclasses
+import math
+from typing import Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax_md import partition
+
+from jaxrot import contacts, quaternion
+from jaxrot.forces import total_forces
+from jaxrot.laws import SpringDashpotHaffWerner
+from jaxrot.state import ContactParams, State, check_params, contact_duration, is_concrete
+
+# dt may be at most this fraction of the shortest contact duration; finer
+# choices for a target accuracy are documented in the README.
+MAX_DT_FRACTION = 0.1
+
+ORIENTATION_CHOICES = ("lecture", "exponential", None)
+DAMPING_VELOCITY_CHOICES = ("half_step", "predicted")
+
+
+def _vector3(value, name):
+    a = np.asarray(value, dtype=float)
+    if a.shape != (3,):
+        raise ValueError(f"{name} must be a 3-vector, got shape {a.shape}.")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} = {a.tolist()} must be finite.")
+    return a
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Plane:
+    """An infinite, immovable, non-rotating wall.
+
+    Args:
+      point: (3,) any point on the plane.
+      normal: (3,) normal pointing into the half-space where spheres live
+        (normalised here).
+    """
+
+    point: np.ndarray
+    normal: np.ndarray
+
+    def __post_init__(self):
+        point = _vector3(self.point, "Plane point")
+        normal = _vector3(self.normal, "Plane normal")
+        length = np.linalg.norm(normal)
+        if length == 0:
+            raise ValueError("Plane normal is zero; give the direction pointing towards the spheres.")
+        object.__setattr__(self, "point", point)
+        object.__setattr__(self, "normal", normal / length)
+
+    def distance(self, x):
+        """Signed distance of points (..., 3) from the plane, positive on the spheres' side."""
+        return (np.asarray(x) - self.point) @ self.normal
+
+
+def box_walls(lower, upper):
+    """The six inward-facing planes of the closed box lower <= x <= upper."""
+    lower = _vector3(lower, "box_walls lower")
+    upper = _vector3(upper, "box_walls upper")
+    walls = []
+    for axis in range(3):
+        e = np.eye(3)[axis]
+        walls += [Plane(lower, e), Plane(upper, -e)]
+    return tuple(walls)
+
+
+def _positive_per_sphere(value, name, n=None):
+    a = np.asarray(value, dtype=float)
+    if a.ndim != 1 or (n is not None and a.shape[0] != n):
+        want = f"({n},)" if n is not None else "(N,)"
+        raise ValueError(f"{name} must have shape {want}, one value per sphere; got shape {a.shape}.")
+    if a.shape[0] == 0:
+        raise ValueError(f"{name} is empty; a scene needs at least one sphere.")
+    bad = np.flatnonzero(~(np.isfinite(a) & (a > 0)))
+    if bad.size:
+        i = bad[0]
+        raise ValueError(
+            f"{name}[{i}] = {a[i]} must be finite and > 0 ({bad.size} bad value(s); first at index {i})."
+        )
+    a = a.copy()
+    a.setflags(write=False)
+    return a
+
+
+class Scene:
+    """Static description of a simulation of N spheres.
+
+    Args:
+      radius: (N,) sphere radii R_i > 0.
+      mass: (N,) masses m_i > 0.
+      box: three edge lengths of a periodic box with its corner at the origin,
+        or None for free space. Positions are wrapped into [0, box).
+      walls: sequence of `Plane`s.
+      gravity: (3,) acceleration, or None.
+      dt: time step (required).
+      inertia: (N,) moments of inertia; default 2/5 m R^2 (solid spheres).
+      clamp_normal: if True the normal force is max(F_n, 0), so a separating,
+        damped contact never attracts; default False is the lecture's formula.
+      friction: if False the tangential force (and so every torque) is skipped.
+      orientation: "lecture" (Euler step of dq/dt = 1/2 (0, omega) q, then
+        renormalise), "exponential" (exact for constant omega over a step), or
+        None to leave q untouched (a scene that never reads orientations).
+      damping_velocity: which velocity the dashpot and the friction see at the
+        force evaluation of step n+1: "half_step" uses v(t + dt/2) and
+        omega(t + dt/2), as LAMMPS' velocity Verlet does; "predicted" uses the
+        explicit estimate v(t + dt/2) + dt/2 F(t)/m (likewise for omega).
+      skin: neighbour-list skin; the list holds pairs closer than
+        2 max(R) + skin and is rebuilt when a sphere has moved skin/2.
+        Default: half the largest radius.
+      capacity_multiplier: head-room of neighbour-list allocation.
+      max_overlap: flag an error when an overlap exceeds this fraction of the
+        smaller radius of the pair (a sign that dt is too large).
+    """
+
+    def __init__(
+        self,
+        radius,
+        mass,
+        box=None,
+        walls: Sequence[Plane] = (),
+        gravity=None,
+        dt: Optional[float] = None,
+        *,
+        inertia=None,
+        clamp_normal: bool = False,
+        friction: bool = True,
+        orientation: Optional[str] = "lecture",
+        damping_velocity: str = "half_step",
+        skin: Optional[float] = None,
+        capacity_multiplier: float = 1.25,
+        max_overlap: float = 0.3,
+    ):
+        self.radius = _positive_per_sphere(radius, "radius")
+        self.n = n = self.radius.shape[0]
+        self.mass = _positive_per_sphere(mass, "mass", n)
+        if inertia is None:
+            inertia = 0.4 * self.mass * self.radius**2
+        self.inertia = _positive_per_sphere(inertia, "inertia", n)
+
+        if dt is None:
+            raise ValueError("dt is required: Scene(..., dt=...); a fiftieth of the contact duration is a good start.")
+        if not (np.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt = {dt} must be finite and > 0.")
+        self.dt = float(dt)
+
+        if skin is None:
+            skin = 0.5 * float(self.radius.max())
+        if not (np.isfinite(skin) and skin > 0):
+            raise ValueError(f"skin = {skin} must be finite and > 0.")
+        self.skin = float(skin)
+        self.cutoff = 2.0 * float(self.radius.max())
+
+        if box is not None:
+            box = np.asarray(box, dtype=float)
+            if box.shape == ():
+                box = np.full(3, float(box))
+            if box.shape != (3,) or not np.all(np.isfinite(box) & (box > 0)):
+                raise ValueError(f"box = {box.tolist()} must be three finite edge lengths > 0, or None for free space.")
+            reach = self.cutoff + self.skin
+            if np.any(box <= 2 * reach):
+                raise ValueError(
+                    f"box = {box.tolist()} is too small for the minimum-image convention: every edge must exceed "
+                    f"2 (2 max(radius) + skin) = {2 * reach:g}; enlarge the box or reduce the skin."
+                )
+            box.setflags(write=False)
+        self.box = box
+
+        walls = tuple(walls)
+        for k, w in enumerate(walls):
+            if not isinstance(w, Plane):
+                raise ValueError(f"walls[{k}] is a {type(w).__name__}; give jaxrot.Plane(point, normal) objects.")
+        self.walls = walls
+        self.gravity = None if gravity is None else _vector3(gravity, "gravity")
+
+        if orientation not in ORIENTATION_CHOICES:
+            raise ValueError(f"orientation = {orientation!r}; choose one of {ORIENTATION_CHOICES}.")
+        if damping_velocity not in DAMPING_VELOCITY_CHOICES:
+            raise ValueError(f"damping_velocity = {damping_velocity!r}; choose one of {DAMPING_VELOCITY_CHOICES}.")
+        if not capacity_multiplier >= 1:
+            raise ValueError(f"capacity_multiplier = {capacity_multiplier} must be >= 1.")
+        if not (max_overlap > 0):
+            raise ValueError(f"max_overlap = {max_overlap} must be > 0 (a fraction of the smaller radius).")
+        self.orientation = orientation
+        self.damping_velocity = damping_velocity
+        self.capacity_multiplier = float(capacity_multiplier)
+        self.max_overlap = float(max_overlap)
+        self.law = SpringDashpotHaffWerner(clamp_normal=bool(clamp_normal), friction=bool(friction))
+        self._neighbor_fns = {}
+        self._compiled = {}
+
+    # Scenes are immutable and compared by identity, so they can key jit caches.
+    __hash__ = object.__hash__
+
+    def __eq__(self, other):
+        return self is other
+
+    def __repr__(self):
+        space = "free space" if self.box is None else f"periodic box {self.box.tolist()}"
+        return (
+            f"Scene(N={self.n}, {space}, walls={len(self.walls)}, dt={self.dt:g}, "
+            f"friction={self.law.friction}, clamp_normal={self.law.clamp_normal}, orientation={self.orientation!r})"
+        )
+
+    @property
+    def wall_points(self):
+        return np.array([w.point for w in self.walls]).reshape(-1, 3)
+
+    @property
+    def wall_normals(self):
+        return np.array([w.normal for w in self.walls]).reshape(-1, 3)
+
+    # ---- host-side checks -------------------------------------------------
+
+    def shortest_contact_duration(self, params: ContactParams) -> float:
+        """The shortest spring-dashpot contact duration among the scene's kinds of contact.
+
+        The lightest effective mass gives the shortest duration: the two lightest
+        spheres for sphere-sphere contacts, the lightest sphere for walls.
+        """
+        masses = np.sort(self.mass)
+        durations = []
+        if self.n >= 2:
+            durations.append(contact_duration(params, masses[0], masses[1]))
+        if self.walls:
+            durations.append(contact_duration(params, masses[0]))
+        return float(min(durations)) if durations else math.inf
+
+    def check_params(self, params: ContactParams) -> None:
+        """Validate concrete parameters and refuse a dt above a tenth of the contact duration."""
+        if not isinstance(params, ContactParams):
+            raise ValueError(f"params is a {type(params).__name__}; give jaxrot.ContactParams(k_n=..., ...).")
+        check_params(params)
+        if not is_concrete(params):
+            return
+        t_c = self.shortest_contact_duration(params)
+        if self.dt > MAX_DT_FRACTION * t_c:
+            raise ValueError(
+                f"dt = {self.dt:g} exceeds {MAX_DT_FRACTION:g} of the shortest contact duration "
+                f"t_c = {t_c:.6g} (lightest pair); the collision would be resolved in fewer than "
+                f"{1 / MAX_DT_FRACTION:g} steps. Use dt <= {MAX_DT_FRACTION * t_c:.4g} (t_c/50 for about 1% "
+                "accuracy), or soften k_n."
+            )
+
+    def _per_sphere(self, value, name, width, dtype, default):
+        if value is None:
+            return jnp.broadcast_to(jnp.asarray(default, dtype), (self.n, width))
+        a = np.asarray(value)
+        if a.shape != (self.n, width):
+            raise ValueError(f"{name} must have shape ({self.n}, {width}), got {a.shape}.")
+        if not np.all(np.isfinite(a)):
+            i = np.argwhere(~np.isfinite(a))[0][0]
+            raise ValueError(f"{name} of sphere {i} is not finite: {a[i].tolist()}.")
+        return jnp.asarray(a, dtype)
+
+    def _check_walls(self, x):
+        for k, wall in enumerate(self.walls):
+            d = wall.distance(x)
+            limit = (1.0 - self.max_overlap) * self.radius
+            bad = np.flatnonzero(d < limit)
+            if bad.size:
+                i = bad[0]
+                side = "behind" if d[i] < 0 else "too deep into"
+                raise ValueError(
+                    f"sphere {i} at {np.asarray(x[i]).tolist()} is {side} walls[{k}] (distance {d[i]:.4g} from the "
+                    f"plane, radius {self.radius[i]:.4g}); move it to the side the normal "
+                    f"{wall.normal.tolist()} points to, at least a radius away."
+                )
+
+    # ---- neighbour search -------------------------------------------------
+
+    def neighbor_fn(self, x):
+        """The jax-md dense neighbour-list functions for this scene (cached).
+
+        A periodic box bins spheres into its own cells. In free space the
+        cells tile a region fitted to `x` (a whole number of cells, so that
+        nearby initial configurations share one compiled function); spheres
+        that later leave it are still found, the cell indices wrap around.
+        """
+        if self.box is not None:
+            domain = self.box
+        else:
+            cell = self.cutoff + self.skin
+            extent = np.ptp(np.asarray(x), axis=0) + 2 * cell
+            domain = cell * (np.maximum(3, np.ceil(extent / cell)) + 0.5)
+        key = tuple(np.round(domain, 12))
+        if key not in self._neighbor_fns:
+            self._neighbor_fns[key] = partition.neighbor_list(
+                contacts.displacement_fn(self.box),
+                np.asarray(domain),
+                self.cutoff,
+                dr_threshold=self.skin,
+                capacity_multiplier=self.capacity_multiplier,
+                format=partition.Dense,
+            )
+        return self._neighbor_fns[key]
+
+    def allocate_neighbors(self, x, extra_capacity=0):
+        return self.neighbor_fn(x).allocate(x, extra_capacity=extra_capacity)
+
+    # ---- the initial state -------------------------------------------------
+
+    def init(self, x, v=None, omega=None, q=None, params: Optional[ContactParams] = None) -> State:
+        """The initial `State`; the simulation runs in the dtype of `x`.
+
+        Missing velocities and angular velocities are zero, missing orientations
+        the identity. With `params`, the forces and torques at t = 0 (contacts
+        and gravity) are evaluated, so the first step is a true velocity-Verlet
+        step; without, the initial force is gravity alone and contacts act from
+        the first step on.
+        """
+
+        x_np = np.asarray(x)
+        if x_np.shape != (self.n, 3):
+            raise ValueError(f"x must have shape ({self.n}, 3) for this scene of {self.n} spheres, got {x_np.shape}.")
+        dtype = jnp.asarray(x_np).dtype if np.issubdtype(x_np.dtype, np.floating) else jnp.zeros(()).dtype
+        x = self._per_sphere(x_np, "x", 3, dtype, 0.0)
+        v = self._per_sphere(v, "v", 3, dtype, 0.0)
+        omega = self._per_sphere(omega, "omega", 3, dtype, 0.0)
+        q = self._per_sphere(q, "q", 4, dtype, quaternion.IDENTITY)
+        norm = np.linalg.norm(np.asarray(q), axis=1)
+        bad = np.flatnonzero(np.abs(norm - 1) > 1e-4)
+        if bad.size:
+            raise ValueError(f"q of sphere {bad[0]} has |q| = {norm[bad[0]]:.6g}; orientations must be unit quaternions.")
+        q = quaternion.normalize(q)
+        if self.box is not None:
+            x = jnp.mod(x, jnp.asarray(self.box, dtype))
+        self._check_walls(np.asarray(x))
+
+        neighbors = self.allocate_neighbors(x)
+        history = self.law.init_history(neighbors.idx.shape, len(self.walls), dtype)
+        state = State(
+            x=x, v=v, q=q, omega=omega,
+            force=jnp.zeros_like(x), torque=jnp.zeros_like(x),
+            neighbors=neighbors, history=history,
+            step=jnp.zeros((), jnp.int32), error=jnp.zeros((), jnp.int32),
+        )
+        if params is not None:
+            self.check_params(params)
+            params = params.astype(dtype)
+        force, torque, history, _ = total_forces(self, x, v, omega, neighbors, history, params)
+        return state.replace(force=force, torque=torque, history=history)

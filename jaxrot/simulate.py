@@ -1,0 +1,256 @@
+"""The step and the drivers built on it.
+
+- `make_step(scene)`: a pure `step(state, params) -> state`, jitted and cached
+  per scene; it works under `jit`, `lax.scan`, `vmap` and `grad`.
+- `rollout(scene, state, params, n_steps)`: a fixed-length `lax.scan` of that
+  step, differentiable, that never leaves the traced world (error flags stay in
+  `state.error`).
+- `run(scene, state, params, n_steps)`: the driver for long runs. It scans in
+  chunks, reads the error flags between chunks, grows the neighbour list and
+  recomputes a chunk after an overflow, and turns other flags into a
+  `SimulationError` that carries the last good state.
+"""
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxrot import errors
+from jaxrot.contacts import remap_pair_history
+from jaxrot.errors import SimulationError
+from jaxrot.forces import total_forces
+from jaxrot.integrate import drift, half_kick
+from jaxrot.state import ContactParams, State
+
+
+def _remap_history(history, old_idx, new_idx):
+    """Histories are () or (pair_history, wall_history); only pair slots move."""
+    if not jax.tree_util.tree_leaves(history):
+        return history
+    pair_history, wall_history = history
+    return remap_pair_history(pair_history, old_idx, new_idx), wall_history
+
+
+def _step(scene, state: State, params: ContactParams) -> State:
+    dt = scene.dt
+    dtype = state.x.dtype
+    params = params.astype(dtype)
+    mass = jnp.asarray(scene.mass, dtype)
+    inertia = jnp.asarray(scene.inertia, dtype)
+    rotating = scene.law.friction  # without friction no torque ever acts
+
+    v, omega = half_kick(state.v, state.omega, state.force, state.torque, mass, inertia, dt)
+    if not rotating:
+        omega = state.omega
+    x, q = drift(state.x, state.q, v, omega, dt, scene.box, scene.orientation)
+    neighbors = state.neighbors.update(x)
+    history = _remap_history(state.history, state.neighbors.idx, neighbors.idx)
+
+    # The dashpot and the friction see the half-step velocities (as LAMMPS'
+    # velocity Verlet does), or an explicit estimate of the full-step ones.
+    v_seen, omega_seen = v, omega
+    if scene.damping_velocity == "predicted":
+        v_seen, omega_seen = half_kick(v, omega, state.force, state.torque, mass, inertia, dt)
+    force, torque, history, overlap_error = total_forces(scene, x, v_seen, omega_seen, neighbors, history, params)
+
+    v, new_omega = half_kick(v, omega, force, torque, mass, inertia, dt)
+    if rotating:
+        omega = new_omega
+    finite = jnp.isfinite(x).all() & jnp.isfinite(v).all() & jnp.isfinite(omega).all()
+    error = (
+        state.error
+        | overlap_error
+        | errors.flag(neighbors.did_buffer_overflow, errors.NEIGHBOR_OVERFLOW)
+        | errors.flag(~finite, errors.NON_FINITE)
+    )
+    return State(
+        x=x, v=v, q=q, omega=omega, force=force, torque=torque,
+        neighbors=neighbors, history=history, step=state.step + 1, error=error,
+    )
+
+
+def make_step(scene):
+    """The pure step of `scene`: `step(state, params) -> state`, jitted, cached per scene."""
+    if "step" not in scene._compiled:
+        scene._compiled["step"] = jax.jit(functools.partial(_step, scene))
+    return scene._compiled["step"]
+
+
+def _guarded_step(scene, state, params):
+    """One step that keeps the old state (and records the new flags) once any flag is set."""
+    new = _step(scene, state, params)
+    ok = new.error == 0
+    kept = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, state)
+    return kept.replace(error=new.error)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Trajectory:
+    """Frames of a run, leading axis the frame.
+
+    x, v, omega, force, torque: (F, N, 3); q: (F, N, 4); step: (F,) the step
+    count of each frame (time = step * dt).
+    """
+
+    x: jax.Array
+    v: jax.Array
+    q: jax.Array
+    omega: jax.Array
+    force: jax.Array
+    torque: jax.Array
+    step: jax.Array
+
+    @staticmethod
+    def of(state: State) -> "Trajectory":
+        return Trajectory(
+            x=state.x, v=state.v, q=state.q, omega=state.omega,
+            force=state.force, torque=state.torque, step=state.step,
+        )
+
+    @staticmethod
+    def concatenate(parts):
+        return jax.tree_util.tree_map(lambda *a: np.concatenate(a, axis=0), *parts)
+
+    def __len__(self):
+        return int(self.step.shape[0])
+
+
+def _scan(scene, state, params, n_frames, every):
+    """n_frames x every guarded steps; a frame after each `every` steps if `every` is set."""
+
+    def inner(s, _):
+        return _guarded_step(scene, s, params), None
+
+    def outer(s, _):
+        s, _ = jax.lax.scan(inner, s, None, length=every)
+        return s, Trajectory.of(s)
+
+    state, frames = jax.lax.scan(outer, state, None, length=n_frames)
+    return state, frames
+
+
+def rollout(scene, state: State, params: ContactParams, n_steps: int, record_every=None):
+    """`n_steps` steps as one `lax.scan`: pure, jit-able and differentiable.
+
+    Unlike `run`, it stays inside the traced world: no host checks between
+    chunks, no reallocation of the neighbour list. Once a flag is raised
+    (overflow, non-finite, excessive overlap) the state stops changing and
+    `state.error` says why; check it with `jaxrot.errors.describe`. For
+    gradients, allocate the neighbour list with enough head-room
+    (`Scene(capacity_multiplier=...)`) so that it cannot overflow.
+
+    Returns the final state, and a `Trajectory` of every `record_every`-th
+    state if `record_every` is given.
+    """
+    n_steps = _check_count(n_steps, "n_steps")
+    if record_every is None:
+        return _scan(scene, state, params, 1, n_steps)[0] if n_steps else state
+    every = _check_every(n_steps, record_every)
+    return _scan(scene, state, params, n_steps // every, every)
+
+
+def _check_count(n, name):
+    if isinstance(n, (bool, np.bool_)) or not isinstance(n, (int, np.integer)) or n < 0:
+        raise ValueError(f"{name} = {n!r} must be a whole number >= 0.")
+    return int(n)
+
+
+def _check_every(n_steps, record_every):
+    every = _check_count(record_every, "record_every")
+    if every == 0 or n_steps % every:
+        raise ValueError(f"record_every = {record_every} must be > 0 and divide n_steps = {n_steps}.")
+    return every
+
+
+def _compiled_scan(scene, n_frames, every):
+    key = ("scan", n_frames, every)
+    if key not in scene._compiled:
+        scene._compiled[key] = jax.jit(functools.partial(_scan, scene, n_frames=n_frames, every=every))
+    return scene._compiled[key]
+
+
+def _check_state(scene, state):
+    if not isinstance(state, State):
+        raise ValueError(f"state is a {type(state).__name__}; make one with scene.init(x, ...).")
+    if state.x.shape != (scene.n, 3):
+        raise ValueError(f"state has {state.x.shape[0]} spheres but the scene has {scene.n}; use scene.init.")
+    if int(state.error):
+        raise ValueError(
+            f"state carries error flags ({errors.describe(int(state.error))}); "
+            "continue from a good state (a SimulationError's .state)."
+        )
+
+
+def grow_neighbors(scene, state: State, extra_capacity: int) -> State:
+    """`state` with its neighbour list reallocated at `extra_capacity` and the history remapped."""
+    neighbors = scene.allocate_neighbors(state.x, extra_capacity=extra_capacity)
+    history = _remap_history(state.history, state.neighbors.idx, neighbors.idx)
+    return state.replace(neighbors=neighbors, history=history)
+
+
+def run(
+    scene,
+    state: State,
+    params: ContactParams,
+    n_steps: int,
+    record_every=None,
+    chunk_steps: int = 1000,
+):
+    """Advance `state` by `n_steps`, safely; the driver for long runs.
+
+    The steps run as jitted `lax.scan` chunks of about `chunk_steps`. After
+    each chunk the error flags are read: a neighbour-list overflow grows the
+    list and recomputes the chunk from its start (nothing is lost, no contact
+    is missed); any other flag raises `SimulationError`, whose `.state` is the
+    last good state and `.trajectory` the frames recorded up to it.
+
+    Args:
+      record_every: if given, also return a `Trajectory` with the state after
+        every `record_every` steps (it must divide n_steps).
+    Returns:
+      The final state, or (state, trajectory) with `record_every`.
+    """
+    _check_state(scene, state)
+    scene.check_params(params)
+    n_steps = _check_count(n_steps, "n_steps")
+    chunk_steps = _check_count(chunk_steps, "chunk_steps")
+    if chunk_steps == 0:
+        raise ValueError("chunk_steps must be > 0.")
+    every = _check_every(n_steps, record_every) if record_every is not None else None
+    params = params.astype(state.x.dtype)
+
+    frames = []
+    done = 0
+    extra = 0
+    while done < n_steps:
+        if every is None:
+            n_frames, step_len = 1, min(chunk_steps, n_steps - done)
+        else:
+            n_frames, step_len = max(1, min(chunk_steps // every, (n_steps - done) // every)), every
+        new_state, chunk_frames = _compiled_scan(scene, n_frames, step_len)(state, params)
+        error = int(new_state.error)
+        if error == errors.NEIGHBOR_OVERFLOW:
+            # Recompute the chunk with a larger list; doubling the head-room terminates.
+            extra = max(4, 2 * extra)
+            state = grow_neighbors(scene, state, extra)
+            continue
+        if error:
+            good = new_state.replace(error=jnp.zeros((), jnp.int32))
+            if every is not None:
+                keep = np.asarray(chunk_frames.step) <= int(good.step)
+                frames.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[keep], chunk_frames))
+            raise SimulationError(error, good, Trajectory.concatenate(frames) if frames else None, scene.dt)
+        state = new_state
+        done += n_frames * step_len
+        if every is not None:
+            frames.append(jax.tree_util.tree_map(np.asarray, chunk_frames))
+    if every is None:
+        return state
+    if not frames:
+        empty = Trajectory.of(state)
+        return state, jax.tree_util.tree_map(lambda a: np.asarray(a)[None][:0], empty)
+    return state, Trajectory.concatenate(frames)

@@ -1,0 +1,82 @@
+"""Two-sphere normal impact against the closed-form spring-dashpot collision."""
+
+import math
+
+import numpy as np
+import pytest
+
+import jaxrot
+from helpers import damped_impact, head_on
+
+K = 1e4
+M_EFF = 0.5  # two unit masses
+
+
+def gamma_for(zeta):
+    """Damping giving the damping ratio zeta = beta / omega_0 for the pair."""
+    return 2 * M_EFF * zeta * math.sqrt(K / M_EFF)
+
+
+@pytest.mark.parametrize("clamp", [False, True], ids=["lecture", "clamped"])
+@pytest.mark.parametrize("zeta", [0.1, 0.3, 0.6])
+def test_restitution_and_duration_converge(clamp, zeta):
+    gamma = gamma_for(zeta)
+    e_exact, t_exact = damped_impact(K, gamma, M_EFF, clamp)
+    errors_e, errors_t = [], []
+    for steps_per_contact in (50, 100, 200):
+        dt = t_exact / steps_per_contact
+        e, t_c, _, _ = head_on(dt, K, gamma, clamp)
+        # First order in dt (the dashpot sees half-step velocities); bounds that shrink with dt.
+        assert abs(e - e_exact) <= 1.0 * dt / t_exact, (steps_per_contact, e, e_exact)
+        assert abs(t_c - t_exact) <= 1.0 * dt, (steps_per_contact, t_c, t_exact)
+        errors_e.append(abs(e - e_exact))
+        errors_t.append(abs(t_c - t_exact))
+    # the duration error halves with dt (observed order 1)
+    for coarse, fine in zip(errors_t, errors_t[1:]):
+        assert 1.6 < coarse / fine < 2.5
+    if clamp:
+        # the clamped contact force is continuous at its end: e converges cleanly at order 1
+        for coarse, fine in zip(errors_e, errors_e[1:]):
+            assert 1.6 < coarse / fine < 2.5
+
+
+def test_clamp_changes_the_outcome_as_predicted():
+    gamma = gamma_for(0.3)
+    e_lecture, _ = damped_impact(K, gamma, M_EFF, clamp=False)
+    e_clamped, _ = damped_impact(K, gamma, M_EFF, clamp=True)
+    assert e_clamped > e_lecture + 0.05  # no attraction at the end of the contact: more rebound
+    dt = damped_impact(K, gamma, M_EFF, True)[1] / 200
+    e, _, traj, _ = head_on(dt, K, gamma, clamp=True)
+    assert np.all(np.asarray(traj.force[:, 0, 0]) <= 0.0)  # sphere 0 is only ever pushed back (-x)
+    assert abs(e - e_clamped) < 0.01
+
+
+def test_undamped_collision_conserves_kinetic_energy():
+    t_c = damped_impact(K, 0.0, M_EFF, False)[1]
+    for steps_per_contact in (50, 100):
+        dt = t_c / steps_per_contact
+        e, _, traj, _ = head_on(dt, K, 0.0, clamp=False)
+        # velocity Verlet: the energy error of a whole collision is second order in dt
+        assert abs(1 - e**2) <= 0.2 * (dt / t_c) ** 2
+        assert abs(e) > 0.99
+
+
+@pytest.mark.parametrize("zeta", [0.0, 0.3])
+def test_linear_momentum_is_exact_to_roundoff(zeta):
+    gamma = gamma_for(zeta)
+    dt = damped_impact(K, gamma, M_EFF, False)[1] / 50
+    _, _, traj, scene = head_on(dt, K, gamma, clamp=False, v0=1.3)
+    p = np.sum(np.asarray(scene.mass)[None, :, None] * np.asarray(traj.v), axis=1)
+    np.testing.assert_allclose(p, 0.0, atol=1e-14)
+
+
+def test_params_from_restitution_round_trip():
+    m_i, m_j = 2.0, 3.0
+    params = jaxrot.params_from_restitution(0.7, 0.01, m_i, m_j)
+    m_eff = m_i * m_j / (m_i + m_j)
+    e, t_c = damped_impact(params.k_n, params.gamma_n, m_eff, clamp=False)
+    assert e == pytest.approx(0.7, rel=1e-12)
+    assert t_c == pytest.approx(0.01, rel=1e-12)
+    assert jaxrot.contact_duration(params, m_i, m_j) == pytest.approx(0.01, rel=1e-12)
+    wall = jaxrot.params_from_restitution(0.5, 0.02, m_i)  # mass_j defaults to a wall
+    assert jaxrot.contact_duration(wall, m_i) == pytest.approx(0.02, rel=1e-12)
