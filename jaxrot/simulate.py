@@ -241,7 +241,9 @@ def run(
         if error:
             good = new_state.replace(error=jnp.zeros((), jnp.int32))
             if every is not None:
-                keep = np.asarray(chunk_frames.step) <= int(good.step)
+                # frames after the flag repeat the frozen state: keep those taken on schedule
+                scheduled = int(state.step) + every * np.arange(1, n_frames + 1)
+                keep = np.asarray(chunk_frames.step) == scheduled
                 frames.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[keep], chunk_frames))
             raise SimulationError(error, good, Trajectory.concatenate(frames) if frames else None, scene.dt)
         state = new_state

@@ -42,7 +42,9 @@ def head_on(dt, k, gamma, clamp, v0=1.0, box=None, offset=(0.0, 0.0, 0.0), dtype
     radius, m = 0.5, 1.0
     m_eff = m / 2
     _, t_c = damped_impact(k, gamma, m_eff, clamp)
-    gap0 = 0.5 * v0 * t_c  # contact begins half a contact duration after the start
+    # contact begins about half a contact duration after the start, 0.3 dt off the
+    # step grid, so that no step lands on the touching point within roundoff
+    gap0 = v0 * (0.5 * t_c + 0.3 * dt)
     scene = jaxrot.Scene(np.full(2, radius), np.full(2, m), box=box, dt=dt, clamp_normal=clamp, **scene_kw)
     params = jaxrot.ContactParams(k_n=k, gamma_n=gamma)
     x = np.array([[0.0, 0, 0], [2 * radius + gap0, 0, 0]]) + np.asarray(offset)

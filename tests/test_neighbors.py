@@ -1,0 +1,103 @@
+"""Contacts are never lost: far-apart spheres meet, the list grows when it overflows, periodic images."""
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxrot
+from helpers import damped_impact, head_on
+from jaxrot.contacts import remap_pair_history
+
+
+def test_spheres_that_start_far_apart_collide():
+    k, gamma = 1e4, 20.0
+    e_exact, t_c = damped_impact(k, gamma, 0.5, clamp=False)
+    scene = jaxrot.Scene(np.full(2, 0.5), np.ones(2), dt=t_c / 50)
+    params = jaxrot.ContactParams(k_n=k, gamma_n=gamma)
+    # 20 diameters apart, far beyond cutoff + skin; many rebuilds happen on the way
+    state = scene.init(np.array([[0.0, 0, 0], [20.0, 0.3, 0]]), v=np.array([[5.0, 0, 0], [-5.0, 0, 0]]), params=params)
+    assert int(jnp.sum(state.neighbors.idx < 2)) == 0  # not neighbours at the start
+    state = jaxrot.run(scene, state, params, 5000)  # they meet after about 4300 steps
+    assert float(state.v[0, 0]) < 0 < float(state.v[1, 0])  # they bounced
+    assert float(state.v[0, 1]) < 0  # the oblique offset deflected them sideways
+
+
+def _cluster(n=64, seed=1):
+    """A loose cube of spheres pulled into a tight clump: the neighbour count per sphere rises."""
+    rng = np.random.default_rng(seed)
+    side = round(n ** (1 / 3))
+    g = np.stack(np.meshgrid(*[np.arange(side)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    x = 2.2 * g + rng.uniform(-0.05, 0.05, g.shape)
+    v = -0.8 * (x - x.mean(0))  # everyone heads for the centre, reached at t = 1.25
+    return x, v
+
+
+def test_overflow_grows_the_list_and_recomputes_with_nothing_lost():
+    x, v = _cluster()
+    radius, mass = np.full(len(x), 0.5), np.ones(len(x))
+    params = jaxrot.ContactParams(k_n=1e4, gamma_n=20.0, gamma_t=2.0, mu=0.3)
+    dt = jaxrot.contact_duration(params, 1.0, 1.0) / 50
+    tight = jaxrot.Scene(radius, mass, dt=dt, capacity_multiplier=1.0)
+    roomy = jaxrot.Scene(radius, mass, dt=dt, capacity_multiplier=1.0)
+
+    start = tight.init(x, v, params=params)
+    capacity0 = start.neighbors.idx.shape[1]
+    end, traj = jaxrot.run(tight, start, params, 3000, record_every=10, chunk_steps=200)
+    assert end.neighbors.idx.shape[1] > capacity0  # it overflowed and grew
+    assert len(traj) == 300 and np.array_equal(traj.step, np.arange(10, 3001, 10))
+
+    # the same run with room for every neighbour from the start (no overflow possible) agrees
+    big = roomy.init(x, v, params=params)
+    big = jaxrot.simulate.grow_neighbors(roomy, big, len(x) - 1 - capacity0)
+    reference, ref_traj = jaxrot.run(roomy, big, params, 3000, record_every=10, chunk_steps=3000)
+    np.testing.assert_allclose(np.asarray(end.x), np.asarray(reference.x), rtol=0, atol=1e-11)
+    np.testing.assert_allclose(np.asarray(traj.v), np.asarray(ref_traj.v), rtol=0, atol=1e-10)
+    # it really clumped: at its densest, every sphere touched several others
+    distance = np.linalg.norm(traj.x[:, :, None] - traj.x[:, None, :], axis=-1)
+    touching = (distance < 1.0).sum(axis=(1, 2)) - len(x)  # minus the diagonal
+    assert touching.max() / len(x) > 3
+
+
+def test_collision_across_the_periodic_edge_equals_one_in_the_middle():
+    k, gamma = 1e4, 20.0
+    dt = damped_impact(k, gamma, 0.5, clamp=False)[1] / 50
+    box = (10.0, 10.0, 10.0)
+    middle = head_on(dt, k, gamma, clamp=False, box=box, offset=(4.3, 5.0, 5.0))
+    # sphere 1 starts beyond x = 10 and is wrapped to the far side: the contact spans the edge
+    edge = head_on(dt, k, gamma, clamp=False, box=box, offset=(9.6, 5.0, 5.0))
+    assert float(edge[2].x[0, 1, 0]) < 1.0  # the partner really is on the other side
+    assert edge[0] == pytest.approx(middle[0], abs=1e-12)
+    assert edge[1] == pytest.approx(middle[1], abs=1e-12)
+    np.testing.assert_allclose(np.asarray(edge[2].v), np.asarray(middle[2].v), atol=1e-12)
+
+
+def test_oblique_spinning_collision_across_the_periodic_edge():
+    box = np.array([6.0, 6.0, 6.0])
+    params = jaxrot.ContactParams(k_n=1e4, gamma_n=10.0, gamma_t=5.0, mu=0.3)
+    scene = jaxrot.Scene(np.full(2, 0.5), np.ones(2), box=box, dt=2e-4)
+    x = np.array([[0.0, 0, 0], [1.1, 0.4, 0.1]])
+    v = np.array([[1.0, 0, 0], [-1.0, 0, 0]])
+    omega = np.array([[0.0, 0, 5.0], [1.0, 0, 0]])
+    results = []
+    for shift in (np.array([2.4, 3.0, 3.0]), np.array([5.6, 5.9, 3.0])):
+        state = scene.init(x + shift, v, omega, params=params)
+        results.append(jaxrot.run(scene, state, params, 1500))
+    a, b = results
+    np.testing.assert_allclose(np.asarray(a.v), np.asarray(b.v), atol=1e-12)
+    np.testing.assert_allclose(np.asarray(a.omega), np.asarray(b.omega), atol=1e-12)
+    assert float(jnp.abs(a.omega[0] - omega[0]).max()) > 0.1  # the contact did change the spin
+
+
+def test_remap_pair_history_follows_partners():
+    n = 4
+    old_idx = jnp.array([[1, 2, n], [0, n, n], [0, 3, n], [2, n, n]])
+    new_idx = jnp.array([[2, 3, 1, n], [n, 0, n, n], [3, n, n, n], [2, 0, n, n]])
+    history = 10.0 * old_idx + jnp.arange(n)[:, None]  # a value per (i, partner)
+    history = jnp.where(old_idx < n, history, -1.0)
+    vec = jnp.stack([history, -history], axis=-1)  # and a (N, K, 2) leaf
+    out, out_vec = remap_pair_history((history, vec), old_idx, new_idx)
+    expected = jnp.array([[20.0, 0, 10, 0], [0, 1, 0, 0], [32, 0, 0, 0], [23, 0, 0, 0]])
+    np.testing.assert_array_equal(out, expected)
+    np.testing.assert_array_equal(out_vec[..., 1], -expected)
