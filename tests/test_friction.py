@@ -69,3 +69,14 @@ def test_friction_off_leaves_spin_untouched():
     state = jaxrot.run(scene, state, params, 200)
     np.testing.assert_allclose(np.asarray(state.v[0, 0]), 1.0, rtol=1e-12)
     np.testing.assert_allclose(np.asarray(state.omega[0]), [0, 0, 3.0], rtol=1e-12)
+
+
+def test_rolling_speed_follows_the_moment_of_inertia():
+    # a thin spherical shell, I = 2/3 m R^2: the friction impulse J ends the slip when
+    # v0 - J/m = R^2 J / I, so v = v0 / (1 + I / (m R^2)) = 3/5 v0
+    wall = jaxrot.Plane((0.0, 0.0, 0.0), (0.0, 0.0, 1.0))
+    scene = jaxrot.Scene([R], [M], walls=[wall], gravity=[0, 0, -G], dt=DT, inertia=[2 / 3 * M * R**2])
+    params = jaxrot.ContactParams(k_n=K, gamma_n=2 * 0.5 * math.sqrt(K * M), gamma_t=50.0, mu=0.5)
+    state = scene.init([[0, 0, R - M * G / K]], v=[[1.0, 0, 0]], params=params)
+    state = jaxrot.run(scene, state, params, 2000)
+    assert float(state.v[0, 0]) == pytest.approx(0.6, rel=1e-9)

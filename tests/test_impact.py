@@ -80,3 +80,18 @@ def test_params_from_restitution_round_trip():
     assert jaxrot.contact_duration(params, m_i, m_j) == pytest.approx(0.01, rel=1e-12)
     wall = jaxrot.params_from_restitution(0.5, 0.02, m_i)  # mass_j defaults to a wall
     assert jaxrot.contact_duration(wall, m_i) == pytest.approx(0.02, rel=1e-12)
+
+
+def test_polydisperse_impact_uses_the_effective_mass():
+    # radii 0.3 and 0.7, masses 1 and 4: the pair's effective mass is 0.8
+    m_i, m_j, k, gamma = 1.0, 4.0, 1e4, 30.0
+    m_eff = m_i * m_j / (m_i + m_j)
+    e_exact, t_c = damped_impact(k, gamma, m_eff, clamp=False)
+    scene = jaxrot.Scene([0.3, 0.7], [m_i, m_j], dt=t_c / 400)
+    params = jaxrot.ContactParams(k_n=k, gamma_n=gamma)
+    v = np.array([[1.6, 0, 0], [-0.4, 0, 0]])  # zero total momentum, relative speed 2
+    state = scene.init(np.array([[0.0, 0, 0], [1.0 + 2 * 0.3 * t_c + 1e-4, 0, 0]]), v, params=params)
+    final = jaxrot.run(scene, state, params, 1000)
+    v_rel = float(final.v[1, 0] - final.v[0, 0])
+    assert v_rel / 2.0 == pytest.approx(e_exact, abs=1.0 / 400)  # the first-order bound of the test above
+    np.testing.assert_allclose(np.asarray(jaxrot.momentum(scene, final)), 0.0, atol=1e-14)

@@ -1,0 +1,62 @@
+"""Whole scenes: a closed box, float32 runs, energy bookkeeping."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxrot
+
+PARAMS = jaxrot.ContactParams(k_n=1e4, gamma_n=5.0, gamma_t=2.0, mu=0.4)
+DT = jaxrot.contact_duration(PARAMS, 0.5, 0.5) / 50
+
+
+def box_of_spheres(n=27, seed=3, dtype=np.float64, **kw):
+    rng = np.random.default_rng(seed)
+    side = round(n ** (1 / 3))
+    g = np.stack(np.meshgrid(*[np.arange(side)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    x = 1.0 + 1.3 * g + rng.uniform(-0.1, 0.1, g.shape)
+    v = rng.normal(0, 2.0, g.shape)
+    radius = rng.uniform(0.4, 0.5, n)
+    upper = 2.0 + 1.3 * (side - 1)
+    scene = jaxrot.Scene(radius, np.ones(n), walls=jaxrot.box_walls((0, 0, 0), (upper,) * 3), dt=DT, **kw)
+    state = scene.init(x.astype(dtype), v.astype(dtype), omega=rng.normal(0, 1, g.shape).astype(dtype), params=PARAMS)
+    return scene, state, upper
+
+
+def test_closed_box_keeps_every_sphere_inside_and_only_loses_energy():
+    scene, state, upper = box_of_spheres()
+    energies = [float(jaxrot.energy(scene, state, PARAMS)["total"])]
+    for _ in range(4):
+        state = jaxrot.run(scene, state, PARAMS, 500)
+        energies.append(float(jaxrot.energy(scene, state, PARAMS)["total"]))
+    x = np.asarray(state.x)
+    r = np.asarray(scene.radius)[:, None]
+    assert np.all(x - r > -scene.max_overlap * r) and np.all(x + r < upper + scene.max_overlap * r)
+    assert all(b < a for a, b in zip(energies, energies[1:]))  # damping and friction only dissipate
+    assert energies[-1] < 0.9 * energies[0]
+
+
+def test_float32_in_float32_out_and_close_to_float64():
+    scene64, s64, _ = box_of_spheres()
+    scene32, s32, _ = box_of_spheres(dtype=np.float32)
+    assert s32.x.dtype == jnp.float32 and s32.force.dtype == jnp.float32
+    s64 = jaxrot.run(scene64, s64, PARAMS, 200)
+    s32 = jaxrot.run(scene32, s32, PARAMS, 200)
+    for name in ("x", "v", "q", "omega", "force", "torque"):
+        assert getattr(s32, name).dtype == jnp.float32, name
+    # 200 steps of a chaotic gas: float32 stays within a small distance of float64
+    np.testing.assert_allclose(np.asarray(s32.x), np.asarray(s64.x), atol=1e-3)
+
+
+def test_energy_budget_of_an_undamped_frictionless_gas_is_conserved():
+    params = jaxrot.ContactParams(k_n=1e4)
+    scene, state, _ = box_of_spheres(friction=False)
+    state = scene.init(state.x, state.v, params=params)
+    e0 = jaxrot.energy(scene, state, params)
+    state = jaxrot.run(scene, state, params, 1000)
+    e1 = jaxrot.energy(scene, state, params)
+    assert float(e1["total"]) == pytest.approx(float(e0["total"]), rel=2e-4)
+    assert e0["rotational"] == pytest.approx(float(e1["rotational"]), rel=1e-12)  # no torques
