@@ -119,21 +119,32 @@ class Trajectory:
         return int(self.step.shape[0])
 
 
-def _scan(scene, state, params, n_frames, every):
-    """n_frames x every guarded steps; a frame after each `every` steps if `every` is set."""
+def _scan(scene, state, params, n_frames, every, record=True, checkpoint=None):
+    """n_frames blocks of `every` guarded steps, with a frame after each block if `record`.
+
+    checkpoint: None stores every step's intermediates for reverse mode;
+    "step" rematerialises each step (stores one state per step); "block"
+    rematerialises each block (stores one state per block, and one block's
+    steps at a time while differentiating).
+    """
 
     def inner(s, _):
         return _guarded_step(scene, s, params), None
 
+    if checkpoint == "step":
+        inner = jax.checkpoint(inner)
+
     def outer(s, _):
         s, _ = jax.lax.scan(inner, s, None, length=every)
-        return s, Trajectory.of(s)
+        return s, (Trajectory.of(s) if record else None)
 
+    if checkpoint == "block":
+        outer = jax.checkpoint(outer)
     state, frames = jax.lax.scan(outer, state, None, length=n_frames)
     return state, frames
 
 
-def rollout(scene, state: State, params: ContactParams, n_steps: int, record_every=None):
+def rollout(scene, state: State, params: ContactParams, n_steps: int, record_every=None, checkpoint=None):
     """`n_steps` steps as one `lax.scan`: pure, jit-able and differentiable.
 
     Unlike `run`, it stays inside the traced world: no host checks between
@@ -143,14 +154,40 @@ def rollout(scene, state: State, params: ContactParams, n_steps: int, record_eve
     gradients, allocate the neighbour list with enough head-room
     (`Scene(capacity_multiplier=...)`) so that it cannot overflow.
 
-    Returns the final state, and a `Trajectory` of every `record_every`-th
-    state if `record_every` is given.
+    Args:
+      record_every: if given, also return a `Trajectory` of every
+        `record_every`-th state (it must divide n_steps).
+      checkpoint: memory of reverse-mode differentiation. None keeps every
+        step's intermediates (fastest, memory ~ n_steps x per-step
+        intermediates); "step" recomputes each step's intermediates from the
+        stored state (memory ~ n_steps states, about 2x the forward work);
+        an int c stores one state every c steps and recomputes the steps of one
+        block at a time (memory ~ (n_steps/c + c) states, about 2x the
+        forward work; c ~ sqrt(n_steps) is the minimum). With `record_every`,
+        c must equal it.
+    Returns:
+      The final state, and the `Trajectory` if `record_every` is given.
     """
     n_steps = _check_count(n_steps, "n_steps")
-    if record_every is None:
-        return _scan(scene, state, params, 1, n_steps)[0] if n_steps else state
-    every = _check_every(n_steps, record_every)
-    return _scan(scene, state, params, n_steps // every, every)
+    record = record_every is not None
+    every = _check_every(n_steps, record_every) if record else None
+    mode = None
+    if checkpoint == "step":
+        mode = "step"
+    elif checkpoint is not None:
+        block = _check_count(checkpoint, "checkpoint")
+        if block == 0 or n_steps % block or (record and block != every):
+            raise ValueError(
+                f"checkpoint = {checkpoint!r}: give None, 'step', or a block length that divides "
+                f"n_steps = {n_steps}" + (f" and equals record_every = {every}" if record else "") + "."
+            )
+        every, mode = block, "block"
+    if every is None:
+        if n_steps == 0:
+            return state
+        every = n_steps
+    state, frames = _scan(scene, state, params, n_steps // every, every, record, mode)
+    return (state, frames) if record else state
 
 
 def _check_count(n, name):
@@ -169,7 +206,7 @@ def _check_every(n_steps, record_every):
 def _compiled_scan(scene, n_frames, every):
     key = ("scan", n_frames, every)
     if key not in scene._compiled:
-        scene._compiled[key] = jax.jit(functools.partial(_scan, scene, n_frames=n_frames, every=every))
+        scene._compiled[key] = jax.jit(functools.partial(_scan, scene, n_frames=n_frames, every=every, record=True))
     return scene._compiled[key]
 
 
