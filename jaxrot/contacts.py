@@ -81,7 +81,10 @@ def _unit(d):
     return d * inv, r
 
 
-def pair_contacts(x, v, omega, radius, idx, box=None) -> Contacts:
+ARM_CHOICES = ("radius", "contact_point")
+
+
+def pair_contacts(x, v, omega, radius, idx, box=None, arm="radius") -> Contacts:
     """Sphere-sphere candidates from a dense neighbour index (N, K); N marks an empty slot.
 
     Args:
@@ -89,6 +92,10 @@ def pair_contacts(x, v, omega, radius, idx, box=None) -> Contacts:
       radius: (N,).
       idx: (N, K) int neighbour indices.
       box: periodic box edge lengths, or None for free space.
+      arm: "radius" takes R_i and R_j as the arms of the rotational term and the
+        torque (the lecture); "contact_point" takes R_i - overlap/2 and
+        R_j - overlap/2, the distances to a contact point between the centres,
+        whose arms add up to |x_ij| so that total angular momentum is conserved.
     """
     n = x.shape[0]
     valid = idx < n
@@ -100,35 +107,42 @@ def pair_contacts(x, v, omega, radius, idx, box=None) -> Contacts:
     r_i = radius[:, None]
     r_j = radius[j]
     overlap = r_i + r_j - r
+    size = jnp.minimum(r_i, r_j)
+    if arm == "contact_point":
+        r_i, r_j = r_i - 0.5 * overlap, r_j - 0.5 * overlap
     return Contacts(
         normal=normal,
         overlap=overlap,
         v_ij=v_t[:, :, None] - v_t[:, j],
         spin=r_i * w_t[:, :, None] + r_j * w_t[:, j],
         arm=jnp.broadcast_to(r_i, overlap.shape),
-        size=jnp.minimum(r_i, r_j),
+        size=size,
         mask=valid & (overlap > 0),
     )
 
 
-def wall_contacts(x, v, omega, radius, points, normals) -> Contacts:
+def wall_contacts(x, v, omega, radius, points, normals, arm="radius") -> Contacts:
     """Sphere-plane candidates, (N, W); a wall is infinitely heavy and does not rotate.
 
     Args:
       x, v, omega: (N, 3).
       radius: (N,).
       points, normals: (W, 3) a point on each plane and its unit normal.
+      arm: "radius" (R_i) or "contact_point" (R_i - overlap, the distance to the plane).
     """
     distance = (x @ normals.T) - jnp.sum(points * normals, axis=1)  # (N, W)
-    r_i = radius[:, None]
-    overlap = r_i - distance
+    size = jnp.broadcast_to(radius[:, None], distance.shape)
+    overlap = size - distance
     shape = overlap.shape
-    normal = jnp.broadcast_to(normals.T[:, None, :], (3,) + shape)
-    v_ij = jnp.broadcast_to(v.T[:, :, None], (3,) + shape)
-    spin = jnp.broadcast_to((radius[:, None] * omega).T[:, :, None], (3,) + shape)
-    r_i = jnp.broadcast_to(r_i, shape)
+    lever = distance if arm == "contact_point" else size
     return Contacts(
-        normal=normal, overlap=overlap, v_ij=v_ij, spin=spin, arm=r_i, size=r_i, mask=overlap > 0
+        normal=jnp.broadcast_to(normals.T[:, None, :], (3,) + shape),
+        overlap=overlap,
+        v_ij=jnp.broadcast_to(v.T[:, :, None], (3,) + shape),
+        spin=lever * omega.T[:, :, None],
+        arm=lever,
+        size=size,
+        mask=overlap > 0,
     )
 
 

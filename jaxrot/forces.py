@@ -34,9 +34,10 @@ def total_forces(scene, x, v, omega, neighbors, history, params):
         return force, torque, history, jnp.int32(0)
 
     radius = jnp.asarray(scene.radius, dtype)
-    pairs = contacts.pair_contacts(x, v, omega, radius, neighbors.idx, scene.box)
+    pairs = contacts.pair_contacts(x, v, omega, radius, neighbors.idx, scene.box, scene.contact_arm)
     walls = contacts.wall_contacts(
-        x, v, omega, radius, jnp.asarray(scene.wall_points, dtype), jnp.asarray(scene.wall_normals, dtype)
+        x, v, omega, radius,
+        jnp.asarray(scene.wall_points, dtype), jnp.asarray(scene.wall_normals, dtype), scene.contact_arm,
     )
     pair_force, pair_f_t, wall_force, wall_f_t, history = scene.law(pairs, walls, params, history)
 

@@ -121,6 +121,11 @@ class Scene:
       capacity_multiplier: head-room of neighbour-list allocation.
       max_overlap: flag an error when an overlap exceeds this fraction of the
         smaller radius of the pair (a sign that dt is too large).
+      contact_arm: "radius", the lecture's arms R_i, R_j in the surface velocity
+        and the torques; or "contact_point", the distances from the centres to
+        the contact point (R_i - overlap/2 for a pair, the distance to the plane
+        for a wall), which conserve total angular momentum (orbital plus spin)
+        to roundoff in sphere-sphere contacts.
     """
 
     def __init__(
@@ -140,6 +145,7 @@ class Scene:
         skin: Optional[float] = None,
         capacity_multiplier: float = 1.25,
         max_overlap: float = 0.3,
+        contact_arm: str = "radius",
     ):
         self.radius = _positive_per_sphere(radius, "radius")
         self.n = n = self.radius.shape[0]
@@ -191,6 +197,9 @@ class Scene:
             raise ValueError(f"capacity_multiplier = {capacity_multiplier} must be >= 1.")
         if not (max_overlap > 0):
             raise ValueError(f"max_overlap = {max_overlap} must be > 0 (a fraction of the smaller radius).")
+        if contact_arm not in contacts.ARM_CHOICES:
+            raise ValueError(f"contact_arm = {contact_arm!r}; choose one of {contacts.ARM_CHOICES}.")
+        self.contact_arm = contact_arm
         self.orientation = orientation
         self.damping_velocity = damping_velocity
         self.capacity_multiplier = float(capacity_multiplier)
@@ -279,31 +288,43 @@ class Scene:
 
     # ---- neighbour search -------------------------------------------------
 
-    def neighbor_fn(self, x):
-        """The jax-md dense neighbour-list functions for this scene (cached).
-
-        A periodic box bins spheres into its own cells. In free space the
-        cells tile a region fitted to `x` (a whole number of cells, so that
-        nearby initial configurations share one compiled function); spheres
-        that later leave it are still found, the cell indices wrap around.
-        """
+    def _domain(self, x):
+        """The region the cell list tiles: the periodic box, or in free space a
+        whole number of cells fitted to `x` (so that nearby initial
+        configurations share one compiled function); spheres that later leave
+        it are still found, the cell indices wrap around."""
         if self.box is not None:
-            domain = self.box
-        else:
-            cell = self.cutoff + self.skin
-            extent = np.ptp(np.asarray(x), axis=0) + 2 * cell
-            domain = cell * (np.maximum(3, np.ceil(extent / cell)) + 0.5)
-        key = tuple(np.round(domain, 12))
+            return self.box
+        cell = self.cutoff + self.skin
+        extent = np.ptp(np.asarray(x), axis=0) + 2 * cell
+        return cell * (np.maximum(3, np.ceil(extent / cell)) + 0.5)
+
+    def _cached_neighbor_list(self, x, always_rebuild):
+        domain = self._domain(x)
+        key = (tuple(np.round(domain, 12)), always_rebuild)
         if key not in self._neighbor_fns:
+            # An always-rebuilding copy covers the same reach (cutoff + skin) with no threshold.
             self._neighbor_fns[key] = partition.neighbor_list(
                 contacts.displacement_fn(self.box),
                 np.asarray(domain),
-                self.cutoff,
-                dr_threshold=self.skin,
+                self.cutoff + self.skin if always_rebuild else self.cutoff,
+                dr_threshold=0.0 if always_rebuild else self.skin,
                 capacity_multiplier=self.capacity_multiplier,
                 format=partition.Dense,
             )
         return self._neighbor_fns[key]
+
+    def neighbor_fn(self, x):
+        """The jax-md dense neighbour-list functions for this scene (cached).
+
+        The list holds pairs closer than cutoff + skin and its `update`
+        rebuilds it when a sphere has moved more than skin/2.
+        """
+        return self._cached_neighbor_list(x, always_rebuild=False)
+
+    def rebuild_fn(self, x):
+        """Neighbour-list functions whose `update` always rebuilds (same reach)."""
+        return self._cached_neighbor_list(x, always_rebuild=True)
 
     def allocate_neighbors(self, x, extra_capacity=0):
         return self.neighbor_fn(x).allocate(x, extra_capacity=extra_capacity)

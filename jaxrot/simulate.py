@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrot import errors
-from jaxrot.contacts import remap_pair_history
+from jaxrot.contacts import minimum_image, remap_pair_history
 from jaxrot.errors import SimulationError
 from jaxrot.forces import total_forces
 from jaxrot.integrate import drift, half_kick
@@ -34,42 +34,83 @@ def _remap_history(history, old_idx, new_idx):
     return remap_pair_history(pair_history, old_idx, new_idx), wall_history
 
 
-def _step(scene, state: State, params: ContactParams) -> State:
+def kick_drift(scene, state: State) -> State:
+    """First half of a step: half kick of (v, omega), then drift of (x, q).
+
+    Returns `state` with the half-step velocities and the new positions and
+    orientations; force, torque and neighbours are still those of the old x.
+    """
     dt = scene.dt
     dtype = state.x.dtype
+    v, omega = half_kick(
+        state.v, state.omega, state.force, state.torque,
+        jnp.asarray(scene.mass, dtype), jnp.asarray(scene.inertia, dtype), dt,
+    )
+    if not scene.law.friction:  # without friction no torque ever acts
+        omega = state.omega
+    x, q = drift(state.x, state.q, v, omega, dt, scene.box, scene.orientation)
+    return state.replace(x=x, q=q, v=v, omega=omega)
+
+
+def finish_step(scene, old: State, half: State, neighbors, params: ContactParams) -> State:
+    """Second half of a step: forces at the new x, then the closing half kick.
+
+    Args:
+      old: the state the step started from (its force and torque feed the
+        "predicted" damping velocity).
+      half: the result of `kick_drift(scene, old)`.
+      neighbors: the neighbour list updated for `half.x`.
+    """
+    dt = scene.dt
+    dtype = half.x.dtype
     params = params.astype(dtype)
     mass = jnp.asarray(scene.mass, dtype)
     inertia = jnp.asarray(scene.inertia, dtype)
-    rotating = scene.law.friction  # without friction no torque ever acts
-
-    v, omega = half_kick(state.v, state.omega, state.force, state.torque, mass, inertia, dt)
-    if not rotating:
-        omega = state.omega
-    x, q = drift(state.x, state.q, v, omega, dt, scene.box, scene.orientation)
-    neighbors = state.neighbors.update(x)
-    history = _remap_history(state.history, state.neighbors.idx, neighbors.idx)
+    x, v, omega = half.x, half.v, half.omega
+    history = _remap_history(old.history, old.neighbors.idx, neighbors.idx)
 
     # The dashpot and the friction see the half-step velocities (as LAMMPS'
     # velocity Verlet does), or an explicit estimate of the full-step ones.
     v_seen, omega_seen = v, omega
     if scene.damping_velocity == "predicted":
-        v_seen, omega_seen = half_kick(v, omega, state.force, state.torque, mass, inertia, dt)
+        v_seen, omega_seen = half_kick(v, omega, old.force, old.torque, mass, inertia, dt)
     force, torque, history, overlap_error = total_forces(scene, x, v_seen, omega_seen, neighbors, history, params)
 
     v, new_omega = half_kick(v, omega, force, torque, mass, inertia, dt)
-    if rotating:
+    if scene.law.friction:
         omega = new_omega
     finite = jnp.isfinite(x).all() & jnp.isfinite(v).all() & jnp.isfinite(omega).all()
     error = (
-        state.error
+        old.error
         | overlap_error
         | errors.flag(neighbors.did_buffer_overflow, errors.NEIGHBOR_OVERFLOW)
         | errors.flag(~finite, errors.NON_FINITE)
     )
     return State(
-        x=x, v=v, q=q, omega=omega, force=force, torque=torque,
-        neighbors=neighbors, history=history, step=state.step + 1, error=error,
+        x=x, v=v, q=half.q, omega=omega, force=force, torque=torque,
+        neighbors=neighbors, history=history, step=old.step + 1, error=error,
     )
+
+
+def needs_rebuild(scene, neighbors, x):
+    """True (a bool scalar) when a sphere has moved more than skin/2 since the list was built."""
+    d = minimum_image(x - neighbors.reference_position, scene.box)
+    return jnp.max(jnp.sum(d * d, axis=-1)) > (0.5 * scene.skin) ** 2
+
+
+def rebuild_neighbors(scene, neighbors, x):
+    """The list rebuilt at x unconditionally, with the same capacity (and overflow flag if it no longer fits).
+
+    Together with `needs_rebuild` this lets a caller decide the rebuild once
+    for a whole batch instead of per member (a batched `lax.cond` would
+    rebuild on every step).
+    """
+    return scene.rebuild_fn(x).update(x, neighbors)
+
+
+def _step(scene, state: State, params: ContactParams) -> State:
+    half = kick_drift(scene, state)
+    return finish_step(scene, state, half, state.neighbors.update(half.x), params)
 
 
 def make_step(scene):
