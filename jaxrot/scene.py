@@ -121,6 +121,9 @@ class Scene:
       capacity_multiplier: head-room of neighbour-list allocation.
       max_overlap: flag an error when an overlap exceeds this fraction of the
         smaller radius of the pair (a sign that dt is too large).
+      law: a contact law object (see `jaxrot.laws`) to use instead of the
+        lecture's `SpringDashpotHaffWerner(clamp_normal, friction)`; it must
+        have `init_history`, `__call__` and a boolean `friction` attribute.
       contact_arm: "radius", the lecture's arms R_i, R_j in the surface velocity
         and the torques; or "contact_point", the distances from the centres to
         the contact point (R_i - overlap/2 for a pair, the distance to the plane
@@ -146,6 +149,7 @@ class Scene:
         capacity_multiplier: float = 1.25,
         max_overlap: float = 0.3,
         contact_arm: str = "radius",
+        law=None,
     ):
         self.radius = _positive_per_sphere(radius, "radius")
         self.n = n = self.radius.shape[0]
@@ -204,7 +208,14 @@ class Scene:
         self.damping_velocity = damping_velocity
         self.capacity_multiplier = float(capacity_multiplier)
         self.max_overlap = float(max_overlap)
-        self.law = SpringDashpotHaffWerner(clamp_normal=bool(clamp_normal), friction=bool(friction))
+        if law is None:
+            law = SpringDashpotHaffWerner(clamp_normal=bool(clamp_normal), friction=bool(friction))
+        elif not (callable(law) and hasattr(law, "init_history") and isinstance(getattr(law, "friction", None), bool)):
+            raise ValueError(
+                f"law = {law!r} is not a contact law: it needs __call__, init_history and a bool attribute "
+                "friction (see jaxrot.laws.SpringDashpotHaffWerner)."
+            )
+        self.law = law
         self._neighbor_fns = {}
         self._compiled = {}
 
@@ -218,7 +229,7 @@ class Scene:
         space = "free space" if self.box is None else f"periodic box {self.box.tolist()}"
         return (
             f"Scene(N={self.n}, {space}, walls={len(self.walls)}, dt={self.dt:g}, "
-            f"friction={self.law.friction}, clamp_normal={self.law.clamp_normal}, orientation={self.orientation!r})"
+            f"law={self.law}, orientation={self.orientation!r})"
         )
 
     @property

@@ -150,3 +150,10 @@ def test_excessive_overlap_is_flagged_naming_dt_and_keeps_frames():
     assert 0 < overlap <= scene.max_overlap * 0.5  # the last good state is still sane
     assert len(err.trajectory) == int(last.step)  # every frame up to it is kept
     assert int(err.trajectory.step[-1]) == int(last.step)
+
+
+def test_law_must_be_a_contact_law():
+    with pytest.raises(ValueError, match="law = 3 is not a contact law"):
+        scene2(law=3)
+    law = jaxrot.SpringDashpotHaffWerner(clamp_normal=True, friction=False)
+    assert scene2(law=law).law is law
