@@ -9,7 +9,7 @@ overlap, the relative velocities); what force results is the job of
   the force on itself and no scatter-add is needed.
 - walls, (N, W): sphere i against each of the W planes.
 
-Vectors are component-major, (3, N, K) and (3, N, W); see `jaxrot.vector`.
+Vectors are `jaxrot.vector.Vec3`s of (N, K) or (N, W) component arrays.
 """
 
 import dataclasses
@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrot.vector import cross, dot, safe_norm
+from jaxrot.vector import Vec3, cross, dot, safe_sqrt
 
 
 def minimum_image(d, box, axis=-1):
@@ -46,11 +46,12 @@ def displacement_fn(box):
 class Contacts:
     """Candidate contacts of sphere i with partner j (a sphere or a wall).
 
-    Attributes (shape S is (N, K) for pairs, (N, W) for walls):
-      normal: (3, *S) unit vector x_hat_ij pointing from j to i.
+    Attributes (shape S is (N, K) for pairs, (N, W) for walls; Vec3 components
+    have shape S or broadcast to it):
+      normal: Vec3, unit vector x_hat_ij pointing from j to i.
       overlap: S, sigma - |x_ij| (R_i - distance for a wall); > 0 in contact.
-      v_ij: (3, *S) relative velocity v_i - v_j of the centres.
-      spin: (3, *S) R_i omega_i + R_j omega_j, the lecture's rotational term.
+      v_ij: Vec3, relative velocity v_i - v_j of the centres.
+      spin: Vec3, R_i omega_i + R_j omega_j, the lecture's rotational term.
       arm: S, lever arm from the centre of i to where F_t acts (R_i, the lecture's).
       size: S, the smaller radius of the pair, the scale for overlap checks.
       mask: S, bool, True where the candidate is a real contact (overlap > 0).
@@ -65,7 +66,7 @@ class Contacts:
     mask: jax.Array
 
     def surface_velocity(self):
-        """v_ij - x_hat (x_hat . v_ij) + x_hat x (R_i omega_i + R_j omega_j), (3, *S)."""
+        """v_ij - x_hat (x_hat . v_ij) + x_hat x (R_i omega_i + R_j omega_j), a Vec3."""
         n = self.normal
         return self.v_ij - n * dot(n, self.v_ij) + cross(n, self.spin)
 
@@ -74,9 +75,9 @@ class Contacts:
         return dot(self.normal, self.v_ij)
 
 
-def _unit(d):
-    """d / |d| for (3, ...) vectors, and 0 where d = 0 (coincident centres)."""
-    r = safe_norm(d)
+def _unit(d: Vec3):
+    """d / |d| and |d|, with 0 for d / |d| where d = 0 (coincident centres)."""
+    r = safe_sqrt(dot(d, d))
     inv = jnp.where(r > 0, 1.0 / jnp.where(r > 0, r, 1.0), 0.0)
     return d * inv, r
 
@@ -100,9 +101,13 @@ def pair_contacts(x, v, omega, radius, idx, box=None, arm="radius") -> Contacts:
     n = x.shape[0]
     valid = idx < n
     j = jnp.where(valid, idx, 0)
-    # Gather on component-major (3, N) arrays so every later operation is on (N, K) blocks.
-    x_t, v_t, w_t = x.T, v.T, omega.T
-    d = minimum_image(x_t[:, :, None] - x_t[:, j], box, axis=0)
+    # One (N, K) gather per component; everything after is fused (N, K) arithmetic.
+    own = lambda c: c[:, None]
+    partner = lambda c: c[j]
+    xs, vs, ws = Vec3.of(x), Vec3.of(v), Vec3.of(omega)
+    d = xs.map(own) - xs.map(partner)
+    if box is not None:
+        d = Vec3(*(dc - L * jnp.round(dc / L) for dc, L in zip(d, jnp.asarray(box, x.dtype))))
     normal, r = _unit(d)
     r_i = radius[:, None]
     r_j = radius[j]
@@ -113,8 +118,8 @@ def pair_contacts(x, v, omega, radius, idx, box=None, arm="radius") -> Contacts:
     return Contacts(
         normal=normal,
         overlap=overlap,
-        v_ij=v_t[:, :, None] - v_t[:, j],
-        spin=r_i * w_t[:, :, None] + r_j * w_t[:, j],
+        v_ij=vs.map(own) - vs.map(partner),
+        spin=ws.map(own) * r_i + ws.map(partner) * r_j,
         arm=jnp.broadcast_to(r_i, overlap.shape),
         size=size,
         mask=valid & (overlap > 0),
@@ -133,13 +138,13 @@ def wall_contacts(x, v, omega, radius, points, normals, arm="radius") -> Contact
     distance = (x @ normals.T) - jnp.sum(points * normals, axis=1)  # (N, W)
     size = jnp.broadcast_to(radius[:, None], distance.shape)
     overlap = size - distance
-    shape = overlap.shape
     lever = distance if arm == "contact_point" else size
+    column = lambda c: c[:, None]
     return Contacts(
-        normal=jnp.broadcast_to(normals.T[:, None, :], (3,) + shape),
+        normal=Vec3.of(normals).map(lambda c: c[None, :]),
         overlap=overlap,
-        v_ij=jnp.broadcast_to(v.T[:, :, None], (3,) + shape),
-        spin=lever * omega.T[:, :, None],
+        v_ij=Vec3.of(v).map(column),
+        spin=Vec3.of(omega).map(column) * lever,
         arm=lever,
         size=size,
         mask=overlap > 0,

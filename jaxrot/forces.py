@@ -7,8 +7,8 @@ from jaxrot.vector import cross
 
 
 def _sum_over_candidates(mask, f):
-    """Sum (3, N, C) contributions over C where mask (N, C) holds -> (N, 3)."""
-    return jnp.sum(jnp.where(mask, f, 0.0), axis=-1).T
+    """Sum Vec3 contributions (N, C) over C where mask (N, C) holds -> (N, 3)."""
+    return jnp.stack([jnp.sum(jnp.where(mask, c, 0.0), axis=-1) for c in f], axis=1)
 
 
 def total_forces(scene, x, v, omega, neighbors, history, params):
@@ -45,7 +45,7 @@ def total_forces(scene, x, v, omega, neighbors, history, params):
     for block, f_t in ((pairs, pair_f_t), (walls, wall_f_t)):
         if f_t is not None:
             # torque on i from F_t acting at -arm x_hat from its centre
-            torque = torque + _sum_over_candidates(block.mask, -block.arm * cross(block.normal, f_t))
+            torque = torque + _sum_over_candidates(block.mask, cross(block.normal, f_t) * -block.arm)
 
     too_deep = lambda c: c.mask & (c.overlap > scene.max_overlap * c.size)
     error = errors.flag(too_deep(pairs), errors.EXCESSIVE_OVERLAP) | errors.flag(

@@ -6,8 +6,9 @@ A law is an object with two methods:
   carries between steps, as a pytree of arrays laid out like the candidates
   ((N, K, ...) for pairs, (N, W, ...) for walls); `()` for history-free laws.
 - `__call__(pairs, walls, params, history) -> (pair_force, pair_f_t, wall_force, wall_f_t, history)`:
-  the force on sphere i of each candidate (3, N, K) / (3, N, W), and its
-  tangential part F_t, from which the torque -arm x_hat x F_t is formed.
+  the force on sphere i of each candidate (a `jaxrot.vector.Vec3` of (N, K) /
+  (N, W) arrays), and its tangential part F_t, from which the torque
+  -arm x_hat x F_t is formed.
 
 The drivers zero non-contacts, sum forces over candidates and remap pair
 history across neighbour-list rebuilds (`jaxrot.contacts.remap_pair_history`),
@@ -39,7 +40,7 @@ def spring_dashpot_normal(overlap, v_n, k_n, gamma_n, clamp=False):
 
 
 def haff_werner_tangential(v_surf, f_n_abs, gamma_t, mu):
-    """F_t = -v_hat_surf min(gamma_t |v_surf|, mu |F_n|), shape (3, ...).
+    """F_t = -v_hat_surf min(gamma_t |v_surf|, mu |F_n|), a Vec3 like v_surf.
 
     Written as -v_surf times gamma_t (sticking, viscous) or mu |F_n| / |v_surf|
     (sliding), so zero slip has a finite value and gradient. In the sticking
@@ -49,7 +50,7 @@ def haff_werner_tangential(v_surf, f_n_abs, gamma_t, mu):
     cap = mu * f_n_abs
     sliding = gamma_t * slip > cap  # implies slip > 0, so the division is safe
     scale = jnp.where(sliding, cap / jnp.where(sliding, slip, 1.0), gamma_t)
-    return -scale * v_surf
+    return v_surf * -scale
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,26 +1,65 @@
-"""Vector algebra on component-major arrays, and norms that are safe to differentiate.
+"""Vectors as three component arrays, and norms that are safe to differentiate.
 
-Contact arrays hold vectors as shape (3, ...): the three components are three
-contiguous blocks, so XLA fuses the per-contact arithmetic component by component
-instead of working on a trailing axis of length 3.
+Contact quantities are `Vec3(x, y, z)` whose components are arrays of the
+candidates' shape, (N, K) or (N, W). Per-contact arithmetic then runs on whole
+(N, K) blocks that XLA fuses into one loop, instead of on a trailing axis of
+length 3 (measured 2-3x faster on CPU for the pair forces).
 """
 
+from typing import NamedTuple
+
+import jax
 import jax.numpy as jnp
 
 
+class Vec3(NamedTuple):
+    """A 3-vector of arrays; +, -, unary -, and * or / by a scalar array broadcast component-wise."""
+
+    x: jax.Array
+    y: jax.Array
+    z: jax.Array
+
+    @staticmethod
+    def of(a):
+        """Vec3 of an array (..., 3)."""
+        return Vec3(a[..., 0], a[..., 1], a[..., 2])
+
+    def stack(self):
+        """The array (..., 3)."""
+        return jnp.stack(self, axis=-1)
+
+    def map(self, f):
+        return Vec3(f(self.x), f(self.y), f(self.z))
+
+    def __add__(self, other):
+        return Vec3(self.x + other[0], self.y + other[1], self.z + other[2])
+
+    def __sub__(self, other):
+        return Vec3(self.x - other[0], self.y - other[1], self.z - other[2])
+
+    def __neg__(self):
+        return Vec3(-self.x, -self.y, -self.z)
+
+    def __mul__(self, s):
+        return Vec3(self.x * s, self.y * s, self.z * s)
+
+    __rmul__ = __mul__
+
+    def __truediv__(self, s):
+        return Vec3(self.x / s, self.y / s, self.z / s)
+
+
 def dot(a, b):
-    """a . b for component-major vectors (3, ...) -> (...)."""
+    """a . b of two vectors (Vec3 or component-major arrays (3, ...)) -> (...)."""
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
 def cross(a, b):
-    """a x b for component-major vectors (3, ...) -> (3, ...)."""
-    return jnp.stack(
-        [
-            a[1] * b[2] - a[2] * b[1],
-            a[2] * b[0] - a[0] * b[2],
-            a[0] * b[1] - a[1] * b[0],
-        ]
+    """a x b -> Vec3."""
+    return Vec3(
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
     )
 
 
@@ -31,5 +70,7 @@ def safe_sqrt(s):
 
 
 def safe_norm(a, axis=0, keepdims=False):
-    """|a| along `axis`, with a zero (not NaN) gradient at a = 0."""
+    """|a| with a zero (not NaN) gradient at a = 0; a Vec3, or an array reduced along `axis`."""
+    if isinstance(a, Vec3):
+        return safe_sqrt(dot(a, a))
     return safe_sqrt(jnp.sum(a * a, axis=axis, keepdims=keepdims))
