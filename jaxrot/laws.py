@@ -48,8 +48,10 @@ def haff_werner_tangential(v_surf, f_n_abs, gamma_t, mu):
     """
     slip = safe_norm(v_surf)
     cap = mu * f_n_abs
-    sliding = gamma_t * slip > cap  # implies slip > 0, so the division is safe
-    scale = jnp.where(sliding, cap / jnp.where(sliding, slip, 1.0), gamma_t)
+    # At a zero cap with gamma_t > 0, F_t = 0 for every v_surf, also at zero slip:
+    # take the sliding branch there so that dF_t/dv_surf is 0, not -gamma_t.
+    sliding = (gamma_t * slip > cap) | ((cap == 0) & (gamma_t > 0))
+    scale = jnp.where(sliding, cap / jnp.where(slip > 0, slip, 1.0), gamma_t)
     return v_surf * -scale
 
 

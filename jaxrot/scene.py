@@ -217,6 +217,8 @@ class Scene:
             )
         self.law = law
         self._neighbor_fns = {}
+        self._always_rebuild = {}
+        self._cell_list_fns = {}
         self._compiled = {}
 
     # Scenes are immutable and compared by identity, so they can key jit caches.
@@ -310,19 +312,28 @@ class Scene:
         extent = np.ptp(np.asarray(x), axis=0) + 2 * cell
         return cell * (np.maximum(3, np.ceil(extent / cell)) + 0.5)
 
-    def _cached_neighbor_list(self, x, always_rebuild):
+    def _neighbor_fns_for(self, x):
+        """(conditional, always-rebuilding) jax-md dense neighbour-list functions, cached per domain.
+
+        Both cover the same reach, cutoff + skin; the first rebuilds when a
+        sphere has moved more than skin/2, the second on every update. They are
+        made outside any trace so that no tracer is captured in their closures.
+        """
         domain = self._domain(x)
-        key = (tuple(np.round(domain, 12)), always_rebuild)
+        key = tuple(np.round(domain, 12))
         if key not in self._neighbor_fns:
-            # An always-rebuilding copy covers the same reach (cutoff + skin) with no threshold.
-            self._neighbor_fns[key] = partition.neighbor_list(
-                contacts.displacement_fn(self.box),
-                np.asarray(domain),
-                self.cutoff + self.skin if always_rebuild else self.cutoff,
-                dr_threshold=0.0 if always_rebuild else self.skin,
-                capacity_multiplier=self.capacity_multiplier,
-                format=partition.Dense,
-            )
+            with jax.ensure_compile_time_eval():
+                self._neighbor_fns[key] = tuple(
+                    partition.neighbor_list(
+                        contacts.displacement_fn(self.box),
+                        np.asarray(domain),
+                        cutoff,
+                        dr_threshold=threshold,
+                        capacity_multiplier=self.capacity_multiplier,
+                        format=partition.Dense,
+                    )
+                    for cutoff, threshold in ((self.cutoff, self.skin), (self.cutoff + self.skin, 0.0))
+                )
         return self._neighbor_fns[key]
 
     def neighbor_fn(self, x):
@@ -331,14 +342,25 @@ class Scene:
         The list holds pairs closer than cutoff + skin and its `update`
         rebuilds it when a sphere has moved more than skin/2.
         """
-        return self._cached_neighbor_list(x, always_rebuild=False)
+        return self._neighbor_fns_for(x)[0]
 
-    def rebuild_fn(self, x):
-        """Neighbour-list functions whose `update` always rebuilds (same reach)."""
-        return self._cached_neighbor_list(x, always_rebuild=True)
+    def rebuild_fn(self, neighbors):
+        """Functions whose `update` always rebuilds `neighbors` (allocated by this scene), same reach."""
+        return self._always_rebuild[neighbors.update_fn]
 
     def allocate_neighbors(self, x, extra_capacity=0):
-        return self.neighbor_fn(x).allocate(x, extra_capacity=extra_capacity)
+        """A new dense neighbour list at x with `extra_capacity` slots of head-room per sphere.
+
+        Lists allocated for the same domain share their static parts (the
+        cell-list functions), so states of one scene reuse compiled code.
+        """
+        conditional, always = self._neighbor_fns_for(x)
+        neighbors = conditional.allocate(x, extra_capacity=extra_capacity)
+        self._always_rebuild[neighbors.update_fn] = always
+        if neighbors.cell_list_fn is not None:
+            shared = self._cell_list_fns.setdefault(neighbors.update_fn, neighbors.cell_list_fn)
+            neighbors = dataclasses.replace(neighbors, cell_list_fn=shared)
+        return neighbors
 
     # ---- the initial state -------------------------------------------------
 

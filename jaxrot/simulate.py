@@ -105,7 +105,7 @@ def rebuild_neighbors(scene, neighbors, x):
     for a whole batch instead of per member (a batched `lax.cond` would
     rebuild on every step).
     """
-    return scene.rebuild_fn(x).update(x, neighbors)
+    return scene.rebuild_fn(neighbors).update(x, neighbors)
 
 
 def _step(scene, state: State, params: ContactParams) -> State:
