@@ -7,7 +7,9 @@ host, with messages that say what to change; nothing in it is traced.
 """
 
 import dataclasses
+import functools
 import math
+import warnings
 from typing import Optional, Sequence
 
 import jax
@@ -15,9 +17,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax_md import partition
 
-from jaxrot import contacts, quaternion
+from jaxrot import contacts, quaternion, stability
 from jaxrot.forces import total_forces
 from jaxrot.laws import SpringDashpotHaffWerner
+from jaxrot.stability import DAMPING_VELOCITY_CHOICES
 from jaxrot.state import ContactParams, State, check_params, contact_duration, is_concrete
 
 # dt may be at most this fraction of the shortest contact duration; finer
@@ -25,7 +28,6 @@ from jaxrot.state import ContactParams, State, check_params, contact_duration, i
 MAX_DT_FRACTION = 0.1
 
 ORIENTATION_CHOICES = ("lecture", "exponential", None)
-DAMPING_VELOCITY_CHOICES = ("half_step", "predicted")
 
 
 def _vector3(value, name):
@@ -108,13 +110,18 @@ class Scene:
       clamp_normal: if True the normal force is max(F_n, 0), so a separating,
         damped contact never attracts; default False is the lecture's formula.
       friction: if False the tangential force (and so every torque) is skipped.
-      orientation: "lecture" (Euler step of dq/dt = 1/2 (0, omega) q, then
-        renormalise), "exponential" (exact for constant omega over a step), or
-        None to leave q untouched (a scene that never reads orientations).
+      orientation: "exponential" (default: exact for the constant omega of a
+        step), "lecture" (Euler step of dq/dt = 1/2 (0, omega) q, then
+        renormalise; second-order angle error), or None to leave q untouched
+        (a scene that never reads orientations). Both cost the same.
       damping_velocity: which velocity the dashpot and the friction see at the
-        force evaluation of step n+1: "half_step" uses v(t + dt/2) and
-        omega(t + dt/2), as LAMMPS' velocity Verlet does; "predicted" uses the
-        explicit estimate v(t + dt/2) + dt/2 F(t)/m (likewise for omega).
+        force evaluation of step n+1: "predicted" (default) uses the explicit
+        estimate v(t + dt/2) + dt/2 F(t)/m (likewise for omega), which makes a
+        damped collision's restitution and duration second order in dt;
+        "half_step" uses v(t + dt/2) and omega(t + dt/2), as LAMMPS' velocity
+        Verlet does (first order, about 20x the error at dt = t_c/50; see
+        benchmarks/results/accuracy.md). "predicted" halves the stability
+        margin of the explicit damping (`jaxrot.stability`).
       skin: neighbour-list skin; the list holds pairs closer than
         2 max(R) + skin and is rebuilt when a sphere has moved skin/2.
         Default: half the largest radius.
@@ -143,8 +150,8 @@ class Scene:
         inertia=None,
         clamp_normal: bool = False,
         friction: bool = True,
-        orientation: Optional[str] = "lecture",
-        damping_velocity: str = "half_step",
+        orientation: Optional[str] = "exponential",
+        damping_velocity: str = "predicted",
         skin: Optional[float] = None,
         capacity_multiplier: float = 1.25,
         max_overlap: float = 0.3,
@@ -270,9 +277,12 @@ class Scene:
             raise ValueError(
                 f"dt = {self.dt:g} exceeds {MAX_DT_FRACTION:g} of the shortest contact duration "
                 f"t_c = {t_c:.6g} (lightest pair); the collision would be resolved in fewer than "
-                f"{1 / MAX_DT_FRACTION:g} steps. Use dt <= {MAX_DT_FRACTION * t_c:.4g} (t_c/50 for about 1% "
-                "accuracy), or soften k_n."
+                f"{1 / MAX_DT_FRACTION:g} steps. Use dt <= {MAX_DT_FRACTION * t_c:.4g} (t_c/50 resolves a "
+                "collision's restitution to about 0.2%), or soften k_n."
             )
+        # within the refusal limit, explicit friction can still chatter: warn, naming the limit
+        for message in stability.time_step_warnings(self, params):
+            warnings.warn(message, RuntimeWarning, stacklevel=3)
 
     def _per_sphere(self, value, name, width, dtype, default):
         if value is None:
@@ -402,5 +412,7 @@ class Scene:
         if params is not None:
             self.check_params(params)
             params = params.astype(dtype)
-        force, torque, history, _ = total_forces(self, x, v, omega, neighbors, history, params)
+        if "init_forces" not in self._compiled:
+            self._compiled["init_forces"] = jax.jit(functools.partial(total_forces, self))
+        force, torque, history, _ = self._compiled["init_forces"](x, v, omega, neighbors, history, params)
         return state.replace(force=force, torque=torque, history=history)

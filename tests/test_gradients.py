@@ -211,14 +211,17 @@ GAMMA_PAIR = 2 * 0.5 * 0.3 * math.sqrt(K_PAIR / 0.5)  # damping ratio 0.3
 T_PAIR = math.pi / math.sqrt(K_PAIR / 0.5 - (GAMMA_PAIR / 2 / 0.5) ** 2)
 DT_PAIR = T_PAIR / 50
 PAIR_STEPS = 150
-PAIR = jaxrot.Scene(np.full(2, R), np.full(2, M), dt=DT_PAIR)
+# The switch checks below rebuild the law's inputs from the half-step velocities, so these
+# scenes use that damping velocity explicitly (and the lecture's orientation update).
+HALF_STEP = dict(damping_velocity="half_step", orientation="lecture")
+PAIR = jaxrot.Scene(np.full(2, R), np.full(2, M), dt=DT_PAIR, **HALF_STEP)
 
 # One sphere on a floor under gravity (sphere-wall contact duration T_WALL), as in test_friction.py.
 G, K_WALL = 9.81, 1e5
 T_WALL = math.pi * math.sqrt(M / K_WALL)
 DT_WALL = T_WALL / 50
 FLOOR_STEPS = 200
-FLOOR = jaxrot.Scene([R], [M], walls=[jaxrot.Plane((0, 0, 0), (0, 0, 1))], gravity=(0, 0, -G), dt=DT_WALL)
+FLOOR = jaxrot.Scene([R], [M], walls=[jaxrot.Plane((0, 0, 0), (0, 0, 1))], gravity=(0, 0, -G), dt=DT_WALL, **HALF_STEP)
 GAMMA_WALL = 2 * 0.5 * math.sqrt(K_WALL * M)  # damping ratio 0.5
 
 
@@ -336,7 +339,7 @@ def test_oblique_wall_impact_rebound_spin_gradients():
 # ---- 5. many spheres in a periodic box ------------------------------------------------
 
 LATTICE = 1.05
-BOX = jaxrot.Scene(np.full(27, R), np.full(27, M), box=3 * LATTICE, dt=DT_PAIR, capacity_multiplier=2.0)
+BOX = jaxrot.Scene(np.full(27, R), np.full(27, M), box=3 * LATTICE, dt=DT_PAIR, capacity_multiplier=2.0, **HALF_STEP)
 BOX_STEPS = 200
 
 
@@ -373,7 +376,7 @@ def test_many_spheres_kinetic_energy_gradients():
 # ---- no NaN or inf in gradients ----------------------------------------------------------
 
 # A scene with the clamp and the exponential orientation update (the two options that have corners).
-CLAMPED = jaxrot.Scene(np.full(2, R), np.full(2, M), dt=DT_PAIR, clamp_normal=True, orientation="exponential")
+CLAMPED = jaxrot.Scene(np.full(2, R), np.full(2, M), dt=DT_PAIR, clamp_normal=True, **{**HALF_STEP, "orientation": "exponential"})
 
 
 def test_rolling_without_slip_has_finite_gradients():

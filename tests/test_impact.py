@@ -18,14 +18,14 @@ def gamma_for(zeta):
 
 
 @pytest.mark.parametrize("clamp", [False, True], ids=["lecture", "clamped"])
-@pytest.mark.parametrize("zeta", [0.1, 0.3, 0.6])
-def test_restitution_and_duration_converge(clamp, zeta):
+@pytest.mark.parametrize("zeta", [0.1, 0.6])
+def test_restitution_and_duration_converge_with_half_step_damping(clamp, zeta):
     gamma = gamma_for(zeta)
     e_exact, t_exact = damped_impact(K, gamma, M_EFF, clamp)
     errors_e, errors_t = [], []
     for steps_per_contact in (50, 100, 200):
         dt = t_exact / steps_per_contact
-        e, t_c, _, _ = head_on(dt, K, gamma, clamp)
+        e, t_c, _, _ = head_on(dt, K, gamma, clamp, damping_velocity="half_step")
         # First order in dt (the dashpot sees half-step velocities); bounds that shrink with dt.
         assert abs(e - e_exact) <= 1.0 * dt / t_exact, (steps_per_contact, e, e_exact)
         assert abs(t_c - t_exact) <= 1.0 * dt, (steps_per_contact, t_c, t_exact)
@@ -38,6 +38,33 @@ def test_restitution_and_duration_converge(clamp, zeta):
         # the clamped contact force is continuous at its end: e converges cleanly at order 1
         for coarse, fine in zip(errors_e, errors_e[1:]):
             assert 1.6 < coarse / fine < 2.5
+
+
+@pytest.mark.parametrize("clamp", [False, True], ids=["lecture", "clamped"])
+@pytest.mark.parametrize("zeta", [0.1, 0.3, 0.6])
+def test_restitution_and_duration_converge_with_predicted_damping(clamp, zeta):
+    """The default damping velocity: second order for the lecture's law; the clamp's kink leaves order 1."""
+    gamma = gamma_for(zeta)
+    e_exact, t_exact = damped_impact(K, gamma, M_EFF, clamp)
+    errors_e, errors_t = [], []
+    for steps_per_contact in (50, 100, 200):
+        dt = t_exact / steps_per_contact
+        e, t_c, _, _ = head_on(dt, K, gamma, clamp)
+        h = dt / t_exact
+        if clamp:
+            assert abs(e - e_exact) <= 0.15 * h, (steps_per_contact, e, e_exact)
+            assert abs(t_c - t_exact) <= 0.15 * dt
+        else:
+            assert abs(e - e_exact) <= 2.5 * h**2, (steps_per_contact, e, e_exact)
+            assert abs(t_c - t_exact) <= 0.15 * dt
+        errors_e.append(abs(e - e_exact))
+        errors_t.append(abs(t_c - t_exact))
+    ratios_e = [coarse / fine for coarse, fine in zip(errors_e, errors_e[1:])]
+    if clamp:
+        assert all(1.6 < r < 2.5 for r in ratios_e)  # order 1
+    else:
+        assert all(3.2 < r < 4.8 for r in ratios_e)  # order 2
+        assert all(3.2 < c / f < 4.8 for c, f in zip(errors_t, errors_t[1:]))
 
 
 def test_clamp_changes_the_outcome_as_predicted():
