@@ -1,14 +1,39 @@
-"""Command line: `jaxrot run` runs the default scene (spheres settling into a box).
+"""Command line.
 
-    jaxrot run [--spheres N] [--steps S] [--float32]
+    jaxrot run [SCENE.toml] [--out DIR] [--resume] [--steps S] ...
+        Run a scene file, or the default scene (2,000 spheres settling into an
+        open box) when none is given. Writes to DIR (default jaxrot-out/):
+        trajectory/frame_*.extxyz and frame_*.vtu, energy.csv, checkpoint.npz
+        and final.png. A killed run continues where its last checkpoint left
+        off with --resume, bit-identically and without losing frames.
+    jaxrot bench [--spheres N] [--seconds T]
+        A few seconds of a small dense scene; prints particle-steps per second.
+    jaxrot calibrate CONFIG.toml
+        Fit contact parameters of a scene to an observed trajectory.
+
+A mistake in a scene or config file is reported as one paragraph on stderr
+(the file, the key, what is allowed) with exit code 2.
 """
 
 import argparse
+import csv
+import importlib.util
+import io as _stdio
 import math
+import pathlib
+import shutil
 import sys
 import time
 
 import numpy as np
+
+ENERGY_COLUMNS = ("step", "time", "kinetic", "rotational", "gravitational", "elastic", "total")
+EXIT_USER_ERROR = 2
+EXIT_NOT_AVAILABLE = 3
+
+
+class UserError(Exception):
+    """A mistake the user can fix: printed without a traceback, exit code 2."""
 
 
 def settling_scene(n_spheres=2000, seed=0):
@@ -39,55 +64,423 @@ def settling_scene(n_spheres=2000, seed=0):
     return scene, x, params
 
 
-def _run(args):
-    import jax
+def dense_scene(n_per_side=8, seed=0):
+    """The benchmark scene: n^3 spheres nearly touching on a cubic lattice in a periodic box.
 
-    if not args.float32:
-        jax.config.update("jax_enable_x64", True)
+    Radii 0.45..0.5 on a lattice of spacing 1 (about 6 contacts per sphere
+    once they move), random velocities of speed 0.5, restitution 0.8, no
+    gravity. Returns (scene, x, v, params).
+    """
     import jaxrot
 
-    scene, x, params = settling_scene(args.spheres)
-    dtype = np.float32 if args.float32 else np.float64
-    state = scene.init(x.astype(dtype), params=params)
-    before = jaxrot.energy(scene, state, params)
+    rng = np.random.default_rng(seed)
+    n = n_per_side**3
+    radius = rng.uniform(0.45, 0.5, n)
+    mass = 4 / 3 * math.pi * radius**3
+    ijk = np.stack(np.meshgrid(*[np.arange(n_per_side)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    x = ijk + 0.5
+    d = rng.normal(size=(n, 3))
+    v = 0.5 * d / np.linalg.norm(d, axis=1, keepdims=True)
+    light = np.sort(mass)[:2]
+    params = jaxrot.params_from_restitution(0.8, 1e-2, light[0], light[1], gamma_t=0.5, mu=0.5)
+    t_c = float(jaxrot.contact_duration(params, light[0], light[1]))
+    scene = jaxrot.Scene(radius, mass, box=[float(n_per_side)] * 3, dt=t_c / 50)
+    return scene, x, v, params
 
-    t0 = time.perf_counter()
-    warm = jaxrot.run(scene, state, params, args.chunk, chunk_steps=args.chunk)  # compiles
-    warm.x.block_until_ready()
-    compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    final = jaxrot.run(scene, warm, params, args.steps, chunk_steps=args.chunk)
-    final.x.block_until_ready()
-    wall = time.perf_counter() - t0
-    after = jaxrot.energy(scene, final, params)
 
-    total_steps = args.steps + args.chunk
-    print(f"{scene}")
-    print(f"{scene.n} spheres, {total_steps} steps of dt = {scene.dt:.3g} (t = {total_steps * scene.dt:.3g})")
-    print(f"first chunk (with compilation): {compile_s:.2f} s")
-    print(f"particle-steps per second: {scene.n * args.steps / wall:,.0f} ({wall:.2f} s for {args.steps} steps)")
-    print(f"contacts per sphere at the end: {float(jaxrot.contacts_per_sphere(scene, final)):.2f}")
-    print("energy budget          start            end")
+# ---- the run driver -------------------------------------------------------------
+
+_ENERGY_FNS = {}
+
+
+def _energy_fn(scene, state):
+    """Jitted energy of a frame (x, v, omega) with the neighbour list rebuilt at x (same capacity)."""
+    import jax
+
+    import jaxrot
+    from jaxrot.simulate import rebuild_neighbors
+
+    key = (id(scene), state.neighbors.idx.shape)
+    if key not in _ENERGY_FNS:
+
+        def fn(s, x, v, omega, params):
+            nb = rebuild_neighbors(scene, s.neighbors, x)
+            e = jaxrot.energy(scene, s.replace(x=x, v=v, omega=omega, neighbors=nb), params)
+            return e, nb.did_buffer_overflow
+
+        _ENERGY_FNS.clear()  # one scene at a time: keep the cache small
+        _ENERGY_FNS[key] = (scene, jax.jit(fn))
+    return _ENERGY_FNS[key][1]
+
+
+def frame_energies(scene, state, trajectory, params):
+    """Energy rows (dicts with ENERGY_COLUMNS) of every frame of `trajectory`.
+
+    `state` supplies a neighbour list of the right capacity; a frame whose
+    neighbours do not fit gets a freshly allocated list.
+    """
+    import jaxrot
+
+    fn = _energy_fn(scene, state)
+    rows = []
+    for i in range(len(trajectory)):
+        x, v, omega = trajectory.x[i], trajectory.v[i], trajectory.omega[i]
+        e, overflow = fn(state, x, v, omega, params)
+        if bool(overflow):
+            s = state.replace(x=x, v=v, omega=omega, neighbors=scene.allocate_neighbors(x))
+            e = jaxrot.energy(scene, s, params)
+        step = int(trajectory.step[i])
+        rows.append({"step": step, "time": step * scene.dt, **{k: float(e[k]) for k in ENERGY_COLUMNS[2:]}})
+    return rows
+
+
+def _write_energy(path, rows):
+    from jaxrot import io
+
+    buf = _stdio.StringIO()
+    w = csv.DictWriter(buf, fieldnames=ENERGY_COLUMNS, lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: (r[k] if k == "step" else repr(float(r[k]))) for k in ENERGY_COLUMNS})
+    io.write_text(path, buf.getvalue())
+
+
+def read_energy(path):
+    """The energy table written by `jaxrot run`: a dict column -> numpy array."""
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    return {k: np.array([float(r[k]) for r in rows]) if k != "step" else np.array([int(r[k]) for r in rows])
+            for k in ENERGY_COLUMNS}
+
+
+def _clear_outputs(out):
+    """Remove the files a previous run left in `out` (only those `jaxrot run` writes)."""
+    for name in ("checkpoint.npz", "energy.csv", "final.png"):
+        (out / name).unlink(missing_ok=True)
+    traj = out / "trajectory"
+    if traj.is_dir():
+        for p in list(traj.glob("frame_*.extxyz")) + list(traj.glob("frame_*.vtu")):
+            p.unlink()
+
+
+def run_to_folder(scene, x, v, params, n_steps, out, every, checkpoint_every, formats=("extxyz", "vtk"),
+                  resume=False, picture=True, progress=True, log=print):
+    """Run `scene` for `n_steps`, writing frames, energies, checkpoints and a picture to `out`.
+
+    The run advances in segments of `checkpoint_every` steps counted from step
+    0 (each one `jaxrot.run` call recording every `every` steps); after each
+    segment its frames, the energy table and then the checkpoint are written,
+    each atomically. With `resume`, the state comes from out/checkpoint.npz and
+    the segments continue on the same schedule, so the result is bit-identical
+    to an uninterrupted run and the frames written after the checkpoint by a
+    killed run are rewritten identically.
+
+    Returns a dict: state (final), before/after (energy dicts), compile_s,
+    timed_s, timed_steps.
+    """
+    import jax
+
+    import jaxrot
+    from jaxrot import io
+
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    traj_dir = out / "trajectory"
+    traj_dir.mkdir(exist_ok=True)
+    ckpt = out / "checkpoint.npz"
+    energy_csv = out / "energy.csv"
+
+    for stale in list(out.glob(".*.tmp*")) + list(traj_dir.glob(".*.tmp*")):
+        stale.unlink()  # half-written files of a killed run (never renamed into place)
+    if resume:
+        if not ckpt.exists():
+            raise UserError(f"--resume: {ckpt} does not exist; there is no run to resume in {out} (run without --resume).")
+        state, meta = io.load_checkpoint(ckpt, scene, params)
+        if int(meta.get("every", every)) != every or int(meta.get("checkpoint_every", checkpoint_every)) != checkpoint_every:
+            raise UserError(
+                f"--resume: {ckpt} was written with output every {meta.get('every')} and checkpoint_every "
+                f"{meta.get('checkpoint_every')} steps, the scene now asks for {every} and {checkpoint_every}; "
+                "resume with the settings it was written with."
+            )
+        rows = [r for r in _read_rows(energy_csv) if r["step"] <= int(state.step)]
+        log(f"resuming from {ckpt} at step {int(state.step)}")
+    else:
+        _clear_outputs(out)
+        state = scene.init(x, v, params=params)
+        first = jaxrot.Trajectory.concatenate([jax.tree_util.tree_map(lambda a: np.asarray(a)[None], jaxrot.Trajectory.of(state))])
+        io.write_frames(traj_dir, scene, first, formats)
+        rows = frame_energies(scene, state, first, params)
+        _write_energy(energy_csv, rows)
+        io.save_checkpoint(ckpt, scene, state, params, every=every, checkpoint_every=checkpoint_every)
+    before = {k: rows[0][k] for k in ENERGY_COLUMNS[2:]}
+
+    bar = None
+    start = int(state.step)
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_steps * scene.n, initial=start * scene.n, unit=" particle-steps", unit_scale=True,
+                   desc=f"{scene.n} spheres", dynamic_ncols=True, file=sys.stderr)
+    compile_s, timed_s, timed_steps = 0.0, 0.0, 0
+    try:
+        while int(state.step) < n_steps:
+            segment = min(checkpoint_every - int(state.step) % checkpoint_every, n_steps - int(state.step))
+            t0 = time.perf_counter()
+            try:
+                state, traj = jaxrot.run(scene, state, params, segment, record_every=every, chunk_steps=segment)
+            except jaxrot.SimulationError as e:
+                if e.trajectory is not None and len(e.trajectory):
+                    io.write_frames(traj_dir, scene, e.trajectory, formats)
+                raise
+            jax.block_until_ready(state.x)
+            elapsed = time.perf_counter() - t0
+            if compile_s == 0.0:
+                compile_s = elapsed  # the first segment compiles
+            else:
+                timed_s += elapsed
+                timed_steps += segment
+            # frames and energies first, then the checkpoint: a kill in between
+            # only leaves frames that a resumed run rewrites identically
+            io.write_frames(traj_dir, scene, traj, formats)
+            rows += frame_energies(scene, state, traj, params)
+            _write_energy(energy_csv, rows)
+            io.save_checkpoint(ckpt, scene, state, params, every=every, checkpoint_every=checkpoint_every)
+            if bar is not None:
+                bar.set_postfix_str(f"step {int(state.step)}/{n_steps}", refresh=False)
+                bar.update(segment * scene.n)
+    finally:
+        if bar is not None:
+            bar.close()
+    after = {k: rows[-1][k] for k in ENERGY_COLUMNS[2:]}
+    if picture:
+        import matplotlib
+
+        matplotlib.use("Agg")  # files only, no display needed
+        fig = io.render_spheres(scene, io.frame(scene, state), color="speed",
+                                title=f"step {int(state.step)}, t = {int(state.step) * scene.dt:.4g}")
+        with io.atomic_path(out / "final.png") as tmp:
+            fig.savefig(tmp, dpi=120, format="png")
+        import matplotlib.pyplot as plt
+
+        plt.close(fig)
+    return {"state": state, "before": before, "after": after, "compile_s": compile_s,
+            "timed_s": timed_s, "timed_steps": timed_steps}
+
+
+def _read_rows(path):
+    if not pathlib.Path(path).exists():
+        return []
+    t = read_energy(path)
+    return [{k: t[k][i] for k in ENERGY_COLUMNS} for i in range(len(t["step"]))]
+
+
+def _report(scene, params, result, n_steps, out, log=print):
+    import jaxrot
+
+    final = result["state"]
+    log(f"{scene}")
+    log(f"{scene.n} spheres, {n_steps} steps of dt = {scene.dt:.3g} (t = {n_steps * scene.dt:.3g})")
+    log(f"first segment (with compilation): {result['compile_s']:.2f} s")
+    if result["timed_steps"]:
+        rate = scene.n * result["timed_steps"] / result["timed_s"]
+        log(f"particle-steps per second: {rate:,.0f} ({result['timed_s']:.2f} s for {result['timed_steps']} steps)")
+    else:
+        log("particle-steps per second: n/a (the run fit in its first, compiling segment)")
+    log(f"contacts per sphere at the end: {float(jaxrot.contacts_per_sphere(scene, final)):.2f}")
+    before, after = result["before"], result["after"]
+    log("energy budget          start            end")
     for key in before:
-        print(f"  {key:<13} {float(before[key]):>14.6g} {float(after[key]):>14.6g}")
-    print(f"  {'dissipated':<13} {'':>14} {float(before['total'] - after['total']):>14.6g}")
+        log(f"  {key:<13} {before[key]:>14.6g} {after[key]:>14.6g}")
+    log(f"  {'dissipated':<13} {'':>14} {before['total'] - after['total']:>14.6g}")
+    log(f"wrote {out}/: trajectory/ (frames), energy.csv, checkpoint.npz, final.png")
+
+
+def _cmd_run(args):
+    import jax
+
+    from jaxrot import config as cfg
+
+    if args.scene is None:
+        if not args.float32:
+            jax.config.update("jax_enable_x64", True)
+        scene, x, params = settling_scene(args.spheres if args.spheres is not None else 2000)
+        x = x.astype(np.float32 if args.float32 else np.float64)
+        v = None
+        n_steps = args.steps if args.steps is not None else 8000
+        every = args.every if args.every is not None else 500
+        chunk = args.checkpoint_every if args.checkpoint_every is not None else 500
+        formats, picture = ("extxyz", "vtk"), True
+    else:
+        if args.spheres is not None or args.float32:
+            raise UserError("--spheres and --float32 apply to the default scene only; set [spheres] count and dtype "
+                            f"in {args.scene}.")
+        path = pathlib.Path(args.scene)
+        c = cfg.load(path)
+        if c.dtype == "float64":
+            jax.config.update("jax_enable_x64", True)
+        scene, x, v, params = cfg.build(c, path.parent, path)
+        n_steps = args.steps if args.steps is not None else c.time.steps
+        every = args.every if args.every is not None else c.output.every
+        chunk = args.checkpoint_every if args.checkpoint_every is not None else c.output.checkpoint_every
+        formats, picture = tuple(c.output.formats), c.output.picture
+    if n_steps < 1 or every < 1 or chunk < 1:
+        raise UserError(f"--steps ({n_steps}), --every ({every}) and --checkpoint-every ({chunk}) must be > 0.")
+    if n_steps % every or chunk % every:
+        raise UserError(f"--steps ({n_steps}) and --checkpoint-every ({chunk}) must be multiples of --every ({every}).")
+    out = pathlib.Path(args.out)
+    result = run_to_folder(scene, x, v, params, n_steps, out, every, chunk, formats,
+                           resume=args.resume, picture=picture, progress=not args.quiet)
+    if args.scene is not None and pathlib.Path(args.scene).resolve() != (out / "scene.toml").resolve():
+        shutil.copyfile(args.scene, out / "scene.toml")  # what was run, next to what it produced
+    _report(scene, params, result, n_steps, out)
     return 0
 
 
-def main(argv=None):
+def _cmd_bench(args):
+    import jax
+
+    import jaxrot
+
+    jax.config.update("jax_enable_x64", not args.float32)
+    scene, x, v, params = dense_scene(args.per_side)
+    dtype = np.float32 if args.float32 else np.float64
+    state = scene.init(x.astype(dtype), v.astype(dtype), params=params)
+    state = jaxrot.run(scene, state, params, args.chunk, chunk_steps=args.chunk)  # compiles
+    jax.block_until_ready(state.x)
+    rates = []
+    t_end = time.perf_counter() + args.seconds
+    while time.perf_counter() < t_end or len(rates) < 3:
+        t0 = time.perf_counter()
+        state = jaxrot.run(scene, state, params, args.chunk, chunk_steps=args.chunk)
+        jax.block_until_ready(state.x)
+        rates.append(scene.n * args.chunk / (time.perf_counter() - t0))
+    rates = np.array(rates)
+    print(f"{scene}")
+    print(f"dense periodic scene: {scene.n} spheres, {float(jaxrot.contacts_per_sphere(scene, state)):.2f} contacts "
+          f"per sphere, {np.dtype(dtype).name}, {jax.devices()[0].platform}")
+    print(f"particle-steps per second: {np.median(rates):,.0f} (median of {rates.size} chunks of {args.chunk} steps; "
+          f"min {rates.min():,.0f}, max {rates.max():,.0f})")
+    return 0
+
+
+CALIBRATE_API = ("trajectory_residuals", "mean_squared", "fit")
+
+
+def _calibrate_module():
+    """jaxrot.calibrate if it is there with the functions this command uses, else None."""
+    if importlib.util.find_spec("jaxrot.calibrate") is None:
+        return None
+    from jaxrot import calibrate
+
+    return calibrate if all(hasattr(calibrate, f) for f in CALIBRATE_API) else None
+
+
+def _cmd_calibrate(args):
+    import jax
+
+    from jaxrot import config as cfg
+    from jaxrot import io
+
+    path = pathlib.Path(args.config)
+    job = cfg.load_calibration(path)  # the calibration file and its scene file, validated before anything runs
+    scene_path = (path.parent / job.scene)
+    scene_config = cfg.load(scene_path)
+    observed_dir = path.parent / job.observed
+    if not observed_dir.is_dir() or not io.frame_steps(observed_dir, "vtk"):
+        raise UserError(f"{path}: 'observed' = {job.observed!r}: {observed_dir} holds no frame_*.vtu frames; "
+                        "give the trajectory folder of a run (jaxrot run writes DIR/trajectory).")
+    calibrate = _calibrate_module()
+    if calibrate is None:
+        print(f"jaxrot calibrate: {path} is valid, but calibration is not available yet in this version "
+              f"(jaxrot.calibrate with {', '.join(CALIBRATE_API)} is missing).", file=sys.stderr)
+        return EXIT_NOT_AVAILABLE
+    if scene_config.dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+    scene, _, _, params = cfg.build(scene_config, scene_path.parent, scene_path)
+
+    frames = io.read_frames(observed_dir, "vtk")
+    steps = np.array([f["step"] for f in frames])
+    gaps = np.diff(steps)
+    if steps.size < 2 or np.any(gaps != gaps[0]) or frames[0]["x"].shape[0] != scene.n:
+        raise UserError(f"{path}: the frames in {observed_dir} must be evenly spaced (steps {steps.tolist()[:6]}...) "
+                        f"and hold the scene's {scene.n} spheres (they hold {frames[0]['x'].shape[0]}).")
+    dtype = np.dtype(scene_config.dtype)
+    f0 = frames[0]
+    state0 = scene.init(f0["x"].astype(dtype), f0["v"].astype(dtype), f0["omega"].astype(dtype), f0["q"].astype(dtype),
+                        params=params)
+    field_of = {"x": "x", "v": "v", "omega": "omega", "q": "q"}
+    observed = {k: np.stack([f[field_of[k]] for f in frames[1:]]).astype(dtype) for k in job.fields}
+    n_steps, every = int(steps[-1] - steps[0]), int(gaps[0])
+    residuals = calibrate.trajectory_residuals(scene, state0, observed, n_steps, every, fields=tuple(job.fields))
+    result = calibrate.fit(calibrate.mean_squared(residuals), base=params, guess=dict(job.guess),
+                           max_iter=job.max_iter)
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    names = list(job.guess)
+    buf = _stdio.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["iteration", "loss", *names])
+    for h in result.history:
+        w.writerow([h["iteration"], repr(float(h["loss"])), *[repr(float(h["params"][k])) for k in names]])
+    io.write_text(out / "calibration.csv", buf.getvalue())
+    print(f"fit of {', '.join(names)} to {len(frames) - 1} frames of {observed_dir} ({', '.join(job.fields)}): "
+          f"{result.reason} after {result.n_iter} iterations, loss {result.loss:.6g}")
+    print("parameter       guess          fitted    scene file")
+    for k in names:
+        print(f"  {k:<10} {job.guess[k]:>10.6g} {result.params[k]:>15.9g} {float(getattr(params, k)):>13.6g}")
+    print(f"wrote {out}/calibration.csv (loss and parameters per iteration)")
+    return 0
+
+
+def _parser():
     parser = argparse.ArgumentParser(prog="jaxrot", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
-    run = sub.add_parser("run", help="run the default scene: spheres settling into a box under gravity")
-    run.add_argument("--spheres", type=int, default=2000, help="number of spheres (default 2000)")
-    run.add_argument("--steps", type=int, default=8000, help="timed steps after the first chunk (default 8000)")
-    run.add_argument("--chunk", type=int, default=500, help="steps per compiled chunk (default 500)")
-    run.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
+    run = sub.add_parser("run", help="run a scene file, or the default scene (spheres settling into a box)")
+    run.add_argument("scene", nargs="?", help="a TOML scene file (see jaxrot.config); default: the embedded scene")
+    run.add_argument("--out", default="jaxrot-out", help="output folder (default jaxrot-out)")
+    run.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    run.add_argument("--steps", type=int, help="number of steps (default: the scene's; 8000 for the default scene)")
+    run.add_argument("--every", type=int, help="steps between trajectory frames (default: the scene's; 500)")
+    run.add_argument("--checkpoint-every", "--chunk", dest="checkpoint_every", type=int,
+                     help="steps between checkpoints, one compiled segment (default: the scene's; 500)")
+    run.add_argument("--spheres", type=int, help="number of spheres of the default scene (default 2000)")
+    run.add_argument("--float32", action="store_true", help="run the default scene in float32 (default float64)")
+    run.add_argument("--quiet", action="store_true", help="no progress bar")
+    bench = sub.add_parser("bench", help="a few seconds of a small dense scene: particle-steps per second")
+    bench.add_argument("--per-side", type=int, default=8, help="spheres per side of the cubic lattice (default 8: 512)")
+    bench.add_argument("--seconds", type=float, default=3.0, help="timed seconds after compilation (default 3)")
+    bench.add_argument("--chunk", type=int, default=200, help="steps per timed chunk (default 200)")
+    bench.add_argument("--float32", action="store_true", help="float32 (default float64)")
+    cal = sub.add_parser("calibrate", help="fit contact parameters of a scene to an observed trajectory")
+    cal.add_argument("config", help="a TOML calibration file (see jaxrot.config.CalibrationConfig)")
+    cal.add_argument("--out", default="jaxrot-calibration", help="output folder (default jaxrot-calibration)")
+    return parser
+
+
+def main(argv=None):
+    parser = _parser()
     args = parser.parse_args(argv)
-    if args.spheres < 1 or args.steps < 1 or args.chunk < 1:
-        parser.error("--spheres, --steps and --chunk must be positive")
-    if args.steps % args.chunk:
-        parser.error(f"--steps ({args.steps}) must be a multiple of --chunk ({args.chunk})")
-    return _run(args)
+    from jaxrot.config import ConfigError
+    from jaxrot.errors import SimulationError
+    from jaxrot.io import CheckpointError
+
+    try:
+        if args.command == "run":
+            return _cmd_run(args)
+        if args.command == "bench":
+            if args.per_side < 2 or args.seconds <= 0 or args.chunk < 1:
+                parser.error("--per-side must be >= 2, --seconds > 0 and --chunk >= 1")
+            return _cmd_bench(args)
+        return _cmd_calibrate(args)
+    except (UserError, ConfigError, CheckpointError) as e:
+        print(f"jaxrot {args.command}: {e}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    except SimulationError as e:
+        print(f"jaxrot {args.command}: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"jaxrot {args.command}: interrupted; continue with --resume.", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -1,0 +1,512 @@
+"""Scene files: TOML read with `tomllib`, validated with pydantic before anything runs.
+
+A scene file describes spheres, walls, gravity, the contact law, the time step,
+the run length and the output. Every mistake (unknown key, wrong type, missing
+value, number out of range, an unreadable sphere file, spheres that do not fit)
+becomes one `ConfigError` whose message names the file, the key and what is
+allowed; the command line prints it without a traceback and exits with code 2.
+
+A complete file (every table but [spheres], [contact] and [time] is optional)::
+
+    seed = 0                        # random placement and jitter
+    dtype = "float64"               # or "float32"
+    gravity = [0.0, 0.0, -9.81]     # length / time^2; omit for none
+    floor = 0.0                     # height z of a floor plane (normal +z); omit for none
+    # periodic = [20.0, 20.0, 20.0] # edges of a periodic box with its corner at the origin
+
+    [spheres]                       # either count + radius + density ...
+    count = 200
+    radius = [0.4, 0.5]             # [min, max] drawn uniformly, or one number
+    density = 1.0                   # mass = density 4/3 pi R^3
+    # file = "spheres.csv"          # ... or a .csv (header x,y,z,radius[,vx,vy,vz]) or
+                                    # .npy (N, 4 or 7 columns in that order), relative to this file
+
+    [box]                           # walls of the box lower <= x <= upper
+    lower = [0.0, 0.0, 0.0]
+    upper = [6.0, 6.0, 20.0]
+    open_top = true                 # no lid
+
+    [[planes]]                      # any number of extra walls (an incline is a tilted plane)
+    point = [0.0, 0.0, 0.0]
+    normal = [0.0, -0.3, 1.0]       # pointing to the spheres' side
+
+    [contact]                       # restitution + contact_time (lightest pair) ...
+    restitution = 0.5
+    contact_time = 0.01
+    # k_n = 1e5                     # ... or the spring and dashpot themselves
+    # gamma_n = 10.0
+    gamma_t = 0.5
+    mu = 0.5
+
+    [time]
+    dt_fraction = 0.02              # dt as a fraction of the shortest contact duration ...
+    # dt = 2e-4                     # ... or dt itself
+    steps = 8000
+
+    [physics]
+    friction = true
+    clamp_normal = false
+    orientation = "lecture"         # "lecture", "exponential" or "none"
+
+    [output]
+    every = 100                     # steps between trajectory frames
+    checkpoint_every = 1000         # steps between checkpoints (a multiple of every)
+    formats = ["extxyz", "vtk"]
+"""
+
+from __future__ import annotations
+
+import math
+import pathlib
+import tomllib
+from typing import Annotated, Literal, Optional, Union
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+
+
+class ConfigError(ValueError):
+    """A user mistake in a scene or config file; the message names the file and the key."""
+
+
+class _Strict(BaseModel):
+    # strict: TOML already gives typed values, so "1" for a number is a mistake, not a number
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
+class Spheres(_Strict):
+    count: Optional[int] = Field(None, gt=0, description="number of spheres, a whole number > 0")
+    radius: Optional[Union[float, Annotated[list[float], Field(min_length=2, max_length=2)]]] = Field(
+        None, description="a radius > 0, or [min, max] with 0 < min <= max"
+    )
+    density: float = Field(1.0, gt=0, description="mass per volume > 0")
+    file: Optional[str] = Field(
+        None, description="a .csv (header x,y,z,radius[,vx,vy,vz]) or .npy (N, 4 or 7) file of spheres"
+    )
+    spacing: float = Field(1.1, ge=1.0, le=10.0, description="lattice spacing in largest diameters, 1 to 10")
+    speed: float = Field(0.0, ge=0.0, description="initial speed in random directions >= 0")
+
+    @field_validator("radius")
+    @classmethod
+    def _radius(cls, r):
+        lo, hi = (r, r) if isinstance(r, (int, float)) else r
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
+            raise ValueError(f"radius = {r} must be > 0, or [min, max] with 0 < min <= max")
+        return r
+
+    @model_validator(mode="after")
+    def _one_source(self):
+        if (self.count is None) == (self.file is None):
+            raise ValueError("give either count (with radius) or file, not both and not neither")
+        if self.count is not None and self.radius is None:
+            raise ValueError("count needs radius: one number or [min, max]")
+        if self.file is not None and self.radius is not None:
+            raise ValueError("with file the radii come from the file; remove radius")
+        return self
+
+
+class Box(_Strict):
+    lower: Vec3 = Field(description="corner [x, y, z] with the smallest coordinates")
+    upper: Vec3 = Field(description="opposite corner, above lower on every axis")
+    open_top: bool = Field(True, description="true leaves out the lid (the wall at upper z)")
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        if not all(u > l for l, u in zip(self.lower, self.upper)):
+            raise ValueError(f"upper = {self.upper} must exceed lower = {self.lower} on every axis")
+        return self
+
+
+class PlaneSpec(_Strict):
+    point: Vec3 = Field(description="any point [x, y, z] on the plane")
+    normal: Vec3 = Field(description="non-zero normal [x, y, z] pointing to the spheres' side")
+
+    @field_validator("normal")
+    @classmethod
+    def _nonzero(cls, n):
+        if not any(c != 0 for c in n):
+            raise ValueError("normal must not be zero")
+        return n
+
+
+class Contact(_Strict):
+    restitution: Optional[float] = Field(None, gt=0, le=1, description="coefficient of restitution in (0, 1]")
+    contact_time: Optional[float] = Field(None, gt=0, description="contact duration of the lightest pair > 0")
+    k_n: Optional[float] = Field(None, gt=0, description="normal spring constant > 0")
+    gamma_n: Optional[float] = Field(None, ge=0, description="normal damping >= 0")
+    gamma_t: float = Field(0.0, ge=0, description="tangential damping >= 0")
+    mu: float = Field(0.0, ge=0, description="friction coefficient >= 0")
+
+    @model_validator(mode="after")
+    def _one_law(self):
+        by_e = self.restitution is not None or self.contact_time is not None
+        by_k = self.k_n is not None or self.gamma_n is not None
+        if by_e == by_k:
+            raise ValueError("give either restitution and contact_time, or k_n (and gamma_n), not both")
+        if by_e and (self.restitution is None or self.contact_time is None):
+            raise ValueError("restitution and contact_time go together; give both")
+        if by_k and self.k_n is None:
+            raise ValueError("gamma_n needs k_n")
+        return self
+
+
+class Time(_Strict):
+    dt: Optional[float] = Field(None, gt=0, description="time step > 0")
+    dt_fraction: Optional[float] = Field(
+        None, gt=0, le=0.1, description="dt as a fraction of the shortest contact duration, in (0, 0.1]"
+    )
+    steps: int = Field(gt=0, description="number of steps, a whole number > 0")
+
+    @model_validator(mode="after")
+    def _one_dt(self):
+        if (self.dt is None) == (self.dt_fraction is None):
+            raise ValueError("give either dt or dt_fraction, not both and not neither")
+        return self
+
+
+class Physics(_Strict):
+    friction: bool = Field(True, description="true or false")
+    clamp_normal: bool = Field(False, description="true or false")
+    orientation: Literal["lecture", "exponential", "none"] = "lecture"
+
+
+class Output(_Strict):
+    every: int = Field(100, gt=0, description="steps between trajectory frames, a whole number > 0")
+    checkpoint_every: int = Field(1000, gt=0, description="steps between checkpoints, a multiple of every")
+    formats: list[Literal["extxyz", "vtk"]] = ["extxyz", "vtk"]
+    picture: bool = Field(True, description="true or false")
+
+    @model_validator(mode="after")
+    def _multiple(self):
+        if self.checkpoint_every % self.every:
+            raise ValueError(
+                f"checkpoint_every = {self.checkpoint_every} must be a multiple of every = {self.every}"
+            )
+        return self
+
+
+class SceneConfig(_Strict):
+    seed: int = Field(0, ge=0, description="random seed, a whole number >= 0")
+    dtype: Literal["float64", "float32"] = "float64"
+    gravity: Optional[Vec3] = Field(None, description="acceleration [x, y, z]")
+    floor: Optional[float] = Field(None, description="height z of a floor plane")
+    periodic: Optional[Vec3] = Field(None, description="edges of a periodic box, each > 0")
+    spheres: Spheres = Field(description="a [spheres] table: count, radius, density, or file")
+    box: Optional[Box] = None
+    planes: list[PlaneSpec] = []
+    contact: Contact = Field(description="a [contact] table: restitution and contact_time, or k_n")
+    time: Time = Field(description="a [time] table: dt or dt_fraction, and steps")
+    physics: Physics = Physics()
+    output: Output = Output()
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        if self.periodic is not None and not all(e > 0 for e in self.periodic):
+            raise ValueError(f"periodic = {self.periodic} must be three edge lengths > 0")
+        if self.time.steps % self.output.every:
+            raise ValueError(
+                f"time.steps = {self.time.steps} must be a multiple of output.every = {self.output.every}"
+            )
+        return self
+
+
+class CalibrationConfig(_Strict):
+    """A calibration file for `jaxrot calibrate`::
+
+        scene = "scene.toml"            # the scene (its [contact] holds the fixed parameters)
+        observed = "run/trajectory"     # a folder of frames written by jaxrot run (.vtu, exact)
+        fields = ["x"]                  # which of x, v, omega, q are compared
+        max_iter = 50
+
+        [guess]                         # the fitted contact parameters and their starting values
+        mu = 0.3
+        gamma_t = 1.0
+
+    Paths are relative to the calibration file.
+    """
+
+    scene: str = Field(description="path of the TOML scene file")
+    observed: str = Field(description="path of a trajectory folder written by jaxrot run")
+    fields: list[Literal["x", "v", "omega", "q"]] = Field(["x"], min_length=1)
+    max_iter: int = Field(50, gt=0, le=10000, description="a whole number from 1 to 10000")
+    guess: dict[Literal["k_n", "gamma_n", "gamma_t", "mu"], Annotated[float, Field(gt=0)]] = Field(
+        description="a [guess] table of k_n, gamma_n, gamma_t or mu, each > 0", min_length=1
+    )
+
+
+# ---- messages ---------------------------------------------------------------
+
+def _key(loc):
+    parts = []
+    for p in loc:
+        if isinstance(p, int):
+            parts[-1] = f"{parts[-1]}[{p}]" if parts else f"[{p}]"
+        elif p in ("float", "int", "str", "bool") or any(ch in p for ch in "[(-"):
+            continue  # pydantic's names of union branches and validators, not keys
+        else:
+            parts.append(str(p))
+    return ".".join(parts)
+
+
+def _field_info(model, loc):
+    """The pydantic FieldInfo at `loc` (or None), to say what is allowed."""
+    info = None
+    for p in loc:
+        if isinstance(p, int) or model is None:
+            continue
+        fields = getattr(model, "model_fields", {})
+        if p not in fields:
+            return None
+        info = fields[p]
+        ann = info.annotation
+        model = None
+        for cand in (ann, *getattr(ann, "__args__", ())):
+            if isinstance(cand, type) and issubclass(cand, BaseModel):
+                model = cand
+            for inner in getattr(cand, "__args__", ()):
+                if isinstance(inner, type) and issubclass(inner, BaseModel):
+                    model = inner
+    return info
+
+
+def _allowed_keys(model, loc):
+    for p in loc:
+        if isinstance(p, int):
+            continue
+        fields = getattr(model, "model_fields", {})
+        if p not in fields:
+            break
+        ann = fields[p].annotation
+        nxt = None
+        for cand in (ann, *getattr(ann, "__args__", ())):
+            for c in (cand, *getattr(cand, "__args__", ())):
+                if isinstance(c, type) and issubclass(c, BaseModel):
+                    nxt = c
+        if nxt is None:
+            break
+        model = nxt
+    return list(getattr(model, "model_fields", {}))
+
+
+def _describe(errors, root):
+    """One clause per key from pydantic's errors (a union reports each of its branches)."""
+    seen = {}
+    per_key = {}
+    for e in errors:
+        per_key.setdefault(_key(tuple(e["loc"])), []).append(e)
+    for key, errs in per_key.items():
+        e = errs[0]
+        if len(errs) > 1 and e["type"] != "extra_forbidden" and "input" in e:
+            # no branch of a union fits: say what is allowed rather than why each branch failed
+            info = _field_info(root, tuple(e["loc"]))
+            allowed = info.description if info is not None and info.description else "see the documentation"
+            seen[key] = f"'{key}' = {e['input']!r} ({type(e['input']).__name__}) is not allowed; allowed: {allowed}"
+            continue
+        loc = tuple(e["loc"])
+        if e["type"] == "extra_forbidden":
+            parent = loc[:-1]
+            allowed = ", ".join(_allowed_keys(root, parent))
+            where = f"[{_key(parent)}]" if parent else "the top level"
+            seen.setdefault(key, f"unknown key '{key}' in {where}; allowed keys: {allowed}")
+            continue
+        info = _field_info(root, loc)
+        allowed = f" (allowed: {info.description})" if info is not None and info.description else ""
+        if e["type"] == "missing":
+            seen.setdefault(key, f"missing key '{key}'{allowed}")
+            continue
+        msg = e["msg"].removeprefix("Value error, ")
+        where = f"'{key}'" if key else "the top level"
+        if "input" in e and key and e["type"] not in ("value_error",):
+            value = e["input"]
+            kind = type(value).__name__
+            msg = f"{where} = {value!r} ({kind}): {msg}"
+        else:
+            msg = f"{where}: {msg}"
+        seen.setdefault(key, msg + allowed)
+    return "; ".join(seen.values())
+
+
+# ---- reading ----------------------------------------------------------------
+
+def load(path, model=None):
+    """Read and validate a scene file (or, with `model`, another kind); raises `ConfigError` naming the file and the key."""
+    path = pathlib.Path(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file; give the path of a TOML scene file.") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{path}: cannot be read ({e}).") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path} is not valid TOML: {e}.") from None
+    return validate(raw, path, model)
+
+
+def validate(raw: dict, path="<scene>", model=None):
+    """Validate a parsed TOML dict against `model` (default `SceneConfig`); raises `ConfigError`."""
+    model = model or SceneConfig
+    try:
+        return model.model_validate(raw)
+    except ValidationError as e:
+        raise ConfigError(f"{path}: {_describe(e.errors(), model)}.") from None
+
+
+def load_calibration(path) -> CalibrationConfig:
+    """Read and validate a calibration file, and the scene file it names."""
+    path = pathlib.Path(path)
+    job = load(path, CalibrationConfig)
+    scene = path.parent / job.scene
+    if not scene.exists():
+        raise ConfigError(f"{path}: 'scene' = {job.scene!r}: {scene} does not exist; give the path of a scene file.")
+    load(scene)
+    return job
+
+
+# ---- building the scene -------------------------------------------------------
+
+def _read_sphere_file(file, base):
+    """(x, radius, v) from a .npy (N, 4 or 7) or a .csv with header x,y,z,radius[,vx,vy,vz]."""
+    p = pathlib.Path(file)
+    if not p.is_absolute():
+        p = pathlib.Path(base) / p
+    key = "spheres.file"
+    if not p.exists():
+        raise ValueError(f"'{key}' = {file!r}: {p} does not exist")
+    if p.suffix == ".npy":
+        try:
+            a = np.load(p, allow_pickle=False)
+        except Exception as e:  # numpy raises several types for a bad file
+            raise ValueError(f"'{key}' = {file!r}: not a readable .npy file ({e})") from None
+        if a.ndim != 2 or a.shape[1] not in (4, 7) or not np.issubdtype(a.dtype, np.number):
+            raise ValueError(
+                f"'{key}' = {file!r}: the array has shape {a.shape}; give (N, 4) columns x, y, z, radius "
+                "or (N, 7) with vx, vy, vz"
+            )
+        a = a.astype(float)
+        cols = {"x": a[:, 0], "y": a[:, 1], "z": a[:, 2], "radius": a[:, 3]}
+        if a.shape[1] == 7:
+            cols.update(vx=a[:, 4], vy=a[:, 5], vz=a[:, 6])
+    elif p.suffix == ".csv":
+        try:
+            table = np.genfromtxt(p, delimiter=",", names=True, dtype=float, ndmin=1)
+        except Exception as e:
+            raise ValueError(f"'{key}' = {file!r}: not a readable CSV file ({e})") from None
+        names = table.dtype.names or ()
+        need = ("x", "y", "z", "radius")
+        if not set(need) <= set(names) or set(names) - set(need + ("vx", "vy", "vz")):
+            raise ValueError(
+                f"'{key}' = {file!r}: columns {list(names)}; the header must be x,y,z,radius with optional vx,vy,vz"
+            )
+        cols = {n: np.asarray(table[n], float) for n in names}
+    else:
+        raise ValueError(f"'{key}' = {file!r}: give a .csv or .npy file")
+    if not all(np.isfinite(c).all() for c in cols.values()):
+        raise ValueError(f"'{key}' = {file!r}: holds a value that is not a finite number")
+    x = np.stack([cols["x"], cols["y"], cols["z"]], axis=1)
+    v = np.stack([cols.get("vx", 0 * x[:, 0]), cols.get("vy", 0 * x[:, 0]), cols.get("vz", 0 * x[:, 0])], axis=1)
+    return x, cols["radius"], v
+
+
+def _lattice(config, radius, rng):
+    """Spheres on a loose cubic lattice in the box (or above the floor), jittered within the gaps."""
+    n = radius.shape[0]
+    s = config.spheres.spacing * 2 * radius.max()
+    if config.box is not None:
+        lower = np.asarray(config.box.lower, float)
+        extent = np.asarray(config.box.upper, float) - lower
+    elif config.periodic is not None:
+        lower, extent = np.zeros(3), np.asarray(config.periodic, float)
+    else:
+        side = max(2, math.ceil(math.sqrt(n / 8)))
+        lower = np.array([0.0, 0.0, 0.0 if config.floor is None else config.floor])
+        extent = np.array([side * s, side * s, math.inf])
+    if config.box is not None and config.floor is not None:
+        lower[2] = max(lower[2], config.floor)
+        extent[2] = config.box.upper[2] - lower[2]
+    cells = np.floor(extent / s).astype(float)
+    cells[~np.isfinite(cells)] = math.inf
+    fit = cells[0] * cells[1] * cells[2]
+    if n > fit:
+        where = "box" if config.box is not None else "periodic box"
+        raise ValueError(
+            f"'spheres.count' = {n}: at most {int(fit)} spheres of radius up to {radius.max():g} fit in the "
+            f"{where} at spacing {config.spheres.spacing:g} diameters; enlarge the {where}, lower the count "
+            "or the spacing"
+        )
+    nx, ny = int(cells[0]), int(cells[1])
+    i = np.arange(n)
+    ijk = np.stack([i % nx, (i // nx) % ny, i // (nx * ny)], axis=1)
+    gap = s - 2 * radius.max()
+    return lower + (ijk + 0.5) * s + rng.uniform(-0.4 * gap, 0.4 * gap, (n, 3))
+
+
+def build(config: SceneConfig, base_dir=".", path="<scene>"):
+    """The scene a config describes: (scene, x, v, params), in the config's dtype.
+
+    Problems that only show once the numbers meet (spheres that do not fit,
+    behind a wall, a dt too long for the contact) raise `ConfigError`.
+    """
+    try:
+        return _build(config, base_dir)
+    except ValueError as e:
+        raise ConfigError(f"{path}: {e}") from None
+
+
+def _build(config, base_dir):
+    import jaxrot
+    from jaxrot.state import contact_duration
+
+    rng = np.random.default_rng(config.seed)
+    sp = config.spheres
+    if sp.file is not None:
+        x, radius, v = _read_sphere_file(sp.file, base_dir)
+        if not np.all(radius > 0):
+            raise ValueError(f"'spheres.file' = {sp.file!r}: every radius must be > 0")
+    else:
+        lo, hi = (sp.radius, sp.radius) if isinstance(sp.radius, (int, float)) else sp.radius
+        radius = rng.uniform(lo, hi, sp.count)
+        x = _lattice(config, radius, rng)
+        v = np.zeros_like(x)
+    if sp.speed > 0:
+        d = rng.normal(size=x.shape)
+        v = v + sp.speed * d / np.linalg.norm(d, axis=1, keepdims=True)
+    mass = sp.density * 4 / 3 * math.pi * radius**3
+
+    walls = []
+    if config.floor is not None:
+        walls.append(jaxrot.Plane((0.0, 0.0, config.floor), (0.0, 0.0, 1.0)))
+    if config.box is not None:
+        box_walls = jaxrot.box_walls(config.box.lower, config.box.upper)
+        walls += [w for k, w in enumerate(box_walls) if not (config.box.open_top and k == 5)]
+    walls += [jaxrot.Plane(p.point, p.normal) for p in config.planes]
+
+    c = config.contact
+    light = np.sort(mass)
+    if c.restitution is not None:
+        mass_j = light[1] if light.size > 1 else math.inf
+        params = jaxrot.params_from_restitution(c.restitution, c.contact_time, light[0], mass_j, c.gamma_t, c.mu)
+    else:
+        params = jaxrot.ContactParams(k_n=c.k_n, gamma_n=c.gamma_n or 0.0, gamma_t=c.gamma_t, mu=c.mu)
+
+    t = config.time
+    if t.dt is not None:
+        dt = t.dt
+    else:
+        durations = []
+        if light.size > 1:
+            durations.append(float(contact_duration(params, light[0], light[1])))
+        if walls:
+            durations.append(float(contact_duration(params, light[0])))
+        if not durations:
+            raise ValueError("'time.dt_fraction': a single sphere without walls has no contact; give time.dt")
+        dt = t.dt_fraction * min(durations)
+    orientation = None if config.physics.orientation == "none" else config.physics.orientation
+    scene = jaxrot.Scene(
+        radius, mass, box=config.periodic, walls=walls,
+        gravity=config.gravity, dt=dt,
+        friction=config.physics.friction, clamp_normal=config.physics.clamp_normal, orientation=orientation,
+    )
+    scene.check_params(params)
+    return scene, x.astype(config.dtype), v.astype(config.dtype), params

@@ -1,0 +1,447 @@
+"""Trajectories and checkpoints.
+
+Trajectory frames go to files that OVITO and ParaView open, written by
+maintained libraries: extended XYZ through `ase` and VTK unstructured-grid
+point data (`.vtu`) through `meshio`. Each frame carries per-sphere arrays
+radius, mass, velocity, omega (world frame) and orientation (unit quaternion,
+scalar first: w, x, y, z). Extended XYZ stores numbers with 8 decimals (ase's
+fixed format); `.vtu` stores them in binary, exactly.
+
+A checkpoint is the full `State` (x, v, q, omega, force, torque, history,
+step, error flags and the neighbour list: indices, reference positions,
+capacity and cell grid) plus a fingerprint of the scene, in one `numpy.savez`
+file read back with `allow_pickle=False`. Continuing from a loaded checkpoint
+gives results bit-identical to the uninterrupted run.
+
+Every file is written atomically: to a temporary file in the same folder,
+flushed to disk (fsync), then renamed over the target (`os.replace`), so a
+run killed at any moment leaves either the old or the new file, never half of one.
+"""
+
+import contextlib
+import dataclasses
+import hashlib
+import os
+import pathlib
+import tempfile
+import zipfile
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+CHECKPOINT_VERSION = 1
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be read, or that belongs to another scene; the message names the file."""
+
+
+# ---- atomic files ---------------------------------------------------------------
+
+@contextlib.contextmanager
+def atomic_path(path):
+    """Yield a temporary path next to `path`; on success fsync it and rename it over `path`.
+
+    On an exception the temporary file is removed and `path` is left as it was.
+    """
+    path = pathlib.Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp" + path.suffix)
+    os.close(fd)
+    try:
+        yield tmp
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes it private; give it the mode a plain open() would
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    _fsync_dir(path.parent)
+
+
+def _fsync_dir(folder):
+    # the rename itself is durable only once the directory entry is on disk
+    with contextlib.suppress(OSError):
+        fd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def write_text(path, text):
+    """Write `text` to `path` atomically."""
+    with atomic_path(path) as tmp:
+        pathlib.Path(tmp).write_text(text)
+
+
+# ---- frames ---------------------------------------------------------------------
+
+def frame(scene, trajectory_or_state, i=None):
+    """One frame as a dict of numpy arrays: step, x (N,3), v, omega, q (N,4), radius (N,), mass (N,).
+
+    Pass a `State`, or a `Trajectory` and the frame index `i`.
+    """
+    t = trajectory_or_state
+    pick = (lambda a: np.asarray(a)) if i is None else (lambda a: np.asarray(a[i]))
+    return {
+        "step": int(pick(t.step)),
+        "x": pick(t.x), "v": pick(t.v), "omega": pick(t.omega), "q": pick(t.q),
+        "radius": np.asarray(scene.radius), "mass": np.asarray(scene.mass),
+    }
+
+
+def write_extxyz(path, scene, f):
+    """Write frame `f` (see `frame`) to `path` in extended XYZ, through ase.
+
+    Spheres are the dummy element X; arrays radius, mass, velocity, omega,
+    orientation; the comment line holds step and time. A periodic box becomes
+    the cell, with pbc on.
+    """
+    import ase
+    import ase.io
+
+    n = f["x"].shape[0]
+    atoms = ase.Atoms(["X"] * n, positions=np.asarray(f["x"], float))
+    if scene.box is not None:
+        atoms.set_cell(np.asarray(scene.box, float))
+        atoms.set_pbc(True)
+    atoms.new_array("radius", np.asarray(f["radius"], float))
+    atoms.new_array("mass", np.asarray(f["mass"], float))
+    atoms.new_array("velocity", np.asarray(f["v"], float))
+    atoms.new_array("omega", np.asarray(f["omega"], float))
+    atoms.new_array("orientation", np.asarray(f["q"], float))
+    atoms.info["step"] = int(f["step"])
+    atoms.info["time"] = float(f["step"] * scene.dt)
+    with atomic_path(path) as tmp:
+        ase.io.write(tmp, atoms, format="extxyz")
+
+
+def read_extxyz(path):
+    """A frame dict (as `frame` gives) from an extended XYZ file written by `write_extxyz`."""
+    import ase.io
+
+    atoms = ase.io.read(path, format="extxyz")
+    return {
+        "step": int(atoms.info["step"]),
+        "x": atoms.get_positions(), "v": atoms.arrays["velocity"], "omega": atoms.arrays["omega"],
+        "q": atoms.arrays["orientation"], "radius": atoms.arrays["radius"], "mass": atoms.arrays["mass"],
+    }
+
+
+def write_vtk(path, scene, f):
+    """Write frame `f` to `path` as VTK unstructured-grid point data (.vtu), through meshio.
+
+    Each sphere is a vertex cell; point data radius, mass, velocity,
+    angular_velocity, orientation (binary, exact). ParaView draws them with the
+    "Point Gaussian" representation scaled by radius.
+    """
+    import meshio
+
+    n = f["x"].shape[0]
+    mesh = meshio.Mesh(
+        points=np.asarray(f["x"], float),
+        cells=[("vertex", np.arange(n).reshape(-1, 1))],
+        point_data={
+            "radius": np.asarray(f["radius"], float),
+            "mass": np.asarray(f["mass"], float),
+            "velocity": np.asarray(f["v"], float),
+            "angular_velocity": np.asarray(f["omega"], float),
+            "orientation": np.asarray(f["q"], float),
+        },
+    )  # meshio's .vtu writer keeps no field data: the step is in the file name (`frame_path`)
+    with atomic_path(path) as tmp:
+        meshio.write(tmp, mesh, file_format="vtu")
+
+
+def _step_of(path):
+    name = pathlib.Path(path).name
+    digits = name[len("frame_"):].split(".")[0]
+    if not (name.startswith("frame_") and digits.isdigit()):
+        raise ValueError(f"{path}: the step of a .vtu frame comes from its name frame_<step>.vtu (see frame_path).")
+    return int(digits)
+
+
+def read_vtk(path):
+    """A frame dict from a .vtu file written by `write_vtk` and named by `frame_path`."""
+    import meshio
+
+    mesh = meshio.read(path, file_format="vtu")
+    p = mesh.point_data
+    return {
+        "step": _step_of(path),
+        "x": mesh.points, "v": p["velocity"], "omega": p["angular_velocity"], "q": p["orientation"],
+        "radius": p["radius"], "mass": p["mass"],
+    }
+
+
+FORMATS = {"extxyz": (".extxyz", write_extxyz, read_extxyz), "vtk": (".vtu", write_vtk, read_vtk)}
+
+
+def frame_path(folder, step, fmt):
+    """The file of the frame at `step` in `folder`: frame_000001200.extxyz, frame_000001200.vtu.
+
+    Numbered files open as one time series in OVITO (frame_*.extxyz) and ParaView.
+    """
+    return pathlib.Path(folder) / f"frame_{int(step):09d}{FORMATS[fmt][0]}"
+
+
+def write_frames(folder, scene, trajectory, formats=("extxyz", "vtk")):
+    """Write every frame of a `Trajectory` to `folder`, one file per frame and format."""
+    folder = pathlib.Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    for i in range(len(trajectory)):
+        f = frame(scene, trajectory, i)
+        for fmt in formats:
+            FORMATS[fmt][1](frame_path(folder, f["step"], fmt), scene, f)
+
+
+def frame_steps(folder, fmt="extxyz"):
+    """Sorted steps of the frames of format `fmt` in `folder`."""
+    suffix = FORMATS[fmt][0]
+    return sorted(int(p.name[6:-len(suffix)]) for p in pathlib.Path(folder).glob(f"frame_*{suffix}"))
+
+
+def read_frames(folder, fmt="extxyz"):
+    """All frames of format `fmt` in `folder`, in step order (a list of frame dicts)."""
+    return [FORMATS[fmt][2](frame_path(folder, s, fmt)) for s in frame_steps(folder, fmt)]
+
+
+# ---- checkpoints -------------------------------------------------------------------
+
+def scene_fingerprint(scene, dtype) -> str:
+    """sha256 of everything in `scene` that the arithmetic of a step depends on, and the dtype."""
+    h = hashlib.sha256()
+
+    def add(name, value):
+        h.update(name.encode())
+        h.update(np.ascontiguousarray(np.asarray(value, dtype=float)).tobytes() if not isinstance(value, str) else value.encode())
+
+    add("dtype", str(np.dtype(dtype)))
+    add("n", scene.n)
+    for name in ("radius", "mass", "inertia"):
+        add(name, getattr(scene, name))
+    add("box", -1.0 if scene.box is None else scene.box)
+    add("wall_points", scene.wall_points)
+    add("wall_normals", scene.wall_normals)
+    add("gravity", np.zeros(3) if scene.gravity is None else scene.gravity)
+    for name in ("dt", "skin", "cutoff", "capacity_multiplier", "max_overlap"):
+        add(name, getattr(scene, name))
+    add("gravity_on", str(scene.gravity is not None))
+    for name in ("orientation", "damping_velocity", "contact_arm"):
+        add(name, str(getattr(scene, name)))
+    add("law", repr(scene.law))
+    return h.hexdigest()
+
+
+def _params_array(params):
+    return np.array([np.asarray(getattr(params, k), float) for k in ("k_n", "gamma_n", "gamma_t", "mu")])
+
+
+def _cells_per_side(neighbors):
+    """The cell grid of a neighbour list's cell list, (3,) ints, or (-1, -1, -1) without a cell list."""
+    if neighbors.cell_list_fn is None:
+        return np.full(3, -1)
+    cl = neighbors.cell_list_fn.allocate(neighbors.reference_position)
+    return np.array(cl.id_buffer.shape[:3][::-1])
+
+
+def save_checkpoint(path, scene, state, params=None, **metadata):
+    """Write `state` (and optionally `params` and scalar `metadata`) to `path` atomically.
+
+    The file is a plain `numpy.savez` archive (no pickled objects). Extra
+    `metadata` values must be numbers or strings; `load_checkpoint` returns them.
+    """
+    nb = state.neighbors
+    leaves = jax.tree_util.tree_leaves(state.history)
+    arrays = {
+        "version": np.array(CHECKPOINT_VERSION),
+        "fingerprint": np.array(scene_fingerprint(scene, state.x.dtype)),
+        "n": np.array(scene.n),
+        "dtype": np.array(str(state.x.dtype)),
+        "dt": np.array(scene.dt),
+        "n_walls": np.array(len(scene.walls)),
+        "x": state.x, "v": state.v, "q": state.q, "omega": state.omega,
+        "force": state.force, "torque": state.torque,
+        "step": state.step, "error": state.error,
+        "n_history": np.array(len(leaves)),
+        "neighbors_idx": nb.idx,
+        "neighbors_reference_position": nb.reference_position,
+        "neighbors_error": nb.error.code,
+        "neighbors_capacity": np.array(nb.idx.shape[1]),
+        "neighbors_max_occupancy": np.array(nb.max_occupancy),
+        "neighbors_cell_list_capacity": np.array(-1 if nb.cell_list_capacity is None else nb.cell_list_capacity),
+        "neighbors_cells_per_side": _cells_per_side(nb),
+    }
+    for k, leaf in enumerate(leaves):
+        arrays[f"history_{k}"] = leaf
+    if params is not None:
+        arrays["params"] = _params_array(params)
+    for key, value in metadata.items():
+        arrays[f"meta_{key}"] = np.asarray(value)
+    arrays = {k: np.asarray(v) for k, v in arrays.items()}
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+
+
+def _read_archive(path):
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: no such checkpoint file.") from None
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as e:
+        raise CheckpointError(
+            f"{path} is not a readable jaxrot checkpoint (corrupt or truncated: {e}); "
+            "delete it to start afresh, or restore an intact copy."
+        ) from None
+
+
+def _allocate_like(scene, x, cells):
+    """A neighbour list of `scene` at x whose cell list has `cells` cells per axis.
+
+    In free space the scene fits the cell grid to the positions a list is
+    allocated at (`Scene._domain`: n = max(3, ceil(ptp / c + 2)) cells of size
+    c = cutoff + skin, per axis); a rebuild orders the neighbours by cell, so
+    to continue bit-identically the restored list must use the grid of the
+    saved one. Positions clipped into a span of (n - 2.5) c, with two corners
+    on its ends, give that grid whatever x is.
+    """
+    if scene.box is not None or np.any(cells < 0):
+        return scene.allocate_neighbors(x)
+    c = scene.cutoff + scene.skin
+    xs = np.asarray(x, float)
+    lo = xs.min(axis=0)
+    hi = lo + (cells - 2.5) * c
+    probe = np.clip(xs, lo, hi)
+    probe[0], probe[-1] = lo, hi
+    return scene.allocate_neighbors(jnp.asarray(probe, x.dtype))
+
+
+def load_checkpoint(path, scene, params=None):
+    """The `State` saved in `path`, ready to continue `scene` bit-identically.
+
+    Returns (state, metadata) with the `save_checkpoint` metadata as a dict.
+    Raises `CheckpointError` (naming the file) if it cannot be read, or was
+    written for another scene, dtype or (when `params` is given) other contact
+    parameters.
+    """
+    z = _read_archive(path)
+    try:
+        return _restore(path, scene, params, z)
+    except KeyError as e:
+        raise CheckpointError(f"{path} is not a complete jaxrot checkpoint (no entry {e}).") from None
+
+
+def _restore(path, scene, params, z):
+    if int(z["version"]) != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{path} has checkpoint version {int(z['version'])}; this jaxrot reads {CHECKPOINT_VERSION}.")
+    n, dtype = int(z["n"]), str(z["dtype"])
+    if n != scene.n:
+        raise CheckpointError(f"{path} holds {n} spheres but the scene has {scene.n}; it belongs to another scene.")
+    if scene_fingerprint(scene, dtype) != str(z["fingerprint"]):
+        what = []
+        if float(z["dt"]) != scene.dt:
+            what.append(f"dt {float(z['dt']):g} there, {scene.dt:g} here")
+        if int(z["n_walls"]) != len(scene.walls):
+            what.append(f"{int(z['n_walls'])} walls there, {len(scene.walls)} here")
+        detail = "; ".join(what) or "radii, masses, box, walls, gravity, dt or physics switches differ"
+        raise CheckpointError(
+            f"{path} was written for a different scene ({detail}); resume with the scene file it was "
+            "written for, or start afresh without --resume."
+        )
+    if params is not None and "params" in z and not np.array_equal(z["params"], _params_array(params)):
+        raise CheckpointError(
+            f"{path} was written with contact parameters (k_n, gamma_n, gamma_t, mu) = {z['params'].tolist()}, "
+            f"the scene now gives {_params_array(params).tolist()}; resume with the parameters it was written with."
+        )
+
+    x = jnp.asarray(z["x"])
+    capacity = int(z["neighbors_capacity"])
+    cells = np.asarray(z["neighbors_cells_per_side"])
+    nb = _allocate_like(scene, x, cells)
+    cl_capacity = int(z["neighbors_cell_list_capacity"])
+    # the capacities and the recorded indices and reference positions decide
+    # the next rebuild and its outcome: restore them exactly
+    nb = dataclasses.replace(
+        nb,
+        idx=jnp.asarray(z["neighbors_idx"]),
+        reference_position=jnp.asarray(z["neighbors_reference_position"]),
+        error=dataclasses.replace(nb.error, code=jnp.asarray(z["neighbors_error"])),
+        max_occupancy=int(z["neighbors_max_occupancy"]),
+        cell_list_capacity=None if cl_capacity < 0 else cl_capacity,
+    )
+    if nb.idx.shape != (n, capacity) or not np.array_equal(_cells_per_side(nb), cells):
+        raise CheckpointError(
+            f"{path}: the neighbour list (capacity {capacity}, cells {cells.tolist()}) could not be rebuilt "
+            f"for this scene (got {list(nb.idx.shape)}, {_cells_per_side(nb).tolist()})."
+        )
+
+    template = scene.law.init_history(nb.idx.shape, len(scene.walls), x.dtype)
+    leaves, treedef = jax.tree_util.tree_flatten(template)
+    if int(z["n_history"]) != len(leaves):
+        raise CheckpointError(f"{path} holds {int(z['n_history'])} history arrays; the scene's law needs {len(leaves)}.")
+    history = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(z[f"history_{k}"]) for k in range(len(leaves))])
+
+    from jaxrot.state import State
+
+    state = State(
+        x=x, v=jnp.asarray(z["v"]), q=jnp.asarray(z["q"]), omega=jnp.asarray(z["omega"]),
+        force=jnp.asarray(z["force"]), torque=jnp.asarray(z["torque"]),
+        neighbors=nb, history=history,
+        step=jnp.asarray(z["step"]), error=jnp.asarray(z["error"]),
+    )
+    for name in ("x", "v", "q", "omega", "force", "torque"):
+        a = getattr(state, name)
+        if a.shape != (n, 4 if name == "q" else 3) or str(a.dtype) != dtype:
+            raise CheckpointError(f"{path}: {name} has shape {a.shape} and dtype {a.dtype}; expected ({n}, 3) {dtype}.")
+    metadata = {k[5:]: z[k].item() for k in z if k.startswith("meta_")}
+    return state, metadata
+
+
+# ---- pictures ----------------------------------------------------------------------
+
+def render_spheres(scene, f, color="speed", view="side", ax=None, title=None, cmap="viridis"):
+    """A picture of frame `f` (see `frame`): the spheres as shaded discs at their true size.
+
+    view "side" projects onto the x-z plane (looking along +y), "top" onto
+    x-y (looking down -z); nearer spheres are drawn over farther ones. color
+    "speed" colours by |v|, "spin" by |omega|. Returns the matplotlib figure.
+    """
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import PatchCollection
+    from matplotlib.patches import Circle
+
+    if color not in ("speed", "spin"):
+        raise ValueError(f"color = {color!r}; choose 'speed' or 'spin'.")
+    if view not in ("side", "top"):
+        raise ValueError(f"view = {view!r}; choose 'side' or 'top'.")
+    x = np.asarray(f["x"], float)
+    r = np.asarray(f["radius"], float)
+    value = np.linalg.norm(np.asarray(f["v"] if color == "speed" else f["omega"], float), axis=1)
+    (a, b), depth = ((0, 2), -x[:, 1]) if view == "side" else ((0, 1), x[:, 2])
+    order = np.argsort(depth)  # farthest first
+    pad = r.max()
+    span_a = np.ptp(x[:, a]) + 2 * pad
+    span_b = np.ptp(x[:, b]) + 2 * pad
+    if ax is None:
+        fig, ax = plt.subplots(figsize=(7, float(np.clip(6 * span_b / span_a, 3, 8))), layout="constrained")
+    else:
+        fig = ax.figure
+    discs = PatchCollection([Circle((x[i, a], x[i, b]), r[i]) for i in order], cmap=cmap, edgecolor="k", linewidth=0.3)
+    discs.set_array(value[order])
+    ax.add_collection(discs)
+    ax.set_xlim(x[:, a].min() - pad, x[:, a].max() + pad)
+    ax.set_ylim(x[:, b].min() - pad, x[:, b].max() + pad)
+    ax.set_aspect("equal")
+    ax.set_xlabel("xyz"[a])
+    ax.set_ylabel("xyz"[b])
+    fig.colorbar(discs, ax=ax, label="speed |v|" if color == "speed" else "spin |omega|")
+    if title:
+        ax.set_title(title)
+    return fig

@@ -1,0 +1,229 @@
+"""The command line: scene-file validation, `jaxrot run` outputs, kill and resume, bench, calibrate."""
+
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from jaxrot import cli, config, io
+from test_io import SCENE, SCENE_TOML, V0, X0, PARAMS
+
+def write_scene(folder, steps=3000, text=None):
+    path = pathlib.Path(folder) / "scene.toml"
+    path.write_text(text if text is not None else SCENE_TOML.format(steps=steps))
+    return path
+
+
+def run_cli(capsys, *argv):
+    rc = cli.main(list(argv))
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+# ---- validation: each kind of mistake --------------------------------------------
+
+MISTAKES = [
+    # (edit of the valid file, text the message must contain)
+    (("count = 30", "count = 30\ncolour = 'red'"),
+     r"unknown key 'spheres.colour' in \[spheres\]; allowed keys: count, radius, density, file"),
+    (("seed = 1", "seed = 1\ntimestep = 0.1"), r"unknown key 'timestep' in the top level; allowed keys: seed"),
+    (("steps = 3000", "steps = '3000'"), r"'time.steps' = '3000' \(str\): Input should be a valid integer"),
+    (("steps = 3000", "steps = 3000.5"), r"'time.steps' = 3000.5 \(float\): Input should be a valid integer"),
+    (("steps = 3000", ""), r"missing key 'time.steps' \(allowed: number of steps, a whole number > 0\)"),
+    (("steps = 3000", "steps = -10"), r"'time.steps' = -10 \(int\): Input should be greater than 0"),
+    (("restitution = 0.5", "restitution = 1.5"),
+     r"'contact.restitution' = 1.5 \(float\): Input should be less than or equal to 1 "
+     r"\(allowed: coefficient of restitution in \(0, 1\]\)"),
+    (("dt_fraction = 0.02", "dt_fraction = 0.5"), r"'time.dt_fraction' = 0.5 .*less than or equal to 0.1"),
+    (("radius = [0.4, 0.5]", "radius = [0.5, 0.4]"), r"'spheres.radius': radius = \[0.5, 0.4\] must be > 0"),
+    (("radius = [0.4, 0.5]", "radius = 'big'"), r"'spheres.radius' = 'big' \(str\) is not allowed; allowed: a radius"),
+    (("gravity = [0.0, 0.0, -9.81]", "gravity = [0.0, -9.81]"), r"'gravity' = \[0.0, -9.81\] \(list\): List should"),
+    (("upper = [3.5, 3.5, 12.0]", "upper = [3.5, 3.5, -1.0]"), r"'box': upper = \[3.5, 3.5, -1.0\] must exceed lower"),
+    (("mu = 0.5", "mu = 0.5\nk_n = 1e4"), r"'contact': give either restitution and contact_time, or k_n"),
+    (("[output]", "[physics]\norientation = 'euler'\n[output]"),
+     r"'physics.orientation' = 'euler' \(str\): Input should be 'lecture', 'exponential' or 'none'"),
+    (("checkpoint_every = 600", "checkpoint_every = 300"), r"checkpoint_every = 300 must be a multiple of every = 200"),
+    (("count = 30", "count = 3000"), r"'spheres.count' = 3000: at most \d+ spheres .* fit in the box"),
+    (("seed = 1", "seed = = 1"), r"is not valid TOML"),
+]
+
+
+@pytest.mark.parametrize("edit, message", MISTAKES, ids=[m[1][:40] for m in MISTAKES])
+def test_each_mistake_is_reported_with_file_and_key(tmp_path, capsys, edit, message):
+    old, new = edit
+    text = SCENE_TOML.format(steps=3000)
+    assert old in text
+    path = write_scene(tmp_path, text=text.replace(old, new))
+    rc, out, err = run_cli(capsys, "run", str(path), "--out", str(tmp_path / "out"))
+    assert rc == 2
+    assert err.startswith(f"jaxrot run: {path}")
+    assert "Traceback" not in err and err.count("\n") == 1  # one paragraph
+    import re
+
+    assert re.search(message, err), err
+    assert not (tmp_path / "out").exists()  # nothing ran
+
+
+def test_missing_scene_file_and_bad_sphere_file(tmp_path, capsys):
+    rc, _, err = run_cli(capsys, "run", str(tmp_path / "nope.toml"))
+    assert rc == 2 and "nope.toml: no such file" in err
+    text = SCENE_TOML.format(steps=3000).replace("count = 30\nradius = [0.4, 0.5]", "file = 'spheres.csv'")
+    path = write_scene(tmp_path, text=text)
+    (tmp_path / "spheres.csv").write_text("x,y,z,size\n1,1,1,0.5\n")
+    rc, _, err = run_cli(capsys, "run", str(path), "--out", str(tmp_path / "out"))
+    assert rc == 2 and "'spheres.file' = 'spheres.csv': columns ['x', 'y', 'z', 'size']" in err, err
+
+
+def test_spheres_from_a_file(tmp_path):
+    a = np.array([[1.0, 1.0, 0.6, 0.5, 0.1, 0.0, 0.0], [2.5, 1.0, 0.6, 0.4, 0.0, 0.0, 0.0]])
+    np.save(tmp_path / "spheres.npy", a)
+    text = SCENE_TOML.format(steps=3000).replace("count = 30\nradius = [0.4, 0.5]", "file = 'spheres.npy'\ndensity = 2.0")
+    c = config.validate(__import__("tomllib").loads(text), "scene.toml")
+    scene, x, v, params = config.build(c, tmp_path)
+    assert np.array_equal(x, a[:, :3]) and np.array_equal(v, a[:, 4:]) and np.array_equal(scene.radius, a[:, 3])
+    np.testing.assert_allclose(scene.mass, 2.0 * 4 / 3 * np.pi * a[:, 3] ** 3, rtol=1e-15)
+    assert len(scene.walls) == 5  # open box
+    # dt is a fiftieth of the lightest pair's contact duration, which the restitution fixed at 0.01
+    np.testing.assert_allclose(scene.dt, 0.02 * 0.01, rtol=1e-12)
+
+
+# ---- running -----------------------------------------------------------------
+
+def test_default_scene_prints_rate_and_energy_budget(tmp_path, capsys):
+    out = tmp_path / "out"
+    rc, text, err = run_cli(capsys, "run", "--spheres", "30", "--steps", "200", "--every", "100",
+                            "--checkpoint-every", "100", "--out", str(out))
+    assert rc == 0, err
+    assert "particle-steps per second:" in text and "energy budget" in text and "dissipated" in text
+    assert "particle-steps/s" in err  # the progress bar
+    assert io.frame_steps(out / "trajectory", "extxyz") == io.frame_steps(out / "trajectory", "vtk") == [0, 100, 200]
+    e = cli.read_energy(out / "energy.csv")
+    assert e["step"].tolist() == [0, 100, 200]
+    np.testing.assert_allclose(e["total"], e["kinetic"] + e["rotational"] + e["gravitational"] + e["elastic"],
+                               rtol=1e-12)
+    assert e["gravitational"][-1] < e["gravitational"][0]  # the spheres fell
+    assert (out / "final.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def _env(cache):
+    env = dict(os.environ)
+    # the killed and the resumed process share compiled code through jax's persistent cache
+    env.update(JAX_COMPILATION_CACHE_DIR=str(cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    return env
+
+
+def test_killed_and_resumed_run_loses_no_frames_and_is_bit_identical(tmp_path, capsys):
+    steps = 6000
+    scene = write_scene(tmp_path, steps)
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "jaxrot.cli", "run", str(scene), "--out", str(killed), "--quiet"],
+                            env=_env(tmp_path / "cache"), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    seen = []
+
+    def kill_mid_run():
+        # SIGKILL as soon as a checkpoint past the first segment is on disk
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline and proc.poll() is None:
+            try:
+                with np.load(killed / "checkpoint.npz") as z:
+                    step = int(z["step"])
+            except Exception:  # not written yet
+                step = 0
+            if step >= 600:
+                seen.append(step)
+                break
+            time.sleep(0.005)
+        proc.send_signal(signal.SIGKILL)
+
+    watcher = threading.Thread(target=kill_mid_run)
+    watcher.start()
+    # meanwhile the uninterrupted run to compare with, through the driver of `jaxrot run`
+    whole = tmp_path / "whole"
+    cli.run_to_folder(SCENE, X0, V0, PARAMS, steps, whole, 200, 600, picture=False, progress=False)
+    watcher.join()
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()
+    assert seen and 600 <= seen[0] < steps  # killed mid-run
+
+    # what the killed run left is readable: the checkpoint and every frame file
+    state, _ = io.load_checkpoint(killed / "checkpoint.npz", SCENE, PARAMS)
+    frames = io.frame_steps(killed / "trajectory", "vtk")
+    assert frames[: int(state.step) // 200 + 1] == list(range(0, int(state.step) + 1, 200))
+    for s in frames:
+        io.read_vtk(io.frame_path(killed / "trajectory", s, "vtk"))
+        io.read_extxyz(io.frame_path(killed / "trajectory", s, "extxyz"))
+
+    # resume (the command line's --resume is tested below; here the same driver and Scene)
+    cli.run_to_folder(SCENE, X0, V0, PARAMS, steps, killed, 200, 600, resume=True, picture=False, progress=False)
+    expected = list(range(0, steps + 1, 200))
+    assert io.frame_steps(killed / "trajectory", "vtk") == io.frame_steps(killed / "trajectory", "extxyz") == expected
+    assert io.frame_steps(whole / "trajectory", "vtk") == expected
+    for a, b in zip(io.read_frames(killed / "trajectory", "vtk"), io.read_frames(whole / "trajectory", "vtk")):
+        for key in ("x", "v", "omega", "q"):
+            assert np.array_equal(a[key], b[key]), (a["step"], key)
+    assert (killed / "energy.csv").read_text() == (whole / "energy.csv").read_text()
+    with np.load(killed / "checkpoint.npz") as k, np.load(whole / "checkpoint.npz") as w:
+        for key in ("x", "v", "q", "omega", "force", "torque", "step", "neighbors_idx"):
+            assert np.array_equal(k[key], w[key]), key
+    assert not list(killed.glob(".*.tmp*")) and not list((killed / "trajectory").glob(".*.tmp*"))
+
+
+def _scene_of(path):
+    return config.build(config.load(path), path.parent, path)[0]
+
+
+def test_resume_errors_name_the_file(tmp_path, capsys):
+    # --resume through the command line: missing, corrupt checkpoints
+    scene = write_scene(tmp_path, 600)
+    rc, _, err = run_cli(capsys, "run", str(scene), "--out", str(tmp_path / "empty"), "--resume", "--quiet")
+    assert rc == 2 and "empty/checkpoint.npz does not exist" in err
+    out = tmp_path / "corrupt"
+    out.mkdir()
+    (out / "checkpoint.npz").write_bytes(b"PK\x03\x04 truncated")
+    rc, _, err = run_cli(capsys, "run", str(scene), "--out", str(out), "--resume", "--quiet")
+    assert rc == 2 and "corrupt/checkpoint.npz is not a readable jaxrot checkpoint" in err and "Traceback" not in err
+
+
+def test_bench_prints_particle_steps_per_second(capsys):
+    rc, text, err = run_cli(capsys, "bench", "--per-side", "3", "--seconds", "0.2", "--chunk", "50")
+    assert rc == 0, err
+    assert "dense periodic scene: 27 spheres" in text
+    rate = float(text.split("particle-steps per second: ")[1].split()[0].replace(",", ""))
+    assert rate > 0
+
+
+# ---- calibrate -----------------------------------------------------------------
+
+def test_calibrate_validates_its_file(tmp_path, capsys):
+    write_scene(tmp_path)
+    cal = tmp_path / "cal.toml"
+    cal.write_text('scene = "scene.toml"\nobserved = "run/trajectory"\n[guess]\nfriction = 0.3\n')
+    rc, _, err = run_cli(capsys, "calibrate", str(cal))
+    assert rc == 2 and f"{cal}: 'guess.friction'" in err and "'k_n', 'gamma_n', 'gamma_t' or 'mu'" in err, err
+    cal.write_text('scene = "other.toml"\nobserved = "run/trajectory"\n[guess]\nmu = 0.3\n')
+    rc, _, err = run_cli(capsys, "calibrate", str(cal))
+    assert rc == 2 and "'scene' = 'other.toml'" in err and "does not exist" in err
+    cal.write_text('scene = "scene.toml"\nobserved = "run/trajectory"\nmax_iter = 0\n[guess]\nmu = 0.3\n')
+    rc, _, err = run_cli(capsys, "calibrate", str(cal))
+    assert rc == 2 and "'max_iter' = 0 (int): Input should be greater than 0" in err
+    cal.write_text('scene = "scene.toml"\nobserved = "run/trajectory"\n[guess]\nmu = 0.3\n')
+    rc, _, err = run_cli(capsys, "calibrate", str(cal))
+    assert rc == 2 and "holds no frame_*.vtu frames" in err
+
+
+def test_calibrate_says_when_calibration_is_not_available(tmp_path, capsys, monkeypatch):
+    write_scene(tmp_path)
+    (tmp_path / "run" / "trajectory").mkdir(parents=True)
+    (tmp_path / "run" / "trajectory" / "frame_000000000.vtu").write_text("")
+    cal = tmp_path / "cal.toml"
+    cal.write_text('scene = "scene.toml"\nobserved = "run/trajectory"\n[guess]\nmu = 0.3\n')
+    monkeypatch.setattr(cli, "_calibrate_module", lambda: None)
+    rc, _, err = run_cli(capsys, "calibrate", str(cal))
+    assert rc == cli.EXIT_NOT_AVAILABLE and "is valid, but calibration is not available yet" in err

@@ -1,0 +1,151 @@
+"""Trajectory files (extended XYZ via ase, VTK via meshio) and checkpoints (numpy, no pickle).
+
+The central claim: loading a checkpoint and continuing gives a result
+bit-identical to the uninterrupted run, including across neighbour-list rebuilds.
+"""
+
+import os
+import pathlib
+
+import numpy as np
+import pytest
+
+import tomllib
+
+import jaxrot
+from jaxrot import config, io
+from jaxrot.cli import settling_scene
+
+# 30 spheres falling into an open box, shared with test_cli.py (one Scene, so
+# that both modules reuse its compiled code): after 0.2 s of fall the spheres
+# have moved more than skin/2 and the neighbour list is rebuilt.
+SCENE_TOML = """\
+seed = 1
+gravity = [0.0, 0.0, -9.81]
+
+[spheres]
+count = 30
+radius = [0.4, 0.5]
+
+[box]
+lower = [0.0, 0.0, 0.0]
+upper = [3.5, 3.5, 12.0]
+
+[contact]
+restitution = 0.5
+contact_time = 0.01
+gamma_t = 0.5
+mu = 0.5
+
+[time]
+dt_fraction = 0.02
+steps = {steps}
+
+[output]
+every = 200
+checkpoint_every = 600
+"""
+SCENE, X0, V0, PARAMS = config.build(config.validate(tomllib.loads(SCENE_TOML.format(steps=6000))))
+SEGMENT = 600
+
+
+@pytest.fixture(scope="module")
+def runs():
+    """Three segments uninterrupted, with the state after the first kept."""
+    s = SCENE.init(X0, V0, params=PARAMS)
+    states = [s]
+    for _ in range(3):
+        s, traj = jaxrot.run(SCENE, s, PARAMS, SEGMENT, record_every=200, chunk_steps=SEGMENT)
+        states.append(s)
+    return states, traj
+
+
+def test_frames_read_back_equal(runs, tmp_path):
+    (_, _, _, final), traj = runs
+    io.write_frames(tmp_path, SCENE, traj)
+    assert io.frame_steps(tmp_path, "extxyz") == io.frame_steps(tmp_path, "vtk") == [1400, 1600, 1800]
+    want = io.frame(SCENE, traj, 2)
+    assert want["step"] == 1800 and np.array_equal(want["x"], np.asarray(final.x))
+    vtk = io.read_frames(tmp_path, "vtk")[-1]
+    xyz = io.read_frames(tmp_path, "extxyz")[-1]
+    for key in ("x", "v", "omega", "q", "radius", "mass"):
+        # VTK is binary float64: exact; extended XYZ prints 8 decimals (ase's format): within half of 1e-8
+        assert np.array_equal(vtk[key], want[key]), key
+        np.testing.assert_allclose(xyz[key], want[key], rtol=0, atol=5.1e-9, err_msg=key)
+    assert vtk["step"] == xyz["step"] == 1800
+    assert np.linalg.norm(want["v"], axis=1).max() > 1.0  # the frame moves: a swapped array would show
+
+
+def test_continuing_from_a_checkpoint_is_bit_identical(runs, tmp_path):
+    states, _ = runs
+    path = tmp_path / "checkpoint.npz"
+    io.save_checkpoint(path, SCENE, states[1], PARAMS, note="after one segment")
+    state, meta = io.load_checkpoint(path, SCENE, PARAMS)
+    assert meta == {"note": "after one segment"}
+    assert state.neighbors.idx.shape == states[1].neighbors.idx.shape
+    for _ in range(2):
+        state = jaxrot.run(SCENE, state, PARAMS, SEGMENT, record_every=200, chunk_steps=SEGMENT)[0]
+    want = states[3]
+    # the continuation crossed a rebuild, so the restored list functions were exercised
+    assert not np.array_equal(want.neighbors.reference_position, states[1].neighbors.reference_position)
+    for name in ("x", "v", "q", "omega", "force", "torque", "step", "error"):
+        assert np.array_equal(np.asarray(getattr(state, name)), np.asarray(getattr(want, name))), name
+    assert np.array_equal(state.neighbors.idx, want.neighbors.idx)
+    assert np.array_equal(state.neighbors.reference_position, want.neighbors.reference_position)
+
+
+def test_checkpoint_has_no_pickles(runs, tmp_path):
+    path = tmp_path / "c.npz"
+    io.save_checkpoint(path, SCENE, runs[0][1], PARAMS)
+    with np.load(path, allow_pickle=False) as z:
+        assert {"x", "v", "q", "omega", "force", "torque", "step", "error", "neighbors_idx",
+                "neighbors_reference_position", "neighbors_capacity", "fingerprint"} <= set(z.files)
+        assert all(z[k].dtype != object for k in z.files)
+        assert int(z["neighbors_capacity"]) == runs[0][1].neighbors.idx.shape[1]
+
+
+def test_corrupt_truncated_and_foreign_checkpoints_name_the_file(runs, tmp_path):
+    good = tmp_path / "good.npz"
+    io.save_checkpoint(good, SCENE, runs[0][1], PARAMS)
+    data = good.read_bytes()
+    truncated = tmp_path / "truncated.npz"
+    truncated.write_bytes(data[: len(data) // 2])
+    with pytest.raises(io.CheckpointError, match="truncated.npz is not a readable jaxrot checkpoint"):
+        io.load_checkpoint(truncated, SCENE)
+    garbage = tmp_path / "garbage.npz"
+    garbage.write_bytes(b"not a zip file at all")
+    with pytest.raises(io.CheckpointError, match="garbage.npz is not a readable"):
+        io.load_checkpoint(garbage, SCENE)
+    with pytest.raises(io.CheckpointError, match="missing.npz: no such checkpoint"):
+        io.load_checkpoint(tmp_path / "missing.npz", SCENE)
+
+    other_n = settling_scene(31)[0]
+    with pytest.raises(io.CheckpointError, match=r"good.npz holds 30 spheres but the scene has 31"):
+        io.load_checkpoint(good, other_n)
+    other_dt = jaxrot.Scene(SCENE.radius, SCENE.mass, walls=SCENE.walls, gravity=SCENE.gravity, dt=SCENE.dt / 2)
+    with pytest.raises(io.CheckpointError, match=r"good.npz was written for a different scene \(dt"):
+        io.load_checkpoint(good, other_dt)
+    no_friction = jaxrot.Scene(SCENE.radius, SCENE.mass, walls=SCENE.walls, gravity=SCENE.gravity, dt=SCENE.dt,
+                               friction=False)
+    with pytest.raises(io.CheckpointError, match="good.npz was written for a different scene"):
+        io.load_checkpoint(good, no_friction)
+    other_mu = jaxrot.ContactParams(PARAMS.k_n, PARAMS.gamma_n, PARAMS.gamma_t, 0.1)
+    with pytest.raises(io.CheckpointError, match="good.npz was written with contact parameters"):
+        io.load_checkpoint(good, SCENE, other_mu)
+
+
+def test_atomic_write_keeps_the_old_file_on_failure(tmp_path):
+    path = tmp_path / "table.csv"
+    io.write_text(path, "old\n")
+    with pytest.raises(RuntimeError, match="disk full"):
+        with io.atomic_path(path) as tmp:
+            pathlib.Path(tmp).write_text("half of the new")
+            raise RuntimeError("disk full")
+    assert path.read_text() == "old\n"
+    assert os.listdir(tmp_path) == ["table.csv"]  # no temporary file left behind
+
+
+def test_render_refuses_an_unknown_colouring(runs):
+    f = io.frame(SCENE, runs[0][1])
+    with pytest.raises(ValueError, match="color = 'heat'; choose 'speed' or 'spin'"):
+        io.render_spheres(SCENE, f, color="heat")
