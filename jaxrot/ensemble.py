@@ -1,0 +1,379 @@
+"""Ensembles: many members of one `Scene` stepped together, batched with `vmap`, sharded over devices.
+
+A member is one simulation of the shared scene. An ensemble carries the members
+along a leading axis of size B: a batched `State` has x of shape (B, N, 3),
+step and error of shape (B,), and so on (`stack_states` builds one from
+`scene.init` results); batched `ContactParams` have leaves of shape (B,), and
+a scalar leaf is shared by all members. Either side may be unbatched: one
+state with B parameter sets is a parameter sweep, B states with one parameter
+set are B initial conditions.
+
+Why not just `jax.vmap(jaxrot.make_step(scene))`: the neighbour list decides
+with a `lax.cond` whether to rebuild, and under `vmap` a batched predicate
+turns that cond into a select that evaluates the rebuild on every step. Here
+the decision is taken once for the whole batch, outside the `vmap`: if any
+member needs a rebuild, every member rebuilds (a rebuild is never wrong, only
+work), otherwise none does. All members share one neighbour-list capacity (a
+static shape); `run` grows it for all when any member overflows.
+
+- `rollout(scene, states, params, n_steps)`: pure `lax.scan`, differentiable.
+- `run(scene, states, params, n_steps)`: host driver with overflow recovery.
+- `shard(states, params)`: place the batch axis over devices (a 1-D mesh "batch").
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from jaxrot import errors
+from jaxrot.errors import SimulationError
+from jaxrot.simulate import (
+    Trajectory, _check_count, _check_every, _remap_history,
+    finish_step, kick_drift, needs_rebuild, rebuild_neighbors,
+)
+from jaxrot.state import ContactParams, State
+
+PARAM_NAMES = ("k_n", "gamma_n", "gamma_t", "mu")
+
+
+class EnsembleError(SimulationError):
+    """A member of an ensemble run raised an error flag.
+
+    Attributes:
+      members: indices of the members that raised a flag.
+      error: the flags of the first of them.
+      state: the last good batched state, where every member is good: the
+        start of the chunk in which the flag was raised.
+      trajectory: the frames recorded up to that state (None if none asked for).
+    """
+
+    def __init__(self, member_errors, member_steps, state, trajectory, dt):
+        self.members = [int(i) for i in np.flatnonzero(member_errors)]
+        first = self.members[0]
+        self.error = int(member_errors[first])
+        self.state = state
+        self.trajectory = trajectory
+        step = int(member_steps[first])
+        RuntimeError.__init__(
+            self,
+            f"ensemble member {first} stopped at step {step} (t = {step * dt:.6g}, dt = {dt:g}): "
+            f"{errors.describe(self.error)}; members with errors: {self.members}. The exception's "
+            f".state holds the last good batched state (step {int(np.max(np.asarray(state.step)))}).",
+        )
+
+
+def member(tree, i):
+    """Member i of a batched State, ContactParams or Trajectory (leading axis removed; scalars pass)."""
+    return jax.tree_util.tree_map(lambda a: a[i] if jnp.ndim(a) else a, tree)
+
+
+# ---- shared neighbour lists ---------------------------------------------------
+
+
+def _shared_neighbors(scene, x, extra_capacity=0):
+    """Neighbour lists for the members' positions x (B, N, 3), all with one capacity.
+
+    The lists share one cell-list domain that covers all members (so their
+    static parts agree); each member's own needs (neighbours per sphere,
+    spheres per cell, plus `extra_capacity`) are measured on it, and every
+    member's list is rebuilt with the largest.
+    """
+    x = np.asarray(x)
+    # Two corners of the members' bounding box fix the domain; allocating on them
+    # (not on all B N positions, whose cells would overflow a dense list) registers it.
+    corners = jnp.asarray(np.stack([x.min(axis=(0, 1)), x.max(axis=(0, 1))]))
+    template = scene.allocate_neighbors(corners)
+    fns = scene.neighbor_fn(corners)
+    own = [fns.allocate(jnp.asarray(xm), extra_capacity=extra_capacity) for xm in x]
+    cell_capacity = template.cell_list_capacity and max(nb.cell_list_capacity for nb in own)
+    template = dataclasses.replace(
+        template, max_occupancy=max(nb.max_occupancy for nb in own), cell_list_capacity=cell_capacity
+    )
+    return jax.vmap(lambda xm: rebuild_neighbors(scene, template, xm))(jnp.asarray(x))
+
+
+def _with_neighbors(states, neighbors):
+    history = jax.vmap(_remap_history)(states.history, states.neighbors.idx, neighbors.idx)
+    return states.replace(neighbors=neighbors, history=history)
+
+
+def stack_states(scene, states, extra_capacity=0):
+    """One batched `State` from a sequence of B member states of `scene` (from `scene.init`).
+
+    The members' neighbour lists are reallocated with one shared capacity (the
+    largest any member needs, plus `extra_capacity` slots per sphere: head-room
+    for `rollout`, which cannot grow the list), so that they stack.
+    """
+    states = list(states)
+    if not states:
+        raise ValueError("stack_states got no states; give a list of scene.init(...) results.")
+    for i, s in enumerate(states):
+        if not isinstance(s, State):
+            raise ValueError(f"states[{i}] is a {type(s).__name__}; give State objects from scene.init(x, ...).")
+        if s.x.shape != (scene.n, 3) or s.x.dtype != states[0].x.dtype:
+            raise ValueError(
+                f"states[{i}] has x of shape {s.x.shape} and dtype {s.x.dtype}; every member must have "
+                f"shape ({scene.n}, 3) and dtype {states[0].x.dtype} (use scene.init on this scene)."
+            )
+    neighbors = _shared_neighbors(scene, np.stack([np.asarray(s.x) for s in states]), extra_capacity)
+    members = [
+        s.replace(
+            neighbors=None,
+            history=_remap_history(s.history, s.neighbors.idx, neighbors.idx[i]),
+        )
+        for i, s in enumerate(states)
+    ]
+    stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *members)
+    return stacked.replace(neighbors=neighbors)
+
+
+# ---- batch axes ---------------------------------------------------------------
+
+
+def _batch_size(states, params):
+    """B, from the batched sides, after checking that they agree."""
+    if not isinstance(states, State):
+        raise ValueError(f"states is a {type(states).__name__}; give a State (scene.init) or ensemble.stack_states(...).")
+    if not isinstance(params, ContactParams):
+        raise ValueError(f"params is a {type(params).__name__}; give jaxrot.ContactParams(k_n=..., ...).")
+    sizes = {}
+    if states.x.ndim == 3:
+        sizes["states"] = states.x.shape[0]
+    elif states.x.ndim != 2:
+        raise ValueError(f"states.x has shape {states.x.shape}; give (N, 3) for one state or (B, N, 3) for B members.")
+    for name in PARAM_NAMES:
+        shape = jnp.shape(getattr(params, name))
+        if len(shape) == 1:
+            sizes[f"params.{name}"] = shape[0]
+        elif shape:
+            raise ValueError(
+                f"params.{name} has shape {shape}; give a scalar (shared by all members) or a (B,) array."
+            )
+    if not sizes:
+        raise ValueError(
+            "neither states nor params have a batch axis; stack member states with "
+            "ensemble.stack_states(scene, [...]) or give params leaves of shape (B,)."
+        )
+    if len(set(sizes.values())) > 1:
+        listing = ", ".join(f"{k}: {v}" for k, v in sizes.items())
+        raise ValueError(
+            f"batch axes of mismatched sizes ({listing}); every batched input needs the same number of "
+            "members B along its leading axis (give shared values as scalars / one unbatched State)."
+        )
+    return next(iter(sizes.values()))
+
+
+def _broadcast(states, params):
+    """(states, params) with every leaf batched to B members; params in the states' dtype."""
+    b = _batch_size(states, params)
+    if states.x.ndim == 2:
+        states = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (b,) + jnp.shape(a)), states)
+    dtype = states.x.dtype
+    params = jax.tree_util.tree_map(lambda p: jnp.broadcast_to(jnp.asarray(p, dtype), (b,)), params)
+    return states, params, b
+
+
+# ---- the batched step and scan ------------------------------------------------
+
+
+def _batched_step(scene, states, params):
+    """One step of every member, with one rebuild decision for the batch.
+
+    Like `jaxrot.rollout`'s step, a member whose step raises a flag keeps its
+    old state and records the flag.
+    """
+    half = jax.vmap(lambda s: kick_drift(scene, s))(states)
+    need = jnp.any(jax.vmap(lambda nb, x: needs_rebuild(scene, nb, x))(states.neighbors, half.x))
+    # An unbatched predicate: this cond stays a real branch, and most steps skip the rebuild.
+    neighbors = jax.lax.cond(
+        need,
+        lambda: jax.vmap(lambda nb, x: rebuild_neighbors(scene, nb, x))(states.neighbors, half.x),
+        lambda: states.neighbors,
+    )
+
+    def finish(old, h, nb, p):
+        new = finish_step(scene, old, h, nb, p)
+        kept = jax.tree_util.tree_map(lambda a, b: jnp.where(new.error == 0, a, b), new, old)
+        return kept.replace(error=new.error)
+
+    return jax.vmap(finish)(states, half, neighbors, params)
+
+
+def _scan(scene, states, params, n_frames, every, record):
+    """n_frames blocks of `every` batched steps; frames (B, F, ...) after each block if `record`."""
+
+    def inner(s, _):
+        return _batched_step(scene, s, params), None
+
+    def outer(s, _):
+        s, _ = jax.lax.scan(inner, s, None, length=every)
+        return s, (Trajectory.of(s) if record else None)
+
+    states, frames = jax.lax.scan(outer, states, None, length=n_frames)
+    if record:
+        frames = jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), frames)  # member axis first
+    return states, frames
+
+
+def rollout(scene, states: State, params: ContactParams, n_steps: int, record_every=None):
+    """`n_steps` steps of every member as one `lax.scan`: pure, jit-able, differentiable.
+
+    Args:
+      states: a batched State (B members, `stack_states`) or one State shared by all.
+      params: ContactParams with (B,) leaves, scalars, or a mix.
+      record_every: if given, also return a `Trajectory` with leaves (B, F, ...),
+        every `record_every`-th state of each member.
+    Returns:
+      The batched final state (and the Trajectory). As in `jaxrot.rollout`, a
+      member that raises a flag stops changing and `state.error[i]` says why.
+
+    One gradient per member in one call: the members are independent, so with
+    batched params, `jax.grad(lambda p: jnp.sum(loss(rollout(scene, s, p, n))))(params)`
+    has leaves (B,), member i's gradient in entry i.
+    """
+    n_steps = _check_count(n_steps, "n_steps")
+    states, params, _ = _broadcast(states, params)
+    record = record_every is not None
+    every = _check_every(n_steps, record_every) if record else n_steps
+    if every == 0:
+        return states
+    states, frames = _scan(scene, states, params, n_steps // every, every, record)
+    return (states, frames) if record else states
+
+
+# ---- the host driver ----------------------------------------------------------
+
+
+def _to_host(tree):
+    """Numpy copies of (possibly sharded, possibly multi-host) arrays."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        tree = multihost_utils.process_allgather(tree, tiled=True)
+    return jax.tree_util.tree_map(np.asarray, tree)
+
+
+def _compiled_scan(scene, n_frames, every):
+    key = ("ensemble_scan", n_frames, every)
+    if key not in scene._compiled:
+        scene._compiled[key] = jax.jit(lambda s, p: _scan(scene, s, p, n_frames, every, True))
+    return scene._compiled[key]
+
+
+def _check_members(scene, states, params):
+    b = states.x.shape[0]
+    if states.x.shape[1:] != (scene.n, 3):
+        raise ValueError(
+            f"states have x of shape {states.x.shape}; this scene of {scene.n} spheres needs (B, {scene.n}, 3)."
+        )
+    bad = np.flatnonzero(_to_host(states.error))
+    if bad.size:
+        raise ValueError(
+            f"member {bad[0]} carries error flags ({errors.describe(int(_to_host(states.error)[bad[0]]))}); "
+            "continue from a good state (an EnsembleError's .state)."
+        )
+    host_params = _to_host(params)
+    for i in range(b):
+        try:
+            scene.check_params(member(host_params, i))
+        except ValueError as e:
+            raise ValueError(f"member {i}: {e}") from None
+
+
+def _grow(states, scene, extra_capacity):
+    """Every member's neighbour list reallocated with `extra_capacity` more slots, history remapped."""
+    neighbors = _shared_neighbors(scene, _to_host(states.x), extra_capacity)
+    sharding = states.x.sharding
+    if isinstance(sharding, NamedSharding):  # keep the members on their devices
+        neighbors = jax.device_put(neighbors, NamedSharding(sharding.mesh, PartitionSpec(sharding.spec[0])))
+    return _with_neighbors(states, neighbors)
+
+
+def run(scene, states: State, params: ContactParams, n_steps: int, record_every=None, chunk_steps: int = 1000):
+    """Advance every member by `n_steps`, safely; the ensemble version of `jaxrot.run`.
+
+    The steps run as jitted chunks of about `chunk_steps`. After each chunk the
+    members' error flags are read: if any member's neighbour list overflowed,
+    the capacity grows for all members (it is one static shape) and the chunk
+    is recomputed from its start, so nothing is lost; any other flag raises an
+    `EnsembleError` (a `jaxrot.SimulationError`) naming the member, whose
+    `.state` is the last good batched state.
+
+    Args:
+      states, params: as for `rollout`; sharded inputs (`shard`) stay sharded.
+      record_every: if given, also return a `Trajectory` (numpy leaves of
+        shape (B, F, ...)) of every `record_every`-th state.
+    Returns:
+      The batched final state, or (state, trajectory) with `record_every`.
+    """
+    states, params, _ = _broadcast(states, params)
+    _check_members(scene, states, params)
+    n_steps = _check_count(n_steps, "n_steps")
+    chunk_steps = _check_count(chunk_steps, "chunk_steps")
+    if chunk_steps == 0:
+        raise ValueError("chunk_steps must be > 0.")
+    every = _check_every(n_steps, record_every) if record_every is not None else None
+
+    frames, done, extra = [], 0, 0
+    while done < n_steps:
+        if every is None:
+            n_frames, step_len = 1, min(chunk_steps, n_steps - done)
+        else:
+            n_frames, step_len = max(1, min(chunk_steps // every, (n_steps - done) // every)), every
+        new_states, chunk_frames = _compiled_scan(scene, n_frames, step_len)(states, params)
+        member_errors = _to_host(new_states.error)
+        if np.any(member_errors & errors.NEIGHBOR_OVERFLOW):
+            extra = max(4, 2 * extra)  # doubling the head-room terminates
+            states = _grow(states, scene, extra)
+            continue
+        if np.any(member_errors):
+            trajectory = _concatenate_frames(frames) if frames else None
+            raise EnsembleError(member_errors, _to_host(new_states.step), states, trajectory, scene.dt)
+        states = new_states
+        done += n_frames * step_len
+        if every is not None:
+            frames.append(_to_host(chunk_frames))
+    if every is None:
+        return states
+    if not frames:
+        return states, jax.tree_util.tree_map(lambda a: np.asarray(a)[:, None][:, :0], _to_host(Trajectory.of(states)))
+    return states, _concatenate_frames(frames)
+
+
+def _concatenate_frames(parts):
+    return jax.tree_util.tree_map(lambda *a: np.concatenate(a, axis=1), *parts)
+
+
+# ---- devices ------------------------------------------------------------------
+
+
+def shard(states: State, params: ContactParams, devices=None):
+    """(states, params) with the member axis split over `devices` (default: all, on every host).
+
+    The devices form a 1-D `Mesh` with axis "batch"; every leaf is placed with
+    `NamedSharding(mesh, PartitionSpec("batch"))`, i.e. member i lives on one
+    device with all its spheres. Unbatched inputs are broadcast to B members
+    first. `rollout` and `run` then compute each member where it lives (the
+    only cross-device traffic is the batch-wide rebuild decision, one bool per step).
+
+    With several hosts, call `jax.distributed.initialize()` first and build the
+    same full batch on every host: each host places only its own devices' members.
+    """
+    states, params, b = _broadcast(states, params)
+    devices = jax.devices() if devices is None else list(devices)
+    if b % len(devices):
+        raise ValueError(
+            f"a batch of {b} members does not divide over {len(devices)} devices; use a multiple of "
+            f"{len(devices)} members (e.g. pad to {-(-b // len(devices)) * len(devices)} with copies) "
+            "or pass devices=... with a number of devices that divides it."
+        )
+    sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
+
+    def place(a):
+        a = np.asarray(a)
+        return jax.make_array_from_callback(a.shape, sharding, lambda index: a[index])
+
+    return jax.tree_util.tree_map(place, states), jax.tree_util.tree_map(place, params)
