@@ -1,0 +1,781 @@
+"""Calibration of contact parameters (mu, gamma_n, gamma_t, ...) against observed motion, with optax.
+
+Small pure pieces, in the style of optax:
+
+- transforms (`log`, `softplus`, `sigmoid`, `identity`) map an unconstrained
+  u in R to a physical value (mu >= 0, gamma >= 0, restitution in (0, 1));
+  the optimiser works on u.
+- residual builders turn a simulation into a vector of residuals r(params)
+  (each returns `(r, aux)`, aux carrying the rollout's error flags):
+    `trajectory_residuals`: simulated minus observed x / v / omega at recorded frames;
+    `observable_residuals`: a user function of the final state (and trajectory)
+      minus its observed value (a summary observable);
+    `windowed_residuals`: multiple shooting over windows of a long observed
+      trajectory, each window started from the observed state.
+- `mean_squared(residuals)`: the loss, mean(r^2).
+- `fit(loss, base, guess, ...)`: the optimisation loop, with stopping rules,
+  a history per iteration, and a `CalibrationError` naming the iteration, the
+  parameters and what became non-finite (never a silent divergence).
+- `gauss_newton_uncertainty(residuals, result)`: standard errors from the
+  curvature of the loss at the optimum, sigma^2 (J^T J)^-1.
+- `slip_statistics(scene, trajectory, params)`: the fraction of contact-steps
+  that slide (gamma_t |v_s| > mu |F_n|) versus stick, which tells whether mu
+  is identifiable from a data set at all (the gradient with respect to mu is
+  exactly 0 in sticking contacts).
+
+Example (gamma_n from a bouncing sphere):
+
+    residuals = calibrate.observable_residuals(scene, state0, n_steps, bounce_heights, observed_heights,
+                                               record_every=10)
+    result = calibrate.fit(calibrate.mean_squared(residuals), base=params, guess={"gamma_n": 3.0})
+    result.params["gamma_n"], result.history[-1]["loss"]
+
+All simulation runs use `jaxrot.rollout` (a fixed number of steps; pure).
+Its neighbour list must not overflow during a fit: give the scene head-room
+(`Scene(capacity_multiplier=...)`); an overflow, excessive overlap or
+non-finite state during a fit raises `CalibrationError`.
+"""
+
+import dataclasses
+import math
+import time
+import warnings
+from typing import Any, Callable, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from jaxrot import errors
+from jaxrot.contacts import pair_contacts, wall_contacts
+from jaxrot.forces import total_forces
+from jaxrot.simulate import Trajectory, rebuild_neighbors, rollout
+from jaxrot.state import ContactParams, State
+from jaxrot.vector import safe_norm
+
+FIELDS = ("k_n", "gamma_n", "gamma_t", "mu")
+
+
+class CalibrationError(RuntimeError):
+    """A fit stopped because a loss, a gradient or a simulated state was not usable.
+
+    Attributes:
+      iteration: the iteration at which it happened (0 is the initial guess).
+      params: dict of the fitted parameter values there.
+      history: the per-iteration records up to that point.
+    """
+
+    def __init__(self, message, iteration=None, params=None, history=()):
+        self.iteration = iteration
+        self.params = params
+        self.history = list(history)
+        super().__init__(message)
+
+
+# ---- transforms ---------------------------------------------------------------------
+
+
+class Transform(NamedTuple):
+    """A bijection from an unconstrained u to a physical value, and its inverse.
+
+    forward(u) -> value; inverse(value) -> u (host-side, raises on a value
+    outside the range); `domain` says the range in words for error messages.
+    """
+
+    forward: Callable
+    inverse: Callable
+    domain: str
+    contains: Callable
+
+
+def identity():
+    """value = u, any real (a fixed-sign-free quantity)."""
+    return Transform(lambda u: u, lambda v: float(v), "any real number", lambda v: np.isfinite(v))
+
+
+def log(scale=1.0):
+    """value = scale exp(u) > 0: scale-free steps, for k_n, gamma_n, gamma_t, mu (cannot reach 0)."""
+    return Transform(
+        lambda u: scale * jnp.exp(u), lambda v: math.log(float(v) / scale), "> 0", lambda v: np.isfinite(v) and v > 0
+    )
+
+
+def softplus(scale=1.0):
+    """value = scale log(1 + exp(u)) > 0, linear for large values (can approach 0 smoothly)."""
+    return Transform(
+        lambda u: scale * jax.nn.softplus(u),
+        lambda v: float(np.log(np.expm1(float(v) / scale))),
+        "> 0",
+        lambda v: np.isfinite(v) and v > 0,
+    )
+
+
+def sigmoid():
+    """value = 1 / (1 + exp(-u)) in (0, 1), for a restitution coefficient."""
+    return Transform(
+        jax.nn.sigmoid,
+        lambda v: math.log(float(v) / (1.0 - float(v))),
+        "in (0, 1)",
+        lambda v: np.isfinite(v) and 0.0 < v < 1.0,
+    )
+
+
+DEFAULT_TRANSFORMS = {"k_n": log, "gamma_n": log, "gamma_t": log, "mu": log, "restitution": sigmoid}
+
+
+def _transforms_for(guess, transforms):
+    out = {}
+    transforms = dict(transforms or {})
+    for name, value in guess.items():
+        t = transforms.pop(name, None)
+        if t is None:
+            if name not in DEFAULT_TRANSFORMS:
+                raise ValueError(
+                    f"guess has '{name}', which has no default transform; pass transforms={{'{name}': "
+                    "calibrate.identity()}} (or log(), softplus(), sigmoid())."
+                )
+            t = DEFAULT_TRANSFORMS[name]()
+        if not isinstance(t, Transform):
+            raise ValueError(f"transforms['{name}'] is a {type(t).__name__}; give e.g. calibrate.log().")
+        out[name] = t
+    if transforms:
+        raise ValueError(f"transforms has {sorted(transforms)}, which are not in guess {sorted(guess)}.")
+    return out
+
+
+# ---- parametrisations ---------------------------------------------------------------
+
+
+def replace_params(values, base: ContactParams) -> ContactParams:
+    """`base` with the fields named in `values` replaced (the default parametrisation)."""
+    return dataclasses.replace(base, **values)
+
+
+def restitution_params(contact_time, mass_i, mass_j=math.inf):
+    """A parametrisation by restitution e (and gamma_t, mu): values -> ContactParams.
+
+    The traced counterpart of `jaxrot.params_from_restitution`: for a fixed
+    contact duration t_c and effective mass m, k_n = m (omega_d^2 + beta^2),
+    gamma_n = 2 m beta with beta = -ln(e) / t_c, omega_d = pi / t_c. Use it as
+    `fit(..., guess={"restitution": 0.6}, to_params=restitution_params(t_c, m))`.
+    """
+    m = float(mass_i) / (1.0 + float(mass_i) / float(mass_j))
+    omega_d = math.pi / float(contact_time)
+
+    def to_params(values, base):
+        values = dict(values)
+        e = values.pop("restitution")
+        beta = -jnp.log(e) / contact_time
+        return dataclasses.replace(base, k_n=m * (omega_d**2 + beta**2), gamma_n=2 * m * beta, **values)
+
+    return to_params
+
+
+# ---- residuals ----------------------------------------------------------------------
+
+
+def with_forces(scene, state: State, params: ContactParams) -> State:
+    """`state` with force and torque re-evaluated for `params` (traceable).
+
+    `scene.init(params=...)` evaluates the t = 0 forces for the parameters it
+    was given; a fit changes the parameters, so every simulated run starts by
+    recomputing them (as `scene.init` would have) for the current values.
+    """
+    params = params.astype(state.x.dtype)
+    force, torque, history, _ = total_forces(
+        scene, state.x, state.v, state.omega, state.neighbors, state.history, params
+    )
+    return state.replace(force=force, torque=torque, history=history)
+
+
+_OBSERVABLE_FIELDS = ("x", "v", "omega", "q")
+
+
+def _check_array(value, name, shape=None):
+    a = np.asarray(value, dtype=float)
+    if shape is not None and a.shape != tuple(shape):
+        raise ValueError(f"{name} has shape {a.shape}; expected {tuple(shape)}.")
+    bad = ~np.isfinite(a)
+    if bad.any():
+        where = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise ValueError(
+            f"{name} contains {int(bad.sum())} non-finite value(s) (NaN or inf), the first at index {where}; "
+            "drop or interpolate the missing observations (or give them zero weight) before fitting."
+        )
+    return a
+
+
+def _observed_fields(observed, fields, shape, name):
+    if isinstance(fields, str):
+        fields = (fields,)
+    for f in fields:
+        if f not in _OBSERVABLE_FIELDS:
+            raise ValueError(f"fields has {f!r}; choose from {_OBSERVABLE_FIELDS}.")
+    out = {}
+    for f in fields:
+        value = getattr(observed, f, None) if not isinstance(observed, dict) else observed.get(f)
+        if value is None:
+            raise ValueError(f"{name} has no '{f}'; give a Trajectory or a dict with keys {tuple(fields)}.")
+        width = 4 if f == "q" else 3
+        out[f] = _check_array(value, f"{name}['{f}']", shape + (width,))
+    return out
+
+
+def _scales(scale, fields):
+    scale = scale or {}
+    if not isinstance(scale, dict):
+        scale = {f: scale for f in fields}
+    out = {}
+    for f in fields:
+        s = float(scale.get(f, 1.0))
+        if not (np.isfinite(s) and s > 0):
+            raise ValueError(f"scale['{f}'] = {s} must be finite and > 0 (the typical size of a residual of '{f}').")
+        out[f] = s
+    return out
+
+
+def trajectory_residuals(scene, state, observed, n_steps, record_every, fields=("x",), scale=None, checkpoint=None):
+    """Residuals (simulated - observed) / scale at every recorded frame.
+
+    Args:
+      scene, state: the scene and the initial state (from `scene.init`); its
+        t = 0 forces are re-evaluated for each trial parameter set.
+      observed: a `Trajectory` or a dict of arrays (F, N, 3) ((F, N, 4) for q),
+        the state after every `record_every` steps, F = n_steps / record_every.
+      fields: which of x, v, omega, q enter the residuals.
+      scale: a number or dict field -> number dividing that field's residuals
+        (units: make x and v residuals comparable); default 1.
+      checkpoint: passed to `jaxrot.rollout` (memory of reverse mode).
+    Returns:
+      residuals(params) -> (r, aux): r is flat (F * N * 3 * len(fields),);
+      aux = {"error": the rollout's error flags, "final": final state, "trajectory": frames}.
+    """
+    fields = (fields,) if isinstance(fields, str) else tuple(fields)
+    if record_every is None or n_steps % record_every:
+        raise ValueError(f"record_every = {record_every} must divide n_steps = {n_steps}.")
+    n_frames = n_steps // record_every
+    obs = _observed_fields(observed, fields, (n_frames, scene.n), "observed")
+    scales = _scales(scale, fields)
+    dtype = state.x.dtype
+    obs = {f: jnp.asarray(a, dtype) for f, a in obs.items()}
+
+    def residuals(params):
+        s0 = with_forces(scene, state, params)
+        final, traj = rollout(scene, s0, params, n_steps, record_every=record_every, checkpoint=checkpoint)
+        r = jnp.concatenate([((getattr(traj, f) - obs[f]) / scales[f]).ravel() for f in fields])
+        return r, {"error": final.error, "final": final, "trajectory": traj}
+
+    return residuals
+
+
+def observable_residuals(scene, state, n_steps, observable, target, record_every=None, scale=None, checkpoint=None):
+    """Residuals (observable(simulation) - target) / scale of a summary observable.
+
+    Args:
+      observable: f(final_state) -> array, or with `record_every`,
+        f(final_state, trajectory) -> array (e.g. bounce heights, kinetic
+        energies at a few frames, the final height of a pile). Must be traceable.
+      target: the observed value(s), shape of the observable's output.
+      scale: a number or array (broadcast to target), the size of a typical
+        residual (the measurement error); default 1.
+    Returns:
+      residuals(params) -> (r, aux), aux = {"error", "final", "trajectory" (or None), "value"}.
+    """
+    target = _check_array(target, "target")
+    if scale is None:
+        scale = 1.0
+    scale = np.broadcast_to(_check_array(scale, "scale"), target.shape)
+    if np.any(scale <= 0):
+        raise ValueError("scale must be > 0 everywhere (the typical size of each residual).")
+    dtype = state.x.dtype
+    target_j, scale_j = jnp.asarray(target, dtype), jnp.asarray(scale, dtype)
+    # Check the observable's output shape once, on the initial state, before any fit.
+    probe = jax.eval_shape(
+        lambda s: observable(s) if record_every is None else observable(s, _fake_traj(s, n_steps, record_every)),
+        state,
+    )
+    if tuple(probe.shape) != target.shape:
+        raise ValueError(
+            f"target has shape {target.shape} but observable returns shape {tuple(probe.shape)}; "
+            "give one observed value per output of the observable."
+        )
+
+    def residuals(params):
+        s0 = with_forces(scene, state, params)
+        if record_every is None:
+            final, traj = rollout(scene, s0, params, n_steps, checkpoint=checkpoint), None
+            value = observable(final)
+        else:
+            final, traj = rollout(scene, s0, params, n_steps, record_every=record_every, checkpoint=checkpoint)
+            value = observable(final, traj)
+        r = ((value - target_j) / scale_j).ravel()
+        return r, {"error": final.error, "final": final, "trajectory": traj, "value": value}
+
+    return residuals
+
+
+def _fake_traj(s, n_steps, every):
+    if every is None or every <= 0 or n_steps % every:
+        raise ValueError(f"record_every = {every} must divide n_steps = {n_steps}.")
+    f = n_steps // every
+    t = Trajectory.of(s)
+    return jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (f,) + a.shape), t)
+
+
+def window_states(scene, observed, window, params_dtype=None):
+    """The observed states where windows start, stacked: a `State` with a leading window axis.
+
+    Window w starts at observed frame w * window. Each start state gets a
+    neighbour list rebuilt at its positions with one common capacity (so all
+    windows share one compiled scan).
+    """
+    x = _check_array(observed.x, "observed.x")
+    n_frames = x.shape[0]
+    n_windows = (n_frames - 1) // window
+    starts = [w * window for w in range(n_windows)]
+    get = lambda name, k: None if getattr(observed, name, None) is None else np.asarray(getattr(observed, name)[k])
+    extra = 0
+    while True:
+        first = scene.init(x[0], get("v", 0), get("omega", 0), get("q", 0))
+        if extra:
+            first = first.replace(neighbors=scene.allocate_neighbors(first.x, extra_capacity=extra))
+        states = []
+        overflow = False
+        for k in starts:
+            s = scene.init(x[k], get("v", k), get("omega", k), get("q", k))
+            nb = rebuild_neighbors(scene, first.neighbors, s.x)
+            overflow |= bool(nb.did_buffer_overflow)
+            states.append(s.replace(neighbors=nb, history=first.history))
+        if not overflow:
+            break
+        extra = max(4, 2 * extra)
+    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *states)
+
+
+def windowed_residuals(scene, observed, record_every, window, fields=("x",), scale=None, checkpoint=None):
+    """Multiple shooting: residuals over windows of a long trajectory, each started from the observed state.
+
+    A long horizon in a chaotic scene (many spheres colliding) makes the
+    gradient of a trajectory loss grow exponentially with the horizon (see
+    `benchmarks/gradient_memory.py --horizons`); restarting from the observed
+    state every `window` frames keeps each window's sensitivity bounded, at
+    the price of needing the full state (x, v, omega, and q if it is fitted)
+    at the window starts.
+
+    Args:
+      observed: a `Trajectory` (x, v, omega, q) of frames `record_every` steps
+        apart; frame 0 is the first start state. With F frames there are
+        (F - 1) // window windows; window w starts at frame w * window and is
+        compared with frames w * window + 1, ..., (w + 1) * window.
+      window: frames per window.
+
+    A restart evaluates the start force from the observed full-step velocity
+    (as `scene.init` does) where the original run used the half-step one, an
+    O(dt) difference: windowed fits of noise-free data recover parameters to
+    about that accuracy (1e-5 relative in tests/test_calibrate.py), not to roundoff.
+    Returns:
+      residuals(params) -> (r, aux), aux = {"error": OR of the windows' flags, "trajectory": (W, window) frames}.
+    """
+    fields = (fields,) if isinstance(fields, str) else tuple(fields)
+    if not isinstance(window, (int, np.integer)) or window < 1:
+        raise ValueError(f"window = {window!r} must be a whole number of frames >= 1.")
+    n_frames = np.asarray(observed.x).shape[0]
+    n_windows = (n_frames - 1) // window
+    if n_windows < 1:
+        raise ValueError(f"observed has {n_frames} frames, too few for one window of {window} frames after frame 0.")
+    obs = _observed_fields(observed, fields, (n_frames, scene.n), "observed")
+    scales = _scales(scale, fields)
+    starts = window_states(scene, observed, window)
+    dtype = starts.x.dtype
+    # targets (W, window, N, 3): frames w*window + 1 .. (w+1)*window
+    idx = np.arange(n_windows)[:, None] * window + 1 + np.arange(window)[None, :]
+    targets = {f: jnp.asarray(obs[f][idx], dtype) for f in fields}
+
+    def residuals(params):
+        def one(error, inputs):
+            s, target = inputs
+            final, traj = rollout(
+                scene, with_forces(scene, s, params), params, window * record_every,
+                record_every=record_every, checkpoint=checkpoint,
+            )
+            r = jnp.concatenate([((getattr(traj, f) - target[f]) / scales[f]).ravel() for f in fields])
+            return error | final.error, (r, traj)
+
+        error, (r, traj) = jax.lax.scan(one, jnp.int32(0), (starts, targets))
+        return r.ravel(), {"error": error, "trajectory": traj}
+
+    return residuals
+
+
+def mean_squared(residuals):
+    """loss(params) = mean(r^2), returned with the residuals' aux."""
+
+    def loss(params):
+        r, aux = residuals(params)
+        return jnp.mean(r**2), aux
+
+    return loss
+
+
+# ---- the fit ------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class FitResult:
+    """What `fit` found.
+
+    Attributes:
+      params: dict of the fitted physical values at the best iterate.
+      full_params: the `ContactParams` they give.
+      loss: the loss there.
+      history: one dict per iteration: iteration, loss, params (dict), grad
+        (dict, d loss / d value), grad_norm (in the optimiser's variables), seconds.
+      reason: why it stopped ("loss_tol", "rtol", "gtol", "stalled", "max_iter").
+      converged: True if it stopped on loss_tol, rtol or gtol.
+      n_iter: iterations taken.
+    """
+
+    params: dict
+    full_params: Any
+    loss: float
+    history: list
+    reason: str
+    converged: bool
+    n_iter: int
+    transforms: dict = dataclasses.field(repr=False, default=None)
+    to_params: Callable = dataclasses.field(repr=False, default=None)
+    base: Any = dataclasses.field(repr=False, default=None)
+
+
+def _validate_guess(base, guess, transforms, to_params):
+    if not isinstance(base, ContactParams):
+        raise ValueError(f"base is a {type(base).__name__}; give the jaxrot.ContactParams holding the fixed fields.")
+    if not isinstance(guess, dict) or not guess:
+        raise ValueError("guess must be a non-empty dict of the fitted fields and their starting values, e.g. {'mu': 0.4}.")
+    for name, value in guess.items():
+        if to_params is replace_params and name not in FIELDS:
+            raise ValueError(
+                f"guess has '{name}', not a field of ContactParams {FIELDS}; to fit another "
+                "parametrisation (e.g. restitution) pass to_params=calibrate.restitution_params(...)."
+            )
+        v = np.asarray(value, dtype=float)
+        if v.shape != ():
+            raise ValueError(f"guess['{name}'] has shape {v.shape}; give one number per fitted field.")
+        t = transforms[name]
+        if not t.contains(float(v)):
+            raise ValueError(
+                f"guess['{name}'] = {float(v)} is outside its physical range ({name} {t.domain}); "
+                f"start from a value {t.domain}."
+            )
+    for name in FIELDS:
+        if name in guess:
+            continue
+        v = np.asarray(getattr(base, name), dtype=float)
+        if not np.all(np.isfinite(v)) or np.any(v < 0):
+            raise ValueError(f"base.{name} = {getattr(base, name)} must be finite and >= 0 (a fixed field).")
+
+
+def _named(values):
+    return {k: float(v) for k, v in values.items()}
+
+
+def fit(
+    loss,
+    base: ContactParams,
+    guess: dict,
+    *,
+    transforms: Optional[dict] = None,
+    to_params: Callable = replace_params,
+    optimizer=None,
+    max_iter: int = 100,
+    loss_tol: float = 0.0,
+    rtol: float = 1e-10,
+    gtol: float = 1e-9,
+    patience: int = 10,
+    zero_gradient: str = "raise",
+    verbose: bool = False,
+) -> FitResult:
+    """Minimise `loss` over the fields in `guess`, the others fixed at `base`.
+
+    Args:
+      loss: loss(params: ContactParams) -> scalar, or (scalar, aux) with
+        aux["error"] the rollout's error flags (as `mean_squared` returns).
+      base: `ContactParams` with the values of the fixed fields.
+      guess: dict field -> starting value, e.g. {"mu": 0.4, "gamma_t": 3.0}.
+      transforms: dict field -> `Transform`; default `log()` for k_n, gamma_n,
+        gamma_t and mu (values stay > 0), `sigmoid()` for restitution.
+      to_params: (values dict, base) -> ContactParams; default replaces fields.
+      optimizer: an optax `GradientTransformation`; default `optax.lbfgs()`
+        (with its zoom line search: few parameters, a smooth loss). It gets the
+        extra arguments value, grad, value_fn that L-BFGS needs.
+      max_iter: stop after this many iterations.
+      loss_tol: stop when the loss is <= loss_tol (noise-free data reach ~0).
+      rtol: stop when |L_k - L_{k-1}| <= rtol |L_{k-1}| (no more progress).
+      gtol: stop when the gradient norm in the optimiser's variables is <= gtol.
+      patience: stop ("stalled", not converged) when the best loss has not
+        improved by a relative rtol for this many iterations: a rough loss
+        (contacts beginning on different steps as parameters change) can keep
+        L-BFGS moving without progress.
+      zero_gradient: "raise" (default) or "warn" when the loss does not depend
+        on a fitted field at the guess (its gradient is exactly 0: e.g. mu in
+        a data set where no contact ever slides).
+    Returns:
+      A `FitResult`.
+    Raises:
+      ValueError for a guess outside its physical range; CalibrationError when
+      the loss or a gradient is not finite, or a rollout raised an error flag.
+    """
+    transforms = _transforms_for(guess, transforms)
+    _validate_guess(base, guess, transforms, to_params)
+    if zero_gradient not in ("raise", "warn"):
+        raise ValueError(f"zero_gradient = {zero_gradient!r}; choose 'raise' or 'warn'.")
+    if not (isinstance(max_iter, (int, np.integer)) and max_iter >= 0):
+        raise ValueError(f"max_iter = {max_iter!r} must be a whole number >= 0.")
+    if not (isinstance(patience, (int, np.integer)) and patience >= 1):
+        raise ValueError(f"patience = {patience!r} must be a whole number of iterations >= 1.")
+    names = tuple(guess)
+    # strongly typed leaves (np.float64, not Python floats), so the jitted pieces compile once
+    dtype = jnp.zeros(()).dtype
+    u0 = {k: jnp.asarray(np.asarray(transforms[k].inverse(guess[k]), dtype)) for k in names}
+
+    def values_of(u):
+        return {k: transforms[k].forward(u[k]) for k in names}
+
+    def objective(u):
+        out = loss(to_params(values_of(u), base))
+        value, aux = out if isinstance(out, tuple) else (out, {})
+        error = aux.get("error", jnp.int32(0)) if isinstance(aux, dict) else jnp.int32(0)
+        return value, error
+
+    value_and_grad = jax.jit(jax.value_and_grad(objective, has_aux=True))
+    value_only = jax.jit(lambda u: objective(u)[0])
+    # d loss / d value = d loss / d u / (d value / d u), for the history and messages
+    dvalue_du = jax.jit(lambda u: {k: jax.grad(lambda x, k=k: transforms[k].forward(x))(u[k]) for k in names})
+
+    if optimizer is None:
+        optimizer = optax.lbfgs()
+    optimizer = optax.with_extra_args_support(optimizer)
+    update = jax.jit(
+        lambda grad, state, u, value: optimizer.update(grad, state, u, value=value, grad=grad, value_fn=value_only)
+    )
+    # optax initialises some counters as weak-typed scalars; strong types avoid a second compilation
+    opt_state = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=jnp.result_type(a)), optimizer.init(u0))
+    u = u0
+    history = []
+    best = None
+    reason = "max_iter"
+    t0 = time.perf_counter()
+    previous = None
+
+    for it in range(max_iter + 1):
+        (value, error), grad = value_and_grad(u)
+        values = _named(values_of(u))
+        value_f = float(value)
+        dv = dvalue_du(u)
+        grad_phys = {k: float(grad[k]) / float(dv[k]) if float(dv[k]) != 0 else float("nan") for k in names}
+        grad_norm = float(jnp.sqrt(sum(jnp.sum(g**2) for g in grad.values())))
+        record = {"iteration": it, "loss": value_f, "params": values, "grad": grad_phys, "grad_norm": grad_norm,
+                  "seconds": time.perf_counter() - t0}
+        _check_step(it, value_f, int(error), grad, values, history)
+        history.append(record)
+        if verbose:
+            print(f"  iter {it:3d}  loss {value_f:.6e}  |g| {grad_norm:.3e}  {values}")
+        if it == 0:
+            _check_zero_gradient(grad, values, zero_gradient)
+        if best is None or value_f < best[0] * (1 - rtol):
+            since_best = 0
+        else:
+            since_best += 1
+        if best is None or value_f < best[0]:
+            best = (value_f, u, values)
+        if value_f <= loss_tol:
+            reason = "loss_tol"
+            break
+        if grad_norm <= gtol:
+            reason = "gtol"
+            break
+        if previous is not None and abs(previous - value_f) <= rtol * abs(previous):
+            reason = "rtol"
+            break
+        if since_best >= patience:
+            reason = "stalled"
+            break
+        if it == max_iter:
+            break
+        previous = value_f
+        updates, opt_state = update(grad, opt_state, u, value)
+        u = optax.apply_updates(u, updates)
+
+    _, u_best, values_best = best
+    return FitResult(
+        params=values_best,
+        full_params=to_params({k: jnp.asarray(v) for k, v in values_best.items()}, base),
+        loss=best[0],
+        history=history,
+        reason=reason,
+        converged=reason in ("loss_tol", "rtol", "gtol"),
+        n_iter=len(history) - 1,
+        transforms=transforms,
+        to_params=to_params,
+        base=base,
+    )
+
+
+def _check_step(it, value, error, grad, values, history):
+    where = f"at iteration {it} with parameters {values}"
+    if error:
+        raise CalibrationError(
+            f"the simulation {where} raised error flags: {errors.describe(error)}. The optimiser stepped to "
+            "parameters the scene cannot simulate; start closer, bound the step (e.g. a smaller learning rate) "
+            "or reduce dt.",
+            it, values, history,
+        )
+    if not np.isfinite(value):
+        raise CalibrationError(
+            f"the loss is {value} {where}; the simulation diverged or the observations mismatch. "
+            "Check the parameters' range and dt, or fit a shorter horizon (windowed_residuals).",
+            it, values, history,
+        )
+    bad = [k for k, g in grad.items() if not np.isfinite(float(g))]
+    if bad:
+        raise CalibrationError(
+            f"the gradient with respect to {', '.join(bad)} is not finite ({ {k: float(grad[k]) for k in bad} }) "
+            f"{where} (loss {value:.6g}); a long chaotic horizon makes gradients explode: fit over windows "
+            "(calibrate.windowed_residuals) or a shorter run.",
+            it, values, history,
+        )
+
+
+def _check_zero_gradient(grad, values, mode):
+    zero = [k for k, g in grad.items() if float(g) == 0.0]
+    if not zero:
+        return
+    message = (
+        f"the loss does not depend on {', '.join(zero)} at the guess {values}: the gradient is exactly 0, so "
+        f"{', '.join(zero)} cannot be identified from these observations (for mu: no contact slides, see "
+        "calibrate.slip_statistics; for a damping: no contact at all). Fix it in `base` instead, change the "
+        "data set, or use a smooth law (jaxrot.smooth)."
+    )
+    if mode == "raise":
+        raise ValueError(message)
+    warnings.warn(message, RuntimeWarning, stacklevel=3)
+
+
+# ---- uncertainty ----------------------------------------------------------------------
+
+
+def gauss_newton_uncertainty(residuals, result: FitResult, noise=None):
+    """Standard errors of the fitted values from the curvature of the loss at the optimum.
+
+    With residuals r(theta) (n of them, p fitted values) and J = dr/dtheta at
+    the optimum, the Gauss-Newton covariance is sigma^2 (J^T J)^-1, sigma^2
+    the variance of one residual: `noise`^2 if given (residuals already
+    divided by their measurement error give noise=1), else estimated as
+    |r|^2 / (n - p). Valid for small, independent, Gaussian errors.
+
+    Returns:
+      dict: "std" (field -> standard error), "cov" (p x p, in `order`),
+      "order" (the fields), "sigma" (the residual scale used), "n", "p".
+    """
+    names = tuple(result.params)
+    theta = jnp.asarray([result.params[k] for k in names])
+
+    def r_of(theta):
+        values = {k: theta[i] for i, k in enumerate(names)}
+        return residuals(result.to_params(values, result.base))[0]
+
+    r = np.asarray(r_of(theta))
+    jac = np.asarray(jax.jacfwd(r_of)(theta))
+    n, p = jac.shape
+    if noise is None:
+        if n <= p:
+            raise ValueError(f"{n} residuals for {p} fitted values: too few to estimate the noise; pass noise=...")
+        sigma = float(np.sqrt(np.sum(r**2) / (n - p)))
+    else:
+        sigma = float(noise)
+    jtj = jac.T @ jac
+    if np.linalg.matrix_rank(jtj) < p:
+        raise ValueError(
+            f"J^T J is singular at {result.params}: the observations do not constrain every fitted field "
+            "(a zero column means a field the loss does not depend on)."
+        )
+    cov = sigma**2 * np.linalg.inv(jtj)
+    return {"std": dict(zip(names, np.sqrt(np.diag(cov)).tolist())), "cov": cov, "order": names,
+            "sigma": sigma, "n": n, "p": p}
+
+
+# ---- diagnostics ----------------------------------------------------------------------
+
+
+def _law_normal(scene, c, params):
+    clamp = bool(getattr(scene.law, "clamp_normal", False))
+    f_n = params.k_n * c.overlap - params.gamma_n * c.normal_velocity()
+    return jnp.maximum(f_n, 0.0) if clamp else f_n
+
+
+def slip_statistics(scene, trajectory, params: ContactParams):
+    """Fraction of contact-steps that slide versus stick in a recorded run.
+
+    A contact-step is one contact (sphere-sphere pair, counted once, or
+    sphere-wall) at one recorded frame. It slides when gamma_t |v_s| > mu |F_n|
+    (the Coulomb branch, where the force depends on mu) and sticks otherwise
+    (the viscous branch, where d F / d mu = 0). mu is identifiable only from
+    data with sliding contact-steps; gamma_t only from sticking ones.
+
+    The law saw the half-step velocities v(t) - dt/2 F(t)/m (and likewise
+    omega), reconstructed here from each frame's force and torque (exact for
+    `damping_velocity="half_step"`). With record_every > 1 the frames are a
+    sample of the steps.
+
+    Args:
+      trajectory: a `Trajectory` (from `jaxrot.run` or `rollout` with record_every).
+    Returns:
+      dict: contact_steps, sliding, sticking (counts), sliding_fraction,
+      sticking_fraction, and the same counts split into "pairs" and "walls".
+    """
+    dtype = jnp.asarray(trajectory.x).dtype
+    p = params.astype(dtype)
+    mass = jnp.asarray(scene.mass, dtype)[:, None]
+    inertia = jnp.asarray(scene.inertia, dtype)[:, None]
+    radius = jnp.asarray(scene.radius, dtype)
+    n = scene.n
+    idx = np.array([[j for j in range(n) if j != i] for i in range(n)], dtype=np.int32).reshape(n, max(n - 1, 0))
+    if n > 2000:
+        raise ValueError(f"slip_statistics checks all pairs; N = {n} is too many (at most 2000), pass a subset of frames.")
+    idx = jnp.asarray(idx)
+    points = jnp.asarray(scene.wall_points, dtype)
+    normals = jnp.asarray(scene.wall_normals, dtype)
+
+    def counts(c, upper):
+        slip = safe_norm(c.surface_velocity())
+        f_n = _law_normal(scene, c, p)
+        sliding = c.mask & (p.gamma_t * slip > p.mu * jnp.abs(f_n)) & upper
+        return jnp.sum(c.mask & upper), jnp.sum(sliding)
+
+    @jax.jit
+    def frame(x, v, omega, force, torque):
+        v_seen = v - 0.5 * scene.dt * force / mass
+        w_seen = omega - 0.5 * scene.dt * torque / inertia
+        pairs = pair_contacts(x, v_seen, w_seen, radius, idx, scene.box, scene.contact_arm)
+        upper = idx > jnp.arange(n)[:, None]  # each pair once
+        walls = wall_contacts(x, v_seen, w_seen, radius, points, normals, scene.contact_arm)
+        return counts(pairs, upper) + counts(walls, jnp.ones(walls.mask.shape, bool))
+
+    totals = np.zeros(4, dtype=np.int64)
+    for t in range(len(trajectory)):
+        out = frame(*(jnp.asarray(getattr(trajectory, f)[t]) for f in ("x", "v", "omega", "force", "torque")))
+        totals += np.asarray([int(o) for o in out])
+    pair_contacts_n, pair_sliding, wall_contacts_n, wall_sliding = (int(a) for a in totals)
+    total = pair_contacts_n + wall_contacts_n
+    sliding = pair_sliding + wall_sliding
+    frac = sliding / total if total else float("nan")
+    return {
+        "contact_steps": total,
+        "sliding": sliding,
+        "sticking": total - sliding,
+        "sliding_fraction": frac,
+        "sticking_fraction": 1.0 - frac if total else float("nan"),
+        "pairs": {"contact_steps": pair_contacts_n, "sliding": pair_sliding},
+        "walls": {"contact_steps": wall_contacts_n, "sliding": wall_sliding},
+    }
