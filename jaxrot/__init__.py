@@ -3,7 +3,7 @@
 Data flow: Scene -> State -> contacts -> law -> forces -> integrate.
 """
 
-from jaxrot import quaternion
+from jaxrot import ensemble, quaternion, stability
 from jaxrot.errors import SimulationError
 from jaxrot.laws import SpringDashpotHaffWerner
 from jaxrot.observables import angular_momentum, contacts_per_sphere, energy, momentum
@@ -14,5 +14,5 @@ from jaxrot.state import ContactParams, State, contact_duration, effective_mass,
 __all__ = [
     "ContactParams", "Plane", "Scene", "SimulationError", "SpringDashpotHaffWerner", "State", "Trajectory",
     "angular_momentum", "box_walls", "contact_duration", "contacts_per_sphere", "effective_mass", "energy",
-    "make_step", "momentum", "params_from_restitution", "quaternion", "rollout", "run",
+    "ensemble", "make_step", "momentum", "params_from_restitution", "quaternion", "rollout", "run", "stability",
 ]

@@ -265,7 +265,7 @@ def _check_state(scene, state):
 
 def grow_neighbors(scene, state: State, extra_capacity: int) -> State:
     """`state` with its neighbour list reallocated at `extra_capacity` and the history remapped."""
-    neighbors = scene.allocate_neighbors(state.x, extra_capacity=extra_capacity)
+    neighbors = scene.allocate_neighbors(state.x, extra_capacity=int(extra_capacity))
     history = _remap_history(state.history, state.neighbors.idx, neighbors.idx)
     return state.replace(neighbors=neighbors, history=history)
 
@@ -304,6 +304,7 @@ def run(
     frames = []
     done = 0
     extra = 0
+    retries = 0
     while done < n_steps:
         if every is None:
             n_frames, step_len = 1, min(chunk_steps, n_steps - done)
@@ -312,8 +313,13 @@ def run(
         new_state, chunk_frames = _compiled_scan(scene, n_frames, step_len)(state, params)
         error = int(new_state.error)
         if error == errors.NEIGHBOR_OVERFLOW:
-            # Recompute the chunk with a larger list; doubling the head-room terminates.
-            extra = max(4, 2 * extra)
+            # Recompute the chunk with more head-room: at least half the current
+            # capacity (geometric growth across calls), doubling on repeated overflows
+            # (which also grows the cell list's capacity).
+            retries += 1
+            if retries > 30:
+                raise SimulationError(error, state, Trajectory.concatenate(frames) if frames else None, scene.dt)
+            extra = max(4, 2 * extra, state.neighbors.idx.shape[1] // 2)
             state = grow_neighbors(scene, state, extra)
             continue
         if error:
@@ -325,6 +331,7 @@ def run(
                 frames.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[keep], chunk_frames))
             raise SimulationError(error, good, Trajectory.concatenate(frames) if frames else None, scene.dt)
         state = new_state
+        retries = 0
         done += n_frames * step_len
         if every is not None:
             frames.append(jax.tree_util.tree_map(np.asarray, chunk_frames))
