@@ -348,7 +348,7 @@ def test_clustering_overflows_the_list_several_times_and_loses_no_contact(monkey
     monkeypatch.setattr(jaxrot.simulate, "grow_neighbors", lambda *a: growths.append(a[2]) or grow(*a))
     start = tight.init(x, v, params=params)
     end, traj = jaxrot.run(tight, start, params, 2000, record_every=10, chunk_steps=100)
-    assert len(growths) >= 2, growths  # it overflowed, grew, and overflowed again in the same run
+    assert len(growths) >= 3, growths  # it overflowed, grew, and overflowed again, several times in one run
 
     big = roomy.init(x, v, params=params)
     big = grow(roomy, big, n - 1 - big.neighbors.idx.shape[1])  # room for every pair from the start
