@@ -31,7 +31,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxrot import errors
 from jaxrot.errors import SimulationError
 from jaxrot.simulate import (
-    Trajectory, _check_count, _check_every, _remap_history,
+    Trajectory, _check_count, _check_every, _chunk, _more_head_room, _remap_history,
     finish_step, kick_drift, needs_rebuild, rebuild_neighbors,
 )
 from jaxrot.state import ContactParams, State
@@ -319,14 +319,11 @@ def run(scene, states: State, params: ContactParams, n_steps: int, record_every=
 
     frames, done, extra = [], 0, 0
     while done < n_steps:
-        if every is None:
-            n_frames, step_len = 1, min(chunk_steps, n_steps - done)
-        else:
-            n_frames, step_len = max(1, min(chunk_steps // every, (n_steps - done) // every)), every
+        n_frames, step_len = _chunk(n_steps, done, chunk_steps, every)
         new_states, chunk_frames = _compiled_scan(scene, n_frames, step_len)(states, params)
         member_errors = _to_host(new_states.error)
         if np.any(member_errors & errors.NEIGHBOR_OVERFLOW):
-            extra = max(4, 2 * extra)  # doubling the head-room terminates
+            extra = _more_head_room(extra, states.neighbors.idx.shape[-1])
             states = _grow(states, scene, extra)
             continue
         if np.any(member_errors):

@@ -270,6 +270,19 @@ def grow_neighbors(scene, state: State, extra_capacity: int) -> State:
     return state.replace(neighbors=neighbors, history=history)
 
 
+def _chunk(n_steps, done, chunk_steps, every):
+    """(frames, steps per frame) of the next chunk of a driver: about chunk_steps steps, whole frames."""
+    if every is None:
+        return 1, min(chunk_steps, n_steps - done)
+    return max(1, min(chunk_steps // every, (n_steps - done) // every)), every
+
+
+def _more_head_room(extra, capacity):
+    """Head-room after an overflow: at least half the current capacity (geometric growth
+    across calls), doubling on repeated overflows (which also grows the cell list)."""
+    return max(4, 2 * extra, capacity // 2)
+
+
 def run(
     scene,
     state: State,
@@ -306,20 +319,15 @@ def run(
     extra = 0
     retries = 0
     while done < n_steps:
-        if every is None:
-            n_frames, step_len = 1, min(chunk_steps, n_steps - done)
-        else:
-            n_frames, step_len = max(1, min(chunk_steps // every, (n_steps - done) // every)), every
+        n_frames, step_len = _chunk(n_steps, done, chunk_steps, every)
         new_state, chunk_frames = _compiled_scan(scene, n_frames, step_len)(state, params)
         error = int(new_state.error)
         if error == errors.NEIGHBOR_OVERFLOW:
-            # Recompute the chunk with more head-room: at least half the current
-            # capacity (geometric growth across calls), doubling on repeated overflows
-            # (which also grows the cell list's capacity).
+            # recompute the chunk with more head-room
             retries += 1
             if retries > 30:
                 raise SimulationError(error, state, Trajectory.concatenate(frames) if frames else None, scene.dt)
-            extra = max(4, 2 * extra, state.neighbors.idx.shape[1] // 2)
+            extra = _more_head_room(extra, state.neighbors.idx.shape[1])
             state = grow_neighbors(scene, state, extra)
             continue
         if error:
