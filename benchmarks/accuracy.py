@@ -48,7 +48,6 @@ import os
 import pathlib
 import platform
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -65,7 +64,7 @@ sys.path.insert(0, str(HERE.parent / "tests"))
 
 import jaxrot  # noqa: E402
 from fcc import fcc_lattice  # noqa: E402
-from helpers import crossing_time, damped_impact, head_on  # noqa: E402
+from helpers import damped_impact, head_on  # noqa: E402
 
 ORIENTATIONS = ("lecture", "exponential")
 DAMPING = ("half_step", "predicted")
@@ -82,13 +81,9 @@ def parse_args(argv=None):
 def machine_info():
     import jaxlib
 
-    model = "?"
-    try:
-        for line in subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines():
-            if line.startswith("Model name:"):
-                model = line.split(":", 1)[1].strip()
-    except OSError:
-        pass
+    from machine import cpu_model
+
+    model = cpu_model()
     return {
         "cpu_model": model, "os_cpu_count": os.cpu_count(),
         "jax": jax.__version__, "jaxlib": jaxlib.__version__, "backend": jax.default_backend(),

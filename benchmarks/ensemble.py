@@ -38,7 +38,6 @@ import os
 import pathlib
 import platform
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -75,13 +74,9 @@ def parse_args(argv=None):
 
 
 def machine_info():
-    model = "?"
-    try:
-        for line in subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines():
-            if line.startswith("Model name:"):
-                model = line.split(":", 1)[1].strip()
-    except OSError:
-        pass
+    from machine import cpu_model
+
+    model = cpu_model()
     return {
         "cpu": model, "cpu_count": os.cpu_count(), "affinity": len(os.sched_getaffinity(0)),
         "jax": jax.__version__, "backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],

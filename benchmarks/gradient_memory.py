@@ -123,7 +123,6 @@ def horizons(out):
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
     import numpy as np
 
     import jaxrot

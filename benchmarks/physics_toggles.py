@@ -84,13 +84,9 @@ def machine_info():
     import jax
     import jaxlib
 
-    model = "?"
-    try:
-        for line in subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines():
-            if line.startswith("Model name:"):
-                model = line.split(":", 1)[1].strip()
-    except OSError:
-        pass
+    from machine import cpu_model
+
+    model = cpu_model()
     return {
         "cpu_model": model,
         "os_cpu_count": os.cpu_count(),
@@ -105,7 +101,6 @@ def machine_info():
 
 def bench_size(n_cells, n_steps, rounds, dtype_name):
     """Build, compile, check and time every variant on one fcc scene; returns a dict of results."""
-    import jax
     import numpy as np
 
     import jaxrot

@@ -149,10 +149,9 @@ def code_version():
 
 
 def machine_info():
-    model = "?"
-    for line in subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines():
-        if line.startswith("Model name:"):
-            model = line.split(":", 1)[1].strip()
+    from machine import cpu_model
+
+    model = cpu_model()
     mem = "?"
     try:
         mem = f"{int(open('/proc/meminfo').readline().split()[1]) / 2**20:.1f} GiB"
