@@ -1,7 +1,6 @@
 """Total angular momentum in an oblique, frictional, spinning collision."""
 
 import numpy as np
-import pytest
 
 import jaxrot
 

@@ -1,6 +1,5 @@
 """Every bad input gets a message that says what to change; run-time flags keep the last good state."""
 
-import math
 
 import numpy as np
 import pytest

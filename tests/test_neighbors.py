@@ -1,6 +1,5 @@
 """Contacts are never lost: far-apart spheres meet, the list grows when it overflows, periodic images."""
 
-import math
 
 import jax.numpy as jnp
 import numpy as np

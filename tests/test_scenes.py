@@ -1,8 +1,5 @@
 """Whole scenes: a closed box, float32 runs, energy bookkeeping."""
 
-import math
-
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
