@@ -24,10 +24,6 @@ class Vec3(NamedTuple):
         """Vec3 of an array (..., 3)."""
         return Vec3(a[..., 0], a[..., 1], a[..., 2])
 
-    def stack(self):
-        """The array (..., 3)."""
-        return jnp.stack(self, axis=-1)
-
     def map(self, f):
         return Vec3(f(self.x), f(self.y), f(self.z))
 
