@@ -23,6 +23,7 @@ from jaxrot.contacts import minimum_image, remap_pair_history
 from jaxrot.errors import SimulationError
 from jaxrot.forces import total_forces
 from jaxrot.integrate import drift, half_kick
+from jaxrot.neighbors import rebuild_dense
 from jaxrot.state import ContactParams, State
 
 
@@ -103,14 +104,25 @@ def rebuild_neighbors(scene, neighbors, x):
 
     Together with `needs_rebuild` this lets a caller decide the rebuild once
     for a whole batch instead of per member (a batched `lax.cond` would
-    rebuild on every step).
+    rebuild on every step). Lists with a cell list are rebuilt by
+    `jaxrot.neighbors.rebuild_dense` (the same list as jax-md's, several times
+    faster on the CPU), others by jax-md.
     """
+    if neighbors.cell_list_fn is not None:
+        return rebuild_dense(neighbors, x, scene.box, scene.cutoff + scene.skin)
     return scene.rebuild_fn(neighbors).update(x, neighbors)
+
+
+def update_neighbors(scene, neighbors, x):
+    """The list for positions x: rebuilt if a sphere has moved more than skin/2 since it was built."""
+    return jax.lax.cond(
+        needs_rebuild(scene, neighbors, x), lambda: rebuild_neighbors(scene, neighbors, x), lambda: neighbors
+    )
 
 
 def _step(scene, state: State, params: ContactParams) -> State:
     half = kick_drift(scene, state)
-    return finish_step(scene, state, half, state.neighbors.update(half.x), params)
+    return finish_step(scene, state, half, update_neighbors(scene, state.neighbors, half.x), params)
 
 
 def make_step(scene):

@@ -100,3 +100,55 @@ def test_remap_pair_history_follows_partners():
     expected = jnp.array([[20.0, 0, 10, 0], [0, 1, 0, 0], [32, 0, 0, 0], [23, 0, 0, 0]])
     np.testing.assert_array_equal(out, expected)
     np.testing.assert_array_equal(out_vec[..., 1], -expected)
+
+
+# ---- jaxrot.neighbors.rebuild_dense against jax-md's own rebuild ---------------------------
+
+
+def _jax_md_rebuild(scene, neighbors, x):
+    return scene.rebuild_fn(neighbors).update(x, neighbors)
+
+
+@pytest.mark.parametrize("periodic", [True, False], ids=["periodic", "free space"])
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_fast_rebuild_gives_jax_mds_list_slot_for_slot(periodic, dtype):
+    from jaxrot.neighbors import rebuild_dense
+
+    rng = np.random.default_rng(3)
+    n, side = 300, 8.0
+    x0 = rng.uniform(0, side, (n, 3))
+    radius = rng.uniform(0.3, 0.6, n)
+    scene = jaxrot.Scene(radius, np.ones(n), box=np.full(3, side) if periodic else None, dt=1e-3, skin=0.3)
+    state = scene.init(jnp.asarray(x0, dtype))
+    assert state.neighbors.cell_list_fn is not None  # the case rebuild_dense is for
+    # moved by up to half a cell, some across the periodic edge (wrapped) or out of the first domain
+    x1 = x0 + rng.uniform(-0.7, 0.7, x0.shape)
+    x1 = jnp.asarray(np.mod(x1, side) if periodic else x1, dtype)
+    reach = scene.cutoff + scene.skin
+    ours = rebuild_dense(state.neighbors, x1, scene.box, reach)
+    theirs = _jax_md_rebuild(scene, state.neighbors, x1)
+    assert ours.idx.shape == theirs.idx.shape
+    np.testing.assert_array_equal(np.asarray(ours.idx), np.asarray(theirs.idx))
+    assert int(ours.error.code) == int(theirs.error.code) == 0
+    np.testing.assert_array_equal(np.asarray(ours.reference_position), np.asarray(x1))
+    # and it lists exactly the pairs closer than the reach (brute force)
+    d = np.asarray(x1, float)[:, None] - np.asarray(x1, float)[None]
+    if periodic:
+        d -= side * np.round(d / side)
+    close = (np.sum(d * d, -1) < reach**2) & ~np.eye(n, dtype=bool)
+    listed = np.zeros((n, n + 1), bool)
+    listed[np.arange(n)[:, None], np.asarray(ours.idx)] = True
+    np.testing.assert_array_equal(listed[:, :n], close)
+
+
+def test_fast_rebuild_flags_overflow_as_jax_md_does():
+    from jaxrot.neighbors import rebuild_dense
+
+    x, _ = _cluster()
+    scene = jaxrot.Scene(np.full(len(x), 0.5), np.ones(len(x)), dt=1e-3)
+    state = scene.init(x)
+    clumped = jnp.asarray(x.mean(0) + 0.3 * (x - x.mean(0)))  # far more neighbours per sphere, and per cell
+    ours = rebuild_dense(state.neighbors, clumped, scene.box, scene.cutoff + scene.skin)
+    theirs = _jax_md_rebuild(scene, state.neighbors, clumped)
+    assert bool(ours.did_buffer_overflow) and bool(theirs.did_buffer_overflow)
+    assert int(ours.error.code) == int(theirs.error.code)

@@ -1,0 +1,87 @@
+"""Rebuilding jax-md dense neighbour lists inside a step, fast on the CPU.
+
+jax-md allocates the list (on the host: it measures the capacity) and keeps
+its cell list; this module replaces only the in-step rebuild of a `Dense`
+list, whose jax-md form computes the distances of all 27 C candidates of every
+sphere twice on (N, 27 C, 3) arrays and compacts them with a scatter, and so
+costs 8-10 force evaluations. Here the distances are computed once, component
+by component on (N, 27 C) arrays, and the kept candidates are compacted with a
+binary search on their running count instead of a scatter. The result is the
+same list, slot for slot (same candidate order as jax-md), in the same
+`NeighborList` with the same overflow flags, so everything downstream is
+unchanged.
+
+A list without a cell list (a domain under three cells across) is rebuilt by
+jax-md itself.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from jax_md import partition
+
+def _candidates(cell_list, n):
+    """The ids (N, 27 C) of the spheres in the 27 cells around each sphere; n marks an empty slot.
+
+    Each cell's C slots are gathered as one block. The order of the 27 cells is jax-md's.
+    """
+    cells = cell_list.id_buffer  # (c_z, c_y, c_x, C, 1)
+    shape, capacity = cells.shape[:3], cells.shape[3]
+    per_side = jnp.asarray(shape[::-1], jnp.int32)
+    hash_mult = jnp.asarray([1, shape[2], shape[2] * shape[1]], jnp.int32)  # jax-md's cell hash, x fastest
+    shifts = jnp.stack(
+        [jax.lax.broadcasted_iota(jnp.int32, (3, 3, 3), d) - 1 for d in range(3)], axis=-1
+    ).reshape(27, 3)
+    neighbor_cells = jnp.mod(cell_list.particle_cell_id[:, None, :] + shifts[None], per_side)
+    flat = jnp.sum(neighbor_cells * hash_mult, axis=-1)  # (N, 27)
+    return cells.reshape(-1, capacity)[flat].reshape(n, 27 * capacity)
+
+
+def _compact(keep, candidates, capacity, empty):
+    """The kept candidates of each row moved to its front, in order: (N, capacity), padded with
+    `empty`; and the number kept per row (N,).
+
+    One pass over the candidate columns that writes each kept one into the
+    row's next free slot: element-wise work that XLA fuses (a cumulative sum
+    and a scatter or gather, the obvious way, are each several times slower
+    on the CPU).
+    """
+    n = keep.shape[0]
+    slots = jnp.arange(capacity, dtype=jnp.int32)[None, :]
+    out = jnp.full((n, capacity), empty, candidates.dtype)
+    count = jnp.zeros((n, 1), jnp.int32)
+    for m in range(candidates.shape[1]):
+        kept = keep[:, m : m + 1]
+        out = jnp.where(kept & (slots == count), candidates[:, m : m + 1], out)
+        count = count + kept
+    return out, count[:, 0]
+
+
+def rebuild_dense(neighbors: partition.NeighborList, x, box, reach):
+    """`neighbors` rebuilt at positions x (N, 3), same capacity; overflow flagged as jax-md does.
+
+    Args:
+      neighbors: a jax-md Dense neighbour list with a cell list
+        (`neighbors.cell_list_fn` not None).
+      box: (3,) periodic box lengths, or None for free space.
+      reach: pairs closer than this (cutoff + skin) are listed.
+    """
+    n = x.shape[0]
+    cl = neighbors.cell_list_fn.update(x, neighbors.cell_list_capacity)
+    candidates = _candidates(cl, n)
+    present = jnp.minimum(candidates, n - 1)
+    d2 = 0.0
+    for k in range(3):  # component by component on (N, 27 C) arrays (gathers of (N, 27 C, 3) are slower)
+        x_k = x[:, k]
+        d = x_k[:, None] - x_k[present]
+        if box is not None:
+            side = jnp.asarray(box[k], x.dtype)
+            d = d - side * jnp.round(d / side)  # minimum image, as contacts.minimum_image
+        d2 = d2 + d * d
+    self_id = jnp.arange(n, dtype=candidates.dtype)[:, None]
+    keep = (d2 < reach**2) & (candidates < n) & (candidates != self_id)
+    idx, occupancy = _compact(keep, candidates, neighbors.idx.shape[1], n)
+    error = neighbors.error.update(partition.PEC.CELL_LIST_OVERFLOW, cl.did_buffer_overflow)
+    error = error.update(partition.PEC.NEIGHBOR_LIST_OVERFLOW, jnp.max(occupancy) > neighbors.max_occupancy)
+    return dataclasses.replace(neighbors, idx=idx, reference_position=x, error=error)
