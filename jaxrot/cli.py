@@ -3,13 +3,17 @@
     jaxrot run [SCENE.toml] [--out DIR] [--resume] [--steps S] ...
         Run a scene file, or the default scene (2,000 spheres settling into an
         open box) when none is given. Writes to DIR (default jaxrot-out/):
-        trajectory/frame_*.extxyz and frame_*.vtu, energy.csv, checkpoint.npz
+        trajectory/frame_*.extxyz and frame_*.vtu (with trajectory.pvd, the
+        ParaView index with the frames' times), energy.csv, checkpoint.npz
         and final.png. A killed run continues where its last checkpoint left
         off with --resume, bit-identically and without losing frames.
     jaxrot bench [--spheres N] [--seconds T]
         A few seconds of a small dense scene; prints particle-steps per second.
-    jaxrot calibrate CONFIG.toml
-        Fit contact parameters of a scene to an observed trajectory.
+    jaxrot calibrate CONFIG.toml [--out DIR]
+        Fit contact parameters of a scene to an observed trajectory (the .vtu
+        frames of a run); writes to DIR (default jaxrot-calibration/)
+        calibration.csv (loss and values per iteration), calibration.json
+        (fitted values, standard errors, sliding fraction) and calibration.png.
 
 A mistake in a scene or config file is reported as one paragraph on stderr
 (the file, the key, what is allowed) with exit code 2.
@@ -19,6 +23,7 @@ import argparse
 import csv
 import importlib.util
 import io as _stdio
+import json
 import math
 import pathlib
 import shutil
@@ -155,12 +160,15 @@ def read_energy(path):
 
 def _clear_outputs(out):
     """Remove the files a previous run left in `out` (only those `jaxrot run` writes)."""
+    from jaxrot import io
+
     for name in ("checkpoint.npz", "energy.csv", "final.png"):
         (out / name).unlink(missing_ok=True)
     traj = out / "trajectory"
     if traj.is_dir():
         for p in list(traj.glob("frame_*.extxyz")) + list(traj.glob("frame_*.vtu")):
             p.unlink()
+        (traj / io.PVD_NAME).unlink(missing_ok=True)
 
 
 def run_to_folder(scene, x, v, params, n_steps, out, every, checkpoint_every, formats=("extxyz", "vtk"),
@@ -274,7 +282,7 @@ def _read_rows(path):
     return [{k: t[k][i] for k in ENERGY_COLUMNS} for i in range(len(t["step"]))]
 
 
-def _report(scene, params, result, n_steps, out, log=print):
+def _report(scene, params, result, n_steps, out, picture=True, formats=("extxyz", "vtk"), log=print):
     import jaxrot
 
     final = result["state"]
@@ -292,7 +300,8 @@ def _report(scene, params, result, n_steps, out, log=print):
     for key in before:
         log(f"  {key:<13} {before[key]:>14.6g} {after[key]:>14.6g}")
     log(f"  {'dissipated':<13} {'':>14} {before['total'] - after['total']:>14.6g}")
-    log(f"wrote {out}/: trajectory/ (frames), energy.csv, checkpoint.npz, final.png")
+    frames = " and ".join({"extxyz": "frame_*.extxyz", "vtk": "frame_*.vtu with trajectory.pvd"}[f] for f in formats)
+    log(f"wrote {out}/: trajectory/ ({frames}), energy.csv, checkpoint.npz" + (", final.png" if picture else ""))
 
 
 def _cmd_run(args):
@@ -332,7 +341,7 @@ def _cmd_run(args):
                            resume=args.resume, picture=picture, progress=not args.quiet)
     if args.scene is not None and pathlib.Path(args.scene).resolve() != (out / "scene.toml").resolve():
         shutil.copyfile(args.scene, out / "scene.toml")  # what was run, next to what it produced
-    _report(scene, params, result, n_steps, out)
+    _report(scene, params, result, n_steps, out, picture, formats)
     return 0
 
 
@@ -401,9 +410,14 @@ def _cmd_calibrate(args):
     frames = io.read_frames(observed_dir, "vtk")
     steps = np.array([f["step"] for f in frames])
     gaps = np.diff(steps)
-    if steps.size < 2 or np.any(gaps != gaps[0]) or frames[0]["x"].shape[0] != scene.n:
-        raise UserError(f"{path}: the frames in {observed_dir} must be evenly spaced (steps {steps.tolist()[:6]}...) "
-                        f"and hold the scene's {scene.n} spheres (they hold {frames[0]['x'].shape[0]}).")
+    if steps.size < 2 or np.any(gaps != gaps[0]):
+        raise UserError(f"{path}: 'observed' = {job.observed!r}: the frames in {observed_dir} must be at least two, "
+                        f"evenly spaced (they are at steps {steps.tolist()[:6]}{'...' if steps.size > 6 else ''}); "
+                        "give the trajectory folder of one run.")
+    if frames[0]["x"].shape[0] != scene.n or not np.allclose(frames[0]["radius"], scene.radius, rtol=1e-12, atol=0):
+        raise UserError(f"{path}: 'observed' = {job.observed!r}: the frames hold {frames[0]['x'].shape[0]} spheres "
+                        f"that are not the {scene.n} spheres (radii) of the scene {scene_path}; give the scene file "
+                        "the observed run was made with.")
     dtype = np.dtype(scene_config.dtype)
     f0 = frames[0]
     state0 = scene.init(f0["x"].astype(dtype), f0["v"].astype(dtype), f0["omega"].astype(dtype), f0["q"].astype(dtype),
@@ -412,24 +426,86 @@ def _cmd_calibrate(args):
     observed = {k: np.stack([f[field_of[k]] for f in frames[1:]]).astype(dtype) for k in job.fields}
     n_steps, every = int(steps[-1] - steps[0]), int(gaps[0])
     residuals = calibrate.trajectory_residuals(scene, state0, observed, n_steps, every, fields=tuple(job.fields))
-    result = calibrate.fit(calibrate.mean_squared(residuals), base=params, guess=dict(job.guess),
-                           max_iter=job.max_iter)
+    names = list(job.guess)
+    print(f"fitting {', '.join(names)} to {len(frames) - 1} frames of {observed_dir} ({', '.join(job.fields)}; "
+          f"{scene.n} spheres, {n_steps} steps)", flush=True)
+    try:
+        result = calibrate.fit(calibrate.mean_squared(residuals), base=params, guess=dict(job.guess),
+                               max_iter=job.max_iter)
+    except calibrate.CalibrationError as e:
+        print(f"jaxrot calibrate: {path}: the fit failed: {e}", file=sys.stderr)
+        return 1
+    except ValueError as e:  # a guess outside its range, or a field the observations do not constrain
+        raise UserError(f"{path}: {e}") from None
+    # compiled once for the Jacobian and the fitted run below (called directly, each would run op by op)
+    residuals = jax.jit(residuals)
+    try:
+        uncertainty = calibrate.gauss_newton_uncertainty(residuals, result)
+    except ValueError as e:
+        uncertainty = {"std": {k: float("nan") for k in names}, "sigma": float("nan"), "note": str(e)}
+    # which contacts slide in the fitted simulation (mu is identifiable only from sliding contact-steps)
+    fitted_run = residuals(result.full_params)[1]["trajectory"]
+    slip = calibrate.slip_statistics(scene, fitted_run, result.full_params)
+
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    names = list(job.guess)
     buf = _stdio.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["iteration", "loss", *names])
     for h in result.history:
         w.writerow([h["iteration"], repr(float(h["loss"])), *[repr(float(h["params"][k])) for k in names]])
     io.write_text(out / "calibration.csv", buf.getvalue())
-    print(f"fit of {', '.join(names)} to {len(frames) - 1} frames of {observed_dir} ({', '.join(job.fields)}): "
-          f"{result.reason} after {result.n_iter} iterations, loss {result.loss:.6g}")
-    print("parameter       guess          fitted    scene file")
+    summary = {
+        "config": str(path), "scene": str(scene_path), "observed": str(observed_dir), "frames": len(frames) - 1,
+        "fields": list(job.fields), "reason": result.reason, "converged": bool(result.converged),
+        "iterations": int(result.n_iter), "loss": float(result.loss),
+        "guess": {k: float(job.guess[k]) for k in names},
+        "fitted": {k: float(result.params[k]) for k in names},
+        "std": {k: float(uncertainty["std"][k]) for k in names}, "residual_sigma": float(uncertainty["sigma"]),
+        "scene_file": {k: float(getattr(params, k)) for k in names},
+        "sliding_fraction": float(slip["sliding_fraction"]), "contact_steps": int(slip["contact_steps"]),
+    }
+    io.write_text(out / "calibration.json", json.dumps(summary, indent=1) + "\n")
+    _plot_fit(out / "calibration.png", result, names)
+
+    print(f"{result.reason} after {result.n_iter} iterations, loss {result.loss:.6g}"
+          + ("" if result.converged else " (not converged)"))
+    print("parameter       guess          fitted    std error    scene file")
     for k in names:
-        print(f"  {k:<10} {job.guess[k]:>10.6g} {result.params[k]:>15.9g} {float(getattr(params, k)):>13.6g}")
-    print(f"wrote {out}/calibration.csv (loss and parameters per iteration)")
+        print(f"  {k:<10} {job.guess[k]:>10.6g} {result.params[k]:>15.9g} {summary['std'][k]:>12.3g} "
+              f"{summary['scene_file'][k]:>13.6g}")
+    print(f"std error: Gauss-Newton, sigma^2 (J^T J)^-1 with the residual scale sigma = {summary['residual_sigma']:.3g} "
+          "estimated from the fit")
+    print(f"sliding contact-steps in the fitted run: {slip['sliding']} of {slip['contact_steps']} "
+          f"({slip['sliding_fraction']:.2f}); mu is identifiable only from sliding ones")
+    print(f"wrote {out}/: calibration.csv (loss and parameters per iteration), calibration.json (the result), "
+          "calibration.png (the loss curve)")
     return 0
+
+
+def _plot_fit(path, result, names):
+    """The loss and the fitted values (relative to the final ones) against iteration, to path (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from jaxrot import io
+
+    it = [h["iteration"] for h in result.history]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.5), layout="constrained")
+    a.semilogy(it, [max(h["loss"], 1e-300) for h in result.history], "o-", ms=3)
+    a.set_xlabel("iteration")
+    a.set_ylabel("loss (mean squared residual)")
+    for k in names:
+        b.plot(it, [h["params"][k] / result.params[k] for h in result.history], "o-", ms=3, label=k)
+    b.set_xlabel("iteration")
+    b.set_ylabel("value / fitted value")
+    b.legend()
+    fig.suptitle(f"jaxrot calibrate: {result.reason} after {result.n_iter} iterations")
+    with io.atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")
+    plt.close(fig)
 
 
 def _parser():

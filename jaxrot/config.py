@@ -46,7 +46,8 @@ A complete file (every table but [spheres], [contact] and [time] is optional)::
     [physics]
     friction = true
     clamp_normal = false
-    orientation = "lecture"         # "lecture", "exponential" or "none"
+    orientation = "exponential"     # "exponential", "lecture" or "none"
+    damping_velocity = "predicted"  # "predicted" or "half_step" (LAMMPS' choice)
 
     [output]
     every = 100                     # steps between trajectory frames
@@ -169,7 +170,9 @@ class Time(_Strict):
 class Physics(_Strict):
     friction: bool = Field(True, description="true or false")
     clamp_normal: bool = Field(False, description="true or false")
-    orientation: Literal["lecture", "exponential", "none"] = "lecture"
+    # the same defaults as jaxrot.Scene
+    orientation: Literal["exponential", "lecture", "none"] = "exponential"
+    damping_velocity: Literal["predicted", "half_step"] = "predicted"
 
 
 class Output(_Strict):
@@ -507,6 +510,7 @@ def _build(config, base_dir):
         radius, mass, box=config.periodic, walls=walls,
         gravity=config.gravity, dt=dt,
         friction=config.physics.friction, clamp_normal=config.physics.clamp_normal, orientation=orientation,
+        damping_velocity=config.physics.damping_velocity,
     )
     scene.check_params(params)
     return scene, x.astype(config.dtype), v.astype(config.dtype), params

@@ -5,7 +5,9 @@ maintained libraries: extended XYZ through `ase` and VTK unstructured-grid
 point data (`.vtu`) through `meshio`. Each frame carries per-sphere arrays
 radius, mass, velocity, omega (world frame) and orientation (unit quaternion,
 scalar first: w, x, y, z). Extended XYZ stores numbers with 8 decimals (ase's
-fixed format); `.vtu` stores them in binary, exactly.
+fixed format); `.vtu` stores them in binary, exactly. Next to the .vtu frames,
+`trajectory.pvd` (a ParaView collection) lists them with their simulated
+times, so ParaView plays the series against real time.
 
 A checkpoint is the full `State` (x, v, q, omega, force, torque, history,
 step, error flags and the neighbour list: indices, reference positions,
@@ -190,14 +192,47 @@ def frame_path(folder, step, fmt):
     return pathlib.Path(folder) / f"frame_{int(step):09d}{FORMATS[fmt][0]}"
 
 
+PVD_NAME = "trajectory.pvd"
+
+
 def write_frames(folder, scene, trajectory, formats=("extxyz", "vtk")):
-    """Write every frame of a `Trajectory` to `folder`, one file per frame and format."""
+    """Write every frame of a `Trajectory` to `folder`, one file per frame and format.
+
+    With "vtk", the ParaView index folder/trajectory.pvd is then refreshed
+    (`write_pvd`) to list every .vtu frame in the folder, including those
+    written by earlier calls (a resumed run).
+    """
     folder = pathlib.Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     for i in range(len(trajectory)):
         f = frame(scene, trajectory, i)
         for fmt in formats:
             FORMATS[fmt][1](frame_path(folder, f["step"], fmt), scene, f)
+    if "vtk" in formats:
+        write_pvd(folder, scene.dt)
+
+
+def write_pvd(folder, dt):
+    """Write folder/trajectory.pvd atomically: a ParaView collection of the folder's .vtu frames.
+
+    One DataSet per frame_<step>.vtu, in step order, with timestep = step * dt
+    (the simulated time, in the scene's time unit), so ParaView opens the
+    series with its real times (File > Open trajectory.pvd). Returns the path.
+    """
+    folder = pathlib.Path(folder)
+    rows = "".join(
+        f'    <DataSet timestep="{step * float(dt)!r}" group="" part="0" file="{frame_path(folder, step, "vtk").name}"/>\n'
+        for step in frame_steps(folder, "vtk")
+    )
+    text = (
+        '<?xml version="1.0"?>\n'
+        '<VTKFile type="Collection" version="0.1" byte_order="LittleEndian">\n'
+        f"  <Collection>\n{rows}  </Collection>\n"
+        "</VTKFile>\n"
+    )
+    path = folder / PVD_NAME
+    write_text(path, text)
+    return path
 
 
 def frame_steps(folder, fmt="extxyz"):

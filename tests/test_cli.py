@@ -1,5 +1,6 @@
 """The command line: scene-file validation, `jaxrot run` outputs, kill and resume, bench, calibrate."""
 
+import json
 import os
 import pathlib
 import signal
@@ -12,7 +13,7 @@ import numpy as np
 import pytest
 
 from jaxrot import cli, config, io
-from test_io import SCENE, SCENE_TOML, V0, X0, PARAMS
+from test_io import PARAMS, SCENE, SCENE_TOML, V0, X0, read_pvd
 
 def write_scene(folder, steps=3000, text=None):
     path = pathlib.Path(folder) / "scene.toml"
@@ -47,7 +48,9 @@ MISTAKES = [
     (("upper = [3.5, 3.5, 12.0]", "upper = [3.5, 3.5, -1.0]"), r"'box': upper = \[3.5, 3.5, -1.0\] must exceed lower"),
     (("mu = 0.5", "mu = 0.5\nk_n = 1e4"), r"'contact': give either restitution and contact_time, or k_n"),
     (("[output]", "[physics]\norientation = 'euler'\n[output]"),
-     r"'physics.orientation' = 'euler' \(str\): Input should be 'lecture', 'exponential' or 'none'"),
+     r"'physics.orientation' = 'euler' \(str\): Input should be 'exponential', 'lecture' or 'none'"),
+    (("[output]", "[physics]\ndamping_velocity = 'full'\n[output]"),
+     r"'physics.damping_velocity' = 'full' \(str\): Input should be 'predicted' or 'half_step'"),
     (("checkpoint_every = 600", "checkpoint_every = 300"), r"checkpoint_every = 300 must be a multiple of every = 200"),
     (("count = 30", "count = 3000"), r"'spheres.count' = 3000: at most \d+ spheres .* fit in the box"),
     (("seed = 1", "seed = = 1"), r"is not valid TOML"),
@@ -165,6 +168,8 @@ def test_killed_and_resumed_run_loses_no_frames_and_is_bit_identical(tmp_path, c
     expected = list(range(0, steps + 1, 200))
     assert io.frame_steps(killed / "trajectory", "vtk") == io.frame_steps(killed / "trajectory", "extxyz") == expected
     assert io.frame_steps(whole / "trajectory", "vtk") == expected
+    # the ParaView index lists the frames of both processes, with their times
+    assert read_pvd(killed / "trajectory" / "trajectory.pvd") == [(f"frame_{s:09d}.vtu", s * SCENE.dt) for s in expected]
     for a, b in zip(io.read_frames(killed / "trajectory", "vtk"), io.read_frames(whole / "trajectory", "vtk")):
         for key in ("x", "v", "omega", "q"):
             assert np.array_equal(a[key], b[key]), (a["step"], key)
@@ -227,3 +232,112 @@ def test_calibrate_says_when_calibration_is_not_available(tmp_path, capsys, monk
     monkeypatch.setattr(cli, "_calibrate_module", lambda: None)
     rc, _, err = run_cli(capsys, "calibrate", str(cal))
     assert rc == cli.EXIT_NOT_AVAILABLE and "is valid, but calibration is not available yet" in err
+
+
+# A sphere launched down a 20° incline slides (Coulomb branch, where the force depends on mu)
+# for about 0.25 s and then approaches rolling (viscous branch, gamma_t): its velocity and spin
+# pin both (the incline case of tests/test_calibrate.py, here through files and the command line).
+INCLINE_R, INCLINE_M, INCLINE_K = 0.5, 1.0, 1e4
+INCLINE_THETA = np.radians(20.0)
+INCLINE_NORMAL = np.array([np.sin(INCLINE_THETA), 0.0, np.cos(INCLINE_THETA)])
+INCLINE_TRUE = {"mu": 0.3, "gamma_t": 5.0}
+INCLINE_TOML = """\
+gravity = [0.0, 0.0, -9.81]
+
+[[planes]]
+point = [0.0, 0.0, 0.0]
+normal = [{n[0]!r}, 0.0, {n[2]!r}]
+
+[spheres]
+file = "sphere.csv"
+density = {density!r}
+
+[contact]
+k_n = {k!r}
+gamma_n = {gamma_n!r}
+gamma_t = {gamma_t!r}
+mu = {mu!r}
+
+[time]
+dt = {dt!r}
+steps = 1000
+
+[physics]
+orientation = "exponential"
+
+[output]
+every = 10
+checkpoint_every = 1000
+formats = ["vtk"]
+picture = false
+"""
+
+
+def write_incline(folder):
+    """The scene file (true mu, gamma_t) and its sphere file: at rest on the incline, moving 2 m/s downhill."""
+    folder = pathlib.Path(folder)
+    overlap = INCLINE_M * 9.81 * INCLINE_NORMAL[2] / INCLINE_K
+    x = (INCLINE_R - overlap) * INCLINE_NORMAL
+    v = 2.0 * np.array([np.cos(INCLINE_THETA), 0.0, -np.sin(INCLINE_THETA)])
+    (folder / "sphere.csv").write_text("x,y,z,radius,vx,vy,vz\n" + ",".join(repr(float(a)) for a in (*x, INCLINE_R, *v)) + "\n")
+    t_c = np.pi * np.sqrt(INCLINE_M / INCLINE_K)
+    text = INCLINE_TOML.format(n=INCLINE_NORMAL.tolist(), density=float(INCLINE_M / (4 / 3 * np.pi * INCLINE_R**3)),
+                               k=INCLINE_K, gamma_n=float(np.sqrt(INCLINE_K * INCLINE_M)), dt=float(t_c / 50),
+                               **INCLINE_TRUE)
+    path = folder / "incline.toml"
+    path.write_text(text)
+    return path
+
+
+def test_calibrate_recovers_mu_and_gamma_t_from_a_run(tmp_path, capsys):
+    scene = write_incline(tmp_path)
+    rc, _, err = run_cli(capsys, "run", str(scene), "--out", str(tmp_path / "observed"), "--quiet")
+    assert rc == 0, err
+    assert io.frame_steps(tmp_path / "observed" / "trajectory", "vtk") == list(range(0, 1001, 10))
+    guess = {"mu": 0.2, "gamma_t": 7.0}  # 33% and 40% off
+    cal = tmp_path / "calibration.toml"
+    cal.write_text('scene = "incline.toml"\nobserved = "observed/trajectory"\nfields = ["v", "omega"]\n'
+                   f"max_iter = 40\n[guess]\nmu = {guess['mu']}\ngamma_t = {guess['gamma_t']}\n")
+    out = tmp_path / "fit"
+    rc, text, err = run_cli(capsys, "calibrate", str(cal), "--out", str(out))
+    assert rc == 0, err
+    # the printed table: name, guess, fitted, std error, scene-file value
+    rows = {line.split()[0]: [float(a) for a in line.split()[1:]] for line in text.splitlines()
+            if line.split() and line.split()[0] in guess}
+    for name, true in INCLINE_TRUE.items():
+        g, fitted, std, scene_value = rows[name]
+        assert g == guess[name] and scene_value == true
+        assert abs(fitted / true - 1) < 0.01, (name, fitted, text)
+        assert 0 <= std < 1e-3 * true  # noise-free data: the residuals, and so the standard errors, are ~0
+    summary = json.loads((out / "calibration.json").read_text())
+    assert summary["converged"] and summary["frames"] == 100 and summary["fields"] == ["v", "omega"]
+    for name, true in INCLINE_TRUE.items():
+        assert summary["fitted"][name] == pytest.approx(true, rel=0.01)
+        assert summary["fitted"][name] == pytest.approx(rows[name][1], rel=1e-8)  # printed with 9 digits
+    assert 0.2 < summary["sliding_fraction"] < 0.8  # the data slide and stick: both are identifiable
+    history = np.genfromtxt(out / "calibration.csv", delimiter=",", names=True)
+    assert history.dtype.names == ("iteration", "loss", "mu", "gamma_t")
+    assert history["mu"][0] == pytest.approx(guess["mu"]) and history["gamma_t"][0] == pytest.approx(guess["gamma_t"])
+    assert history["loss"].min() < 1e-8 * history["loss"][0]
+    assert (out / "calibration.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_calibrate_refuses_frames_of_another_scene(tmp_path, capsys):
+    write_scene(tmp_path, 600)
+    traj = tmp_path / "run" / "trajectory"
+    traj.mkdir(parents=True)
+    cal = tmp_path / "cal.toml"
+    cal.write_text('scene = "scene.toml"\nobserved = "run/trajectory"\n[guess]\nmu = 0.3\n')
+
+    def frame(step, n):
+        return {"step": step, "x": X0[:n], "v": V0[:n], "omega": 0 * X0[:n], "q": np.tile([1.0, 0, 0, 0], (n, 1)),
+                "radius": SCENE.radius[:n], "mass": SCENE.mass[:n]}
+
+    for step in (0, 10, 30):  # uneven
+        io.write_vtk(io.frame_path(traj, step, "vtk"), SCENE, frame(step, 30))
+    rc, _, err = run_cli(capsys, "calibrate", str(cal))
+    assert rc == 2 and "must be at least two, evenly spaced (they are at steps [0, 10, 30])" in err, err
+    for step in (0, 10, 20, 30):  # even, but 3 spheres where the scene has 30
+        io.write_vtk(io.frame_path(traj, step, "vtk"), SCENE, frame(step, 3))
+    rc, _, err = run_cli(capsys, "calibrate", str(cal))
+    assert rc == 2 and "the frames hold 3 spheres that are not the 30 spheres (radii) of the scene" in err, err

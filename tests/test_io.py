@@ -6,14 +6,16 @@ bit-identical to the uninterrupted run, including across neighbour-list rebuilds
 
 import os
 import pathlib
+from xml.etree import ElementTree
 
+import jax
 import numpy as np
 import pytest
 
 import tomllib
 
 import jaxrot
-from jaxrot import config, io
+from jaxrot import cli, config, io
 from jaxrot.cli import settling_scene
 
 # 30 spheres falling into an open box, shared with test_cli.py (one Scene, so
@@ -74,6 +76,51 @@ def test_frames_read_back_equal(runs, tmp_path):
         np.testing.assert_allclose(xyz[key], want[key], rtol=0, atol=5.1e-9, err_msg=key)
     assert vtk["step"] == xyz["step"] == 1800
     assert np.linalg.norm(want["v"], axis=1).max() > 1.0  # the frame moves: a swapped array would show
+
+
+def read_pvd(path):
+    """(file, time) of every DataSet of a ParaView collection, in file order, parsed with xml.etree."""
+    root = ElementTree.parse(path).getroot()
+    assert root.tag == "VTKFile" and root.get("type") == "Collection"
+    return [(d.get("file"), float(d.get("timestep"))) for d in root.find("Collection").findall("DataSet")]
+
+
+def one_frame(state):
+    return jaxrot.Trajectory.concatenate([jax.tree_util.tree_map(lambda a: np.asarray(a)[None],
+                                                                 jaxrot.Trajectory.of(state))])
+
+
+def test_pvd_lists_every_vtu_frame_with_its_time(runs, tmp_path):
+    states, traj = runs
+    io.write_frames(tmp_path, SCENE, traj)
+    pvd = tmp_path / "trajectory.pvd"
+    assert read_pvd(pvd) == [(f"frame_{s:09d}.vtu", s * SCENE.dt) for s in (1400, 1600, 1800)]
+    assert SCENE.dt * 1400 > 0.1  # real times, not frame numbers
+    # a later call (an earlier frame here) refreshes the index: all frames of the folder, in step order
+    io.write_frames(tmp_path, SCENE, one_frame(states[1]))
+    entries = read_pvd(pvd)
+    assert [f for f, _ in entries] == [io.frame_path(tmp_path, s, "vtk").name for s in io.frame_steps(tmp_path, "vtk")]
+    assert [t for _, t in entries] == [s * SCENE.dt for s in (600, 1400, 1600, 1800)]
+    assert all((tmp_path / f).is_file() for f, _ in entries)
+    assert not list(tmp_path.glob(".*"))  # written through a renamed temporary file, none left over
+    # without VTK frames there is nothing for ParaView to index
+    io.write_frames(tmp_path / "xyz", SCENE, traj, formats=("extxyz",))
+    assert not (tmp_path / "xyz" / "trajectory.pvd").exists()
+
+
+def test_pvd_after_a_resumed_run_lists_the_frames_of_both_parts(tmp_path):
+    out = tmp_path / "run"
+    cli.run_to_folder(SCENE, X0, V0, PARAMS, 1200, out, 200, SEGMENT, picture=False, progress=False)
+    pvd = out / "trajectory" / "trajectory.pvd"
+    assert [f for f, _ in read_pvd(pvd)] == [f"frame_{s:09d}.vtu" for s in range(0, 1201, 200)]
+    # continue the finished run for one more segment from its checkpoint
+    cli.run_to_folder(SCENE, X0, V0, PARAMS, 1800, out, 200, SEGMENT, resume=True, picture=False, progress=False)
+    steps = list(range(0, 1801, 200))
+    assert read_pvd(pvd) == [(f"frame_{s:09d}.vtu", s * SCENE.dt) for s in steps]
+    assert io.frame_steps(out / "trajectory", "vtk") == steps
+    # a fresh run in the same folder starts a fresh index
+    cli.run_to_folder(SCENE, X0, V0, PARAMS, 600, out, 200, SEGMENT, picture=False, progress=False)
+    assert [t for _, t in read_pvd(pvd)] == [s * SCENE.dt for s in range(0, 601, 200)]
 
 
 def test_continuing_from_a_checkpoint_is_bit_identical(runs, tmp_path):

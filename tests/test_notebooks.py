@@ -1,4 +1,8 @@
-"""The notebooks run top to bottom (executed with nbclient; the committed files carry no outputs)."""
+"""The notebooks run top to bottom (executed with nbclient; the committed files carry no outputs).
+
+Each notebook ends with plain `assert`s on its numbers, so a notebook whose results rot fails
+here; its metadata declares how many figures it draws ("jaxrot": {"figures": n}).
+"""
 
 import pathlib
 import time
@@ -16,14 +20,18 @@ def test_notebook_runs(path, tmp_path):
     nb = nbformat.read(path, as_version=4)
     assert all(c.get("outputs", []) == [] and c.get("execution_count") is None
                for c in nb.cells if c.cell_type == "code"), f"{path.name}: strip the outputs before committing"
+    figures = nb.metadata.get("jaxrot", {}).get("figures")
+    assert isinstance(figures, int) and figures >= 1, \
+        f"{path.name}: declare the number of figures it draws in its metadata, \"jaxrot\": {{\"figures\": n}} (n >= 1)"
     t0 = time.perf_counter()
-    # a generous per-cell limit: the machine running CI is shared; the whole runs in under 60 s when it is not busy
+    # a generous per-cell limit: the machine running CI is shared; each runs in under 60 s when it is not busy
     NotebookClient(nb, timeout=180, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}).execute()
     elapsed = time.perf_counter() - t0
     images = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs if "image/png" in o.get("data", {})]
-    assert len(images) == 2, f"{path.name}: expected the two figures"
+    assert len(images) == figures, f"{path.name}: drew {len(images)} figures, its metadata declares {figures}"
     print(f"{path.name}: {elapsed:.1f} s")
 
 
-def test_there_is_a_quickstart():
-    assert "quickstart.ipynb" in [p.name for p in NOTEBOOKS]
+def test_the_notebooks_are_there():
+    assert {"quickstart.ipynb", "calibration.ipynb", "ensembles.ipynb", "speed_vs_error.ipynb"} <= \
+        {p.name for p in NOTEBOOKS}
