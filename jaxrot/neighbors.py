@@ -43,19 +43,23 @@ def _compact(keep, candidates, capacity, empty):
     `empty`; and the number kept per row (N,).
 
     One pass over the candidate columns that writes each kept one into the
-    row's next free slot: element-wise work that XLA fuses (a cumulative sum
-    and a scatter or gather, the obvious way, are each several times slower
-    on the CPU).
+    row's next free slot: element-wise work on contiguous (N,) columns (a
+    cumulative sum and a scatter, the obvious way, are each several times
+    slower on the CPU). A rolled loop, so the compiled code stays small.
     """
     n = keep.shape[0]
-    slots = jnp.arange(capacity, dtype=jnp.int32)[None, :]
-    out = jnp.full((n, capacity), empty, candidates.dtype)
-    count = jnp.zeros((n, 1), jnp.int32)
-    for m in range(candidates.shape[1]):
-        kept = keep[:, m : m + 1]
-        out = jnp.where(kept & (slots == count), candidates[:, m : m + 1], out)
-        count = count + kept
-    return out, count[:, 0]
+    keep_t, candidates_t = keep.T, candidates.T  # (M, N): each column contiguous
+    slots = jnp.arange(capacity, dtype=jnp.int32)[:, None]
+
+    def column(m, carry):
+        out, count = carry
+        kept = keep_t[m][None, :]
+        out = jnp.where(kept & (slots == count), candidates_t[m][None, :], out)
+        return out, count + kept
+
+    start = (jnp.full((capacity, n), empty, candidates.dtype), jnp.zeros((1, n), jnp.int32))
+    out, count = jax.lax.fori_loop(0, keep.shape[1], column, start)
+    return out.T, count[0]
 
 
 def rebuild_dense(neighbors: partition.NeighborList, x, box, reach):
@@ -81,7 +85,9 @@ def rebuild_dense(neighbors: partition.NeighborList, x, box, reach):
         d2 = d2 + d * d
     self_id = jnp.arange(n, dtype=candidates.dtype)[:, None]
     keep = (d2 < reach**2) & (candidates < n) & (candidates != self_id)
-    idx, occupancy = _compact(keep, candidates, neighbors.idx.shape[1], n)
+    # the capacity is the list's static max_occupancy (its idx may be a template's of other shape)
+    capacity = min(neighbors.max_occupancy, candidates.shape[1])
+    idx, occupancy = _compact(keep, candidates, capacity, n)
     error = neighbors.error.update(partition.PEC.CELL_LIST_OVERFLOW, cl.did_buffer_overflow)
     error = error.update(partition.PEC.NEIGHBOR_LIST_OVERFLOW, jnp.max(occupancy) > neighbors.max_occupancy)
     return dataclasses.replace(neighbors, idx=idx, reference_position=x, error=error)

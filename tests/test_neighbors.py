@@ -1,6 +1,7 @@
 """Contacts are never lost: far-apart spheres meet, the list grows when it overflows, periodic images."""
 
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -152,3 +153,21 @@ def test_fast_rebuild_flags_overflow_as_jax_md_does():
     theirs = _jax_md_rebuild(scene, state.neighbors, clumped)
     assert bool(ours.did_buffer_overflow) and bool(theirs.did_buffer_overflow)
     assert int(ours.error.code) == int(theirs.error.code)
+
+
+def test_fast_rebuild_compiles_to_code_whose_size_does_not_grow_with_the_candidates():
+    # The compaction loops over the 27 C candidate columns; unrolled, a dense scene's rollout
+    # compiled for a minute. Rolled, the program is the same size for any cell capacity C.
+    from jaxrot.neighbors import rebuild_dense
+
+    def program_lines(n, side):
+        x = np.random.default_rng(0).uniform(0, side, (n, 3))
+        scene = jaxrot.Scene(np.full(n, 0.5), np.ones(n), box=np.full(3, side), dt=1e-3, skin=0.2)
+        nb = scene.init(x).neighbors
+        text = jax.jit(lambda nb, x: rebuild_dense(nb, x, scene.box, 1.2)).lower(nb, jnp.asarray(x)).as_text()
+        return nb.cell_list_capacity, len(text.splitlines())
+
+    sparse_c, sparse_lines = program_lines(100, 8.0)
+    dense_c, dense_lines = program_lines(400, 5.0)
+    assert dense_c >= 3 * sparse_c  # many more candidates per sphere
+    assert dense_lines <= 1.1 * sparse_lines, (sparse_lines, dense_lines)
