@@ -1,31 +1,43 @@
 """Peak memory and time of the gradient of a rollout versus the forward rollout, per checkpoint option.
 
 What it measures
-    A granular gas of N spheres (simple cubic start, packing fraction 0.3,
-    periodic box, unit masses and diameters, Gaussian velocities from a fixed
-    seed; k_n = 1e4, restitution 0.8, gamma_t = 20, mu = 0.3; dt = t_c/50) is
-    advanced n steps by `jaxrot.rollout`. The loss is the final kinetic energy
-    sum m v^2 / 2. Four configurations are measured:
+    The issue's scene: a granular gas of N = 1,000 spheres (simple cubic start,
+    packing fraction 0.3, periodic box, unit masses and diameters, Gaussian
+    velocities from a fixed seed; k_n = 1e4, restitution 0.8, gamma_t = 20,
+    mu = 0.3; dt = t_c/50) advanced n = 10,000 steps by `jaxrot.rollout`. The
+    gas cools and clusters, so the neighbour list is given head-room for it
+    (capacity 20 per sphere; `jaxrot.run` grows it to 17 over these 10,000
+    steps); the error flags of every run are recorded and must be 0. The loss
+    is the final kinetic energy sum m v^2 / 2; gradients are w.r.t. all four
+    ContactParams. Configurations:
 
-        forward      jit(rollout -> loss)
-        grad_none    jit(grad(loss)) w.r.t. all four ContactParams, checkpoint=None
-        grad_step    the same, checkpoint="step"
-        grad_block   the same, checkpoint=c with c the divisor of n closest to sqrt(n)
+        forward       jit(rollout -> loss)
+        grad_none     jit(grad(loss)), checkpoint=None (every step's intermediates)
+        grad_step     checkpoint="step" (one state per step)
+        grad_block    checkpoint=c, c = the divisor of n closest to sqrt(n)
+        grad_nested   checkpoint=(c, 1): a state every c steps, each step recomputed
 
-    Each configuration runs in a fresh subprocess (so its peak resident memory,
-    `resource.getrusage(RUSAGE_SELF).ru_maxrss`, is its own): it builds the
-    scene, records its RSS before compiling ("base"), compiles and runs once,
-    then times REPS calls. Rounds interleave the configurations in a rotated
-    order; reported are medians over rounds, and the ratio of each
-    configuration's time to the forward time of the same round.
+    checkpoint=None keeps ~6 MB per step here (XLA's scratch: 2.9 GB at 500
+    steps), so at 10,000 steps it would need ~58 GB: it is measured at a short
+    horizon only (--short, default 500 steps, with every other configuration).
+
+    Each configuration runs in a fresh subprocess, so its peak resident memory
+    (`ru_maxrss`) is its own: it builds the scene, records its RSS ("base"),
+    compiles (recording XLA's own `memory_analysis().temp_size_in_bytes` of the
+    compiled function, deterministic), runs once, then times REPS calls. The
+    parent kills a child whose RSS passes --cap-mb (default 6000; the machine
+    is shared). Rounds interleave the configurations in an order rotated per
+    round; reported are medians over rounds of the time and of the ratio to the
+    forward run of the same round and horizon, and the load average.
 
     --horizons: how the gradient of a trajectory loss grows with the horizon in
     a many-sphere scene (27 spheres, same gas), and what windowed fitting
     (`jaxrot.calibrate.windowed_residuals`, 100-step windows started from the
     observed states) does to it: |d loss / d gamma_n| against the horizon.
 
-Run:   /tmp/venv/bin/python benchmarks/gradient_memory.py                    (N=1000, n=500 and 2000)
-       /tmp/venv/bin/python benchmarks/gradient_memory.py --quick            (N=216, n=200: a smoke test)
+Run:   /tmp/venv/bin/python benchmarks/gradient_memory.py                 (~30 min a round on 2 loaded, shared cores)
+       /tmp/venv/bin/python benchmarks/gradient_memory.py --quick         (N=216, 200 and 400 steps: a smoke test)
+       /tmp/venv/bin/python benchmarks/gradient_memory.py --horizons      (adds the horizon table)
 Writes benchmarks/results/gradient_memory.{md,json} (--quick: under $TMPDIR).
 """
 
@@ -44,7 +56,9 @@ import tempfile
 import time
 
 HERE = pathlib.Path(__file__).resolve().parent
-CONFIGS = ("forward", "grad_none", "grad_step", "grad_block")
+sys.path.insert(0, str(HERE))
+CONFIGS = ("forward", "grad_none", "grad_step", "grad_block", "grad_nested")
+CAPACITY = 20  # neighbour slots per sphere: room for the cooled, clustered gas
 
 
 def block_length(n):
@@ -52,8 +66,12 @@ def block_length(n):
     return min(divisors, key=lambda c: abs(c - math.sqrt(n)))
 
 
-def gas(n_side, packing=0.3, seed=0):
-    import jax.numpy as jnp  # noqa: F401
+def checkpoint_of(config, n_steps):
+    return {"grad_none": None, "grad_step": "step", "grad_block": block_length(n_steps),
+            "grad_nested": (block_length(n_steps), 1)}[config]
+
+
+def gas(n_side, packing=0.3, seed=0, capacity=None):
     import numpy as np
 
     import jaxrot
@@ -68,10 +86,15 @@ def gas(n_side, packing=0.3, seed=0):
     t_c = math.pi * math.sqrt(0.5 / 1e4)
     params = jaxrot.params_from_restitution(0.8, t_c, 1.0, 1.0, gamma_t=20.0, mu=0.3)
     scene = jaxrot.Scene(np.full(n, 0.5), np.ones(n), box=n_side * spacing, dt=t_c / 50, capacity_multiplier=1.5)
-    return scene, scene.init(x, v, params=params), params
+    state = scene.init(x, v, params=params)
+    if capacity is not None:
+        extra = capacity - state.neighbors.idx.shape[1]
+        if extra > 0:
+            state = jaxrot.simulate.grow_neighbors(scene, state, extra)
+    return scene, state, params
 
 
-def child(config, n_side, n_steps, reps):
+def child(config, n_side, n_steps, reps, dtype):
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -79,7 +102,10 @@ def child(config, n_side, n_steps, reps):
 
     import jaxrot
 
-    scene, state, params = gas(n_side)
+    scene, state, params = gas(n_side, capacity=CAPACITY)
+    if dtype == "float32":
+        state = jax.tree_util.tree_map(lambda a: a.astype(jnp.float32) if a.dtype == jnp.float64 else a, state)
+    params = params.astype(state.x.dtype)
     base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
     def loss(p, checkpoint):
@@ -89,34 +115,66 @@ def child(config, n_side, n_steps, reps):
     if config == "forward":
         f = jax.jit(lambda p: loss(p, None))
     else:
-        checkpoint = {"grad_none": None, "grad_step": "step", "grad_block": block_length(n_steps)}[config]
+        checkpoint = checkpoint_of(config, n_steps)
         f = jax.jit(jax.grad(lambda p: loss(p, checkpoint), has_aux=True))
+    load_start = os.getloadavg()[0]
     t0 = time.perf_counter()
-    out = jax.block_until_ready(f(params))
+    compiled = f.lower(params).compile()
     compile_s = time.perf_counter() - t0
+    temp_mb = compiled.memory_analysis().temp_size_in_bytes / 2**20
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(compiled(params))
+    first_s = time.perf_counter() - t0
     error = int(out[1])
     times = []
     for _ in range(reps):
         t0 = time.perf_counter()
-        jax.block_until_ready(f(params))
+        jax.block_until_ready(compiled(params))
         times.append(time.perf_counter() - t0)
     leaves = [float(a) for a in jax.tree_util.tree_leaves(out[0])]
     print(json.dumps({
-        "config": config, "n": scene.n, "n_steps": n_steps, "compile_and_first_s": compile_s,
+        "config": config, "n": scene.n, "n_steps": n_steps, "dtype": dtype,
+        "checkpoint": repr(checkpoint_of(config, n_steps)) if config != "forward" else "",
+        "capacity": int(state.neighbors.idx.shape[1]), "compile_s": compile_s, "first_call_s": first_s,
         "seconds": statistics.median(times), "base_rss_mb": base_rss,
-        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-        "error": error, "value": leaves,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "xla_temp_mb": temp_mb,
+        "error": error, "value": leaves, "load_average": [load_start, os.getloadavg()[0]],
     }))
 
 
-def run_child(config, n_side, n_steps, reps):
-    out = subprocess.run(
-        [sys.executable, __file__, "--child", config, str(n_side), str(n_steps), str(reps)],
-        capture_output=True, text=True, check=False,
+def _rss_mb(pid):
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0
+
+
+def run_child(config, n_side, n_steps, reps, dtype, cap_mb):
+    """One configuration in a fresh process, killed if its resident memory passes cap_mb."""
+    proc = subprocess.Popen(
+        [sys.executable, __file__, "--child", config, str(n_side), str(n_steps), str(reps), dtype],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
-    if out.returncode:
-        return {"config": config, "n_steps": n_steps, "failed": out.stderr[-2000:]}
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    peak = 0.0
+    killed = False
+    while proc.poll() is None:
+        rss = _rss_mb(proc.pid)
+        peak = max(peak, rss)
+        if rss > cap_mb:
+            proc.kill()
+            killed = True
+            break
+        time.sleep(0.1)
+    stdout, stderr = proc.communicate()
+    if killed:
+        return {"config": config, "n_steps": n_steps, "dtype": dtype, "failed": f"killed at RSS {peak:.0f} MB > cap {cap_mb} MB"}
+    if proc.returncode:
+        return {"config": config, "n_steps": n_steps, "dtype": dtype, "failed": stderr[-2000:]}
+    return json.loads(stdout.strip().splitlines()[-1])
 
 
 def horizons(out):
@@ -153,34 +211,51 @@ def horizons(out):
                        "rows": rows}
 
 
+def machine_info():
+    from machine import cpu_model
+
+    with open("/proc/meminfo") as f:
+        mem_kb = int(f.readline().split()[1])
+    return {"cpu": cpu_model(), "cpu_count": os.cpu_count(), "memory_gb": round(mem_kb / 2**20, 1),
+            "python": platform.python_version(), "load_average_at_start": os.getloadavg()}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--child", nargs=4, help=argparse.SUPPRESS)
+    ap.add_argument("--child", nargs=5, help=argparse.SUPPRESS)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--side", type=int, default=10, help="spheres per box edge (N = side^3)")
-    ap.add_argument("--steps", type=int, nargs="+", default=[500, 2000])
+    ap.add_argument("--steps", type=int, default=10000, help="the long horizon (all configurations but grad_none)")
+    ap.add_argument("--short", type=int, default=500, help="the short horizon (every configuration)")
     ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--reps", type=int, default=2)
-    ap.add_argument("--no-horizons", action="store_true")
+    ap.add_argument("--reps", type=int, default=1, help="timed calls per process, after the first")
+    ap.add_argument("--dtype", default="float64", choices=("float64", "float32"))
+    ap.add_argument("--cap-mb", type=int, default=6000, help="kill a configuration whose RSS passes this")
+    ap.add_argument("--horizons", action="store_true")
     args = ap.parse_args(argv)
     if args.child:
-        config, side, n_steps, reps = args.child
-        return child(config, int(side), int(n_steps), int(reps))
+        config, side, n_steps, reps, dtype = args.child
+        return child(config, int(side), int(n_steps), int(reps), dtype)
     if args.quick:
-        args.side, args.steps, args.rounds, args.reps = 6, [200], 1, 1
-    results = {"command": "python benchmarks/gradient_memory.py " + " ".join(argv or sys.argv[1:]),
-               "date": datetime.datetime.now().isoformat(timespec="seconds"),
-               "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores (shared)",
-               "dtype": "float64", "n": args.side**3, "runs": []}
-    for n_steps in args.steps:
-        for r in range(args.rounds):
-            order = CONFIGS[r % 4:] + CONFIGS[:r % 4]
-            for config in order:
-                row = run_child(config, args.side, n_steps, args.reps)
+        args.side, args.steps, args.short, args.rounds = 6, 400, 200, 1
+    import jax
+
+    results = {"command": "python benchmarks/gradient_memory.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+               "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+               "machine": machine_info(), "jax": jax.__version__, "dtype": args.dtype, "n": args.side**3,
+               "capacity": CAPACITY, "runs": []}
+    plan = [(args.short, c) for c in CONFIGS] + [(args.steps, c) for c in CONFIGS if c != "grad_none"]
+    for r in range(args.rounds):
+        for n_steps in (args.short, args.steps):
+            configs = [c for s, c in plan if s == n_steps]
+            k = r % len(configs)
+            for config in configs[k:] + configs[:k]:
+                row = run_child(config, args.side, n_steps, args.reps, args.dtype, args.cap_mb)
                 row["round"] = r
                 results["runs"].append(row)
                 print(json.dumps({k: v for k, v in row.items() if k != "value"}), flush=True)
-    if not args.no_horizons:
+    results["machine"]["load_average_at_end"] = os.getloadavg()
+    if args.horizons:
         horizons(results)
     summarise(results)
     folder = HERE / "results" if not args.quick else pathlib.Path(tempfile.gettempdir()) / "gradient_memory_quick"
@@ -193,43 +268,61 @@ def main(argv=None):
 def summarise(results):
     table = []
     for n_steps in sorted({r["n_steps"] for r in results["runs"]}):
-        runs = [r for r in results["runs"] if r["n_steps"] == n_steps and "seconds" in r]
-        fwd = {r["round"]: r["seconds"] for r in runs if r["config"] == "forward"}
+        runs = [r for r in results["runs"] if r["n_steps"] == n_steps]
+        fwd = {r["round"]: r["seconds"] for r in runs if r["config"] == "forward" and "seconds" in r}
         for config in CONFIGS:
             rs = [r for r in runs if r["config"] == config]
             if not rs:
-                table.append({"n_steps": n_steps, "config": config, "failed": True})
                 continue
-            ratios = [r["seconds"] / fwd[r["round"]] for r in rs if r["round"] in fwd]
+            ok = [r for r in rs if "seconds" in r]
+            if not ok:
+                table.append({"n_steps": n_steps, "config": config, "failed": rs[0]["failed"][-300:]})
+                continue
+            ratios = [r["seconds"] / fwd[r["round"]] for r in ok if r["round"] in fwd]
             table.append({
-                "n_steps": n_steps, "config": config,
-                "seconds": statistics.median(r["seconds"] for r in rs),
+                "n_steps": n_steps, "config": config, "checkpoint": ok[0]["checkpoint"], "rounds": len(ok),
+                "seconds": statistics.median(r["seconds"] for r in ok),
                 "ratio_to_forward": statistics.median(ratios) if ratios else None,
-                "peak_rss_mb": statistics.median(r["peak_rss_mb"] for r in rs),
-                "above_base_mb": statistics.median(r["peak_rss_mb"] - r["base_rss_mb"] for r in rs),
-                "error_flags": max(r["error"] for r in rs),
+                "ratios": ratios,
+                "peak_rss_mb": statistics.median(r["peak_rss_mb"] for r in ok),
+                "above_base_mb": statistics.median(r["peak_rss_mb"] - r["base_rss_mb"] for r in ok),
+                "xla_temp_mb": statistics.median(r["xla_temp_mb"] for r in ok),
+                "error_flags": max(r["error"] for r in ok),
+                "load_average": [min(min(r["load_average"]) for r in ok), max(max(r["load_average"]) for r in ok)],
+                "failed_rounds": len(rs) - len(ok),
             })
     results["summary"] = table
 
 
 def markdown(results):
+    m = results["machine"]
     lines = [
         "# Gradient of a rollout: time and peak memory by checkpoint option",
         "",
-        f"`{results['command']}` on {results['date']}, {results['machine']}, {results['dtype']}, "
-        f"N = {results['n']} spheres (granular gas, packing 0.3, periodic). Medians over interleaved rounds, "
-        "each configuration in a fresh process; time ratio against the forward run of the same round.",
+        f"`{results['command']}`, {results['date']}; {m['cpu']}, {m['cpu_count']} cores shared with other users "
+        f"(load average {m['load_average_at_start'][0]:.1f} at the start, {m['load_average_at_end'][0]:.1f} at the end), "
+        f"{m['memory_gb']} GB; jax {results['jax']} (CPU), {results['dtype']}.",
         "",
-        "| steps | configuration | time [s] | / forward | peak RSS [MB] | above base [MB] |",
-        "|---:|---|---:|---:|---:|---:|",
+        f"N = {results['n']} spheres (granular gas, packing 0.3, periodic, neighbour capacity {results['capacity']}), "
+        "loss = final kinetic energy, gradient w.r.t. all four ContactParams. Each configuration in a fresh process; "
+        "medians over interleaved rounds; \"/ forward\" is the median of the per-round ratios to the forward run of "
+        "the same round and horizon. Peak RSS is the process's maximum resident memory (base: after building the "
+        "scene, before compiling, ~ the cost of importing jax); XLA temp is the compiled function's scratch "
+        "memory by XLA's own memory analysis.",
+        "",
+        "| steps | configuration | checkpoint | time [s] | / forward (per round) | peak RSS [MB] | above base [MB] "
+        "| XLA temp [MB] | load avg | error flags |",
+        "|---:|---|---|---:|---|---:|---:|---:|---|---:|",
     ]
     for row in results["summary"]:
         if row.get("failed"):
-            lines.append(f"| {row['n_steps']} | {row['config']} | failed | | | |")
+            lines.append(f"| {row['n_steps']} | {row['config']} | | failed: {row['failed'].splitlines()[-1]} | | | | | | |")
             continue
+        per_round = ", ".join(f"{x:.2f}" for x in row["ratios"])
         lines.append(
-            f"| {row['n_steps']} | {row['config']} | {row['seconds']:.3f} | {row['ratio_to_forward']:.2f} | "
-            f"{row['peak_rss_mb']:.0f} | {row['above_base_mb']:.0f} |"
+            f"| {row['n_steps']} | {row['config']} | `{row['checkpoint']}` | {row['seconds']:.2f} | "
+            f"**{row['ratio_to_forward']:.2f}** ({per_round}) | {row['peak_rss_mb']:.0f} | {row['above_base_mb']:.0f} | "
+            f"{row['xla_temp_mb']:.0f} | {row['load_average'][0]:.1f}-{row['load_average'][1]:.1f} | {row['error_flags']} |"
         )
     if "horizons" in results:
         lines += ["", "## Gradient growth with the horizon, and windowed fitting", "",

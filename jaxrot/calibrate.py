@@ -549,7 +549,13 @@ def fit(
         return value, error
 
     value_and_grad = jax.jit(jax.value_and_grad(objective, has_aux=True))
-    value_only = jax.jit(lambda u: objective(u)[0])
+
+    def value_only(u):
+        # the line search sees NaN where the simulation raised flags: it steps back, and an
+        # accepted NaN sends the loop to `value_and_grad`, which names the flags
+        value, error = objective(u)
+        return jnp.where(error == 0, value, jnp.nan)
+
     # d loss / d value = d loss / d u / (d value / d u), for the history and messages
     dvalue_du = jax.jit(lambda u: {k: jax.grad(lambda x, k=k: transforms[k].forward(x))(u[k]) for k in names})
 
@@ -569,7 +575,13 @@ def fit(
     previous = None
 
     for it in range(max_iter + 1):
-        (value, error), grad = value_and_grad(u)
+        # A line search (L-BFGS's zoom) has already evaluated the loss and its gradient at the
+        # accepted point: reuse them (one gradient per iteration instead of two) unless not finite.
+        cached = _from_line_search(opt_state) if it > 0 else None
+        if cached is not None and np.isfinite(float(cached[0])):
+            (value, error), grad = (cached[0], 0), cached[1]
+        else:
+            (value, error), grad = value_and_grad(u)
         values = _named(values_of(u))
         value_f = float(value)
         dv = dvalue_du(u)
@@ -620,6 +632,18 @@ def fit(
         to_params=to_params,
         base=base,
     )
+
+
+def _from_line_search(opt_state):
+    """(value, grad) that a line search stored in the optimiser state, or None (no line search)."""
+    try:
+        value = optax.tree.get(opt_state, "value")
+        grad = optax.tree.get(opt_state, "grad")
+    except (KeyError, ValueError):
+        return None
+    if value is None or grad is None:
+        return None
+    return value, grad
 
 
 def _check_step(it, value, error, grad, values, history):

@@ -172,23 +172,72 @@ class Trajectory:
         return int(self.step.shape[0])
 
 
+def _differentiable_step(scene, params, remat):
+    """The guarded step for reverse mode, with the neighbour-list update kept out of the gradient.
+
+    The list (integer slots, and the positions it was built at, which only
+    enter comparisons) carries no derivative, so its update sees
+    `stop_gradient(x)`; identical values, but reverse mode neither linearises
+    the rebuild's `lax.cond` nor, with `remat`, recomputes it: only the
+    physics of the step (`finish_step`) is rematerialised, from the stored
+    state and the stored updated list.
+    """
+
+    def physics(state, half, neighbors):
+        new = finish_step(scene, state, half, neighbors, params)
+        ok = new.error == 0
+        kept = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, state)
+        return kept.replace(error=new.error)
+
+    if remat:
+        physics = jax.checkpoint(physics)
+
+    def step(state, _):
+        half = kick_drift(scene, state)
+        neighbors = update_neighbors(scene, state.neighbors, jax.lax.stop_gradient(half.x))
+        return physics(state, half, neighbors), None
+
+    return step
+
+
+def _blocks(step, levels):
+    """A function advancing a state by levels[0] steps, nested-checkpointed per `levels`.
+
+    levels = (c_1, ..., c_k), each dividing the one before: the c_1 steps run
+    as c_1 / c_2 blocks of c_2 steps, each block rematerialised (reverse mode
+    stores its start state and recomputes it), and so on down to c_k; the
+    last c_k steps store their intermediates. The empty tuple is one plain step.
+    """
+    if not levels:
+        return lambda s: step(s, None)[0]
+    inner = _blocks(step, levels[1:])
+    length = levels[0] // (levels[1] if len(levels) > 1 else 1)
+    block = jax.checkpoint(lambda s, _: (inner(s), None)) if len(levels) > 1 else (lambda s, _: (inner(s), None))
+    return lambda s: jax.lax.scan(block, s, None, length=length)[0]
+
+
 def _scan(scene, state, params, n_frames, every, record=True, checkpoint=None):
     """n_frames blocks of `every` guarded steps, with a frame after each block if `record`.
 
     checkpoint: None stores every step's intermediates for reverse mode;
     "step" rematerialises each step (stores one state per step); "block"
     rematerialises each block (stores one state per block, and one block's
-    steps at a time while differentiating).
+    steps at a time while differentiating); a tuple (every, c_2, ..., c_k)
+    nests blocks (see `rollout`), c_k = 1 ending in per-step rematerialisation.
     """
-
-    def inner(s, _):
-        return _guarded_step(scene, s, params), None
-
+    levels = ()
+    if isinstance(checkpoint, tuple):
+        levels, checkpoint = tuple(checkpoint[1:]), "block"
+    per_step = checkpoint == "step" or (levels and levels[-1] == 1)
+    if levels and levels[-1] == 1:
+        levels = levels[:-1]
+    step = _differentiable_step(scene, params, remat=per_step)
     if checkpoint == "step":
-        inner = jax.checkpoint(inner)
+        levels = ()
+    advance = _blocks(step, (every,) + levels)
 
     def outer(s, _):
-        s, _ = jax.lax.scan(inner, s, None, length=every)
+        s = advance(s)
         return s, (Trajectory.of(s) if record else None)
 
     if checkpoint == "block":
@@ -205,19 +254,29 @@ def rollout(scene, state: State, params: ContactParams, n_steps: int, record_eve
     (overflow, non-finite, excessive overlap) the state stops changing and
     `state.error` says why; check it with `jaxrot.errors.describe`. For
     gradients, allocate the neighbour list with enough head-room
-    (`Scene(capacity_multiplier=...)`) so that it cannot overflow.
+    (`Scene(capacity_multiplier=...)` or `simulate.grow_neighbors`) so that it
+    cannot overflow.
 
     Args:
       record_every: if given, also return a `Trajectory` of every
         `record_every`-th state (it must divide n_steps).
-      checkpoint: memory of reverse-mode differentiation. None keeps every
-        step's intermediates (fastest, memory ~ n_steps x per-step
-        intermediates); "step" recomputes each step's intermediates from the
-        stored state (memory ~ n_steps states, about 2x the forward work);
-        an int c stores one state every c steps and recomputes the steps of one
-        block at a time (memory ~ (n_steps/c + c) states, about 2x the
-        forward work; c ~ sqrt(n_steps) is the minimum). With `record_every`,
-        c must equal it.
+      checkpoint: memory of reverse-mode differentiation (results are the
+        same; S = one state, ~0.25 MB for 1000 spheres in float64; see
+        benchmarks/results/gradient_memory.md):
+        None keeps every step's intermediates (memory ~ n_steps x ~30 S,
+        and the slowest on CPU for long runs: the intermediates go to and
+        from main memory);
+        "step" recomputes each step from its stored state (memory
+        ~ n_steps S; about 2 forward runs of work plus the backward pass);
+        an int c stores one state every c steps and, while differentiating,
+        the intermediates of one block of c steps (memory
+        ~ (n_steps/c + 30 c) S);
+        a tuple (c_1, c_2, ..., c_k), each dividing the one before, nests
+        blocks: one state every c_1 steps, then within a block of c_1 one
+        every c_2 steps, ...; a last c_k = 1 recomputes each step. (c, 1)
+        with c ~ sqrt(n_steps) needs ~ 2 sqrt(n_steps) states for one more
+        forward run of work than "step": the least memory for long rollouts.
+        With `record_every`, c (or c_1) must equal it.
     Returns:
       The final state, and the `Trajectory` if `record_every` is given.
     """
@@ -225,14 +284,18 @@ def rollout(scene, state: State, params: ContactParams, n_steps: int, record_eve
     record = record_every is not None
     every = _check_every(n_steps, record_every) if record else None
     mode = None
-    if checkpoint == "step":
+    if isinstance(checkpoint, str) and checkpoint == "step":
         mode = "step"
+    elif isinstance(checkpoint, (tuple, list)):
+        levels = _check_levels(checkpoint, n_steps, every)
+        every, mode = levels[0], levels
     elif checkpoint is not None:
         block = _check_count(checkpoint, "checkpoint")
         if block == 0 or n_steps % block or (record and block != every):
             raise ValueError(
                 f"checkpoint = {checkpoint!r}: give None, 'step', or a block length that divides "
-                f"n_steps = {n_steps}" + (f" and equals record_every = {every}" if record else "") + "."
+                f"n_steps = {n_steps}" + (f" and equals record_every = {every}" if record else "")
+                + "; or a tuple of nested block lengths such as (100, 1)."
             )
         every, mode = block, "block"
     if every is None:
@@ -241,6 +304,27 @@ def rollout(scene, state: State, params: ContactParams, n_steps: int, record_eve
         every = n_steps
     state, frames = _scan(scene, state, params, n_steps // every, every, record, mode)
     return (state, frames) if record else state
+
+
+def _check_levels(checkpoint, n_steps, every):
+    """Nested block lengths (c_1, ..., c_k): whole numbers >= 1, each dividing the one before."""
+    levels = tuple(checkpoint)
+    fix = "give e.g. (100, 1) for blocks of 100 steps, each step recomputed while differentiating"
+    if not levels:
+        raise ValueError(f"checkpoint = {checkpoint!r} is empty; {fix}.")
+    for c in levels:
+        if isinstance(c, (bool, np.bool_)) or not isinstance(c, (int, np.integer)) or c < 1:
+            raise ValueError(f"checkpoint = {checkpoint!r}: every block length must be a whole number >= 1; {fix}.")
+    levels = tuple(int(c) for c in levels)
+    if n_steps % levels[0] or (every is not None and levels[0] != every):
+        need = f"divide n_steps = {n_steps}" + (f" and equal record_every = {every}" if every is not None else "")
+        raise ValueError(f"checkpoint = {checkpoint!r}: its first block length {levels[0]} must {need}.")
+    for outer, inner in zip(levels, levels[1:]):
+        if inner >= outer or outer % inner:
+            raise ValueError(
+                f"checkpoint = {checkpoint!r}: block length {inner} must be smaller than {outer} and divide it; {fix}."
+            )
+    return levels
 
 
 def _check_count(n, name):

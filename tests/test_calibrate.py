@@ -248,8 +248,10 @@ def test_windowed_fit_of_the_incline():
 K4 = 2e3
 T_C4 = math.pi * math.sqrt(0.5 * M / K4)  # sphere-sphere
 DT4 = T_C4 / 50
-SIDE4, SPACING4 = 6, 1.38  # 216 spheres, packing fraction 0.2
-N4, EVERY4 = 1000, 100  # 2.5 time units, ~5 collisions per sphere
+SIDE4 = 6  # 216 spheres
+SPACING4 = (math.pi / 6 / 0.3) ** (1 / 3)  # packing fraction 0.3
+N4, EVERY4 = 400, 50  # 0.4 time units, ~2 collisions per sphere: E_trans falls by half
+CAPACITY4 = 16  # neighbour slots per sphere, room for the collisions to come (jaxrot.run needs no more)
 TRUE4 = replace(jaxrot.params_from_restitution(0.8, T_C4, M, M), gamma_t=20.0, mu=0.3)
 
 
@@ -260,10 +262,13 @@ def gas_scene_and_state(params):
     rng = np.random.default_rng(4)
     v = rng.standard_normal((n, 3))
     v -= v.mean(axis=0)
-    scene = jaxrot.Scene(np.full(n, R), np.full(n, M), box=SIDE4 * SPACING4, dt=DT4, capacity_multiplier=2.0)
+    scene = jaxrot.Scene(np.full(n, R), np.full(n, M), box=SIDE4 * SPACING4, dt=DT4)
     state = scene.init(x, v, params=params)
-    # the lattice start has no neighbours within reach: allocate head-room for the collisions to come
-    return scene, jaxrot.simulate.grow_neighbors(scene, state, 24)
+    # the lattice start has few neighbours within reach: allocate head-room for the collisions to come
+    return scene, jaxrot.simulate.grow_neighbors(scene, state, CAPACITY4 - state.neighbors.idx.shape[1])
+
+
+GAS_SCENE, GAS_STATE = gas_scene_and_state(TRUE4)
 
 
 def kinetic_energies(final, traj):
@@ -273,21 +278,63 @@ def kinetic_energies(final, traj):
     return jnp.concatenate([trans, rot])
 
 
-@pytest.mark.slow  # > 6 min on the shared 2-core machine: run with -m slow
+def gas_data():
+    final, traj = jaxrot.run(GAS_SCENE, GAS_STATE, TRUE4, N4, record_every=EVERY4)
+    assert final.neighbors.idx.shape[1] == CAPACITY4  # the fit's rollouts cannot overflow at the truth
+    return traj, np.asarray(kinetic_energies(final, traj))
+
+
+def gas_residuals(observed, rel):
+    """Residuals relative to the observed energies (`rel` of each; E_rot starts at 0: floor 1e-3)."""
+    scale = rel * np.maximum(observed, 1e-3)
+    # checkpoint="step": per-step recomputation is faster than storing 400 steps' intermediates
+    return calibrate.observable_residuals(GAS_SCENE, GAS_STATE, N4, kinetic_energies, observed,
+                                          record_every=EVERY4, scale=scale, checkpoint="step")
+
+
 def test_mu_and_gamma_n_from_a_cooling_gas_of_216_spheres():
-    scene, state = gas_scene_and_state(TRUE4)
-    final, traj = jaxrot.run(scene, state, TRUE4, N4, record_every=EVERY4)
-    observed = np.asarray(kinetic_energies(final, traj))
-    stats = calibrate.slip_statistics(scene, traj, TRUE4)
-    print(f"\n  gas: E_trans {observed[0]:.3f} -> {observed[len(observed) // 2 - 1]:.3f}, E_rot -> {observed[-1]:.3f}; "
+    traj, observed = gas_data()
+    f = len(observed) // 2
+    stats = calibrate.slip_statistics(GAS_SCENE, traj, TRUE4)
+    print(f"\n  gas: E_trans {observed[0]:.3f} -> {observed[f - 1]:.3f}, E_rot -> {observed[-1]:.3f}; "
           f"sliding fraction {stats['sliding_fraction']:.2f} of {stats['contact_steps']} contact-steps")
-    assert observed[len(observed) // 2 - 1] < 0.8 * observed[0]  # the gas has cooled: collisions happened
-    residuals = calibrate.observable_residuals(scene, state, N4, kinetic_energies, observed,
-                                               record_every=EVERY4, scale=observed)
+    assert observed[f - 1] < 0.6 * observed[0]  # the gas has cooled: collisions happened
+    assert 0.2 < stats["sliding_fraction"] < 0.8  # sliding (mu) and sticking contacts both sampled
+    residuals = gas_residuals(observed, 1.0)
     guess = {"mu": 0.2, "gamma_n": 0.7 * float(TRUE4.gamma_n)}
-    result = calibrate.fit(calibrate.mean_squared(residuals), TRUE4, guess, loss_tol=1e-24, max_iter=60)
+    result = calibrate.fit(calibrate.mean_squared(residuals), TRUE4, guess)
     print(f"  fitted {result.params}, true mu 0.3, gamma_n {TRUE4.gamma_n:.5f} ({result.reason}, {result.n_iter} it.)")
-    assert_recovers(result, {"mu": 0.3, "gamma_n": float(TRUE4.gamma_n)}, rel=0.01)
+    assert result.converged
+    assert_recovers(result, {"mu": 0.3, "gamma_n": float(TRUE4.gamma_n)}, rel=1e-6)
+
+
+def test_cooling_gas_with_noise_within_three_sigma():
+    _, energies = gas_data()
+    observed = noisy(energies, 0.02, seed=5)
+    residuals = gas_residuals(observed, 0.02)  # in units of the noise
+    guess = {"mu": 0.2, "gamma_n": 0.7 * float(TRUE4.gamma_n)}
+    result = calibrate.fit(calibrate.mean_squared(residuals), TRUE4, guess)
+    unc = calibrate.gauss_newton_uncertainty(residuals, result, noise=1.0)
+    print(f"\n  gas with 2% noise on {len(observed)} energies: {result.params}, std {unc['std']} "
+          f"({result.reason}, {result.n_iter} it.)")
+    assert result.reason in ("loss_tol", "rtol", "gtol", "stalled")
+    for name, true in (("mu", 0.3), ("gamma_n", float(TRUE4.gamma_n))):
+        assert 0 < unc["std"][name] < 0.1 * true
+        assert abs(result.params[name] - true) < 3 * unc["std"][name]
+
+
+def test_history_records_the_loss_and_gradient_of_its_parameters():
+    """fit reuses the loss and gradient the line search computed at the accepted point: they
+    must be those of the recorded parameters (a closed-form loss, minimum at mu = 0.3, gamma_t = 5)."""
+    loss = lambda p: jnp.log(p.mu / 0.3) ** 2 + 0.1 * (p.gamma_t - 5.0) ** 2 + 0.05 * jnp.log(p.mu / 0.3) * (p.gamma_t - 5.0)
+    result = calibrate.fit(loss, TRUE3, {"mu": 0.1, "gamma_t": 9.0})
+    assert result.converged and result.n_iter >= 3
+    assert_recovers(result, {"mu": 0.3, "gamma_t": 5.0}, rel=1e-4)
+    for h in result.history:
+        p = replace(TRUE3, **h["params"])
+        assert h["loss"] == pytest.approx(float(loss(p)), rel=1e-9, abs=1e-14)
+        g = jax.grad(loss)(p)
+        assert h["grad"]["gamma_t"] == pytest.approx(float(g.gamma_t), rel=1e-6, abs=1e-9)
 
 
 # ---- bad input ------------------------------------------------------------------------

@@ -27,13 +27,31 @@ def _loss(gamma_n, checkpoint):
     return jnp.sum(final.v**2) + jnp.sum(final.omega**2)
 
 
-def test_checkpointing_gives_the_same_gradient():
-    grads = [jax.jit(jax.grad(lambda g: _loss(g, c)))(10.0) for c in (None, "step", 20)]
-    assert float(grads[0]) != 0.0
+CHECKPOINTS = (None, "step", 20, (100, 10, 1))
+
+
+def test_checkpointing_gives_the_same_gradient_and_less_memory():
+    compiled = [jax.jit(jax.grad(lambda g, c=c: _loss(g, c))).lower(10.0).compile() for c in CHECKPOINTS]
+    grads = [float(f(10.0)) for f in compiled]
+    assert grads[0] != 0.0
     np.testing.assert_allclose(grads[1:], grads[0], rtol=1e-12)
     h = 1e-5
     fd = (_loss(10.0 + h, None) - _loss(10.0 - h, None)) / (2 * h)
-    assert float(grads[0]) == pytest.approx(float(fd), rel=1e-6)
+    assert grads[0] == pytest.approx(float(fd), rel=1e-6)
+    # XLA's own account of the scratch memory of each compiled gradient (bytes): keeping
+    # every step's intermediates > one state per step > blocks of 20 > nested blocks, per-step recompute
+    temp = [f.memory_analysis().temp_size_in_bytes for f in compiled]
+    assert temp[0] > 2 * temp[1] > 0
+    assert temp[1] > 2 * temp[3] and temp[2] > temp[3]
+    assert temp[3] < 0.1 * temp[0]
+
+
+def test_nested_checkpointing_records_the_same_frames():
+    a, traj_a = jaxrot.rollout(SCENE, STATE, PARAMS, 400, record_every=40)
+    b, traj_b = jaxrot.rollout(SCENE, STATE, PARAMS, 400, record_every=40, checkpoint=(40, 8, 1))
+    np.testing.assert_array_equal(np.asarray(a.v), np.asarray(b.v))
+    np.testing.assert_array_equal(np.asarray(traj_a.x), np.asarray(traj_b.x))
+    assert len(traj_b) == 10
 
 
 @pytest.mark.parametrize(
@@ -42,6 +60,12 @@ def test_checkpointing_gives_the_same_gradient():
         (dict(checkpoint=30), r"checkpoint = 30: give None, 'step', or a block length that divides n_steps = 400"),
         (dict(checkpoint=20, record_every=40), "and equals record_every = 40"),
         (dict(checkpoint="chunk"), "checkpoint = 'chunk'"),
+        (dict(checkpoint=()), r"checkpoint = \(\) is empty; give e.g. \(100, 1\)"),
+        (dict(checkpoint=(100, 30)), r"block length 30 must be smaller than 100 and divide it"),
+        (dict(checkpoint=(100, 200)), r"block length 200 must be smaller than 100"),
+        (dict(checkpoint=(100, 0)), r"checkpoint = \(100, 0\): every block length must be a whole number >= 1"),
+        (dict(checkpoint=(30, 1)), r"its first block length 30 must divide n_steps = 400"),
+        (dict(checkpoint=(20, 1), record_every=40), r"first block length 20 must divide n_steps = 400 and equal record_every = 40"),
     ],
 )
 def test_bad_checkpoint(kw, match):
