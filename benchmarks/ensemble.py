@@ -9,7 +9,7 @@ What it measures
     k_n = 1e5, gamma_n = 5, dt = t_c/50, skin 0.1; float64.
 
     Variants, each advancing all 64 members by n steps from the same states:
-      batched  `jaxrot.ensemble.run` (one rebuild decision for the batch)
+      batched  `jaxrot.ensemble.run` (vmapped forces, each member rebuilds its list when it needs to)
       naive    `jax.jit(jax.vmap(lambda s, p: jaxrot.rollout(scene, s, p, n)))`
       loop     a Python loop of `jaxrot.run(scene, member_state, member_params, n)`
       lammps   the peer `benchmarks/peer/lammps_peer.py` (pair_style gran/hooke,
@@ -61,9 +61,10 @@ def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="8 members of 250 spheres, 2 rounds")
     ap.add_argument("--members", type=int, default=64)
-    ap.add_argument("--steps", type=int, default=100, help="steps per timing of batched and loop")
+    ap.add_argument("--steps", type=int, default=1000, help="steps per timing of batched and loop")
     ap.add_argument("--naive-steps", type=int, default=20, help="steps per timing of the naive vmap")
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--extra-capacity", type=int, default=8, help="neighbour slots of head-room per sphere")
     ap.add_argument("--lammps-members", type=int, default=4)
     ap.add_argument("--lammps-steps", type=int, default=1000)
     ap.add_argument("--lammps-threads", type=int, default=2)
@@ -115,8 +116,12 @@ def benchmark(args):
     n_cells, n_spheres = (7, 1000) if not args.quick else (4, 250)
     scene, params, members, box = make_members(args.members, n_cells, n_spheres)
     B, n, n_naive = args.members, args.steps, args.naive_steps
-    singles = [scene.init(m["x"], m["v"], m["omega"], params=ensemble.member(params, i)) for i, m in enumerate(members)]
-    states = ensemble.stack_states(scene, singles)
+    inits = [scene.init(m["x"], m["v"], m["omega"], params=ensemble.member(params, i)) for i, m in enumerate(members)]
+    # Head-room so that no variant overflows its neighbour list within the timed steps (an
+    # overflow recomputes a chunk, which would time the recovery rather than the stepping);
+    # the loop steps the very same member states, with the same capacity.
+    states = ensemble.stack_states(scene, inits, extra_capacity=args.extra_capacity)
+    singles = [ensemble.member(states, i) for i in range(B)]
     full_params = jax.tree_util.tree_map(lambda p: jnp.broadcast_to(p, (B,)), params)
     naive = jax.jit(jax.vmap(lambda s, p: jaxrot.rollout(scene, s, p, n_naive)))
 
@@ -172,7 +177,7 @@ def benchmark(args):
     return dict(
         members=B, spheres=n_spheres, steps=n, naive_steps=n_naive, rounds=args.rounds, dt=scene.dt,
         lammps_members=args.lammps_members, lammps_steps=args.lammps_steps, lammps_threads=args.lammps_threads,
-        capacity=int(states.neighbors.idx.shape[-1]), contacts_per_sphere=contacts, max_dx_batched_loop=dx,
+        capacity=int(states.neighbors.idx.shape[-1]), extra_capacity=args.extra_capacity, contacts_per_sphere=contacts, max_dx_batched_loop=dx,
         first_call_s=first_call, member_steps_per_s=rates, ratio_to_loop=ratios,
         median_member_steps_per_s={k: statistics.median(v) for k, v in rates.items()},
         median_ratio_to_loop={k: statistics.median(v) for k, v in ratios.items()},
@@ -187,7 +192,7 @@ def mu_sweep(out_png):
     radius, mass, e, t_c = 0.5, 1.0, 0.8, 0.01
     mu = np.linspace(0.0, 0.5, 41)
     # gamma_t large enough that a sticking contact stops slipping early in the contact
-    params = jaxrot.params_from_restitution(e, t_c, mass, gamma_t=1000.0, mu=jnp.asarray(mu))
+    params = jaxrot.params_from_restitution(e, t_c, mass, gamma_t=900.0, mu=jnp.asarray(mu))  # below the chatter limit at this dt
     floor = jaxrot.Plane(point=(0, 0, 0), normal=(0, 0, 1))
     scene = jaxrot.Scene([radius], [mass], walls=[floor], dt=t_c / 50, clamp_normal=True)
     v_t, v_n = 1.0, 1.0
@@ -247,9 +252,11 @@ random vacancies and velocities per member, v ~ N(0, 0.05), omega ~ N(0, 0.1)), 
 gamma_t 2..8 across members, k_n = 1e5, gamma_n = 5, dt = t_c/50 = {b['dt']:.3g}, skin 0.1, float64;
 {b['contacts_per_sphere']:.2f} contacts per sphere, neighbour-list capacity {b['capacity']}.
 
-Steps per timing: batched and loop {b['steps']} steps of every member, naive vmap {b['naive_steps']}
-(it is slow); **not the 1,000 steps of the issue**, to fit {b['rounds']} interleaved rounds on this
-machine. LAMMPS (gran/hooke, {b['lammps_threads']} OpenMP threads, one member after another):
+Steps per timing: batched and loop {b['steps']} steps of every member{' (the issue asks for 1,000)' if b['steps'] != 1000 else ''},
+naive vmap {b['naive_steps']} (it is slow); {b['rounds']} interleaved rounds. All members start with
+{b.get('extra_capacity', 0)} slots of head-room in their neighbour lists (`stack_states(..., extra_capacity)`),
+so no variant overflows and recomputes during the timed steps; the loop steps the same member states.
+LAMMPS (gran/hooke, {b['lammps_threads']} OpenMP threads, one member after another):
 {b['lammps_members']} members of {b['lammps_steps']} steps each per round, extrapolated to all members
 (its rate is per member-step and independent of the member count). Ratio = median over rounds of
 (variant rate / loop rate in the same round), [min–max]. Batched and loop agree: max |x_batched −
@@ -259,7 +266,7 @@ x_loop| = {b['max_dx_batched_loop']:.1e} after the first call.
 |---|---:|---:|---:|---:|
 {rows}
 
-- batched: `jaxrot.ensemble.run`, one neighbour-list rebuild decision for the batch.
+- batched: `jaxrot.ensemble.run`: vmapped forces; each member rebuilds its neighbour list when it needs to (a loop of unbatched conds).
 - naive: `jax.jit(jax.vmap(lambda s, p: jaxrot.rollout(scene, s, p, n)))`; the batched predicate
   makes jax-md's conditional rebuild run on every step.
 - loop: `jaxrot.run` on each member in turn.
@@ -271,7 +278,7 @@ LAMMPS {b['members'] * 1000 / med['lammps']:.0f} s.
 
 ## mu sweep (README figure)
 
-One sphere (R = 0.5, m = 1) hits a floor at 45° (v_t = v_n = 1), e = 0.8, t_c = 0.01, gamma_t = 1000,
+One sphere (R = 0.5, m = 1) hits a floor at 45° (v_t = v_n = 1), e = 0.8, t_c = 0.01, gamma_t = 900,
 clamped normal force; 41 members with mu in [0, 0.5] in one `ensemble.run` of 300 steps.
 Sliding regime (mu < 0.12): max |R omega / v_t − 5/2 mu (1 + e') v_n / v_t| = {s['max_dev_sliding']:.1e};
 at mu = 0.5: R omega / v_t = {s['spin_at_mu_max']:.4f} (rolling 5/7 = {5 / 7:.4f}). Plot: `ensemble_mu_sweep.png`.

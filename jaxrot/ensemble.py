@@ -10,13 +10,17 @@ set are B initial conditions.
 
 Why not just `jax.vmap(jaxrot.make_step(scene))`: the neighbour list decides
 with a `lax.cond` whether to rebuild, and under `vmap` a batched predicate
-turns that cond into a select that evaluates the rebuild on every step. Here
-the decision is taken once for the whole batch, outside the `vmap`: if any
-member needs a rebuild, every member rebuilds (a rebuild is never wrong, only
-work), otherwise none does. All members share one neighbour-list capacity (a
-static shape); `run` grows it for all when any member overflows.
+turns that cond into a select that evaluates the rebuild on every step (and
+rebuilding every member whenever any one needs it, the next obvious fix,
+rebuilds B times as often). Here the forces and the integration are vmapped,
+but the rebuilds run in a loop over the members, each behind its own
+unbatched `lax.cond`: a member rebuilds exactly when it would alone. All
+members share one neighbour-list capacity (a static shape); `run` grows it for
+all when any member overflows. Members are stepped in groups (`group_size`):
+vmapped within a group, one group after another, so that a group's arrays stay
+in cache on a CPU; on a GPU one group of all members fills the device.
 
-- `rollout(scene, states, params, n_steps)`: pure `lax.scan`, differentiable.
+- `rollout(scene, states, params, n_steps)`: pure `lax.scan`s, differentiable.
 - `run(scene, states, params, n_steps)`: host driver with overflow recovery.
 - `shard(states, params)`: place the batch axis over devices (a 1-D mesh "batch").
 """
@@ -73,21 +77,23 @@ def member(tree, i):
 # ---- shared neighbour lists ---------------------------------------------------
 
 
-def _shared_neighbors(scene, x, extra_capacity=0):
+def _shared_neighbors(scene, x, extra_capacity=0, also_at=None):
     """Neighbour lists for the members' positions x (B, N, 3), all with one capacity.
 
     The lists share one cell-list domain that covers all members (so their
     static parts agree); each member's own needs (neighbours per sphere,
-    spheres per cell, plus `extra_capacity`) are measured on it, and every
-    member's list is rebuilt with the largest.
+    spheres per cell, plus `extra_capacity`) are measured on it, and on the
+    positions `also_at` (B, N, 3) if given (where a chunk overflowed), and
+    every member's list is rebuilt at x with the largest.
     """
     x = np.asarray(x)
+    measured = x if also_at is None else np.concatenate([x, np.asarray(also_at)])
     # Two corners of the members' bounding box fix the domain; allocating on them
     # (not on all B N positions, whose cells would overflow a dense list) registers it.
-    corners = jnp.asarray(np.stack([x.min(axis=(0, 1)), x.max(axis=(0, 1))]))
+    corners = jnp.asarray(np.stack([measured.min(axis=(0, 1)), measured.max(axis=(0, 1))]))
     template = scene.allocate_neighbors(corners)
     fns = scene.neighbor_fn(corners)
-    own = [fns.allocate(jnp.asarray(xm), extra_capacity=extra_capacity) for xm in x]
+    own = [fns.allocate(jnp.asarray(xm), extra_capacity=extra_capacity) for xm in measured]
     cell_capacity = template.cell_list_capacity and max(nb.cell_list_capacity for nb in own)
     template = dataclasses.replace(
         template, max_occupancy=max(nb.max_occupancy for nb in own), cell_list_capacity=cell_capacity
@@ -179,20 +185,37 @@ def _broadcast(states, params):
 # ---- the batched step and scan ------------------------------------------------
 
 
+def _rebuild_members(scene, neighbors, x, need):
+    """Every member's list, rebuilt at x where need (B,) is true, kept where it is false.
+
+    A loop over the members, each with its own `lax.cond` on an unbatched
+    predicate: a member pays for a rebuild only when its own spheres have
+    moved far enough, exactly as it would alone (rebuilding all members
+    whenever any needs it rebuilds B times as often, and a batched cond
+    rebuilds all on every step).
+    """
+
+    def one(i, lists):
+        def rebuild(lists):
+            new = rebuild_neighbors(scene, member(lists, i), x[i])
+            return jax.tree_util.tree_map(lambda a, b: a.at[i].set(b), lists, new)
+
+        return jax.lax.cond(need[i], rebuild, lambda lists: lists, lists)
+
+    return jax.lax.cond(
+        jnp.any(need), lambda: jax.lax.fori_loop(0, x.shape[0], one, neighbors), lambda: neighbors
+    )
+
+
 def _batched_step(scene, states, params):
-    """One step of every member, with one rebuild decision for the batch.
+    """One step of every member; each member's neighbour list is rebuilt when it needs it.
 
     Like `jaxrot.rollout`'s step, a member whose step raises a flag keeps its
     old state and records the flag.
     """
     half = jax.vmap(lambda s: kick_drift(scene, s))(states)
-    need = jnp.any(jax.vmap(lambda nb, x: needs_rebuild(scene, nb, x))(states.neighbors, half.x))
-    # An unbatched predicate: this cond stays a real branch, and most steps skip the rebuild.
-    neighbors = jax.lax.cond(
-        need,
-        lambda: jax.vmap(lambda nb, x: rebuild_neighbors(scene, nb, x))(states.neighbors, half.x),
-        lambda: states.neighbors,
-    )
+    need = jax.vmap(lambda nb, x: needs_rebuild(scene, nb, x))(states.neighbors, half.x)
+    neighbors = _rebuild_members(scene, states.neighbors, half.x, need)
 
     def finish(old, h, nb, p):
         new = finish_step(scene, old, h, nb, p)
@@ -202,8 +225,8 @@ def _batched_step(scene, states, params):
     return jax.vmap(finish)(states, half, neighbors, params)
 
 
-def _scan(scene, states, params, n_frames, every, record):
-    """n_frames blocks of `every` batched steps; frames (B, F, ...) after each block if `record`."""
+def _scan_vmapped(scene, states, params, n_frames, every, record):
+    """n_frames blocks of `every` steps of all members at once (vmapped); frames (B, F, ...) if `record`."""
 
     def inner(s, _):
         return _batched_step(scene, s, params), None
@@ -218,14 +241,56 @@ def _scan(scene, states, params, n_frames, every, record):
     return states, frames
 
 
-def rollout(scene, states: State, params: ContactParams, n_steps: int, record_every=None):
-    """`n_steps` steps of every member as one `lax.scan`: pure, jit-able, differentiable.
+def default_group_size(n_members):
+    """How many members `rollout` and `run` step together by default: 1 on a CPU, all elsewhere.
+
+    On a CPU one member's arrays stay in cache through its steps and a loop
+    over members beats stepping all of them at once (measured in
+    benchmarks/results/ensemble.md); a GPU needs the whole batch to fill it.
+    """
+    return 1 if jax.default_backend() == "cpu" else n_members
+
+
+def _check_group_size(group_size, b):
+    if group_size is None:
+        return default_group_size(b)
+    if isinstance(group_size, bool) or not isinstance(group_size, (int, np.integer)) or group_size < 1:
+        raise ValueError(f"group_size = {group_size!r}; give a whole number of members >= 1, or None for the default.")
+    if b % group_size:
+        raise ValueError(
+            f"group_size = {group_size} does not divide the {b} members; use a divisor of {b} "
+            f"(e.g. {max(d for d in range(1, group_size + 1) if b % d == 0)}) or None for the default."
+        )
+    return int(group_size)
+
+
+def _scan(scene, states, params, n_frames, every, record, group_size):
+    """The members' steps, in groups of `group_size`: a `lax.map` over groups, each group vmapped.
+
+    The members are independent, so each group runs all its steps before the
+    next group starts; the result does not depend on the grouping.
+    """
+    b = states.x.shape[0]
+    if group_size == b:
+        return _scan_vmapped(scene, states, params, n_frames, every, record)
+    grouped = jax.tree_util.tree_map(lambda a: a.reshape((b // group_size, group_size) + a.shape[1:]), (states, params))
+    states, frames = jax.lax.map(
+        lambda group: _scan_vmapped(scene, group[0], group[1], n_frames, every, record), grouped
+    )
+    return jax.tree_util.tree_map(lambda a: a.reshape((b,) + a.shape[2:]), (states, frames))
+
+
+def rollout(scene, states: State, params: ContactParams, n_steps: int, record_every=None, group_size=None):
+    """`n_steps` steps of every member as `lax.scan`s: pure, jit-able, differentiable.
 
     Args:
       states: a batched State (B members, `stack_states`) or one State shared by all.
       params: ContactParams with (B,) leaves, scalars, or a mix.
       record_every: if given, also return a `Trajectory` with leaves (B, F, ...),
         every `record_every`-th state of each member.
+      group_size: members stepped together (vmapped); groups run one after
+        another (`lax.map`). A divisor of B; None: `default_group_size(B)`
+        (1 on a CPU, B elsewhere). Results do not depend on it.
     Returns:
       The batched final state (and the Trajectory). As in `jaxrot.rollout`, a
       member that raises a flag stops changing and `state.error[i]` says why.
@@ -235,12 +300,13 @@ def rollout(scene, states: State, params: ContactParams, n_steps: int, record_ev
     has leaves (B,), member i's gradient in entry i.
     """
     n_steps = _check_count(n_steps, "n_steps")
-    states, params, _ = _broadcast(states, params)
+    states, params, b = _broadcast(states, params)
+    group_size = _check_group_size(group_size, b)
     record = record_every is not None
     every = _check_every(n_steps, record_every) if record else n_steps
     if every == 0:
         return states
-    states, frames = _scan(scene, states, params, n_steps // every, every, record)
+    states, frames = _scan(scene, states, params, n_steps // every, every, record, group_size)
     return (states, frames) if record else states
 
 
@@ -256,10 +322,29 @@ def _to_host(tree):
     return jax.tree_util.tree_map(np.asarray, tree)
 
 
-def _compiled_scan(scene, n_frames, every):
-    key = ("ensemble_scan", n_frames, every)
+def _batch_mesh(states):
+    """The mesh whose "batch" axis the members are split over (`shard`), or None."""
+    sharding = states.x.sharding
+    if isinstance(sharding, NamedSharding) and sharding.spec and sharding.spec[0] == "batch":
+        if sharding.mesh.size > 1:
+            return sharding.mesh
+    return None
+
+
+def _compiled_scan(scene, n_frames, every, group_size, mesh=None):
+    """The jitted scan of `run`; with a mesh, each device runs its own members (`shard_map`):
+    the members are independent, so the devices never wait for each other within a chunk."""
+    key = ("ensemble_scan", n_frames, every, group_size, mesh)
     if key not in scene._compiled:
-        scene._compiled[key] = jax.jit(lambda s, p: _scan(scene, s, p, n_frames, every, True))
+        scan = lambda s, p: _scan(scene, s, p, n_frames, every, True, group_size)  # noqa: E731
+        if mesh is not None:
+            batch = PartitionSpec("batch")
+            # check_vma=False: loop carries start as constants shared by the devices and
+            # become per-device values; every member is local, so nothing is mixed across devices
+            scan = jax.shard_map(
+                scan, mesh=mesh, in_specs=(batch, batch), out_specs=(batch, batch), check_vma=False
+            )
+        scene._compiled[key] = jax.jit(scan)
     return scene._compiled[key]
 
 
@@ -283,16 +368,25 @@ def _check_members(scene, states, params):
             raise ValueError(f"member {i}: {e}") from None
 
 
-def _grow(states, scene, extra_capacity):
-    """Every member's neighbour list reallocated with `extra_capacity` more slots, history remapped."""
-    neighbors = _shared_neighbors(scene, _to_host(states.x), extra_capacity)
+def _grow(states, scene, extra_capacity, overflowed_at):
+    """Every member's neighbour list reallocated with `extra_capacity` more slots, history remapped.
+
+    The capacity is measured at the chunk's start and at `overflowed_at`,
+    the members' positions where the chunk stopped (each member's last good
+    state): one growth then covers what the chunk needs, instead of one
+    recomputed chunk per member that overflows.
+    """
+    neighbors = _shared_neighbors(scene, _to_host(states.x), extra_capacity, also_at=_to_host(overflowed_at))
     sharding = states.x.sharding
     if isinstance(sharding, NamedSharding):  # keep the members on their devices
         neighbors = jax.device_put(neighbors, NamedSharding(sharding.mesh, PartitionSpec(sharding.spec[0])))
     return _with_neighbors(states, neighbors)
 
 
-def run(scene, states: State, params: ContactParams, n_steps: int, record_every=None, chunk_steps: int = 1000):
+def run(
+    scene, states: State, params: ContactParams, n_steps: int, record_every=None, chunk_steps: int = 1000,
+    group_size=None,
+):
     """Advance every member by `n_steps`, safely; the ensemble version of `jaxrot.run`.
 
     The steps run as jitted chunks of about `chunk_steps`. After each chunk the
@@ -306,6 +400,8 @@ def run(scene, states: State, params: ContactParams, n_steps: int, record_every=
       states, params: as for `rollout`; sharded inputs (`shard`) stay sharded.
       record_every: if given, also return a `Trajectory` (numpy leaves of
         shape (B, F, ...)) of every `record_every`-th state.
+      group_size: as for `rollout`, per device when sharded (a divisor of
+        the members each device holds).
     Returns:
       The batched final state, or (state, trajectory) with `record_every`.
     """
@@ -315,16 +411,19 @@ def run(scene, states: State, params: ContactParams, n_steps: int, record_every=
     chunk_steps = _check_count(chunk_steps, "chunk_steps")
     if chunk_steps == 0:
         raise ValueError("chunk_steps must be > 0.")
+    mesh = _batch_mesh(states)
+    local = states.x.shape[0] // (mesh.size if mesh is not None else 1)  # members per device
+    group_size = _check_group_size(default_group_size(local) if group_size is None else group_size, local)
     every = _check_every(n_steps, record_every) if record_every is not None else None
 
     frames, done, extra = [], 0, 0
     while done < n_steps:
         n_frames, step_len = _chunk(n_steps, done, chunk_steps, every)
-        new_states, chunk_frames = _compiled_scan(scene, n_frames, step_len)(states, params)
+        new_states, chunk_frames = _compiled_scan(scene, n_frames, step_len, group_size, mesh)(states, params)
         member_errors = _to_host(new_states.error)
         if np.any(member_errors & errors.NEIGHBOR_OVERFLOW):
             extra = _more_head_room(extra, states.neighbors.idx.shape[-1])
-            states = _grow(states, scene, extra)
+            states = _grow(states, scene, extra, new_states.x)
             continue
         if np.any(member_errors):
             trajectory = _concatenate_frames(frames) if frames else None
@@ -353,8 +452,9 @@ def shard(states: State, params: ContactParams, devices=None):
     The devices form a 1-D `Mesh` with axis "batch"; every leaf is placed with
     `NamedSharding(mesh, PartitionSpec("batch"))`, i.e. member i lives on one
     device with all its spheres. Unbatched inputs are broadcast to B members
-    first. `rollout` and `run` then compute each member where it lives (the
-    only cross-device traffic is the batch-wide rebuild decision, one bool per step).
+    first. `rollout` and `run` then compute each member where it lives; `run`
+    maps its chunks over the devices (`jax.shard_map`), so no data crosses
+    between devices within a chunk.
 
     With several hosts, call `jax.distributed.initialize()` first and build the
     same full batch on every host: each host places only its own devices' members.

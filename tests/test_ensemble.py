@@ -33,7 +33,7 @@ def positions(gap, far=3.0):
 
 # jitted once at module level, so that repeated calls with equal shapes share one compilation
 rollout = jax.jit(jaxrot.rollout, static_argnums=(0, 3), static_argnames="record_every")
-ensemble_rollout = jax.jit(ensemble.rollout, static_argnums=(0, 3), static_argnames="record_every")
+ensemble_rollout = jax.jit(ensemble.rollout, static_argnums=(0, 3), static_argnames=("record_every", "group_size"))
 
 MEMBERS = [SCENE.init(positions(g), V, params=ensemble.member(PARAMS, i)) for i, g in enumerate(GAPS)]
 STATES = ensemble.stack_states(SCENE, MEMBERS)
@@ -70,6 +70,29 @@ def test_rollout_sweep_of_params_from_one_state():
         assert_states_close(out, i, single)
         np.testing.assert_allclose(traj.v[i], single_traj.v, rtol=0, atol=1e-12)
     assert np.ptp(np.asarray(out.omega[:, 0, 2])) > 1e-3  # mu and gamma_t matter
+
+
+@pytest.mark.parametrize("group_size", [2, 4], ids=["groups of 2", "one group of all (vmapped)"])
+def test_grouping_does_not_change_the_result(group_size):
+    """Members stepped one at a time (the CPU default), in groups, or all vmapped at once agree."""
+    one_at_a_time = ensemble_rollout(SCENE, STATES, PARAMS, N_STEPS, group_size=1)
+    grouped = ensemble_rollout(SCENE, STATES, PARAMS, N_STEPS, group_size=group_size)
+    for i, member in enumerate(MEMBERS):
+        assert_states_close(grouped, i, ensemble.member(one_at_a_time, i))
+    assert ensemble.default_group_size(4) == (1 if jax.default_backend() == "cpu" else 4)
+
+
+@pytest.mark.parametrize(
+    "group_size, match",
+    [(3, r"group_size = 3 does not divide the 4 members; use a divisor of 4 \(e.g. 2\)"),
+     (0, r"group_size = 0; give a whole number of members >= 1"),
+     (1.5, r"group_size = 1.5; give a whole number")],
+)
+def test_bad_group_size(group_size, match):
+    with pytest.raises(ValueError, match=match):
+        ensemble.rollout(SCENE, STATES, PARAMS, 10, group_size=group_size)
+    with pytest.raises(ValueError, match=match):
+        ensemble.run(SCENE, STATES, PARAMS, 10, group_size=group_size)
 
 
 def test_overflow_in_one_member_grows_the_capacity_for_all():
