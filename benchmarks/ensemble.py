@@ -266,7 +266,8 @@ x_loop| = {b['max_dx_batched_loop']:.1e} after the first call.
 |---|---:|---:|---:|---:|
 {rows}
 
-- batched: `jaxrot.ensemble.run`: vmapped forces; each member rebuilds its neighbour list when it needs to (a loop of unbatched conds).
+- batched: `jaxrot.ensemble.run` with its CPU default `group_size=1`: one compiled program steps the members
+  one after another (`lax.map`), each rebuilding its neighbour list exactly when it needs to.
 - naive: `jax.jit(jax.vmap(lambda s, p: jaxrot.rollout(scene, s, p, n)))`; the batched predicate
   makes jax-md's conditional rebuild run on every step.
 - loop: `jaxrot.run` on each member in turn.

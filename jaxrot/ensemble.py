@@ -244,9 +244,10 @@ def _scan_vmapped(scene, states, params, n_frames, every, record):
 def default_group_size(n_members):
     """How many members `rollout` and `run` step together by default: 1 on a CPU, all elsewhere.
 
-    On a CPU one member's arrays stay in cache through its steps and a loop
-    over members beats stepping all of them at once (measured in
-    benchmarks/results/ensemble.md); a GPU needs the whole batch to fill it.
+    On a CPU one member's arrays stay in cache through its steps, and a loop
+    over members beats stepping all of them at once: 64 members of 1,000
+    spheres ran 1.23x as fast as a Python loop of `jaxrot.run` this way
+    (benchmarks/results/ensemble.md). A GPU needs the whole batch to fill it.
     """
     return 1 if jax.default_backend() == "cpu" else n_members
 
