@@ -36,7 +36,7 @@ from jaxrot import errors
 from jaxrot.errors import SimulationError
 from jaxrot.simulate import (
     Trajectory, _check_count, _check_every, _chunk, _more_head_room, _remap_history,
-    finish_step, kick_drift, needs_rebuild, rebuild_neighbors,
+    finish_step, keep_if_flagged, kick_drift, needs_rebuild, rebuild_neighbors,
 )
 from jaxrot.state import ContactParams, State
 
@@ -218,9 +218,7 @@ def _batched_step(scene, states, params):
     neighbors = _rebuild_members(scene, states.neighbors, half.x, need)
 
     def finish(old, h, nb, p):
-        new = finish_step(scene, old, h, nb, p)
-        kept = jax.tree_util.tree_map(lambda a, b: jnp.where(new.error == 0, a, b), new, old)
-        return kept.replace(error=new.error)
+        return keep_if_flagged(finish_step(scene, old, h, nb, p), old)
 
     return jax.vmap(finish)(states, half, neighbors, params)
 

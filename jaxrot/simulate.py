@@ -132,12 +132,15 @@ def make_step(scene):
     return scene._compiled["step"]
 
 
+def keep_if_flagged(new: State, old: State) -> State:
+    """`new`, or `old` with new's error flags if a flag is set: a flagged run stops changing."""
+    kept = jax.tree_util.tree_map(lambda a, b: jnp.where(new.error == 0, a, b), new, old)
+    return kept.replace(error=new.error)
+
+
 def _guarded_step(scene, state, params):
     """One step that keeps the old state (and records the new flags) once any flag is set."""
-    new = _step(scene, state, params)
-    ok = new.error == 0
-    kept = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, state)
-    return kept.replace(error=new.error)
+    return keep_if_flagged(_step(scene, state, params), state)
 
 
 @jax.tree_util.register_dataclass
@@ -184,10 +187,7 @@ def _differentiable_step(scene, params, remat):
     """
 
     def physics(state, half, neighbors):
-        new = finish_step(scene, state, half, neighbors, params)
-        ok = new.error == 0
-        kept = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, state)
-        return kept.replace(error=new.error)
+        return keep_if_flagged(finish_step(scene, state, half, neighbors, params), state)
 
     if remat:
         physics = jax.checkpoint(physics)
@@ -340,11 +340,6 @@ def _check_every(n_steps, record_every):
     return every
 
 
-def _keep_if_flagged(new, old):
-    kept = jax.tree_util.tree_map(lambda a, b: jnp.where(new.error == 0, a, b), new, old)
-    return kept.replace(error=new.error)
-
-
 def _advance(scene, state, params, n_steps):
     """`n_steps` guarded steps, forward only, with the rebuilds outside the hot loop.
 
@@ -359,7 +354,7 @@ def _advance(scene, state, params, n_steps):
     def step_with(s, rebuild):
         half = kick_drift(scene, s)
         neighbors = rebuild_neighbors(scene, s.neighbors, half.x) if rebuild else s.neighbors
-        return _keep_if_flagged(finish_step(scene, s, half, neighbors, params), s)
+        return keep_if_flagged(finish_step(scene, s, half, neighbors, params), s)
 
     def list_still_valid(c):
         s, left = c
