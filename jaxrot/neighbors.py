@@ -6,7 +6,8 @@ list, whose jax-md form computes the distances of all 27 C candidates of every
 sphere twice on (N, 27 C, 3) arrays and compacts them with a scatter, and so
 costs 8-10 force evaluations. Here the distances are computed once, component
 by component on (N, 27 C) arrays, and the kept candidates are compacted with a
-binary search on their running count instead of a scatter. The result is the
+running count and one scatter, loop-free so that the rebuild can sit in the
+step's `lax.cond` at no cost while it is not taken. The result is the
 same list, slot for slot (same candidate order as jax-md), in the same
 `NeighborList` with the same overflow flags, so everything downstream is
 unchanged.
@@ -42,24 +43,19 @@ def _compact(keep, candidates, capacity, empty):
     """The kept candidates of each row moved to its front, in order: (N, capacity), padded with
     `empty`; and the number kept per row (N,).
 
-    One pass over the candidate columns that writes each kept one into the
-    row's next free slot: element-wise work on contiguous (N,) columns (a
-    cumulative sum and a scatter, the obvious way, are each several times
-    slower on the CPU). A rolled loop, so the compiled code stays small.
+    A running count gives each kept candidate its slot, and one scatter
+    writes them; the candidates that do not fit go to a spare column that is
+    cut off. Loop-free on purpose: a `lax.cond` whose branch holds a loop
+    costs 2-3x a whole step on every step under XLA on the CPU, even when the
+    branch is not taken (benchmarks/results/profile_neighbor_update.md),
+    whereas this compaction costs nothing until it runs.
     """
     n = keep.shape[0]
-    keep_t, candidates_t = keep.T, candidates.T  # (M, N): each column contiguous
-    slots = jnp.arange(capacity, dtype=jnp.int32)[:, None]
-
-    def column(m, carry):
-        out, count = carry
-        kept = keep_t[m][None, :]
-        out = jnp.where(kept & (slots == count), candidates_t[m][None, :], out)
-        return out, count + kept
-
-    start = (jnp.full((capacity, n), empty, candidates.dtype), jnp.zeros((1, n), jnp.int32))
-    out, count = jax.lax.fori_loop(0, keep.shape[1], column, start)
-    return out.T, count[0]
+    count = jnp.cumsum(keep.astype(jnp.int32), axis=1)  # (N, M): slot + 1 of each kept candidate
+    slot = jnp.where(keep & (count <= capacity), count - 1, capacity)
+    out = jnp.full((n, capacity + 1), empty, candidates.dtype)
+    out = out.at[jnp.arange(n)[:, None], slot].set(candidates)
+    return out[:, :capacity], count[:, -1]
 
 
 def rebuild_dense(neighbors: partition.NeighborList, x, box, reach):

@@ -340,48 +340,12 @@ def _check_every(n_steps, record_every):
     return every
 
 
-def _advance(scene, state, params, n_steps):
-    """`n_steps` guarded steps, forward only, with the rebuilds outside the hot loop.
-
-    The same steps as `rollout`'s, bit for bit, arranged differently: an inner
-    `while_loop` runs steps with the list as it is until a sphere would have
-    moved skin/2, then one step rebuilds it. (A `lax.cond` holding the rebuild
-    in every step costs far more than the rare rebuilds themselves: on 32k
-    spheres it tripled a step, benchmarks/results/profile_neighbor_update.md.)
-    Not reverse-differentiable (while loops); `rollout` is.
-    """
-
-    def step_with(s, rebuild):
-        half = kick_drift(scene, s)
-        neighbors = rebuild_neighbors(scene, s.neighbors, half.x) if rebuild else s.neighbors
-        return keep_if_flagged(finish_step(scene, s, half, neighbors, params), s)
-
-    def list_still_valid(c):
-        s, left = c
-        return (left > 0) & ~needs_rebuild(scene, s.neighbors, kick_drift(scene, s).x)
-
-    def until_a_rebuild(c):
-        s, left = jax.lax.while_loop(list_still_valid, lambda c: (step_with(c[0], False), c[1] - 1), c)
-        return jax.lax.cond(left > 0, lambda: (step_with(s, True), left - 1), lambda: (s, left))
-
-    state, _ = jax.lax.while_loop(lambda c: c[1] > 0, until_a_rebuild, (state, jnp.int32(n_steps)))
-    return state
-
-
-def _run_scan(scene, state, params, n_frames, every):
-    """`run`'s chunk: n_frames blocks of `every` steps (`_advance`), a frame after each."""
-
-    def outer(s, _):
-        s = _advance(scene, s, params, every)
-        return s, Trajectory.of(s)
-
-    return jax.lax.scan(outer, state, None, length=n_frames)
-
-
 def _compiled_scan(scene, n_frames, every):
     key = ("run_scan", n_frames, every)
     if key not in scene._compiled:
-        scene._compiled[key] = jax.jit(functools.partial(_run_scan, scene, n_frames=n_frames, every=every))
+        scene._compiled[key] = jax.jit(
+            functools.partial(_scan, scene, n_frames=n_frames, every=every, record=True, checkpoint=None)
+        )
     return scene._compiled[key]
 
 

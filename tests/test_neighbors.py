@@ -156,8 +156,8 @@ def test_fast_rebuild_flags_overflow_as_jax_md_does():
 
 
 def test_fast_rebuild_compiles_to_code_whose_size_does_not_grow_with_the_candidates():
-    # The compaction loops over the 27 C candidate columns; unrolled, a dense scene's rollout
-    # compiled for a minute. Rolled, the program is the same size for any cell capacity C.
+    # An earlier compaction, unrolled over the 27 C candidate columns, made a dense scene's
+    # rollout compile for a minute. The program must be the same size for any cell capacity C.
     from jaxrot.neighbors import rebuild_dense
 
     def program_lines(n, side):
@@ -171,3 +171,16 @@ def test_fast_rebuild_compiles_to_code_whose_size_does_not_grow_with_the_candida
     dense_c, dense_lines = program_lines(400, 5.0)
     assert dense_c >= 3 * sparse_c  # many more candidates per sphere
     assert dense_lines <= 1.1 * sparse_lines, (sparse_lines, dense_lines)
+
+
+def test_fast_rebuild_has_no_loop_so_the_steps_cond_costs_nothing_while_it_is_not_taken():
+    # A lax.cond whose branch holds a loop made every step of a 32k-sphere scene 2-3x slower
+    # under XLA on the CPU, rebuild or not (benchmarks/results/profile_neighbor_update.md).
+    from jaxrot.neighbors import rebuild_dense
+
+    x = np.random.default_rng(0).uniform(0, 8.0, (100, 3))
+    scene = jaxrot.Scene(np.full(100, 0.5), np.ones(100), box=np.full(3, 8.0), dt=1e-3, skin=0.2)
+    nb = scene.init(x).neighbors
+    text = jax.jit(lambda nb, x: rebuild_dense(nb, x, scene.box, 1.2)).lower(nb, jnp.asarray(x)).as_text()
+    assert "stablehlo.while" not in text
+    assert "stablehlo.scatter" in text  # the compaction is there, as one scatter
