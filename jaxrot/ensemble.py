@@ -188,23 +188,22 @@ def _broadcast(states, params):
 def _rebuild_members(scene, neighbors, x, need):
     """Every member's list, rebuilt at x where need (B,) is true, kept where it is false.
 
-    A loop over the members, each with its own `lax.cond` on an unbatched
-    predicate: a member pays for a rebuild only when its own spheres have
-    moved far enough, exactly as it would alone (rebuilding all members
-    whenever any needs it rebuilds B times as often, and a batched cond
-    rebuilds all on every step).
+    Each member has its own `lax.cond` on an unbatched predicate: a member
+    pays for a rebuild only when its own spheres have moved far enough,
+    exactly as it would alone (rebuilding all members whenever any needs it
+    rebuilds B times as often, and a batched cond rebuilds all on every step).
+    The B conds are unrolled rather than looped over: a loop inside the step's
+    conds makes every step several times slower under XLA on the CPU, rebuild
+    or not (benchmarks/results/profile_neighbor_update.md).
     """
+    for i in range(x.shape[0]):
 
-    def one(i, lists):
-        def rebuild(lists):
+        def rebuild(lists, i=i):
             new = rebuild_neighbors(scene, member(lists, i), x[i])
             return jax.tree_util.tree_map(lambda a, b: a.at[i].set(b), lists, new)
 
-        return jax.lax.cond(need[i], rebuild, lambda lists: lists, lists)
-
-    return jax.lax.cond(
-        jnp.any(need), lambda: jax.lax.fori_loop(0, x.shape[0], one, neighbors), lambda: neighbors
-    )
+        neighbors = jax.lax.cond(need[i], rebuild, lambda lists: lists, neighbors)
+    return neighbors
 
 
 def _batched_step(scene, states, params):
