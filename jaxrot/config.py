@@ -48,6 +48,7 @@ A complete file (every table but [spheres], [contact] and [time] is optional)::
     clamp_normal = false
     orientation = "exponential"     # "exponential", "lecture" or "none"
     damping_velocity = "predicted"  # "predicted" or "half_step" (LAMMPS' choice)
+    pair_kernel = "jax"             # "jax" (pure JAX) or "cpu" (compiled, faster; needs a C++ compiler)
 
     [output]
     every = 100                     # steps between trajectory frames
@@ -173,6 +174,7 @@ class Physics(_Strict):
     # the same defaults as jaxrot.Scene
     orientation: Literal["exponential", "lecture", "none"] = "exponential"
     damping_velocity: Literal["predicted", "half_step"] = "predicted"
+    pair_kernel: Literal["jax", "cpu"] = "jax"
 
 
 class Output(_Strict):
@@ -510,7 +512,7 @@ def _build(config, base_dir):
         radius, mass, box=config.periodic, walls=walls,
         gravity=config.gravity, dt=dt,
         friction=config.physics.friction, clamp_normal=config.physics.clamp_normal, orientation=orientation,
-        damping_velocity=config.physics.damping_velocity,
+        damping_velocity=config.physics.damping_velocity, pair_kernel=config.physics.pair_kernel,
     )
     scene.check_params(params)
     return scene, x.astype(config.dtype), v.astype(config.dtype), params

@@ -2,7 +2,7 @@
 
 import jax.numpy as jnp
 
-from jaxrot import contacts, errors
+from jaxrot import compiled, contacts, errors
 from jaxrot.vector import cross
 
 
@@ -34,11 +34,24 @@ def total_forces(scene, x, v, omega, neighbors, history, params):
         return force, torque, history, jnp.int32(0)
 
     radius = jnp.asarray(scene.radius, dtype)
-    pairs = contacts.pair_contacts(x, v, omega, radius, neighbors.idx, scene.box, scene.contact_arm)
     walls = contacts.wall_contacts(
         x, v, omega, radius,
         jnp.asarray(scene.wall_points, dtype), jnp.asarray(scene.wall_normals, dtype), scene.contact_arm,
     )
+    too_deep = lambda c: c.mask & (c.overlap > scene.max_overlap * c.size)  # noqa: E731
+    if scene.pair_kernel == "cpu":  # the pairs by the compiled kernel (the lecture's law, history-free)
+        pair_force, pair_torque, pairs_too_deep = compiled.pair_sums(scene, x, v, omega, neighbors.idx, params)
+        wall_force, wall_f_t = scene.law._one_block(walls, params)
+        force = force + pair_force + _sum_over_candidates(walls.mask, wall_force)
+        torque = torque + pair_torque
+        if wall_f_t is not None:
+            torque = torque + _sum_over_candidates(walls.mask, cross(walls.normal, wall_f_t) * -walls.arm)
+        error = errors.flag(pairs_too_deep, errors.EXCESSIVE_OVERLAP) | errors.flag(
+            too_deep(walls), errors.EXCESSIVE_OVERLAP
+        )
+        return force, torque, history, error
+
+    pairs = contacts.pair_contacts(x, v, omega, radius, neighbors.idx, scene.box, scene.contact_arm)
     pair_force, pair_f_t, wall_force, wall_f_t, history = scene.law(pairs, walls, params, history)
 
     force = force + _sum_over_candidates(pairs.mask, pair_force) + _sum_over_candidates(walls.mask, wall_force)
@@ -47,7 +60,6 @@ def total_forces(scene, x, v, omega, neighbors, history, params):
             # torque on i from F_t acting at -arm x_hat from its centre
             torque = torque + _sum_over_candidates(block.mask, cross(block.normal, f_t) * -block.arm)
 
-    too_deep = lambda c: c.mask & (c.overlap > scene.max_overlap * c.size)
     error = errors.flag(too_deep(pairs), errors.EXCESSIVE_OVERLAP) | errors.flag(
         too_deep(walls), errors.EXCESSIVE_OVERLAP
     )

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax_md import partition
 
-from jaxrot import contacts, quaternion, stability
+from jaxrot import compiled, contacts, quaternion, stability
 from jaxrot.forces import total_forces
 from jaxrot.laws import SpringDashpotHaffWerner
 from jaxrot.stability import DAMPING_VELOCITY_CHOICES
@@ -28,6 +28,7 @@ from jaxrot.state import ContactParams, State, check_params, contact_duration, i
 MAX_DT_FRACTION = 0.1
 
 ORIENTATION_CHOICES = ("lecture", "exponential", None)
+PAIR_KERNEL_CHOICES = ("jax", "cpu")
 
 
 def _vector3(value, name):
@@ -136,6 +137,12 @@ class Scene:
         the contact point (R_i - overlap/2 for a pair, the distance to the plane
         for a wall), which conserve total angular momentum (orbital plus spin)
         to roundoff in sphere-sphere contacts.
+      pair_kernel: who computes the sphere-sphere forces: "jax" (default),
+        pure JAX, every backend, any law; or "cpu", a compiled C++ loop
+        called through XLA's FFI (`jaxrot.compiled`), for the lecture's law on
+        the CPU: the same forces to roundoff, several times faster on dense
+        scenes; derivatives (grad, jacfwd) are those of the "jax" path. It is
+        built on first use and needs a C++ compiler.
     """
 
     def __init__(
@@ -157,6 +164,7 @@ class Scene:
         max_overlap: float = 0.3,
         contact_arm: str = "radius",
         law=None,
+        pair_kernel: str = "jax",
     ):
         self.radius = _positive_per_sphere(radius, "radius")
         self.n = n = self.radius.shape[0]
@@ -223,6 +231,16 @@ class Scene:
                 "friction (see jaxrot.laws.SpringDashpotHaffWerner)."
             )
         self.law = law
+        if pair_kernel not in PAIR_KERNEL_CHOICES:
+            raise ValueError(f"pair_kernel = {pair_kernel!r}; choose one of {PAIR_KERNEL_CHOICES}.")
+        if pair_kernel == "cpu":
+            if type(law) is not SpringDashpotHaffWerner:
+                raise ValueError(
+                    f"pair_kernel='cpu' implements the lecture's law (SpringDashpotHaffWerner) only, not "
+                    f"{law!r}; use pair_kernel='jax' for other laws."
+                )
+            compiled.check_available()
+        self.pair_kernel = pair_kernel
         self._neighbor_fns = {}
         self._always_rebuild = {}
         self._cell_list_fns = {}

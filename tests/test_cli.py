@@ -51,6 +51,8 @@ MISTAKES = [
      r"'physics.orientation' = 'euler' \(str\): Input should be 'exponential', 'lecture' or 'none'"),
     (("[output]", "[physics]\ndamping_velocity = 'full'\n[output]"),
      r"'physics.damping_velocity' = 'full' \(str\): Input should be 'predicted' or 'half_step'"),
+    (("[output]", "[physics]\npair_kernel = 'gpu'\n[output]"),
+     r"'physics.pair_kernel' = 'gpu' \(str\): Input should be 'jax' or 'cpu'"),
     (("checkpoint_every = 600", "checkpoint_every = 300"), r"checkpoint_every = 300 must be a multiple of every = 200"),
     (("count = 30", "count = 3000"), r"'spheres.count' = 3000: at most \d+ spheres .* fit in the box"),
     (("seed = 1", "seed = = 1"), r"is not valid TOML"),
@@ -94,6 +96,13 @@ def test_spheres_from_a_file(tmp_path):
     assert len(scene.walls) == 5  # open box
     # dt is a fiftieth of the lightest pair's contact duration, which the restitution fixed at 0.01
     np.testing.assert_allclose(scene.dt, 0.02 * 0.01, rtol=1e-12)
+
+
+def test_the_compiled_pair_kernel_is_a_physics_key():
+    text = SCENE_TOML.format(steps=3000).replace("[output]", "[physics]\npair_kernel = 'cpu'\n[output]")
+    c = config.validate(__import__("tomllib").loads(text), "scene.toml")
+    scene, *_ = config.build(c, ".")
+    assert scene.pair_kernel == "cpu"
 
 
 # ---- running -----------------------------------------------------------------

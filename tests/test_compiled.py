@@ -1,0 +1,133 @@
+"""The compiled pair kernel (Scene(pair_kernel="cpu")) against the pure-JAX reference it replaces."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxrot
+from jaxrot import compiled, ensemble, errors
+from jaxrot.laws import SpringDashpotHaffWerner
+
+PARAMS = jaxrot.ContactParams(k_n=1e4, gamma_n=5.0, gamma_t=3.0, mu=0.4)
+
+
+def _packed(n_side=5, spacing=0.97, seed=0):
+    """A jittered cubic packing of n_side^3 spheres of diameter 1 in a periodic box: ~6 contacts each."""
+    rng = np.random.default_rng(seed)
+    grid = np.stack(np.meshgrid(*[np.arange(n_side)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    x = (grid + 0.5) * spacing + rng.uniform(-0.02, 0.02, grid.shape)
+    n = len(x)
+    return x, rng.normal(0, 1.0, (n, 3)), rng.normal(0, 2.0, (n, 3)), np.full(3, n_side * spacing)
+
+
+def _both(dtype="float64", box=True, walls=(), **options):
+    x, v, omega, side = _packed()
+    n = len(x)
+    kw = dict(box=side if box else None, walls=walls, dt=1e-3, skin=0.2, **options)
+    scenes = {k: jaxrot.Scene(np.full(n, 0.5), np.ones(n), pair_kernel=k, **kw) for k in ("jax", "cpu")}
+    states = {k: s.init(jnp.asarray(x, dtype), v, omega) for k, s in scenes.items()}
+    return scenes, states
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+@pytest.mark.parametrize(
+    "options",
+    [
+        {},
+        {"contact_arm": "contact_point"},
+        {"clamp_normal": True},
+        {"friction": False},
+    ],
+    ids=["lecture", "contact_point", "clamp", "no_friction"],
+)
+def test_kernel_gives_the_reference_pair_forces_and_torques(dtype, options):
+    scenes, states = _both(dtype, **options)
+    scene, s = scenes["cpu"], states["cpu"]
+    p = PARAMS.astype(dtype)
+    ref = compiled.reference_pair_sums(scene, s.x, s.v, s.omega, s.neighbors.idx, p)
+    got = jax.jit(lambda s, p: compiled.pair_sums(scene, s.x, s.v, s.omega, s.neighbors.idx, p))(s, p)
+    contacts = float(jnp.mean(jaxrot.contacts_per_sphere(scene, s)))
+    assert contacts > 3  # a scene with many contacts, some sliding and some sticking
+    rtol = 1e-12 if dtype == "float64" else 2e-5
+    for a, b, name in zip(ref[:2], got[:2], ("force", "torque")):
+        scale = float(jnp.max(jnp.abs(a))) or 1.0
+        assert b.dtype == a.dtype
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0, atol=rtol * scale, err_msg=name)
+    assert bool(got[2]) == bool(ref[2])
+    if options.get("friction") is False:
+        assert float(jnp.max(jnp.abs(got[1]))) == 0.0
+
+
+def test_rollout_with_the_kernel_follows_the_reference_with_walls_gravity_and_free_space():
+    floor = jaxrot.Plane(point=(0, 0, 0), normal=(0, 0, 1))
+    scenes, states = _both(box=False, walls=[floor], gravity=(0, 0, -9.81))
+    finals = {k: jaxrot.rollout(scenes[k], states[k], PARAMS, 200) for k in scenes}
+    assert int(finals["cpu"].error) == 0
+    for field in ("x", "v", "omega", "force", "torque"):
+        a, b = getattr(finals["jax"], field), getattr(finals["cpu"], field)
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0, atol=1e-9 * float(jnp.max(jnp.abs(a))),
+                                   err_msg=field)
+
+
+def test_gradients_through_a_rollout_with_the_kernel_equal_the_reference_gradients():
+    scenes, states = _both()
+
+    def loss(kernel, params):
+        final = jaxrot.rollout(scenes[kernel], states[kernel], params, 30, checkpoint="step")
+        return jnp.sum(final.v**2) + jnp.sum(final.omega**2)
+
+    grads = {k: jax.grad(lambda p, k=k: loss(k, p))(PARAMS) for k in scenes}
+    forward = jax.jacfwd(lambda mu: loss("cpu", dataclasses.replace(PARAMS, mu=mu)))(0.4)
+    for name in ("k_n", "gamma_n", "gamma_t", "mu"):
+        a, b = float(getattr(grads["jax"], name)), float(getattr(grads["cpu"], name))
+        assert np.isfinite(b) and b == pytest.approx(a, rel=1e-9), name
+    assert float(forward) == pytest.approx(float(grads["cpu"].mu), rel=1e-9)
+
+
+def test_vmapped_members_with_the_kernel_equal_their_single_runs():
+    scenes, states = _both()
+    scene = scenes["cpu"]
+    mu = jnp.asarray([0.1, 0.4, 0.9])
+    params = jaxrot.ContactParams(k_n=1e4, gamma_n=5.0, gamma_t=3.0, mu=mu)
+    batched = ensemble.rollout(scene, states["cpu"], params, 40, group_size=3)
+    for i in range(3):
+        single = jaxrot.rollout(scene, states["cpu"], ensemble.member(params, i), 40)
+        np.testing.assert_allclose(np.asarray(batched.x[i]), np.asarray(single.x), rtol=0, atol=1e-12)
+
+
+def test_kernel_raises_the_overlap_flag_like_the_reference():
+    x = np.array([[0.0, 0, 0], [0.5, 0, 0]])  # overlap 0.5 of radius 0.5: above max_overlap 0.3
+    flags = {}
+    for k in ("jax", "cpu"):
+        scene = jaxrot.Scene([0.5, 0.5], [1.0, 1.0], dt=1e-3, pair_kernel=k)
+        flags[k] = int(jaxrot.rollout(scene, scene.init(x), PARAMS, 1).error)
+    assert flags["cpu"] == flags["jax"] and flags["cpu"] & errors.EXCESSIVE_OVERLAP
+
+
+def test_bad_pair_kernel_choices_say_what_to_use():
+    with pytest.raises(ValueError, match="pair_kernel = 'gpu'; choose one of"):
+        jaxrot.Scene([0.5], [1.0], dt=1e-3, pair_kernel="gpu")
+
+    class Other(SpringDashpotHaffWerner):
+        pass
+
+    with pytest.raises(ValueError, match="lecture's law .* only.*pair_kernel='jax'"):
+        jaxrot.Scene([0.5], [1.0], dt=1e-3, pair_kernel="cpu", law=Other())
+
+
+def test_a_missing_compiler_is_named_with_the_way_out(monkeypatch):
+    monkeypatch.setenv("CXX", "")
+    monkeypatch.setattr(compiled.shutil, "which", lambda name: None)
+    with pytest.raises(compiled.KernelBuildError, match="needs a C\\+\\+ compiler.*pair_kernel='jax'"):
+        compiled._compiler()
+
+
+def test_a_failing_build_reports_the_compiler_output(tmp_path):
+    broken = tmp_path / "broken.cc"
+    broken.write_text("this is not C++\n")
+    with pytest.raises(compiled.KernelBuildError, match="building the pair kernel failed.*Compiler output"):
+        compiled.build(broken, tmp_path / "cache")
+    assert not list((tmp_path / "cache").glob("*.so"))  # nothing half-built left to load next time
