@@ -18,6 +18,10 @@ unit velocity; e = 0.966), mu = 0.5, dt = t_c/50, skin 0.1, fixed seeds)
 Sizes: 1k, 4k, 32k, 108k (S1: fcc n_cells 6, 10, 20, 30 = 864, 4000, 32000,
 108000 spheres; S2, S3: 10^3, 16^3, 32^3, 48^3 = 1000, 4096, 32768, 110592).
 
+Codes: jaxrot twice, with the pure-JAX pair forces (`Scene(pair_kernel="jax")`,
+the default; configurations jaxrot-<dtype>) and with the compiled pair kernel
+(`pair_kernel="cpu"`, jaxrot.compiled; jaxrot_cpu-<dtype>); `--kernels` picks.
+
 How it measures
     * One fresh child process per (scene, size, code, dtype): jaxrot runs in a
       long-lived worker (`--worker`, float64 with `--x64`) that builds its
@@ -184,14 +188,15 @@ class _Worker:
         self.rss_baseline_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         self.code = code_version()
 
-    def setup(self, scene, size, dtype, n_steps):
+    def setup(self, scene, size, dtype, n_steps, pair_kernel="jax"):
         jax, jaxrot = self.jax, self.jaxrot
         self.name, self.n_steps, self.dtype = scene, n_steps, np.dtype(dtype)
         s = make_scene(scene, size)
         n = len(s["x"])
         walls = jaxrot.box_walls(*s["walls"]) if s["walls"] is not None else ()
         self.scene = jaxrot.Scene(np.full(n, RADIUS), np.full(n, MASS), box=s["box"], walls=walls,
-                                  gravity=s["gravity"], dt=DT, skin=SKIN, **SCENE_OPTIONS)
+                                  gravity=s["gravity"], dt=DT, skin=SKIN, pair_kernel=pair_kernel,
+                                  **SCENE_OPTIONS)
         self.params = jaxrot.ContactParams(k_n=K_N, gamma_n=GAMMA_N, gamma_t=GAMMA_T, mu=MU)
         x, v, omega = (np.asarray(s[k], self.dtype) for k in ("x", "v", "omega"))
         self.state0 = self.scene.init(x, v, omega, params=self.params)
@@ -368,11 +373,11 @@ def run_lammps_measured(scene_arrays, n_steps, threads):
 
 # ---------------------------------------------------------------- agreement check
 
-def agreement(scene, size, n_steps=100):
+def agreement(scene, size, n_steps=100, pair_kernel="jax"):
     s = make_scene(scene, size)
     n = len(s["x"])
     w = JaxrotProcess("float64")
-    info = w.ask("setup", scene=scene, size=size, dtype="float64", n_steps=n_steps)
+    info = w.ask("setup", scene=scene, size=size, dtype="float64", n_steps=n_steps, pair_kernel=pair_kernel)
     with tempfile.TemporaryDirectory() as tmp:
         dump = os.path.join(tmp, "final.npz")
         j = w.close(dump=dump)
@@ -385,6 +390,7 @@ def agreement(scene, size, n_steps=100):
     rel = lambda a, b: abs(a - b) / abs(b)
     out = {
         "scene": scene, "size": size, "n": n, "n_steps": n_steps, "dtype": "float64", "lammps_threads": 1,
+        "pair_kernel": pair_kernel,
         "jaxrot_error": j["error"], "code": j["code"],
         "contacts_per_sphere": {"jaxrot": j["contacts_per_sphere_end"], "lammps": lam["contacts_per_sphere"]},
         "kinetic_energy": {"jaxrot": j["kinetic_energy"], "lammps": lam["kinetic_energy"],
@@ -410,24 +416,30 @@ def summarize_times(ts, n, n_steps):
             "particle_steps_per_s_min": n * n_steps / max(ts), "particle_steps_per_s_max": n * n_steps / min(ts)}
 
 
-def bench(scene, size, reps, dtypes, log):
+def jaxrot_config(pair_kernel, dtype):
+    """Configuration names: jaxrot-float32 (pure-JAX pair forces), jaxrot_cpu-float32 (the compiled kernel)."""
+    return ("jaxrot" if pair_kernel == "jax" else f"jaxrot_{pair_kernel}") + f"-{dtype}"
+
+
+def bench(scene, size, reps, dtypes, log, kernels=("jax",)):
     s = make_scene(scene, size)
     n = len(s["x"])
     n_steps = n_steps_for(scene, n)
-    configs = [f"jaxrot-{d}" for d in dtypes]
+    variants = {jaxrot_config(k, d): (k, d) for k in kernels for d in dtypes}
+    configs = list(variants)
     if scene in LAMMPS_SCENES:
         configs += ["lammps-1t", "lammps-2t"]
     res = {"scene": scene, "size": size, "n": n, "n_steps_per_rep": n_steps, "reps": reps,
            "description": DESCRIPTION[scene], "load_start": load_average(), "configs": {}}
     workers = {}
-    for d in dtypes:
-        log(f"  {scene} {size}: jaxrot {d} compile ...")
+    for c, (k, d) in variants.items():
+        log(f"  {scene} {size}: {c} compile ...")
         w = JaxrotProcess(d)
-        setup = w.ask("setup", scene=scene, size=size, dtype=d, n_steps=n_steps)
+        setup = w.ask("setup", scene=scene, size=size, dtype=d, n_steps=n_steps, pair_kernel=k)
         if setup["error"]:
-            raise RuntimeError(f"{scene} {size} {d}: jaxrot run raised error flags {setup['error']}")
-        workers[f"jaxrot-{d}"] = w
-        res["configs"][f"jaxrot-{d}"] = {"setup": setup, "times_s": [], "grad_times_s": []}
+            raise RuntimeError(f"{scene} {size} {c}: jaxrot run raised error flags {setup['error']}")
+        workers[c] = w
+        res["configs"][c] = {"setup": setup, "pair_kernel": k, "times_s": [], "grad_times_s": []}
     for c in configs:
         if c.startswith("lammps"):
             res["configs"][c] = {"times_s": [], "peak_rss_kib": [], "cpu_s": [], "contacts_per_sphere_end": None}
@@ -545,10 +557,11 @@ def write_report(path_md, path_json, data):
     # agreement
     if data.get("agreement"):
         L += ["## Physical agreement before timing (float64, same initial state, LAMMPS 1 thread)", "",
-              "| scene | N | steps | contacts/sphere jaxrot | LAMMPS | E_kin rel. diff | E_rot rel. diff | max abs dx | max abs dv "
-              "| max abs d omega | E_kin start → end | jaxrot sha |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---|"]
+              "| scene | N | steps | pair kernel | contacts/sphere jaxrot | LAMMPS | E_kin rel. diff | E_rot rel. diff | max abs dx | max abs dv "
+              "| max abs d omega | E_kin start → end | jaxrot sha |", "|---|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---|---|"]
         for a in data["agreement"]:
-            L.append(f"| {a['scene']} | {a['n']:,} | {a['n_steps']} | {a['contacts_per_sphere']['jaxrot']:.4f} | "
+            L.append(f"| {a['scene']} | {a['n']:,} | {a['n_steps']} | {a.get('pair_kernel', 'jax')} | "
+                     f"{a['contacts_per_sphere']['jaxrot']:.4f} | "
                      f"{a['contacts_per_sphere']['lammps']:.4f} | {a['rel_diff_kinetic']:.2e} | "
                      f"{a['rel_diff_rotational']:.2e} | {a['max_abs_dx']:.2e} | {a['max_abs_dv']:.2e} "
                      f"(max v {a['max_abs_v']:.2g}) | {a['max_abs_domega']:.2e} (max w {a['max_abs_omega']:.2g}) | "
@@ -560,25 +573,31 @@ def write_report(path_md, path_json, data):
 
     # targets
     L += ["## Targets (issue 5)", "", "| target | measured | met? |", "|---|---|---|"]
-    for scene in ("S1", "S2"):
-        r = next((r for r in results if r["scene"] == scene and r["size"] == "32k"), None)
-        key = "jaxrot-float32/lammps-2t"
-        if r and key in r["speed_ratios"]:
-            q = r["speed_ratios"][key]
-            L.append(f"| {scene} 32k: jaxrot float32 speed >= LAMMPS 2 threads | speed ratio {q['median']:.3f} "
-                     f"[{q['min']:.3f}–{q['max']:.3f}] | {'met' if q['median'] >= 1 else 'not met'} |")
-        else:
-            L.append(f"| {scene} 32k: jaxrot float32 speed >= LAMMPS 2 threads | not run | — |")
+    kernels = [k for k in ("jax", "cpu") if any(jaxrot_config(k, "float32") in r["configs"] for r in results)]
+    for kernel in kernels:
+        config = jaxrot_config(kernel, "float32")
+        who = f"jaxrot float32 (pair_kernel='{kernel}')"
+        for scene in ("S1", "S2"):
+            r = next((r for r in results if r["scene"] == scene and r["size"] == "32k"), None)
+            key = f"{config}/lammps-2t"
+            if r and key in r["speed_ratios"]:
+                q = r["speed_ratios"][key]
+                L.append(f"| {scene} 32k: {who} speed >= LAMMPS 2 threads | speed ratio {q['median']:.3f} "
+                         f"[{q['min']:.3f}–{q['max']:.3f}] | {'met' if q['median'] >= 1 else 'not met'} |")
+            else:
+                L.append(f"| {scene} 32k: {who} speed >= LAMMPS 2 threads | not run | — |")
     ex = data.get("exponents", {})
-    for scene in ("S1", "S2"):
-        e = ex.get(f"{scene} jaxrot-float32")
-        if e:
-            top = max(e["n"])
-            L.append(f"| {scene}: time/step ∝ N^b, b <= 1.05 (4k to 108k) | b = {e['exponent']:.3f} "
-                     f"(N = {', '.join(f'{k:,}' for k in e['n'])}) | {'met' if e['exponent'] <= 1.05 else 'not met'}"
-                     + ("" if top >= 100000 else " (108k not run)") + " |")
-        else:
-            L.append(f"| {scene}: time/step ∝ N^b, b <= 1.05 (4k to 108k) | fewer than 2 sizes >= 4k run | — |")
+    for kernel in kernels:
+        for scene in ("S1", "S2"):
+            e = ex.get(f"{scene} {jaxrot_config(kernel, 'float32')}")
+            what = f"{scene}, pair_kernel='{kernel}': time/step ∝ N^b, b <= 1.05 (4k to 108k)"
+            if e:
+                top = max(e["n"])
+                L.append(f"| {what} | b = {e['exponent']:.3f} (N = {', '.join(f'{k:,}' for k in e['n'])}) | "
+                         f"{'met' if e['exponent'] <= 1.05 else 'not met'}"
+                         + ("" if top >= 100000 else " (108k not run)") + " |")
+            else:
+                L.append(f"| {what} | fewer than 2 sizes >= 4k run | — |")
     L += ["", "Speed ratio = (jaxrot particle-steps/s) / (LAMMPS particle-steps/s) = t_LAMMPS / t_jaxrot within "
           "one round; median over rounds [min–max]. > 1 means jaxrot is faster.", ""]
 
@@ -595,7 +614,7 @@ def write_report(path_md, path_json, data):
                 dtype, cname = "float64", (f"LAMMPS {dt[:-1]} thread" + ("s" if dt != "1t" else "")
                                            + f" (cpu/wall {cr.get('cores_used', float('nan')):.2f})")
             else:
-                dtype, cname = dt, "jaxrot"
+                dtype, cname = dt, "jaxrot" + (f" (pair_kernel='{cr['pair_kernel']}')" if cr.get("pair_kernel", "jax") != "jax" else "")
             r1 = r["speed_ratios"].get(f"{c}/lammps-1t")
             r2 = r["speed_ratios"].get(f"{c}/lammps-2t")
             fmt = lambda q: f"{q['median']:.3f} [{q['min']:.2f}–{q['max']:.2f}]" if q else "—"
@@ -629,7 +648,8 @@ def write_report(path_md, path_json, data):
         for r in s4:
             for c, cr in r["configs"].items():
                 g = cr["grad_over_forward"]
-                L.append(f"| {r['n']:,} | {r['n_steps_per_rep']} | {c.split('-')[1]} | "
+                L.append(f"| {r['n']:,} | {r['n_steps_per_rep']} | {c.split('-')[1]}"
+                         + (f", pair_kernel='{cr['pair_kernel']}'" if cr.get("pair_kernel", "jax") != "jax" else "") + " | "
                          f"{1e3 * statistics.median(cr['times_s']):.1f} | {1e3 * cr['grad_median_s']:.1f} | "
                          f"{g['median']:.2f} [{g['min']:.2f}–{g['max']:.2f}] | "
                          f"{cr['setup']['grad_compile_plus_first_run_s']:.1f} | {cr['peak_rss_kib'] / 1024:.0f} | "
@@ -669,6 +689,8 @@ def parse_args(argv=None):
     ap.add_argument("--scenes", default=None, help="comma list from S1,S2,S3,S4 (default all)")
     ap.add_argument("--reps", type=int, default=None, help="interleaved repetitions (default 5, quick 3)")
     ap.add_argument("--dtypes", default=None, help="jaxrot dtypes (default float32,float64; quick float32)")
+    ap.add_argument("--kernels", default="jax,cpu",
+                    help="jaxrot pair kernels (Scene(pair_kernel=...)): jax (pure JAX) and/or cpu (compiled); default both")
     ap.add_argument("--quick", action="store_true", help="1k, S1 and S2 (unless --scenes), float32, 3 reps, a tenth of the steps, agreement S1 only: < 2 min")
     ap.add_argument("--no-agreement", action="store_true", help="skip the float64 agreement check")
     ap.add_argument("--out", default=None, help="output folder (default benchmarks/results; quick: $TMPDIR/suite_quick)")
@@ -716,6 +738,10 @@ def main():
     for d in dtypes:
         if d not in ("float32", "float64"):
             raise SystemExit(f"--dtypes: {d!r}; choose float32 and/or float64")
+    kernels = args.kernels.split(",")
+    for k in kernels:
+        if k not in ("jax", "cpu"):
+            raise SystemExit(f"--kernels: {k!r}; choose jax and/or cpu")
     reps = args.reps or (3 if args.quick else 5)
     if args.quick:
         for k in PS_PER_REP:
@@ -756,9 +782,9 @@ def main():
     data["not_run"].append(STATIC_NOTE)
     if not args.no_agreement:
         checks = [("S1", 100)] if args.quick else [("S1", 100), ("S2", 100), ("S2", 2000)]
-        for scene, steps in checks:
-            log(f"agreement check {scene} 1k float64, {steps} steps ...")
-            a = agreement(scene, "1k", steps)
+        for scene, steps, kernel in [(sc, st, k) for sc, st in checks for k in kernels]:
+            log(f"agreement check {scene} 1k float64, {steps} steps, pair_kernel={kernel!r} ...")
+            a = agreement(scene, "1k", steps, kernel)
             data["agreement"].append(a)
             data["code_versions"].append(a["code"])
             data["lammps_version"] = a["lammps_version"]
@@ -767,7 +793,7 @@ def main():
     for size in sizes:
         for scene in scenes:
             log(f"{scene} {size} ...")
-            r = bench(scene, size, reps, dtypes, log)
+            r = bench(scene, size, reps, dtypes, log, kernels)
             data["results"].append(r)
             for c in r["configs"].values():
                 if "code" in c:
