@@ -2,10 +2,12 @@
 
 `Scene(pair_kernel="cpu")` computes the sphere-sphere forces and torques of
 the lecture's law (`jaxrot.laws.SpringDashpotHaffWerner`) with the C++ loop in
-`pair_forces.cc` instead of XLA's fused (N, K) array arithmetic. It visits the
-K slots of each sphere once, skips empty slots and non-touching pairs after
-the distance test, and keeps the per-pair intermediates in registers, which
-XLA on the CPU cannot (benchmarks/results/profile_step.md).
+`pair_forces.cc` instead of XLA's fused (N, K) array arithmetic. It evaluates
+each pair once and adds it to both spheres (the dense list holds every pair in
+both rows, and XLA's version evaluates both), skips empty slots and
+non-touching pairs after the distance test, and keeps the per-pair
+intermediates in registers (benchmarks/results/profile_step.md). The sums
+come out in another order than the reference's: equal to roundoff.
 
 Transforms: the kernel is wrapped in a `jax.custom_jvp` whose rule is the
 JVP of the pure-JAX reference (`reference_pair_sums`, the same functions the

@@ -1,11 +1,13 @@
 // The lecture's pair law (spring-dashpot normal force, Haff-Werner friction capped by mu |F_n|)
 // summed over a dense neighbour list, as one compiled loop: an XLA FFI handler for the CPU.
 //
-// It computes exactly what jaxrot.contacts.pair_contacts, jaxrot.laws.SpringDashpotHaffWerner and
-// the sums over candidates in jaxrot.forces compute (jaxrot/compiled.py is the reference wrapper),
-// but visits each slot once, skips empty slots and non-touching pairs after the distance test,
-// and keeps every intermediate in registers. Rows are split over XLA's intra-op threads; each
-// writes its own rows, so the sums need no atomics (the list holds every pair in both rows).
+// It computes what jaxrot.contacts.pair_contacts, jaxrot.laws.SpringDashpotHaffWerner and the
+// sums over candidates in jaxrot.forces compute (jaxrot/compiled.py holds that pure-JAX reference),
+// to roundoff: the same per-pair arithmetic, summed in another order. It evaluates each pair once
+// (the list holds every pair in both rows; the row of the smaller index takes it and adds to both
+// spheres), skips empty slots and non-touching pairs after the distance test, and keeps the
+// intermediates in registers. Rows are split over XLA's intra-op threads, each adding into its
+// own copy of the sums.
 //
 // Inputs:  x, v, omega (N, 3); radius (N,); idx (N, K) int32, N = empty slot;
 //          k_n, gamma_n, gamma_t, mu: 0-d. Outputs: force, torque (N, 3) on each sphere from its
@@ -14,6 +16,7 @@
 #include <algorithm>
 #include <atomic>
 #include <memory>
+#include <vector>
 #include <cmath>
 #include <cstdint>
 #include <limits>
@@ -46,7 +49,10 @@ T round_half_even(T t) {
   return std::abs(t) < magic / T(3) ? (t + magic) - magic : std::nearbyint(t);
 }
 
-// Rows [begin, end): force and torque of each sphere i, summed over its K slots in order.
+// Rows [begin, end): every pair (i, j) with j > i in row i, once, added to both spheres
+// (Newton's third law: F_j = -F_i; the tangential force flips with the normal, so the torque on j
+// is the same n x F_t with j's arm). The list holds every pair in both rows, so this visits each
+// pair exactly once. Returns whether an overlap was too deep.
 template <typename T>
 bool rows(int64_t begin, int64_t end, int64_t n, int64_t K, const T* x, const T* v, const T* w,
           const T* radius, const int32_t* idx, T k_n, T gamma_n, T gamma_t, T mu, const Options& o,
@@ -62,7 +68,7 @@ bool rows(int64_t begin, int64_t end, int64_t n, int64_t K, const T* x, const T*
     const T xi[3] = {x[3 * i], x[3 * i + 1], x[3 * i + 2]};
     for (int64_t k = 0; k < K; ++k) {
       const int32_t j = idx[i * K + k];
-      if (j < 0 || j >= n) continue;  // empty slot
+      if (j <= i || j >= n) continue;  // the pair's other row, itself, or an empty slot
       T d[3];
       for (int c = 0; c < 3; ++c) {
         d[c] = xi[c] - x[3 * j + c];
@@ -104,18 +110,25 @@ bool rows(int64_t begin, int64_t end, int64_t n, int64_t K, const T* x, const T*
         fx = fx + tx;
         fy = fy + ty;
         fz = fz + tz;
-        // torque on i from F_t acting at -arm n from its centre: (n x F_t) (-arm)
-        tq[0] += (ny * tz - nz * ty) * -r_i;
-        tq[1] += (nz * tx - nx * tz) * -r_i;
-        tq[2] += (nx * ty - ny * tx) * -r_i;
+        // torque from F_t acting at -arm n from each centre: (n x F_t) (-arm)
+        const T cx = ny * tz - nz * ty, cy = nz * tx - nx * tz, cz = nx * ty - ny * tx;
+        tq[0] += cx * -r_i;
+        tq[1] += cy * -r_i;
+        tq[2] += cz * -r_i;
+        torque[3 * j] += cx * -r_j;
+        torque[3 * j + 1] += cy * -r_j;
+        torque[3 * j + 2] += cz * -r_j;
       }
       f[0] += fx;
       f[1] += fy;
       f[2] += fz;
+      force[3 * j] -= fx;
+      force[3 * j + 1] -= fy;
+      force[3 * j + 2] -= fz;
     }
     for (int c = 0; c < 3; ++c) {
-      force[3 * i + c] = f[c];
-      torque[3 * i + c] = tq[c];
+      force[3 * i + c] += f[c];
+      torque[3 * i + c] += tq[c];
     }
   }
   return too_deep;
@@ -151,26 +164,36 @@ ffi::Error PairForces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v
   const T *xp = x.typed_data(), *vp = v.typed_data(), *wp = omega.typed_data(), *rp = radius.typed_data();
   const int32_t* ip = idx.typed_data();
   T *fp = force->typed_data(), *tp = torque->typed_data();
+  std::fill(fp, fp + 3 * n, T(0));
+  std::fill(tp, tp + 3 * n, T(0));
   // Parallel only beyond a few tens of thousands of slots: a task hand-over costs microseconds.
   const int64_t threads = std::max<int64_t>(1, pool.num_threads());
   const int64_t count = std::max<int64_t>(1, std::min<int64_t>(4 * threads, n * K / 16384));
+  const int64_t workers = std::min(threads, count);
+  // Worker 0 (the caller) adds into the outputs, worker t > 0 into its own zeroed copy, summed at
+  // the end: a pair adds to both of its spheres, which other workers' rows may hold.
+  auto scratch = std::make_shared<std::vector<T>>(static_cast<size_t>(6 * n * (workers - 1)), T(0));
   auto parts = std::make_shared<Parts>(count);
-  auto claim = [=, &o](Parts& p) {
+  auto claim = [=, &o](Parts& p, T* f_out, T* t_out) {
     for (int64_t part; (part = p.next.fetch_add(1)) < p.count;) {
       if (rows<T>(n * part / p.count, n * (part + 1) / p.count, n, K, xp, vp, wp, rp, ip, kn, gn, gt, m, o,
-                  fp, tp)) {
+                  f_out, t_out)) {
         p.flag = true;
       }
       p.done.fetch_add(1);
     }
   };
-  if (count > 1) {
-    for (int64_t t = 1; t < std::min(threads, count); ++t) {
-      pool.Schedule([parts, claim] { claim(*parts); });
-    }
+  for (int64_t t = 1; t < workers; ++t) {
+    T* mine = scratch->data() + 6 * n * (t - 1);
+    pool.Schedule([parts, scratch, claim, mine, n] { claim(*parts, mine, mine + 3 * n); });
   }
-  claim(*parts);
+  claim(*parts, fp, tp);
   while (parts->done.load() < count) std::this_thread::yield();
+  for (int64_t t = 1; t < workers; ++t) {
+    const T* mine = scratch->data() + 6 * n * (t - 1);
+    for (int64_t a = 0; a < 3 * n; ++a) fp[a] += mine[a];
+    for (int64_t a = 0; a < 3 * n; ++a) tp[a] += mine[3 * n + a];
+  }
   too_deep->typed_data()[0] = parts->flag.load() ? 1 : 0;
   return ffi::Error::Success();
 }

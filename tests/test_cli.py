@@ -99,6 +99,12 @@ def test_spheres_from_a_file(tmp_path):
 
 
 def test_the_compiled_pair_kernel_is_a_physics_key():
+    from jaxrot import compiled
+
+    try:
+        compiled._compiler()
+    except compiled.KernelBuildError:
+        pytest.skip("no C++ compiler to build the pair kernel")
     text = SCENE_TOML.format(steps=3000).replace("[output]", "[physics]\npair_kernel = 'cpu'\n[output]")
     c = config.validate(__import__("tomllib").loads(text), "scene.toml")
     scene, *_ = config.build(c, ".")

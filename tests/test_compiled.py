@@ -14,6 +14,18 @@ from jaxrot.laws import SpringDashpotHaffWerner
 PARAMS = jaxrot.ContactParams(k_n=1e4, gamma_n=5.0, gamma_t=3.0, mu=0.4)
 
 
+def _compiler_or_none():
+    try:
+        return compiled._compiler()
+    except compiled.KernelBuildError:
+        return None
+
+
+# The kernel is built on first use with the machine's C++ compiler; where there is none the
+# error-path tests below still run.
+needs_compiler = pytest.mark.skipif(_compiler_or_none() is None, reason="no C++ compiler ($CXX, g++, c++, clang++)")
+
+
 def _packed(n_side=5, spacing=0.97, seed=0):
     """A jittered cubic packing of n_side^3 spheres of diameter 1 in a periodic box: ~6 contacts each."""
     rng = np.random.default_rng(seed)
@@ -32,6 +44,7 @@ def _both(dtype="float64", box=True, walls=(), **options):
     return scenes, states
 
 
+@needs_compiler
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
 @pytest.mark.parametrize(
     "options",
@@ -61,6 +74,7 @@ def test_kernel_gives_the_reference_pair_forces_and_torques(dtype, options):
         assert float(jnp.max(jnp.abs(got[1]))) == 0.0
 
 
+@needs_compiler
 def test_rollout_with_the_kernel_follows_the_reference_with_walls_gravity_and_free_space():
     floor = jaxrot.Plane(point=(0, 0, 0), normal=(0, 0, 1))
     scenes, states = _both(box=False, walls=[floor], gravity=(0, 0, -9.81))
@@ -72,6 +86,7 @@ def test_rollout_with_the_kernel_follows_the_reference_with_walls_gravity_and_fr
                                    err_msg=field)
 
 
+@needs_compiler
 def test_gradients_through_a_rollout_with_the_kernel_equal_the_reference_gradients():
     scenes, states = _both()
 
@@ -87,6 +102,7 @@ def test_gradients_through_a_rollout_with_the_kernel_equal_the_reference_gradien
     assert float(forward) == pytest.approx(float(grads["cpu"].mu), rel=1e-9)
 
 
+@needs_compiler
 def test_vmapped_members_with_the_kernel_equal_their_single_runs():
     scenes, states = _both()
     scene = scenes["cpu"]
@@ -98,6 +114,7 @@ def test_vmapped_members_with_the_kernel_equal_their_single_runs():
         np.testing.assert_allclose(np.asarray(batched.x[i]), np.asarray(single.x), rtol=0, atol=1e-12)
 
 
+@needs_compiler
 def test_kernel_raises_the_overlap_flag_like_the_reference():
     x = np.array([[0.0, 0, 0], [0.5, 0, 0]])  # overlap 0.5 of radius 0.5: above max_overlap 0.3
     flags = {}
@@ -125,6 +142,7 @@ def test_a_missing_compiler_is_named_with_the_way_out(monkeypatch):
         compiled._compiler()
 
 
+@needs_compiler
 def test_a_failing_build_reports_the_compiler_output(tmp_path):
     broken = tmp_path / "broken.cc"
     broken.write_text("this is not C++\n")
