@@ -89,13 +89,14 @@ def machine_info():
 # ---- the scene ---------------------------------------------------------------
 
 
-def make_members(n_members, n_cells, n_spheres):
+def make_members(n_members, n_cells, n_spheres, pair_kernel="jax"):
     x_sites, box = fcc_lattice(n_cells, 0.99)
     mu = np.linspace(0.1, 1.0, n_members)
     gamma_t = np.linspace(2.0, 8.0, n_members)
     params = jaxrot.ContactParams(k_n=1e5, gamma_n=5.0, gamma_t=jnp.asarray(gamma_t), mu=jnp.asarray(mu))
     t_c = float(jaxrot.contact_duration(params, 1.0, 1.0))
-    scene = jaxrot.Scene(np.full(n_spheres, 0.5), np.ones(n_spheres), box=box, dt=t_c / 50, skin=0.1)
+    scene = jaxrot.Scene(np.full(n_spheres, 0.5), np.ones(n_spheres), box=box, dt=t_c / 50, skin=0.1,
+                         pair_kernel=pair_kernel)
     members = []
     for m in range(n_members):
         rng = np.random.default_rng(m)
@@ -115,6 +116,7 @@ def lammps_member(member, params_m, scene, box, n_steps, threads):
 def benchmark(args):
     n_cells, n_spheres = (7, 1000) if not args.quick else (4, 250)
     scene, params, members, box = make_members(args.members, n_cells, n_spheres)
+    scene_cpu = make_members(args.members, n_cells, n_spheres, pair_kernel="cpu")[0]  # same members and lists
     B, n, n_naive = args.members, args.steps, args.naive_steps
     inits = [scene.init(m["x"], m["v"], m["omega"], params=ensemble.member(params, i)) for i, m in enumerate(members)]
     # Head-room so that no variant overflows its neighbour list within the timed steps (an
@@ -125,13 +127,13 @@ def benchmark(args):
     full_params = jax.tree_util.tree_map(lambda p: jnp.broadcast_to(p, (B,)), params)
     naive = jax.jit(jax.vmap(lambda s, p: jaxrot.rollout(scene, s, p, n_naive)))
 
-    def run_batched():
+    def run_batched(scene=scene):
         return ensemble.run(scene, states, params, n, chunk_steps=n).x.block_until_ready()
 
     def run_naive():
         return naive(states, full_params).x.block_until_ready()
 
-    def run_loop():
+    def run_loop(scene=scene):
         return [jaxrot.run(scene, s, ensemble.member(params, i), n, chunk_steps=n).x.block_until_ready()
                 for i, s in enumerate(singles)]
 
@@ -139,19 +141,26 @@ def benchmark(args):
         return [lammps_member(members[i], ensemble.member(params, i), scene, box, args.lammps_steps,
                               args.lammps_threads)["wall_s"] for i in range(args.lammps_members)]
 
-    variants = {"batched": (run_batched, B * n), "naive": (run_naive, B * n_naive), "loop": (run_loop, B * n)}
+    variants = {"batched": (run_batched, B * n), "naive": (run_naive, B * n_naive), "loop": (run_loop, B * n),
+                "batched_cpu": (lambda: run_batched(scene_cpu), B * n), "loop_cpu": (lambda: run_loop(scene_cpu), B * n)}
     first_call = {}
     for name, (fn, _) in variants.items():
         t0 = time.perf_counter()
         out = fn()
         first_call[name] = time.perf_counter() - t0
         print(f"first call {name}: {first_call[name]:.1f} s", flush=True)
-        if name == "batched":
+        if name.startswith("batched"):
             x_batched = np.asarray(out)
-        if name == "loop":
+        if name.startswith("loop"):
             dx = max(float(np.max(np.abs(np.asarray(xl) - x_batched[i]))) for i, xl in enumerate(out))
-            print(f"max |x_batched - x_loop| = {dx:.2e}", flush=True)
+            print(f"max |x_batched - x_loop| ({name}) = {dx:.2e}", flush=True)
             assert dx < 1e-9, dx
+            if name == "loop":
+                dx_jax = dx
+                x_loop_jax = [np.asarray(xl) for xl in out]
+            else:  # the compiled kernel against the pure-JAX forces, after the same steps
+                dx_kernel = max(float(np.max(np.abs(np.asarray(xl) - x_loop_jax[i]))) for i, xl in enumerate(out))
+                print(f"max |x_cpu_kernel - x_jax| = {dx_kernel:.2e}", flush=True)
 
     rates = {name: [] for name in (*variants, "lammps")}
     ratios = {name: [] for name in (*variants, "lammps")}
@@ -170,14 +179,15 @@ def benchmark(args):
                 rate[name] = member_steps / (time.perf_counter() - t0)
         for name in names:
             rates[name].append(rate[name])
-            ratios[name].append(rate[name] / rate["loop"])
+            ratios[name].append(rate[name] / rate["loop_cpu" if name.endswith("_cpu") else "loop"])
         print(f"round {r}: " + ", ".join(f"{k} {v:.1f}" for k, v in rate.items()), flush=True)
 
     contacts = float(jnp.mean(jaxrot.contacts_per_sphere(scene, singles[0])))
     return dict(
         members=B, spheres=n_spheres, steps=n, naive_steps=n_naive, rounds=args.rounds, dt=scene.dt,
         lammps_members=args.lammps_members, lammps_steps=args.lammps_steps, lammps_threads=args.lammps_threads,
-        capacity=int(states.neighbors.idx.shape[-1]), extra_capacity=args.extra_capacity, contacts_per_sphere=contacts, max_dx_batched_loop=dx,
+        capacity=int(states.neighbors.idx.shape[-1]), extra_capacity=args.extra_capacity, contacts_per_sphere=contacts, max_dx_batched_loop=dx_jax,
+        max_dx_kernel_jax=dx_kernel,
         first_call_s=first_call, member_steps_per_s=rates, ratio_to_loop=ratios,
         median_member_steps_per_s={k: statistics.median(v) for k, v in rates.items()},
         median_ratio_to_loop={k: statistics.median(v) for k, v in ratios.items()},
@@ -237,7 +247,7 @@ def write(results, out_dir, command):
         f"| {name} | {med[name]:.1f} | {med[name] * b['spheres']:.3g} | {ratio[name]:.2f} "
         f"[{min(b['ratio_to_loop'][name]):.2f}–{max(b['ratio_to_loop'][name]):.2f}] | "
         f"{b['first_call_s'].get(name, float('nan')):.1f} |"
-        for name in ("batched", "naive", "loop", "lammps")
+        for name in ("batched", "naive", "loop", "batched_cpu", "loop_cpu", "lammps")
     )
     s = results["sweep"]
     text = f"""# Ensembles: member-steps per second
@@ -259,21 +269,26 @@ so no variant overflows and recomputes during the timed steps; the loop steps th
 LAMMPS (gran/hooke, {b['lammps_threads']} OpenMP threads, one member after another):
 {b['lammps_members']} members of {b['lammps_steps']} steps each per round, extrapolated to all members
 (its rate is per member-step and independent of the member count). Ratio = median over rounds of
-(variant rate / loop rate in the same round), [min–max]. Batched and loop agree: max |x_batched −
-x_loop| = {b['max_dx_batched_loop']:.1e} after the first call.
+(variant rate / loop rate in the same round; the `_cpu` variants over `loop_cpu`), [min–max]. Batched and
+loop agree: max |x_batched − x_loop| = {b['max_dx_batched_loop']:.1e} after the first call (the `_cpu` pair is
+asserted to agree to 1e-9 as well); the compiled kernel against the pure-JAX forces after the same steps:
+max |x_cpu − x_jax| = {b.get('max_dx_kernel_jax', float('nan')):.1e}.
 
 | variant | median member-steps/s | particle-steps/s | ratio to loop [min–max] | first call s |
 |---|---:|---:|---:|---:|
 {rows}
 
 - batched: `jaxrot.ensemble.run` with its CPU default `group_size=1`: one compiled program steps the members
-  one after another (`lax.map`), each rebuilding its neighbour list exactly when it needs to.
+  one after another (`lax.map`), each rebuilding its neighbour list exactly when it needs to; pure-JAX pair forces.
 - naive: `jax.jit(jax.vmap(lambda s, p: jaxrot.rollout(scene, s, p, n)))`; the batched predicate
   makes jax-md's conditional rebuild run on every step.
 - loop: `jaxrot.run` on each member in turn.
+- batched_cpu, loop_cpu: the same with `Scene(pair_kernel="cpu")`, the compiled pair forces
+  (`jaxrot.compiled`); ratios against loop_cpu.
 - lammps: `benchmarks/peer/lammps_peer.py`, setup outside its timer.
 
 Estimated time for the issue's 64 members x 1,000 steps: batched {b['members'] * 1000 / med['batched']:.0f} s,
+batched_cpu {b['members'] * 1000 / med['batched_cpu']:.0f} s,
 loop {b['members'] * 1000 / med['loop']:.0f} s, naive {b['members'] * 1000 / med['naive']:.0f} s,
 LAMMPS {b['members'] * 1000 / med['lammps']:.0f} s.
 
