@@ -242,6 +242,11 @@ def _scan(scene, state, params, n_frames, every, record=True, checkpoint=None):
 
     if checkpoint == "block":
         outer = jax.checkpoint(outer)
+    if n_frames == 1:
+        # no scan of length 1 around the steps' scan: nested, a pure-JAX step ran 25-40%
+        # slower under XLA on the CPU (benchmarks/results/profile_step.md)
+        state, frame = outer(state, None)
+        return state, jax.tree_util.tree_map(lambda a: a[None], frame)
     state, frames = jax.lax.scan(outer, state, None, length=n_frames)
     return state, frames
 
