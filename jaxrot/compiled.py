@@ -10,8 +10,8 @@ intermediates in registers (benchmarks/results/profile_step.md). The sums
 come out in another order than the reference's: equal to roundoff.
 
 Transforms: the kernel is wrapped in a `jax.custom_jvp` whose rule is the
-JVP of the pure-JAX reference (`reference_pair_sums`, the same functions the
-default `pair_kernel="jax"` runs), so `jit`, `vmap` (the kernel runs once per
+JVP of the pure-JAX reference (`jaxrot.forces.lecture_pair_sums`, the same
+functions the default `pair_kernel="jax"` runs), so `jit`, `vmap` (the kernel runs once per
 member), `grad`, `jacfwd` and `jax.checkpoint` all work and give the
 reference's derivatives; only the primal values come from the kernel.
 Gradients therefore cost about what they cost with "jax". Walls, gravity and
@@ -35,8 +35,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrot import contacts
-from jaxrot.vector import cross
 
 SOURCE = pathlib.Path(__file__).with_name("pair_forces.cc")
 TARGETS = {np.dtype(np.float32): "jaxrot_pair_forces_f32", np.dtype(np.float64): "jaxrot_pair_forces_f64"}
@@ -105,21 +103,6 @@ def check_available():
     load()
 
 
-def reference_pair_sums(scene, x, v, omega, idx, params):
-    """Force and torque (N, 3) on each sphere from its pairs, and the too-deep flag (bool): pure JAX.
-
-    What `jaxrot.forces.total_forces` computes for the pairs with the
-    lecture's law; the definition the compiled kernel is tested against.
-    """
-    radius = jnp.asarray(scene.radius, x.dtype)
-    pairs = contacts.pair_contacts(x, v, omega, radius, idx, scene.box, scene.contact_arm)
-    force, f_t = scene.law._one_block(pairs, params)
-    total = lambda f: jnp.stack([jnp.sum(jnp.where(pairs.mask, c, 0.0), axis=-1) for c in f], axis=1)  # noqa: E731
-    torque = jnp.zeros_like(x) if f_t is None else total(cross(pairs.normal, f_t) * -pairs.arm)
-    too_deep = jnp.any(pairs.mask & (pairs.overlap > scene.max_overlap * pairs.size))
-    return total(force), torque, too_deep
-
-
 def _kernel(scene, x, v, omega, idx, params):
     dtype = np.dtype(x.dtype)
     box = (1.0, 1.0, 1.0) if scene.box is None else tuple(float(b) for b in scene.box)
@@ -138,14 +121,18 @@ def _kernel(scene, x, v, omega, idx, params):
     return force, torque, too_deep > 0
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def pair_sums(scene, x, v, omega, idx, params):
-    """`reference_pair_sums` computed by the compiled kernel; derivatives are the reference's."""
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def pair_sums(reference, scene, x, v, omega, idx, params):
+    """`reference(scene, x, v, omega, idx, params)` computed by the compiled kernel.
+
+    reference: the pure-JAX pair sums the kernel reproduces
+    (`jaxrot.forces.lecture_pair_sums`): force (N, 3), torque (N, 3) and the
+    too-deep flag. Derivatives are the reference's.
+    """
     return _kernel(scene, x, v, omega, idx, params)
 
 
 @pair_sums.defjvp
-def _pair_sums_jvp(scene, primals, tangents):
-    reference = functools.partial(reference_pair_sums, scene)
-    _, tangents_out = jax.jvp(reference, primals, tangents)
-    return pair_sums(scene, *primals), tangents_out
+def _pair_sums_jvp(reference, scene, primals, tangents):
+    _, tangents_out = jax.jvp(functools.partial(reference, scene), primals, tangents)
+    return pair_sums(reference, scene, *primals), tangents_out

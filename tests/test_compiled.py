@@ -9,6 +9,7 @@ import pytest
 
 import jaxrot
 from jaxrot import compiled, ensemble, errors
+from jaxrot.forces import lecture_pair_sums
 from jaxrot.laws import SpringDashpotHaffWerner
 
 PARAMS = jaxrot.ContactParams(k_n=1e4, gamma_n=5.0, gamma_t=3.0, mu=0.4)
@@ -60,8 +61,8 @@ def test_kernel_gives_the_reference_pair_forces_and_torques(dtype, options):
     scenes, states = _both(dtype, **options)
     scene, s = scenes["cpu"], states["cpu"]
     p = PARAMS.astype(dtype)
-    ref = compiled.reference_pair_sums(scene, s.x, s.v, s.omega, s.neighbors.idx, p)
-    got = jax.jit(lambda s, p: compiled.pair_sums(scene, s.x, s.v, s.omega, s.neighbors.idx, p))(s, p)
+    ref = lecture_pair_sums(scene, s.x, s.v, s.omega, s.neighbors.idx, p)
+    got = jax.jit(lambda s, p: compiled.pair_sums(lecture_pair_sums, scene, s.x, s.v, s.omega, s.neighbors.idx, p))(s, p)
     contacts = float(jnp.mean(jaxrot.contacts_per_sphere(scene, s)))
     assert contacts > 3  # a scene with many contacts, some sliding and some sticking
     rtol = 1e-12 if dtype == "float64" else 2e-5
