@@ -36,7 +36,7 @@ from jaxrot import errors
 from jaxrot.errors import SimulationError
 from jaxrot.simulate import (
     Trajectory, _check_count, _check_every, _chunk, _more_head_room, _remap_history,
-    finish_step, keep_if_flagged, kick_drift, needs_rebuild, rebuild_neighbors,
+    finish_step, keep_if_flagged, kick_drift, needs_rebuild, over_frames, rebuild_neighbors,
 )
 from jaxrot.state import ContactParams, State
 
@@ -232,7 +232,7 @@ def _scan_vmapped(scene, states, params, n_frames, every, record):
         s, _ = jax.lax.scan(inner, s, None, length=every)
         return s, (Trajectory.of(s) if record else None)
 
-    states, frames = jax.lax.scan(outer, states, None, length=n_frames)
+    states, frames = over_frames(outer, states, n_frames)
     if record:
         frames = jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), frames)  # member axis first
     return states, frames
@@ -241,10 +241,11 @@ def _scan_vmapped(scene, states, params, n_frames, every, record):
 def default_group_size(n_members):
     """How many members `rollout` and `run` step together by default: 1 on a CPU, all elsewhere.
 
-    On a CPU one member's arrays stay in cache through its steps, and a loop
-    over members beats stepping all of them at once: 64 members of 1,000
-    spheres ran 1.23x as fast as a Python loop of `jaxrot.run` this way
-    (benchmarks/results/ensemble.md). A GPU needs the whole batch to fill it.
+    On a CPU one member's arrays stay in cache through its steps, and vmapping
+    all members at once is slower (an earlier scratch probe, 64 members of 1,000
+    spheres: groups of 1 939, of 64 586 member-steps/s); groups of 1 run about
+    as fast as a Python loop of `jaxrot.run` (benchmarks/results/ensemble.md).
+    A GPU needs the whole batch to fill it.
     """
     return 1 if jax.default_backend() == "cpu" else n_members
 

@@ -138,11 +138,6 @@ def keep_if_flagged(new: State, old: State) -> State:
     return kept.replace(error=new.error)
 
 
-def _guarded_step(scene, state, params):
-    """One step that keeps the old state (and records the new flags) once any flag is set."""
-    return keep_if_flagged(_step(scene, state, params), state)
-
-
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Trajectory:
@@ -242,13 +237,20 @@ def _scan(scene, state, params, n_frames, every, record=True, checkpoint=None):
 
     if checkpoint == "block":
         outer = jax.checkpoint(outer)
+    return over_frames(outer, state, n_frames)
+
+
+def over_frames(outer, state, n_frames):
+    """`lax.scan` of `outer(state, None) -> (state, frame)` over n_frames; frames stacked (F, ...).
+
+    A single frame is one call, not a scan of length 1: nested in one, the
+    steps' scan of a pure-JAX step ran 25-40% slower under XLA on the CPU
+    (benchmarks/results/profile_step.md).
+    """
     if n_frames == 1:
-        # no scan of length 1 around the steps' scan: nested, a pure-JAX step ran 25-40%
-        # slower under XLA on the CPU (benchmarks/results/profile_step.md)
         state, frame = outer(state, None)
         return state, jax.tree_util.tree_map(lambda a: a[None], frame)
-    state, frames = jax.lax.scan(outer, state, None, length=n_frames)
-    return state, frames
+    return jax.lax.scan(outer, state, None, length=n_frames)
 
 
 def rollout(scene, state: State, params: ContactParams, n_steps: int, record_every=None, checkpoint=None):
