@@ -57,14 +57,10 @@ def main(name, size, dtype="float32", rounds=5, n=100, pair_kernel="jax"):
         half = simulate.kick_drift(scene, s)
         return simulate.finish_step(scene, s, half, s.neighbors, p if forces else NoContacts())
 
-    def with_list(s, p):
-        half = simulate.kick_drift(scene, s)
-        return simulate.finish_step(scene, s, half, simulate.update_neighbors(scene, s.neighbors, half.x), p)
-
     fns = {
         "integrate": scan(lambda s, p: fixed(s, p, forces=False)),
         "+ forces": scan(fixed),
-        "+ list": scan(with_list),
+        "+ list": scan(lambda s, p: simulate._step(scene, s, p)),  # jaxrot's step, unguarded
         "+ guard": jax.jit(lambda s, p: simulate._scan(scene, s, p, 1, n, record=False)[0]),
     }
     for f in fns.values():
