@@ -9,13 +9,17 @@ non-touching pairs after the distance test, and keeps the per-pair
 intermediates in registers (benchmarks/results/profile_step.md). The sums
 come out in another order than the reference's: equal to roundoff.
 
-Transforms: the kernel is wrapped in a `jax.custom_jvp` whose rule is the
-JVP of the pure-JAX reference (`jaxrot.forces.lecture_pair_sums`, the same
-functions the default `pair_kernel="jax"` runs), so `jit`, `vmap` (the kernel runs once per
-member), `grad`, `jacfwd` and `jax.checkpoint` all work and give the
-reference's derivatives; only the primal values come from the kernel.
-Gradients therefore cost about what they cost with "jax". Walls, gravity and
-everything else stay in JAX.
+Transforms: the kernel is wrapped in a `jax.custom_jvp` whose tangents are
+those of the pure-JAX reference (`jaxrot.forces.lecture_pair_sums`, the same
+functions the default `pair_kernel="jax"` runs), so `jit`, `vmap` (the kernel
+runs once per member), `grad`, `jacfwd` and `jax.checkpoint` all work and give
+the reference's derivatives. The tangent map is a primitive of its own,
+linear in the tangents, whose transpose -- what reverse mode runs -- is a
+second compiled loop over the touching pairs (`rows_vjp` in the C++ file):
+`grad` never evaluates the reference, and the cotangents equal the
+reference's `jax.vjp` to roundoff (tests/test_compiled.py). Forward mode
+evaluates the reference's JVP; second derivatives go through the reference
+too. Walls, gravity and everything else stay in JAX.
 
 The kernel is built on first use with the C++ compiler ($CXX, else g++ or
 c++) against the FFI headers shipped with jaxlib, into a cache folder
@@ -34,11 +38,19 @@ import tempfile
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.extend.core import Primitive
+from jax.interpreters import ad, batching, mlir
+
+from jaxrot.state import ContactParams
 
 
 SOURCE = pathlib.Path(__file__).with_name("pair_forces.cc")
 TARGETS = {np.dtype(np.float32): "jaxrot_pair_forces_f32", np.dtype(np.float64): "jaxrot_pair_forces_f64"}
-_SYMBOLS = {"jaxrot_pair_forces_f32": "JaxrotPairForcesF32", "jaxrot_pair_forces_f64": "JaxrotPairForcesF64"}
+VJP_TARGETS = {np.dtype(np.float32): "jaxrot_pair_forces_vjp_f32", np.dtype(np.float64): "jaxrot_pair_forces_vjp_f64"}
+_SYMBOLS = {
+    "jaxrot_pair_forces_f32": "JaxrotPairForcesF32", "jaxrot_pair_forces_f64": "JaxrotPairForcesF64",
+    "jaxrot_pair_forces_vjp_f32": "JaxrotPairForcesVjpF32", "jaxrot_pair_forces_vjp_f64": "JaxrotPairForcesVjpF64",
+}
 
 
 class KernelBuildError(RuntimeError):
@@ -103,22 +115,31 @@ def check_available():
     load()
 
 
-def _kernel(scene, x, v, omega, idx, params):
-    dtype = np.dtype(x.dtype)
+def _options(scene):
+    """The kernel's static attributes for `scene`."""
     box = (1.0, 1.0, 1.0) if scene.box is None else tuple(float(b) for b in scene.box)
-    shape = jax.ShapeDtypeStruct(x.shape, x.dtype)
-    call = jax.ffi.ffi_call(
-        TARGETS[dtype], (shape, shape, jax.ShapeDtypeStruct((), jnp.int32)), vmap_method="sequential"
-    )
-    scalar = lambda p: jnp.asarray(p, x.dtype).reshape(())  # noqa: E731
-    force, torque, too_deep = call(
-        x, v, omega, jnp.asarray(scene.radius, x.dtype), idx.astype(jnp.int32),
-        scalar(params.k_n), scalar(params.gamma_n), scalar(params.gamma_t), scalar(params.mu),
+    return dict(
         periodic=scene.box is not None, box_x=np.float64(box[0]), box_y=np.float64(box[1]),
         box_z=np.float64(box[2]), clamp=bool(scene.law.clamp_normal), friction=bool(scene.law.friction),
         contact_point=scene.contact_arm == "contact_point", max_overlap=np.float64(scene.max_overlap),
     )
+
+
+def _kernel(scene, x, v, omega, idx, params):
+    shape = jax.ShapeDtypeStruct(x.shape, x.dtype)
+    call = jax.ffi.ffi_call(
+        TARGETS[np.dtype(x.dtype)], (shape, shape, jax.ShapeDtypeStruct((), jnp.int32)), vmap_method="sequential"
+    )
+    scalar = lambda p: jnp.asarray(p, x.dtype).reshape(())  # noqa: E731
+    force, torque, too_deep = call(
+        x, v, omega, jnp.asarray(scene.radius, x.dtype), idx.astype(jnp.int32),
+        *(scalar(p) for p in _params(params)), **_options(scene),
+    )
     return force, torque, too_deep > 0
+
+
+def _params(params):
+    return (params.k_n, params.gamma_n, params.gamma_t, params.mu)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
@@ -134,5 +155,120 @@ def pair_sums(reference, scene, x, v, omega, idx, params):
 
 @pair_sums.defjvp
 def _pair_sums_jvp(reference, scene, primals, tangents):
-    _, tangents_out = jax.jvp(functools.partial(reference, scene), primals, tangents)
-    return pair_sums(reference, scene, *primals), tangents_out
+    x, v, omega, idx, params = primals
+    tx, tv, tomega, _, tparams = tangents
+    flat = (x, v, omega, idx, *_params(params))
+    t_force, t_torque = pair_tangents_p.bind(
+        *flat, tx, tv, tomega, *_params(tparams), scene=scene, reference=reference
+    )
+    too_deep_tangent = np.zeros((), jax.dtypes.float0)
+    return pair_sums(reference, scene, *primals), (t_force, t_torque, too_deep_tangent)
+
+
+# Reverse mode through the kernel. Both primitives take the primals flat,
+# (x, v, omega, idx, k_n, gamma_n, gamma_t, mu), then
+#   pair_tangents_p:   the tangents (tx, tv, tomega, t_k_n, ..., t_mu) -> (t_force, t_torque),
+#   pair_cotangents_p: the cotangents (g_force, g_torque) -> (g_x, g_v, g_omega, g_k_n, ..., g_mu),
+# each linear in what follows the primals and the transpose of the other. The
+# first is evaluated by the reference's JVP, the second by the compiled reverse
+# loop; derivatives of either (second order) are the reference's. Under vmap
+# both run once per member, like the kernel.
+_N_PRIMALS = 8
+pair_tangents_p = Primitive("jaxrot_pair_tangents")
+pair_cotangents_p = Primitive("jaxrot_pair_cotangents")
+pair_tangents_p.multiple_results = pair_cotangents_p.multiple_results = True
+
+
+def _reference_of(reference, scene, idx):
+    """The reference's (force, torque) as a function of the differentiable primals."""
+
+    def f(x, v, omega, *params):
+        return tuple(reference(scene, x, v, omega, idx, ContactParams(*params))[:2])
+
+    return f
+
+
+def _tangents_by_reference(*args, scene, reference):
+    x, v, omega, idx, *params = args[:_N_PRIMALS]
+    primals = (x, v, omega, *params)
+    tangents = tuple(jnp.asarray(t, p.dtype) for t, p in zip(args[_N_PRIMALS:], primals))
+    return list(jax.jvp(_reference_of(reference, scene, idx), primals, tangents)[1])
+
+
+def _cotangents_by_reference(*args, scene, reference):
+    x, v, omega, idx, *params = args[:_N_PRIMALS]
+    _, vjp = jax.vjp(_reference_of(reference, scene, idx), x, v, omega, *params)
+    return list(vjp(tuple(args[_N_PRIMALS:])))
+
+
+def _cotangents_by_kernel(*args, scene, reference):
+    x, v, omega, idx, *params = args[:_N_PRIMALS]
+    g_force, g_torque = args[_N_PRIMALS:]
+    dtype = x.dtype
+    shape = jax.ShapeDtypeStruct(x.shape, dtype)
+    call = jax.ffi.ffi_call(VJP_TARGETS[np.dtype(dtype)], (shape, shape, shape, jax.ShapeDtypeStruct((4,), dtype)))
+    g_x, g_v, g_omega, g_params = call(
+        x, v, omega, jnp.asarray(scene.radius, dtype), idx.astype(jnp.int32),
+        *(jnp.asarray(p, dtype).reshape(()) for p in params), g_force.astype(dtype), g_torque.astype(dtype),
+        **_options(scene),
+    )
+    return [g_x, g_v, g_omega, *(g_params[k].reshape(jnp.shape(p)).astype(p.dtype) for k, p in enumerate(params))]
+
+
+def _avals_like(*arrays):
+    return [jax.core.ShapedArray(a.shape, a.dtype) for a in arrays]
+
+
+def _transpose(to, cts, *args, scene, reference):
+    """Transpose of one primitive in what follows the primals: a bind of the other."""
+    primals, linear = args[:_N_PRIMALS], args[_N_PRIMALS:]
+    if all(type(c) is ad.Zero for c in cts):
+        return [None] * len(args)
+    cts = [ad.instantiate_zeros(c) for c in cts]
+    out = to.bind(*primals, *cts, scene=scene, reference=reference)
+    return [None] * _N_PRIMALS + [o if ad.is_undefined_primal(a) else None for o, a in zip(out, linear)]
+
+
+def _jvp_by_reference(fun):
+    """JVP rule of a primitive evaluated by the pure-JAX `fun` (second derivatives)."""
+
+    def rule(primals, tangents, **params):
+        idx = primals[3]
+        floats = tuple(primals[:3]) + tuple(primals[4:])
+        t_floats = tuple(ad.instantiate_zeros(t) for t in tuple(tangents[:3]) + tuple(tangents[4:]))
+        out, t_out = jax.jvp(lambda *a: fun(*a[:3], idx, *a[3:], **params), floats, t_floats)
+        return list(out), list(t_out)
+
+    return rule
+
+
+def _sequential(primitive):
+    """Batching rule: the primitive once per member (a `lax.map`), batch axis first."""
+
+    def rule(args, dims, **params):
+        mapped = [d is not None for d in dims]
+        members = [jnp.moveaxis(a, d, 0) for a, d in zip(args, dims) if d is not None]
+
+        def one(sliced):
+            it = iter(sliced)
+            return primitive.bind(*(next(it) if m else a for a, m in zip(args, mapped)), **params)
+
+        out = jax.lax.map(one, members)
+        return out, [0] * len(out)
+
+    return rule
+
+
+pair_tangents_p.def_impl(_tangents_by_reference)
+pair_tangents_p.def_abstract_eval(lambda *args, **_: _avals_like(args[0], args[0]))
+mlir.register_lowering(pair_tangents_p, mlir.lower_fun(_tangents_by_reference, multiple_results=True))
+ad.primitive_transposes[pair_tangents_p] = functools.partial(_transpose, pair_cotangents_p)
+ad.primitive_jvps[pair_tangents_p] = _jvp_by_reference(_tangents_by_reference)
+batching.primitive_batchers[pair_tangents_p] = _sequential(pair_tangents_p)
+
+pair_cotangents_p.def_impl(_cotangents_by_kernel)
+pair_cotangents_p.def_abstract_eval(lambda *args, **_: _avals_like(args[0], args[0], args[0], *args[4:_N_PRIMALS]))
+mlir.register_lowering(pair_cotangents_p, mlir.lower_fun(_cotangents_by_kernel, multiple_results=True), platform="cpu")
+ad.primitive_transposes[pair_cotangents_p] = functools.partial(_transpose, pair_tangents_p)
+ad.primitive_jvps[pair_cotangents_p] = _jvp_by_reference(_cotangents_by_reference)
+batching.primitive_batchers[pair_cotangents_p] = _sequential(pair_cotangents_p)

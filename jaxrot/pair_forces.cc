@@ -12,6 +12,11 @@
 // Inputs:  x, v, omega (N, 3); radius (N,); idx (N, K) int32, N = empty slot;
 //          k_n, gamma_n, gamma_t, mu: 0-d. Outputs: force, torque (N, 3) on each sphere from its
 //          pairs; too_deep: 0-d int32, 1 if a contact's overlap exceeds max_overlap x the smaller radius.
+//
+// A second handler is the reverse pass (what jax.vjp of those sums gives): the same inputs plus
+// the cotangents g_force, g_torque (N, 3); outputs g_x, g_v, g_omega (N, 3) and g_params (4,),
+// the cotangents of k_n, gamma_n, gamma_t, mu. It re-evaluates each touching pair and applies the
+// chain rule by hand (rows_vjp); no intermediates are stored between the passes.
 
 #include <algorithm>
 #include <atomic>
@@ -49,6 +54,71 @@ T round_half_even(T t) {
   return std::abs(t) < magic / T(3) ? (t + magic) - magic : std::nearbyint(t);
 }
 
+// One touching pair (i, j) under the lecture's law: what the forward sums need (force f on i,
+// torque arm x n x F_t) and what the backward pass reuses.
+template <typename T>
+struct Contact {
+  T n[3], inv, overlap, r_i, r_j;  // unit normal j -> i, 1/|x_ij|, overlap, arms
+  T vij[3], v_n, f_raw, f_n;       // relative velocity, x_hat . v_ij, normal force before/after the clamp
+  T s[3], u[3], slip, cap, scale;  // spin R_i w_i + R_j w_j, surface velocity, |u|, mu |f_n|, |F_t| / |u|
+  bool sliding;
+  T t[3], c[3], f[3];              // F_t, n x F_t, the total force on i
+};
+
+// Evaluates pair (i, j) into p; false if it is not touching (then p is unspecified).
+// Sets too_deep if the overlap exceeds max_overlap x the smaller radius.
+template <typename T>
+inline bool evaluate(int64_t i, int64_t j, const T* x, const T* v, const T* w, const T* radius, T k_n,
+                     T gamma_n, T gamma_t, T mu, const Options& o, const T* L, const T* inv_L,
+                     Contact<T>& p, bool& too_deep) {
+  T d[3];
+  for (int c = 0; c < 3; ++c) {
+    d[c] = x[3 * i + c] - x[3 * j + c];
+    if (o.periodic) d[c] = d[c] - L[c] * round_half_even(d[c] * inv_L[c]);  // the minimum image
+  }
+  const T sq = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
+  p.r_i = radius[i];
+  p.r_j = radius[j];
+  const T reach = (p.r_i + p.r_j) * T(1.001);
+  if (sq > reach * reach) return false;  // clearly apart: skip the square root (the exact test follows)
+  const T r = safe_sqrt(sq);
+  p.overlap = p.r_i + p.r_j - r;
+  if (!(p.overlap > T(0))) return false;
+  if (p.overlap > T(o.max_overlap) * std::min(p.r_i, p.r_j)) too_deep = true;
+  if (o.contact_point) {
+    p.r_i = p.r_i - T(0.5) * p.overlap;
+    p.r_j = p.r_j - T(0.5) * p.overlap;
+  }
+  p.inv = r > T(0) ? T(1) / r : T(0);
+  for (int c = 0; c < 3; ++c) {
+    p.n[c] = d[c] * p.inv;
+    p.vij[c] = v[3 * i + c] - v[3 * j + c];
+  }
+  p.v_n = p.n[0] * p.vij[0] + p.n[1] * p.vij[1] + p.n[2] * p.vij[2];
+  p.f_raw = k_n * p.overlap - gamma_n * p.v_n;
+  p.f_n = o.clamp ? std::max(p.f_raw, T(0)) : p.f_raw;
+  for (int c = 0; c < 3; ++c) p.f[c] = p.n[c] * p.f_n;
+  if (!o.friction) return true;
+  for (int c = 0; c < 3; ++c) p.s[c] = w[3 * i + c] * p.r_i + w[3 * j + c] * p.r_j;
+  // v_surf = v_ij - n (n . v_ij) + n x spin
+  const T* n = p.n;
+  p.u[0] = p.vij[0] - n[0] * p.v_n + (n[1] * p.s[2] - n[2] * p.s[1]);
+  p.u[1] = p.vij[1] - n[1] * p.v_n + (n[2] * p.s[0] - n[0] * p.s[2]);
+  p.u[2] = p.vij[2] - n[2] * p.v_n + (n[0] * p.s[1] - n[1] * p.s[0]);
+  p.slip = safe_sqrt(p.u[0] * p.u[0] + p.u[1] * p.u[1] + p.u[2] * p.u[2]);
+  p.cap = mu * std::abs(p.f_n);
+  p.sliding = (gamma_t * p.slip > p.cap) || (p.cap == T(0) && gamma_t > T(0));
+  p.scale = p.sliding ? p.cap / (p.slip > T(0) ? p.slip : T(1)) : gamma_t;
+  for (int c = 0; c < 3; ++c) {
+    p.t[c] = p.u[c] * -p.scale;
+    p.f[c] += p.t[c];
+  }
+  p.c[0] = n[1] * p.t[2] - n[2] * p.t[1];
+  p.c[1] = n[2] * p.t[0] - n[0] * p.t[2];
+  p.c[2] = n[0] * p.t[1] - n[1] * p.t[0];
+  return true;
+}
+
 // Rows [begin, end): every pair (i, j) with j > i in row i, once, added to both spheres
 // (Newton's third law: F_j = -F_i; the tangential force flips with the normal, so the torque on j
 // is the same n x F_t with j's arm). The list holds every pair in both rows, so this visits each
@@ -63,68 +133,23 @@ bool rows(int64_t begin, int64_t end, int64_t n, int64_t K, const T* x, const T*
   // within an ulp of a half-integer, i.e. for pairs about half a box apart, which are never in
   // contact (the box exceeds twice the list's reach): the contacts' images are the same.
   const T inv_L[3] = {T(1) / L[0], T(1) / L[1], T(1) / L[2]};
+  Contact<T> p;
   for (int64_t i = begin; i < end; ++i) {
     T f[3] = {0, 0, 0}, tq[3] = {0, 0, 0};
-    const T xi[3] = {x[3 * i], x[3 * i + 1], x[3 * i + 2]};
     for (int64_t k = 0; k < K; ++k) {
       const int32_t j = idx[i * K + k];
       if (j <= i || j >= n) continue;  // the pair's other row, itself, or an empty slot
-      T d[3];
+      if (!evaluate(i, j, x, v, w, radius, k_n, gamma_n, gamma_t, mu, o, L, inv_L, p, too_deep)) continue;
       for (int c = 0; c < 3; ++c) {
-        d[c] = xi[c] - x[3 * j + c];
-        if (o.periodic) d[c] = d[c] - L[c] * round_half_even(d[c] * inv_L[c]);  // the minimum image
+        f[c] += p.f[c];
+        force[3 * j + c] -= p.f[c];
       }
-      const T s = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
-      T r_i = radius[i], r_j = radius[j];
-      const T reach = (r_i + r_j) * T(1.001);
-      if (s > reach * reach) continue;  // clearly apart: skip the square root (the exact test follows)
-      const T r = safe_sqrt(s);
-      const T overlap = r_i + r_j - r;
-      if (!(overlap > T(0))) continue;  // not touching
-      const T size = std::min(r_i, r_j);
-      if (overlap > T(o.max_overlap) * size) too_deep = true;
-      if (o.contact_point) {
-        r_i = r_i - T(0.5) * overlap;
-        r_j = r_j - T(0.5) * overlap;
+      if (o.friction) {  // torque from F_t acting at -arm n from each centre: (n x F_t) (-arm)
+        for (int c = 0; c < 3; ++c) {
+          tq[c] += p.c[c] * -p.r_i;
+          torque[3 * j + c] += p.c[c] * -p.r_j;
+        }
       }
-      const T inv = r > T(0) ? T(1) / r : T(0);
-      const T nx = d[0] * inv, ny = d[1] * inv, nz = d[2] * inv;
-      const T vx = v[3 * i] - v[3 * j], vy = v[3 * i + 1] - v[3 * j + 1], vz = v[3 * i + 2] - v[3 * j + 2];
-      const T v_n = nx * vx + ny * vy + nz * vz;
-      T f_n = k_n * overlap - gamma_n * v_n;
-      if (o.clamp) f_n = std::max(f_n, T(0));
-      T fx = nx * f_n, fy = ny * f_n, fz = nz * f_n;
-      if (o.friction) {
-        const T sx = w[3 * i] * r_i + w[3 * j] * r_j;
-        const T sy = w[3 * i + 1] * r_i + w[3 * j + 1] * r_j;
-        const T sz = w[3 * i + 2] * r_i + w[3 * j + 2] * r_j;
-        // v_surf = v_ij - n (n . v_ij) + n x spin
-        const T ux = vx - nx * v_n + (ny * sz - nz * sy);
-        const T uy = vy - ny * v_n + (nz * sx - nx * sz);
-        const T uz = vz - nz * v_n + (nx * sy - ny * sx);
-        const T slip = safe_sqrt(ux * ux + uy * uy + uz * uz);
-        const T cap = mu * std::abs(f_n);
-        const bool sliding = (gamma_t * slip > cap) || (cap == T(0) && gamma_t > T(0));
-        const T scale = sliding ? cap / (slip > T(0) ? slip : T(1)) : gamma_t;
-        const T tx = ux * -scale, ty = uy * -scale, tz = uz * -scale;
-        fx = fx + tx;
-        fy = fy + ty;
-        fz = fz + tz;
-        // torque from F_t acting at -arm n from each centre: (n x F_t) (-arm)
-        const T cx = ny * tz - nz * ty, cy = nz * tx - nx * tz, cz = nx * ty - ny * tx;
-        tq[0] += cx * -r_i;
-        tq[1] += cy * -r_i;
-        tq[2] += cz * -r_i;
-        torque[3 * j] += cx * -r_j;
-        torque[3 * j + 1] += cy * -r_j;
-        torque[3 * j + 2] += cz * -r_j;
-      }
-      f[0] += fx;
-      f[1] += fy;
-      f[2] += fz;
-      force[3 * j] -= fx;
-      force[3 * j + 1] -= fy;
-      force[3 * j + 2] -= fz;
     }
     for (int c = 0; c < 3; ++c) {
       force[3 * i + c] += f[c];
@@ -132,6 +157,112 @@ bool rows(int64_t begin, int64_t end, int64_t n, int64_t K, const T* x, const T*
     }
   }
   return too_deep;
+}
+
+// The reverse pass of `rows`: given the cotangents g_force, g_torque (N, 3) of its sums, adds the
+// cotangents of x, v, omega (N, 3) and of (k_n, gamma_n, gamma_t, mu) into g_x, g_v, g_w, g_p,
+// pair by pair, with the derivative conventions of the pure-JAX reference under jax.vjp (zero
+// derivative of |.| at zero slip and of the normal at coincident centres, 1/2 at the clamp's kink).
+// With L = gF_i . F + gF_j . (-F) + gT_i . (-R_i c) + gT_j . (-R_j c), F = n f_n + F_t, c = n x F_t.
+template <typename T>
+void rows_vjp(int64_t begin, int64_t end, int64_t n, int64_t K, const T* x, const T* v, const T* w,
+              const T* radius, const int32_t* idx, T k_n, T gamma_n, T gamma_t, T mu, const Options& o,
+              const T* g_force, const T* g_torque, T* g_x, T* g_v, T* g_w, T* g_p) {
+  bool too_deep = false;
+  const T L[3] = {T(o.box[0]), T(o.box[1]), T(o.box[2])};
+  const T inv_L[3] = {T(1) / L[0], T(1) / L[1], T(1) / L[2]};
+  Contact<T> p;
+  double g_kn = 0, g_gn = 0, g_gt = 0, g_mu = 0;  // sums over all pairs of a part: in double also for float32
+  for (int64_t i = begin; i < end; ++i) {
+    for (int64_t k = 0; k < K; ++k) {
+      const int32_t j = idx[i * K + k];
+      if (j <= i || j >= n) continue;
+      if (!evaluate(i, j, x, v, w, radius, k_n, gamma_n, gamma_t, mu, o, L, inv_L, p, too_deep)) continue;
+      const T* nn = p.n;
+      T gf[3], gn[3] = {0, 0, 0}, gv[3], gs[3] = {0, 0, 0};  // cotangents of F, n, v_ij, spin
+      for (int c = 0; c < 3; ++c) gf[c] = g_force[3 * i + c] - g_force[3 * j + c];
+      T g_fn = nn[0] * gf[0] + nn[1] * gf[1] + nn[2] * gf[2];
+      T g_overlap = 0, g_vn = 0;
+      for (int c = 0; c < 3; ++c) gn[c] = p.f_n * gf[c];
+      if (o.friction) {
+        T a[3], gt[3], gu[3];
+        for (int c = 0; c < 3; ++c) a[c] = -(p.r_i * g_torque[3 * i + c] + p.r_j * g_torque[3 * j + c]);
+        const T g_ri = -(g_torque[3 * i] * p.c[0] + g_torque[3 * i + 1] * p.c[1] + g_torque[3 * i + 2] * p.c[2]);
+        const T g_rj = -(g_torque[3 * j] * p.c[0] + g_torque[3 * j + 1] * p.c[1] + g_torque[3 * j + 2] * p.c[2]);
+        // c = n x t: g_n += t x a, g_t += a x n
+        gn[0] += p.t[1] * a[2] - p.t[2] * a[1];
+        gn[1] += p.t[2] * a[0] - p.t[0] * a[2];
+        gn[2] += p.t[0] * a[1] - p.t[1] * a[0];
+        gt[0] = gf[0] + (a[1] * nn[2] - a[2] * nn[1]);
+        gt[1] = gf[1] + (a[2] * nn[0] - a[0] * nn[2]);
+        gt[2] = gf[2] + (a[0] * nn[1] - a[1] * nn[0]);
+        // t = -scale u
+        const T g_scale = -(p.u[0] * gt[0] + p.u[1] * gt[1] + p.u[2] * gt[2]);
+        for (int c = 0; c < 3; ++c) gu[c] = -p.scale * gt[c];
+        if (p.sliding) {  // scale = cap / slip (slip taken as 1 where it is 0)
+          const T denom = p.slip > T(0) ? p.slip : T(1);
+          const T g_cap = g_scale / denom;
+          if (p.slip > T(0)) {
+            const T g_slip = -g_scale * p.cap / (p.slip * p.slip);
+            for (int c = 0; c < 3; ++c) gu[c] += g_slip * p.u[c] / p.slip;
+          }
+          // cap = mu |f_n|
+          g_mu += g_cap * std::abs(p.f_n);
+          g_fn += g_cap * mu * (p.f_n >= T(0) ? T(1) : T(-1));  // d|f|/df = 1 at 0, as jnp.abs
+        } else {
+          g_gt += g_scale;
+        }
+        // u = v_ij - n (n . v_ij) + n x s
+        const T n_gu = nn[0] * gu[0] + nn[1] * gu[1] + nn[2] * gu[2];
+        for (int c = 0; c < 3; ++c) {
+          gv[c] = gu[c] - nn[c] * n_gu;
+          gn[c] += -p.v_n * gu[c] - n_gu * p.vij[c];
+        }
+        gn[0] += p.s[1] * gu[2] - p.s[2] * gu[1];
+        gn[1] += p.s[2] * gu[0] - p.s[0] * gu[2];
+        gn[2] += p.s[0] * gu[1] - p.s[1] * gu[0];
+        gs[0] = gu[1] * nn[2] - gu[2] * nn[1];
+        gs[1] = gu[2] * nn[0] - gu[0] * nn[2];
+        gs[2] = gu[0] * nn[1] - gu[1] * nn[0];
+        // s = w_i r_i + w_j r_j
+        T g_arm_i = g_ri, g_arm_j = g_rj;
+        for (int c = 0; c < 3; ++c) {
+          g_w[3 * i + c] += p.r_i * gs[c];
+          g_w[3 * j + c] += p.r_j * gs[c];
+          g_arm_i += w[3 * i + c] * gs[c];
+          g_arm_j += w[3 * j + c] * gs[c];
+        }
+        if (o.contact_point) g_overlap += T(-0.5) * (g_arm_i + g_arm_j);  // arms R - overlap / 2
+      } else {
+        for (int c = 0; c < 3; ++c) gv[c] = 0;
+      }
+      // f_n = max(f_raw, 0) with the clamp (derivative 1/2 at the kink, as jnp.maximum), f_raw = k_n overlap - gamma_n v_n
+      T g_raw = g_fn;
+      if (o.clamp) g_raw = p.f_raw > T(0) ? g_fn : (p.f_raw < T(0) ? T(0) : T(0.5) * g_fn);
+      g_kn += g_raw * p.overlap;
+      g_gn += -g_raw * p.v_n;
+      g_overlap += g_raw * k_n;
+      g_vn += -gamma_n * g_raw;
+      // v_n = n . v_ij
+      for (int c = 0; c < 3; ++c) {
+        gn[c] += g_vn * p.vij[c];
+        gv[c] += g_vn * nn[c];
+      }
+      // n = d / r, overlap = R_i + R_j - r: g_d = (g_n - n (n . g_n)) / r - g_overlap n
+      const T n_gn = nn[0] * gn[0] + nn[1] * gn[1] + nn[2] * gn[2];
+      for (int c = 0; c < 3; ++c) {
+        const T gd = (gn[c] - nn[c] * n_gn) * p.inv - g_overlap * nn[c];
+        g_x[3 * i + c] += gd;
+        g_x[3 * j + c] -= gd;
+        g_v[3 * i + c] += gv[c];
+        g_v[3 * j + c] -= gv[c];
+      }
+    }
+  }
+  g_p[0] += T(g_kn);
+  g_p[1] += T(g_gn);
+  g_p[2] += T(g_gt);
+  g_p[3] += T(g_mu);
 }
 
 // Work split into parts that the calling thread and XLA's intra-op thread pool claim one by one.
@@ -145,6 +276,42 @@ struct Parts {
   std::atomic<bool> flag{false};
 };
 
+// Runs body(begin, end, sums) over the rows in parts on the calling thread and XLA's intra-op
+// pool. Each worker adds into its own zeroed `width` sums (a pair adds to both of its spheres,
+// which other workers' rows may hold); returns the workers' sums added up, and whether any body
+// call returned true. Parallel only beyond a few tens of thousands of slots: a task hand-over
+// costs microseconds.
+template <typename T, typename Body>
+bool over_rows(ffi::ThreadPool& pool, int64_t n, int64_t K, int64_t width, std::vector<T>& total, Body body) {
+  const int64_t threads = std::max<int64_t>(1, pool.num_threads());
+  const int64_t count = std::max<int64_t>(1, std::min<int64_t>(4 * threads, n * K / 16384));
+  const int64_t workers = std::min(threads, count);
+  total.assign(static_cast<size_t>(width), T(0));
+  auto scratch = std::make_shared<std::vector<T>>(static_cast<size_t>(width * (workers - 1)), T(0));
+  auto parts = std::make_shared<Parts>(count);
+  auto claim = [=](Parts& p, T* sums) {
+    for (int64_t part; (part = p.next.fetch_add(1)) < p.count;) {
+      if (body(n * part / p.count, n * (part + 1) / p.count, sums)) p.flag = true;
+      p.done.fetch_add(1);
+    }
+  };
+  for (int64_t t = 1; t < workers; ++t) {
+    T* mine = scratch->data() + width * (t - 1);
+    pool.Schedule([parts, scratch, claim, mine] { claim(*parts, mine); });
+  }
+  claim(*parts, total.data());
+  while (parts->done.load() < count) std::this_thread::yield();
+  for (int64_t t = 1; t < workers; ++t) {
+    const T* mine = scratch->data() + width * (t - 1);
+    for (int64_t a = 0; a < width; ++a) total[a] += mine[a];
+  }
+  return parts->flag.load();
+}
+
+inline bool valid_shapes(ffi::Span<const int64_t> x, ffi::Span<const int64_t> idx) {
+  return idx.size() == 2 && x.size() == 2 && x[1] == 3 && x[0] == idx[0];
+}
+
 template <ffi::DataType DT>
 ffi::Error PairForces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<DT> omega,
                       ffi::Buffer<DT> radius, ffi::Buffer<ffi::S32> idx, ffi::Buffer<DT> k_n,
@@ -153,55 +320,60 @@ ffi::Error PairForces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v
                       ffi::ResultBuffer<ffi::S32> too_deep, bool periodic, double box_x, double box_y,
                       double box_z, bool clamp, bool friction, bool contact_point, double max_overlap) {
   using T = ffi::NativeType<DT>;
-  const auto dims = idx.dimensions();
-  if (dims.size() != 2 || x.dimensions().size() != 2 || x.dimensions()[1] != 3 || x.dimensions()[0] != dims[0]) {
+  if (!valid_shapes(x.dimensions(), idx.dimensions())) {
     return ffi::Error::InvalidArgument("jaxrot pair forces: expected x (N, 3) and idx (N, K)");
   }
-  const int64_t n = dims[0], K = dims[1];
+  const int64_t n = idx.dimensions()[0], K = idx.dimensions()[1];
   const Options o{periodic, {box_x, box_y, box_z}, clamp, friction, contact_point, max_overlap};
   const T kn = k_n.typed_data()[0], gn = gamma_n.typed_data()[0], gt = gamma_t.typed_data()[0],
           m = mu.typed_data()[0];
   const T *xp = x.typed_data(), *vp = v.typed_data(), *wp = omega.typed_data(), *rp = radius.typed_data();
   const int32_t* ip = idx.typed_data();
-  T *fp = force->typed_data(), *tp = torque->typed_data();
-  std::fill(fp, fp + 3 * n, T(0));
-  std::fill(tp, tp + 3 * n, T(0));
-  // Parallel only beyond a few tens of thousands of slots: a task hand-over costs microseconds.
-  const int64_t threads = std::max<int64_t>(1, pool.num_threads());
-  const int64_t count = std::max<int64_t>(1, std::min<int64_t>(4 * threads, n * K / 16384));
-  const int64_t workers = std::min(threads, count);
-  // Worker 0 (the caller) adds into the outputs, worker t > 0 into its own zeroed copy, summed at
-  // the end: a pair adds to both of its spheres, which other workers' rows may hold.
-  auto scratch = std::make_shared<std::vector<T>>(static_cast<size_t>(6 * n * (workers - 1)), T(0));
-  auto parts = std::make_shared<Parts>(count);
-  auto claim = [=, &o](Parts& p, T* f_out, T* t_out) {
-    for (int64_t part; (part = p.next.fetch_add(1)) < p.count;) {
-      if (rows<T>(n * part / p.count, n * (part + 1) / p.count, n, K, xp, vp, wp, rp, ip, kn, gn, gt, m, o,
-                  f_out, t_out)) {
-        p.flag = true;
-      }
-      p.done.fetch_add(1);
-    }
-  };
-  for (int64_t t = 1; t < workers; ++t) {
-    T* mine = scratch->data() + 6 * n * (t - 1);
-    pool.Schedule([parts, scratch, claim, mine, n] { claim(*parts, mine, mine + 3 * n); });
+  std::vector<T> sums;  // force (3N), torque (3N)
+  const bool deep = over_rows<T>(pool, n, K, 6 * n, sums, [&](int64_t begin, int64_t end, T* out) {
+    return rows<T>(begin, end, n, K, xp, vp, wp, rp, ip, kn, gn, gt, m, o, out, out + 3 * n);
+  });
+  std::copy(sums.begin(), sums.begin() + 3 * n, force->typed_data());
+  std::copy(sums.begin() + 3 * n, sums.end(), torque->typed_data());
+  too_deep->typed_data()[0] = deep ? 1 : 0;
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType DT>
+ffi::Error PairForcesVjp(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<DT> omega,
+                         ffi::Buffer<DT> radius, ffi::Buffer<ffi::S32> idx, ffi::Buffer<DT> k_n,
+                         ffi::Buffer<DT> gamma_n, ffi::Buffer<DT> gamma_t, ffi::Buffer<DT> mu,
+                         ffi::Buffer<DT> g_force, ffi::Buffer<DT> g_torque, ffi::ResultBuffer<DT> g_x,
+                         ffi::ResultBuffer<DT> g_v, ffi::ResultBuffer<DT> g_omega, ffi::ResultBuffer<DT> g_params,
+                         bool periodic, double box_x, double box_y, double box_z, bool clamp, bool friction,
+                         bool contact_point, double max_overlap) {
+  using T = ffi::NativeType<DT>;
+  if (!valid_shapes(x.dimensions(), idx.dimensions())) {
+    return ffi::Error::InvalidArgument("jaxrot pair forces vjp: expected x (N, 3) and idx (N, K)");
   }
-  claim(*parts, fp, tp);
-  while (parts->done.load() < count) std::this_thread::yield();
-  for (int64_t t = 1; t < workers; ++t) {
-    const T* mine = scratch->data() + 6 * n * (t - 1);
-    for (int64_t a = 0; a < 3 * n; ++a) fp[a] += mine[a];
-    for (int64_t a = 0; a < 3 * n; ++a) tp[a] += mine[3 * n + a];
-  }
-  too_deep->typed_data()[0] = parts->flag.load() ? 1 : 0;
+  const int64_t n = idx.dimensions()[0], K = idx.dimensions()[1];
+  const Options o{periodic, {box_x, box_y, box_z}, clamp, friction, contact_point, max_overlap};
+  const T kn = k_n.typed_data()[0], gn = gamma_n.typed_data()[0], gt = gamma_t.typed_data()[0],
+          m = mu.typed_data()[0];
+  const T *xp = x.typed_data(), *vp = v.typed_data(), *wp = omega.typed_data(), *rp = radius.typed_data();
+  const T *gfp = g_force.typed_data(), *gtp = g_torque.typed_data();
+  const int32_t* ip = idx.typed_data();
+  std::vector<T> sums;  // g_x, g_v, g_omega (3N each), g_params (4)
+  over_rows<T>(pool, n, K, 9 * n + 4, sums, [&](int64_t begin, int64_t end, T* out) {
+    rows_vjp<T>(begin, end, n, K, xp, vp, wp, rp, ip, kn, gn, gt, m, o, gfp, gtp, out, out + 3 * n,
+                out + 6 * n, out + 9 * n);
+    return false;
+  });
+  std::copy(sums.begin(), sums.begin() + 3 * n, g_x->typed_data());
+  std::copy(sums.begin() + 3 * n, sums.begin() + 6 * n, g_v->typed_data());
+  std::copy(sums.begin() + 6 * n, sums.begin() + 9 * n, g_omega->typed_data());
+  std::copy(sums.begin() + 9 * n, sums.end(), g_params->typed_data());
   return ffi::Error::Success();
 }
 
 }  // namespace
 
-#define JAXROT_PAIR_FORCES_BINDING(DT)     \
-  ffi::Ffi::Bind()                         \
+#define JAXROT_PAIR_INPUTS(DT)                    \
       .Ctx<ffi::ThreadPool>()                     \
       .Arg<ffi::Buffer<DT>>()       /* x */       \
       .Arg<ffi::Buffer<DT>>()       /* v */       \
@@ -211,10 +383,9 @@ ffi::Error PairForces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v
       .Arg<ffi::Buffer<DT>>()       /* k_n */     \
       .Arg<ffi::Buffer<DT>>()       /* gamma_n */ \
       .Arg<ffi::Buffer<DT>>()       /* gamma_t */ \
-      .Arg<ffi::Buffer<DT>>()       /* mu */      \
-      .Ret<ffi::Buffer<DT>>()       /* force */   \
-      .Ret<ffi::Buffer<DT>>()       /* torque */  \
-      .Ret<ffi::Buffer<ffi::S32>>() /* too_deep */ \
+      .Arg<ffi::Buffer<DT>>()       /* mu */
+
+#define JAXROT_PAIR_OPTIONS                       \
       .Attr<bool>("periodic")                     \
       .Attr<double>("box_x")                      \
       .Attr<double>("box_y")                      \
@@ -224,6 +395,24 @@ ffi::Error PairForces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v
       .Attr<bool>("contact_point")                \
       .Attr<double>("max_overlap")
 
+#define JAXROT_PAIR_FORCES_BINDING(DT)            \
+  ffi::Ffi::Bind() JAXROT_PAIR_INPUTS(DT)         \
+      .Ret<ffi::Buffer<DT>>()       /* force */   \
+      .Ret<ffi::Buffer<DT>>()       /* torque */  \
+      .Ret<ffi::Buffer<ffi::S32>>() /* too_deep */ \
+      JAXROT_PAIR_OPTIONS
+
+#define JAXROT_PAIR_FORCES_VJP_BINDING(DT)        \
+  ffi::Ffi::Bind() JAXROT_PAIR_INPUTS(DT)         \
+      .Arg<ffi::Buffer<DT>>()       /* g_force */ \
+      .Arg<ffi::Buffer<DT>>()       /* g_torque */ \
+      .Ret<ffi::Buffer<DT>>()       /* g_x */     \
+      .Ret<ffi::Buffer<DT>>()       /* g_v */     \
+      .Ret<ffi::Buffer<DT>>()       /* g_omega */ \
+      .Ret<ffi::Buffer<DT>>()       /* g_params: k_n, gamma_n, gamma_t, mu */ \
+      JAXROT_PAIR_OPTIONS
+
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxrotPairForcesF32, PairForces<ffi::F32>, JAXROT_PAIR_FORCES_BINDING(ffi::F32));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxrotPairForcesF64, PairForces<ffi::F64>, JAXROT_PAIR_FORCES_BINDING(ffi::F64));
-
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxrotPairForcesVjpF32, PairForcesVjp<ffi::F32>, JAXROT_PAIR_FORCES_VJP_BINDING(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxrotPairForcesVjpF64, PairForcesVjp<ffi::F64>, JAXROT_PAIR_FORCES_VJP_BINDING(ffi::F64));

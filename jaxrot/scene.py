@@ -141,8 +141,9 @@ class Scene:
         pure JAX, every backend, any law; or "cpu", a compiled C++ loop
         called through XLA's FFI (`jaxrot.compiled`), for the lecture's law on
         the CPU: the same forces to roundoff, several times faster on dense
-        scenes; derivatives (grad, jacfwd) are those of the "jax" path. It is
-        built on first use and needs a C++ compiler.
+        scenes; derivatives (grad, jacfwd) are those of the "jax" path, and
+        reverse mode runs a compiled reverse loop too (gradients several
+        times faster). It is built on first use and needs a C++ compiler.
     """
 
     def __init__(

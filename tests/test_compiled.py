@@ -75,6 +75,119 @@ def test_kernel_gives_the_reference_pair_forces_and_torques(dtype, options):
         assert float(jnp.max(jnp.abs(got[1]))) == 0.0
 
 
+def _kernel_sums(scene, x, v, omega, idx, params):
+    return compiled.pair_sums(lecture_pair_sums, scene, x, v, omega, idx, params)
+
+
+def _projected(sums, scene, idx, g_force, g_torque):
+    """sum(force g_force + torque g_torque) of the pair sums, a function of (x, v, omega, params)."""
+
+    def loss(x, v, omega, params):
+        force, torque, _ = sums(scene, x, v, omega, idx, params)
+        return jnp.sum(force * g_force) + jnp.sum(torque * g_torque)
+
+    return loss
+
+
+def _assert_trees_close(got, want, rtol, what=""):
+    for a, b in zip(jax.tree_util.tree_leaves(want), jax.tree_util.tree_leaves(got)):
+        a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+        assert np.all(np.isfinite(b)), what
+        np.testing.assert_allclose(b, a, rtol=0, atol=rtol * (np.max(np.abs(a)) or 1.0), err_msg=what)
+
+
+@needs_compiler
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+@pytest.mark.parametrize(
+    "options",
+    [{}, {"contact_arm": "contact_point"}, {"clamp_normal": True}, {"friction": False}],
+    ids=["lecture", "contact_point", "clamp", "no_friction"],
+)
+def test_kernel_cotangents_equal_the_reference_vjp(dtype, options):
+    """Reverse mode runs the compiled reverse loop; it must give jax.vjp of the pure-JAX reference.
+
+    float64: to roundoff (1e-12 of the largest entry). float32: against the float64 reference
+    to 2e-3, the size of float32's own error here (the mu cotangent sums a few sliding pairs'
+    terms of both signs; the float32 reference is 8e-5 off, the kernel 4e-4).
+    """
+    scenes, states = _both(dtype, **options)
+    scene, s = scenes["cpu"], states["cpu"]
+    rng = np.random.default_rng(3)
+    g_force, g_torque = (rng.normal(size=s.x.shape) for _ in range(2))
+
+    def grads(sums, dtype):
+        args = (s.x.astype(dtype), s.v.astype(dtype), s.omega.astype(dtype), PARAMS.astype(dtype))
+        loss = _projected(sums, scene, s.neighbors.idx, jnp.asarray(g_force, dtype), jnp.asarray(g_torque, dtype))
+        return jax.jit(jax.grad(loss, argnums=(0, 1, 2, 3)))(*args)
+
+    got = grads(_kernel_sums, dtype)
+    assert all(a.dtype == jnp.dtype(dtype) for a in jax.tree_util.tree_leaves(got))
+    _assert_trees_close(got, grads(lecture_pair_sums, "float64"), 1e-12 if dtype == "float64" else 2e-3)
+    if options.get("friction") is False:
+        assert float(got[3].gamma_t) == 0.0 and float(got[3].mu) == 0.0
+
+
+@needs_compiler
+@pytest.mark.parametrize(
+    "case", ["zero_slip_no_spin", "coincident_centres", "clamp_on", "zero_cap_at_zero_slip"]
+)
+def test_kernel_cotangents_are_the_reference_ones_where_naive_code_gives_nan(case):
+    """Two spheres in the cases the issue names: finite, and equal to the reference's conventions."""
+    x = [[0.0, 0, 0], [0.95, 0, 0]]
+    v = [[1.0, 0, 0], [-1.0, 0, 0]]  # head on: no tangential slip, no spin
+    params, options = PARAMS, {}
+    if case == "coincident_centres":
+        x = [[0.0, 0, 0], [0.0, 0, 0]]
+    if case == "clamp_on":  # separating so fast that k_n overlap - gamma_n v_n < 0
+        x, v, options = [[0.0, 0, 0], [0.99, 0, 0]], [[-20.0, 0.3, 0], [20.0, 0, 0]], {"clamp_normal": True}
+    if case == "zero_cap_at_zero_slip":
+        params = dataclasses.replace(PARAMS, mu=0.0)
+    scene = jaxrot.Scene([0.5, 0.5], [1.0, 1.0], dt=1e-3, pair_kernel="cpu", **options)
+    s = scene.init(jnp.asarray(x), jnp.asarray(v))
+    g = jnp.asarray([[0.3, -1.2, 0.7], [1.1, 0.4, -0.5]])
+    args = (s.x, s.v, s.omega, params.astype(jnp.float64))
+    want = jax.grad(_projected(lecture_pair_sums, scene, s.neighbors.idx, g, 2 * g), (0, 1, 2, 3))(*args)
+    got = jax.grad(_projected(_kernel_sums, scene, s.neighbors.idx, g, 2 * g), (0, 1, 2, 3))(*args)
+    _assert_trees_close(got, want, 1e-12, case)
+    largest = max(float(jnp.max(jnp.abs(a))) for a in got[:3])
+    if case == "clamp_on":  # no force, so no derivative: F_n = max(., 0) = 0 and the cap mu |F_n| = 0
+        assert largest == 0.0
+    else:
+        assert largest > 0  # the contact is there and has a derivative
+
+
+@needs_compiler
+def test_reverse_mode_through_the_kernel_never_evaluates_the_reference():
+    scenes, states = _both()
+    scene, s = scenes["cpu"], states["cpu"]
+    loss = _projected(_kernel_sums, scene, s.neighbors.idx, s.v, s.omega)
+    program = str(jax.make_jaxpr(jax.grad(loss, (0, 1, 2, 3)))(s.x, s.v, s.omega, PARAMS))
+    assert "jaxrot_pair_cotangents" in program
+    assert "jaxrot_pair_tangents" not in program and "gather" not in program  # the reference gathers partners
+
+
+@needs_compiler
+def test_second_derivatives_vmap_and_eager_gradients_through_the_kernel_are_the_reference_ones():
+    scenes, states = _both()
+    scene, s = scenes["cpu"], states["cpu"]
+
+    def of_mu(sums):
+        loss = _projected(sums, scene, s.neighbors.idx, s.v, s.omega)
+        return lambda mu, x: loss(x, s.v, s.omega, dataclasses.replace(PARAMS, mu=mu))
+
+    kernel, reference = of_mu(_kernel_sums), of_mu(lecture_pair_sums)
+    mu = jnp.asarray(0.4)
+    for order in (lambda f: jax.grad(jax.grad(f)), lambda f: jax.jacfwd(jax.grad(f)),
+                  lambda f: jax.grad(lambda m, x: jnp.sum(jax.grad(f, 1)(m, x) ** 2))):
+        _assert_trees_close(order(kernel)(mu, s.x), order(reference)(mu, s.x), 1e-10, "second order")
+    mus = jnp.asarray([0.05, 0.4, 0.9])
+    xs = jnp.stack([s.x, s.x + 0.01, s.x - 0.01])
+    batched = jax.vmap(jax.grad(kernel, (0, 1)))(mus, xs)
+    for i in range(3):
+        _assert_trees_close([a[i] for a in batched], jax.grad(reference, (0, 1))(mus[i], xs[i]), 1e-12, "vmap")
+    _assert_trees_close(jax.grad(kernel, (0, 1))(mu, s.x), jax.jit(jax.grad(kernel, (0, 1)))(mu, s.x), 1e-14, "eager")
+
+
 @needs_compiler
 def test_rollout_with_the_kernel_follows_the_reference_with_walls_gravity_and_free_space():
     floor = jaxrot.Plane(point=(0, 0, 0), normal=(0, 0, 1))
