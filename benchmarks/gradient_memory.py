@@ -71,7 +71,7 @@ def checkpoint_of(config, n_steps):
             "grad_nested": (block_length(n_steps), 1)}[config]
 
 
-def gas(n_side, packing=0.3, seed=0, capacity=None):
+def gas(n_side, packing=0.3, seed=0, capacity=None, pair_kernel="jax"):
     import numpy as np
 
     import jaxrot
@@ -85,7 +85,8 @@ def gas(n_side, packing=0.3, seed=0, capacity=None):
     v -= v.mean(axis=0)
     t_c = math.pi * math.sqrt(0.5 / 1e4)
     params = jaxrot.params_from_restitution(0.8, t_c, 1.0, 1.0, gamma_t=20.0, mu=0.3)
-    scene = jaxrot.Scene(np.full(n, 0.5), np.ones(n), box=n_side * spacing, dt=t_c / 50, capacity_multiplier=1.5)
+    scene = jaxrot.Scene(np.full(n, 0.5), np.ones(n), box=n_side * spacing, dt=t_c / 50, capacity_multiplier=1.5,
+                          pair_kernel=pair_kernel)
     state = scene.init(x, v, params=params)
     if capacity is not None:
         extra = capacity - state.neighbors.idx.shape[1]
@@ -94,7 +95,7 @@ def gas(n_side, packing=0.3, seed=0, capacity=None):
     return scene, state, params
 
 
-def child(config, n_side, n_steps, reps, dtype):
+def child(config, n_side, n_steps, reps, dtype, pair_kernel="jax"):
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -102,7 +103,7 @@ def child(config, n_side, n_steps, reps, dtype):
 
     import jaxrot
 
-    scene, state, params = gas(n_side, capacity=CAPACITY)
+    scene, state, params = gas(n_side, capacity=CAPACITY, pair_kernel=pair_kernel)
     if dtype == "float32":
         state = jax.tree_util.tree_map(lambda a: a.astype(jnp.float32) if a.dtype == jnp.float64 else a, state)
     params = params.astype(state.x.dtype)
@@ -112,8 +113,9 @@ def child(config, n_side, n_steps, reps, dtype):
         final = jaxrot.rollout(scene, state, p, n_steps, checkpoint=checkpoint)
         return 0.5 * jnp.sum(final.v**2), final.error
 
+    forward = jax.jit(lambda p: loss(p, None))
     if config == "forward":
-        f = jax.jit(lambda p: loss(p, None))
+        f = forward
     else:
         checkpoint = checkpoint_of(config, n_steps)
         f = jax.jit(jax.grad(lambda p: loss(p, checkpoint), has_aux=True))
@@ -126,17 +128,27 @@ def child(config, n_side, n_steps, reps, dtype):
     out = jax.block_until_ready(compiled(params))
     first_s = time.perf_counter() - t0
     error = int(out[1])
-    times = []
+    # A gradient's process also times the forward run, alternating with it: the machine is shared
+    # and its speed drifts over minutes, so the ratio of neighbouring calls is the robust one.
+    paired = None if config == "forward" else forward.lower(params).compile()
+    if paired is not None:
+        jax.block_until_ready(paired(params))
+    times, forward_times = [], []
     for _ in range(reps):
+        if paired is not None:
+            t0 = time.perf_counter()
+            jax.block_until_ready(paired(params))
+            forward_times.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         jax.block_until_ready(compiled(params))
         times.append(time.perf_counter() - t0)
     leaves = [float(a) for a in jax.tree_util.tree_leaves(out[0])]
     print(json.dumps({
-        "config": config, "n": scene.n, "n_steps": n_steps, "dtype": dtype,
+        "config": config, "n": scene.n, "n_steps": n_steps, "dtype": dtype, "pair_kernel": pair_kernel,
         "checkpoint": repr(checkpoint_of(config, n_steps)) if config != "forward" else "",
         "capacity": int(state.neighbors.idx.shape[1]), "compile_s": compile_s, "first_call_s": first_s,
-        "seconds": statistics.median(times), "base_rss_mb": base_rss,
+        "seconds": statistics.median(times), "times": times, "forward_times": forward_times,
+        "paired_ratios": [t / f for t, f in zip(times, forward_times)], "base_rss_mb": base_rss,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "xla_temp_mb": temp_mb,
         "error": error, "value": leaves, "load_average": [load_start, os.getloadavg()[0]],
     }))
@@ -153,10 +165,10 @@ def _rss_mb(pid):
     return 0.0
 
 
-def run_child(config, n_side, n_steps, reps, dtype, cap_mb):
+def run_child(config, n_side, n_steps, reps, dtype, cap_mb, pair_kernel="jax"):
     """One configuration in a fresh process, killed if its resident memory passes cap_mb."""
     proc = subprocess.Popen(
-        [sys.executable, __file__, "--child", config, str(n_side), str(n_steps), str(reps), dtype],
+        [sys.executable, __file__, "--child", config, str(n_side), str(n_steps), str(reps), dtype, pair_kernel],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     peak = 0.0
@@ -222,7 +234,7 @@ def machine_info():
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--child", nargs=5, help=argparse.SUPPRESS)
+    ap.add_argument("--child", nargs=6, help=argparse.SUPPRESS)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--side", type=int, default=10, help="spheres per box edge (N = side^3)")
     ap.add_argument("--steps", type=int, default=10000, help="the long horizon (all configurations but grad_none)")
@@ -232,10 +244,13 @@ def main(argv=None):
     ap.add_argument("--dtype", default="float64", choices=("float64", "float32"))
     ap.add_argument("--cap-mb", type=int, default=6000, help="kill a configuration whose RSS passes this")
     ap.add_argument("--horizons", action="store_true")
+    ap.add_argument("--pair-kernels", default="jax", help="comma-separated Scene(pair_kernel=...) choices: jax, cpu")
+    ap.add_argument("--name", default="gradient_memory", help="file stem of the results under benchmarks/results")
+    ap.add_argument("--configs", default=",".join(CONFIGS), help="comma-separated subset of " + ", ".join(CONFIGS))
     args = ap.parse_args(argv)
     if args.child:
-        config, side, n_steps, reps, dtype = args.child
-        return child(config, int(side), int(n_steps), int(reps), dtype)
+        config, side, n_steps, reps, dtype, pair_kernel = args.child
+        return child(config, int(side), int(n_steps), int(reps), dtype, pair_kernel)
     if args.quick:
         args.side, args.steps, args.short, args.rounds = 6, 400, 200, 1
     import jax
@@ -244,13 +259,16 @@ def main(argv=None):
                "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                "machine": machine_info(), "jax": jax.__version__, "dtype": args.dtype, "n": args.side**3,
                "capacity": CAPACITY, "runs": []}
-    plan = [(args.short, c) for c in CONFIGS] + [(args.steps, c) for c in CONFIGS if c != "grad_none"]
+    chosen = [c for c in CONFIGS if c in args.configs.split(",")]
+    kernels = args.pair_kernels.split(",")
+    plan = [(args.short, c, k) for c in chosen for k in kernels] if args.short > 0 else []
+    plan += [(args.steps, c, k) for c in chosen if c != "grad_none" for k in kernels]
     for r in range(args.rounds):
-        for n_steps in (args.short, args.steps):
-            configs = [c for s, c in plan if s == n_steps]
+        for n_steps in [n for n in (args.short, args.steps) if n > 0]:
+            configs = [(c, kernel) for s, c, kernel in plan if s == n_steps]
             k = r % len(configs)
-            for config in configs[k:] + configs[:k]:
-                row = run_child(config, args.side, n_steps, args.reps, args.dtype, args.cap_mb)
+            for config, kernel in configs[k:] + configs[:k]:
+                row = run_child(config, args.side, n_steps, args.reps, args.dtype, args.cap_mb, kernel)
                 row["round"] = r
                 results["runs"].append(row)
                 print(json.dumps({k: v for k, v in row.items() if k != "value"}), flush=True)
@@ -260,15 +278,16 @@ def main(argv=None):
     summarise(results)
     folder = HERE / "results" if not args.quick else pathlib.Path(tempfile.gettempdir()) / "gradient_memory_quick"
     folder.mkdir(parents=True, exist_ok=True)
-    (folder / "gradient_memory.json").write_text(json.dumps(results, indent=1))
-    (folder / "gradient_memory.md").write_text(markdown(results))
-    print((folder / "gradient_memory.md").read_text())
+    (folder / f"{args.name}.json").write_text(json.dumps(results, indent=1))
+    (folder / f"{args.name}.md").write_text(markdown(results))
+    print((folder / f"{args.name}.md").read_text())
 
 
 def summarise(results):
     table = []
-    for n_steps in sorted({r["n_steps"] for r in results["runs"]}):
-        runs = [r for r in results["runs"] if r["n_steps"] == n_steps]
+    kernels = sorted({r.get("pair_kernel", "jax") for r in results["runs"]}, key=lambda k: k != "jax")
+    for n_steps, kernel in [(n, k) for n in sorted({r["n_steps"] for r in results["runs"]}) for k in kernels]:
+        runs = [r for r in results["runs"] if r["n_steps"] == n_steps and r.get("pair_kernel", "jax") == kernel]
         fwd = {r["round"]: r["seconds"] for r in runs if r["config"] == "forward" and "seconds" in r}
         for config in CONFIGS:
             rs = [r for r in runs if r["config"] == config]
@@ -276,11 +295,16 @@ def summarise(results):
                 continue
             ok = [r for r in rs if "seconds" in r]
             if not ok:
-                table.append({"n_steps": n_steps, "config": config, "failed": rs[0]["failed"][-300:]})
+                table.append({"n_steps": n_steps, "pair_kernel": kernel, "config": config,
+                              "failed": rs[0]["failed"][-300:]})
                 continue
-            ratios = [r["seconds"] / fwd[r["round"]] for r in ok if r["round"] in fwd]
+            if all(r.get("paired_ratios") for r in ok):  # each against the forward runs of its own process
+                ratios = [statistics.median(r["paired_ratios"]) for r in ok]
+            else:
+                ratios = [r["seconds"] / fwd[r["round"]] for r in ok if r["round"] in fwd]
             table.append({
-                "n_steps": n_steps, "config": config, "checkpoint": ok[0]["checkpoint"], "rounds": len(ok),
+                "n_steps": n_steps, "pair_kernel": kernel, "config": config, "checkpoint": ok[0]["checkpoint"],
+                "rounds": len(ok),
                 "seconds": statistics.median(r["seconds"] for r in ok),
                 "ratio_to_forward": statistics.median(ratios) if ratios else None,
                 "ratios": ratios,
@@ -305,22 +329,26 @@ def markdown(results):
         "",
         f"N = {results['n']} spheres (granular gas, packing 0.3, periodic, neighbour capacity {results['capacity']}), "
         "loss = final kinetic energy, gradient w.r.t. all four ContactParams. Each configuration in a fresh process; "
-        "medians over interleaved rounds; \"/ forward\" is the median of the per-round ratios to the forward run of "
-        "the same round and horizon. Peak RSS is the process's maximum resident memory (base: after building the "
+        "medians over interleaved rounds; \"/ forward\" is the median over rounds of each gradient process's "
+        "ratio to the forward run timed alternately with it in the same process (median over its --reps pairs; "
+        "older results without such pairs: to the forward run of the same round). Peak RSS is the process's maximum resident memory (base: after building the "
         "scene, before compiling, ~ the cost of importing jax); XLA temp is the compiled function's scratch "
-        "memory by XLA's own memory analysis.",
+        "memory by XLA's own memory analysis. pair kernel: `Scene(pair_kernel=...)`; each gradient's ratio is to "
+        "the forward run with the same kernel (the forward rows time the forward process alone).",
         "",
-        "| steps | configuration | checkpoint | time [s] | / forward (per round) | peak RSS [MB] | above base [MB] "
-        "| XLA temp [MB] | load avg | error flags |",
-        "|---:|---|---|---:|---|---:|---:|---:|---|---:|",
+        "| steps | pair kernel | configuration | checkpoint | time [s] | / forward (per round) | peak RSS [MB] "
+        "| above base [MB] | XLA temp [MB] | load avg | error flags |",
+        "|---:|---|---|---|---:|---|---:|---:|---:|---|---:|",
     ]
     for row in results["summary"]:
+        kernel = row.get("pair_kernel", "jax")
         if row.get("failed"):
-            lines.append(f"| {row['n_steps']} | {row['config']} | | failed: {row['failed'].splitlines()[-1]} | | | | | | |")
+            lines.append(f"| {row['n_steps']} | {kernel} | {row['config']} | | failed: "
+                         f"{row['failed'].splitlines()[-1]} | | | | | | |")
             continue
         per_round = ", ".join(f"{x:.2f}" for x in row["ratios"])
         lines.append(
-            f"| {row['n_steps']} | {row['config']} | `{row['checkpoint']}` | {row['seconds']:.2f} | "
+            f"| {row['n_steps']} | {kernel} | {row['config']} | `{row['checkpoint']}` | {row['seconds']:.2f} | "
             f"**{row['ratio_to_forward']:.2f}** ({per_round}) | {row['peak_rss_mb']:.0f} | {row['above_base_mb']:.0f} | "
             f"{row['xla_temp_mb']:.0f} | {row['load_average'][0]:.1f}-{row['load_average'][1]:.1f} | {row['error_flags']} |"
         )
