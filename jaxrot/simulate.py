@@ -178,11 +178,14 @@ def _differentiable_step(scene, params, remat):
     `stop_gradient(x)`; identical values, but reverse mode neither linearises
     the rebuild's `lax.cond` nor, with `remat`, recomputes it: only the
     physics of the step (`finish_step`) is rematerialised, from the stored
-    state and the stored updated list.
+    state and the stored updated list. The freeze after a flag
+    (`keep_if_flagged`) stays outside the rematerialised part: its flag is
+    stored (a scalar per step), so reverse mode needs of the physics only what
+    its VJP needs (with `pair_kernel="cpu"`, not the forward kernel again).
     """
 
     def physics(state, half, neighbors):
-        return keep_if_flagged(finish_step(scene, state, half, neighbors, params), state)
+        return finish_step(scene, state, half, neighbors, params)
 
     if remat:
         physics = jax.checkpoint(physics)
@@ -190,7 +193,7 @@ def _differentiable_step(scene, params, remat):
     def step(state, _):
         half = kick_drift(scene, state)
         neighbors = update_neighbors(scene, state.neighbors, jax.lax.stop_gradient(half.x))
-        return physics(state, half, neighbors), None
+        return keep_if_flagged(physics(state, half, neighbors), state), None
 
     return step
 
