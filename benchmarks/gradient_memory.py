@@ -38,7 +38,9 @@ What it measures
 Run:   /tmp/venv/bin/python benchmarks/gradient_memory.py                 (~30 min a round on 2 loaded, shared cores)
        /tmp/venv/bin/python benchmarks/gradient_memory.py --quick         (N=216, 200 and 400 steps: a smoke test)
        /tmp/venv/bin/python benchmarks/gradient_memory.py --horizons      (adds the horizon table)
-Writes benchmarks/results/gradient_memory.{md,json} (--quick: under $TMPDIR).
+       /tmp/venv/bin/python benchmarks/gradient_memory.py --pair-kernels cpu --configs forward,grad_step,grad_nested \
+           --rounds 3 --short 0 --reps 2 --name gradient_memory_cpu   (the issue's targets with the compiled kernel)
+Writes benchmarks/results/<--name, default gradient_memory>.{md,json} (--quick: under $TMPDIR).
 """
 
 import argparse
