@@ -125,21 +125,23 @@ def _options(scene):
     )
 
 
+def _params(params):
+    return (params.k_n, params.gamma_n, params.gamma_t, params.mu)
+
+
+def _inputs(scene, x, v, omega, idx, params):
+    """The arguments both kernels start with: x, v, omega, radius, idx, then the four 0-d parameters."""
+    scalars = (jnp.asarray(p, x.dtype).reshape(()) for p in params)
+    return (x, v, omega, jnp.asarray(scene.radius, x.dtype), idx.astype(jnp.int32), *scalars)
+
+
 def _kernel(scene, x, v, omega, idx, params):
     shape = jax.ShapeDtypeStruct(x.shape, x.dtype)
     call = jax.ffi.ffi_call(
         TARGETS[np.dtype(x.dtype)], (shape, shape, jax.ShapeDtypeStruct((), jnp.int32)), vmap_method="sequential"
     )
-    scalar = lambda p: jnp.asarray(p, x.dtype).reshape(())  # noqa: E731
-    force, torque, too_deep = call(
-        x, v, omega, jnp.asarray(scene.radius, x.dtype), idx.astype(jnp.int32),
-        *(scalar(p) for p in _params(params)), **_options(scene),
-    )
+    force, torque, too_deep = call(*_inputs(scene, x, v, omega, idx, _params(params)), **_options(scene))
     return force, torque, too_deep > 0
-
-
-def _params(params):
-    return (params.k_n, params.gamma_n, params.gamma_t, params.mu)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
@@ -208,9 +210,7 @@ def _cotangents_by_kernel(*args, scene, reference):
     shape = jax.ShapeDtypeStruct(x.shape, dtype)
     call = jax.ffi.ffi_call(VJP_TARGETS[np.dtype(dtype)], (shape, shape, shape, jax.ShapeDtypeStruct((4,), dtype)))
     g_x, g_v, g_omega, g_params = call(
-        x, v, omega, jnp.asarray(scene.radius, dtype), idx.astype(jnp.int32),
-        *(jnp.asarray(p, dtype).reshape(()) for p in params), g_force.astype(dtype), g_torque.astype(dtype),
-        **_options(scene),
+        *_inputs(scene, x, v, omega, idx, params), g_force.astype(dtype), g_torque.astype(dtype), **_options(scene)
     )
     return [g_x, g_v, g_omega, *(g_params[k].reshape(jnp.shape(p)).astype(p.dtype) for k, p in enumerate(params))]
 

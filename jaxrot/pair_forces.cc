@@ -54,6 +54,20 @@ T round_half_even(T t) {
   return std::abs(t) < magic / T(3) ? (t + magic) - magic : std::nearbyint(t);
 }
 
+// The inputs both handlers share, decoded once per call.
+template <typename T>
+struct Pairs {
+  int64_t n, K;
+  const T *x, *v, *w, *radius;
+  const int32_t* idx;
+  T k_n, gamma_n, gamma_t, mu;
+  Options o;
+  // Multiplying by 1/L instead of dividing by L can change the rounded quotient only where it is
+  // within an ulp of a half-integer, i.e. for pairs about half a box apart, which are never in
+  // contact (the box exceeds twice the list's reach): the contacts' images are the same.
+  T L[3], inv_L[3];
+};
+
 // One touching pair (i, j) under the lecture's law: what the forward sums need (force f on i,
 // torque arm x n x F_t) and what the backward pass reuses.
 template <typename T>
@@ -68,17 +82,17 @@ struct Contact {
 // Evaluates pair (i, j) into p; false if it is not touching (then p is unspecified).
 // Sets too_deep if the overlap exceeds max_overlap x the smaller radius.
 template <typename T>
-inline bool evaluate(int64_t i, int64_t j, const T* x, const T* v, const T* w, const T* radius, T k_n,
-                     T gamma_n, T gamma_t, T mu, const Options& o, const T* L, const T* inv_L,
-                     Contact<T>& p, bool& too_deep) {
+inline bool evaluate(const Pairs<T>& in, int64_t i, int64_t j, Contact<T>& p, bool& too_deep) {
+  const T *x = in.x, *v = in.v, *w = in.w, *L = in.L, *inv_L = in.inv_L;
+  const Options& o = in.o;
   T d[3];
   for (int c = 0; c < 3; ++c) {
     d[c] = x[3 * i + c] - x[3 * j + c];
     if (o.periodic) d[c] = d[c] - L[c] * round_half_even(d[c] * inv_L[c]);  // the minimum image
   }
   const T sq = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
-  p.r_i = radius[i];
-  p.r_j = radius[j];
+  p.r_i = in.radius[i];
+  p.r_j = in.radius[j];
   const T reach = (p.r_i + p.r_j) * T(1.001);
   if (sq > reach * reach) return false;  // clearly apart: skip the square root (the exact test follows)
   const T r = safe_sqrt(sq);
@@ -95,7 +109,7 @@ inline bool evaluate(int64_t i, int64_t j, const T* x, const T* v, const T* w, c
     p.vij[c] = v[3 * i + c] - v[3 * j + c];
   }
   p.v_n = p.n[0] * p.vij[0] + p.n[1] * p.vij[1] + p.n[2] * p.vij[2];
-  p.f_raw = k_n * p.overlap - gamma_n * p.v_n;
+  p.f_raw = in.k_n * p.overlap - in.gamma_n * p.v_n;
   p.f_n = o.clamp ? std::max(p.f_raw, T(0)) : p.f_raw;
   for (int c = 0; c < 3; ++c) p.f[c] = p.n[c] * p.f_n;
   if (!o.friction) return true;
@@ -106,9 +120,9 @@ inline bool evaluate(int64_t i, int64_t j, const T* x, const T* v, const T* w, c
   p.u[1] = p.vij[1] - n[1] * p.v_n + (n[2] * p.s[0] - n[0] * p.s[2]);
   p.u[2] = p.vij[2] - n[2] * p.v_n + (n[0] * p.s[1] - n[1] * p.s[0]);
   p.slip = safe_sqrt(p.u[0] * p.u[0] + p.u[1] * p.u[1] + p.u[2] * p.u[2]);
-  p.cap = mu * std::abs(p.f_n);
-  p.sliding = (gamma_t * p.slip > p.cap) || (p.cap == T(0) && gamma_t > T(0));
-  p.scale = p.sliding ? p.cap / (p.slip > T(0) ? p.slip : T(1)) : gamma_t;
+  p.cap = in.mu * std::abs(p.f_n);
+  p.sliding = (in.gamma_t * p.slip > p.cap) || (p.cap == T(0) && in.gamma_t > T(0));
+  p.scale = p.sliding ? p.cap / (p.slip > T(0) ? p.slip : T(1)) : in.gamma_t;
   for (int c = 0; c < 3; ++c) {
     p.t[c] = p.u[c] * -p.scale;
     p.f[c] += p.t[c];
@@ -124,27 +138,21 @@ inline bool evaluate(int64_t i, int64_t j, const T* x, const T* v, const T* w, c
 // is the same n x F_t with j's arm). The list holds every pair in both rows, so this visits each
 // pair exactly once. Returns whether an overlap was too deep.
 template <typename T>
-bool rows(int64_t begin, int64_t end, int64_t n, int64_t K, const T* x, const T* v, const T* w,
-          const T* radius, const int32_t* idx, T k_n, T gamma_n, T gamma_t, T mu, const Options& o,
-          T* force, T* torque) {
+bool rows(const Pairs<T>& in, int64_t begin, int64_t end, T* force, T* torque) {
   bool too_deep = false;
-  const T L[3] = {T(o.box[0]), T(o.box[1]), T(o.box[2])};
-  // Multiplying by 1/L instead of dividing by L can change the rounded quotient only where it is
-  // within an ulp of a half-integer, i.e. for pairs about half a box apart, which are never in
-  // contact (the box exceeds twice the list's reach): the contacts' images are the same.
-  const T inv_L[3] = {T(1) / L[0], T(1) / L[1], T(1) / L[2]};
+  const int64_t n = in.n, K = in.K;
   Contact<T> p;
   for (int64_t i = begin; i < end; ++i) {
     T f[3] = {0, 0, 0}, tq[3] = {0, 0, 0};
     for (int64_t k = 0; k < K; ++k) {
-      const int32_t j = idx[i * K + k];
+      const int32_t j = in.idx[i * K + k];
       if (j <= i || j >= n) continue;  // the pair's other row, itself, or an empty slot
-      if (!evaluate(i, j, x, v, w, radius, k_n, gamma_n, gamma_t, mu, o, L, inv_L, p, too_deep)) continue;
+      if (!evaluate(in, i, j, p, too_deep)) continue;
       for (int c = 0; c < 3; ++c) {
         f[c] += p.f[c];
         force[3 * j + c] -= p.f[c];
       }
-      if (o.friction) {  // torque from F_t acting at -arm n from each centre: (n x F_t) (-arm)
+      if (in.o.friction) {  // torque from F_t acting at -arm n from each centre: (n x F_t) (-arm)
         for (int c = 0; c < 3; ++c) {
           tq[c] += p.c[c] * -p.r_i;
           torque[3 * j + c] += p.c[c] * -p.r_j;
@@ -165,19 +173,19 @@ bool rows(int64_t begin, int64_t end, int64_t n, int64_t K, const T* x, const T*
 // derivative of |.| at zero slip and of the normal at coincident centres, 1/2 at the clamp's kink).
 // With L = gF_i . F + gF_j . (-F) + gT_i . (-R_i c) + gT_j . (-R_j c), F = n f_n + F_t, c = n x F_t.
 template <typename T>
-void rows_vjp(int64_t begin, int64_t end, int64_t n, int64_t K, const T* x, const T* v, const T* w,
-              const T* radius, const int32_t* idx, T k_n, T gamma_n, T gamma_t, T mu, const Options& o,
-              const T* g_force, const T* g_torque, T* g_x, T* g_v, T* g_w, T* g_p) {
-  bool too_deep = false;
-  const T L[3] = {T(o.box[0]), T(o.box[1]), T(o.box[2])};
-  const T inv_L[3] = {T(1) / L[0], T(1) / L[1], T(1) / L[2]};
+void rows_vjp(const Pairs<T>& in, int64_t begin, int64_t end, const T* g_force, const T* g_torque, T* g_x,
+              T* g_v, T* g_w, T* g_p) {
+  bool too_deep = false;  // the forward pass reports it
+  const int64_t n = in.n, K = in.K;
+  const T *w = in.w, k_n = in.k_n, gamma_n = in.gamma_n, mu = in.mu;
+  const Options& o = in.o;
   Contact<T> p;
   double g_kn = 0, g_gn = 0, g_gt = 0, g_mu = 0;  // sums over all pairs of a part: in double also for float32
   for (int64_t i = begin; i < end; ++i) {
     for (int64_t k = 0; k < K; ++k) {
-      const int32_t j = idx[i * K + k];
+      const int32_t j = in.idx[i * K + k];
       if (j <= i || j >= n) continue;
-      if (!evaluate(i, j, x, v, w, radius, k_n, gamma_n, gamma_t, mu, o, L, inv_L, p, too_deep)) continue;
+      if (!evaluate(in, i, j, p, too_deep)) continue;
       const T* nn = p.n;
       T gf[3], gn[3] = {0, 0, 0}, gv[3], gs[3] = {0, 0, 0};  // cotangents of F, n, v_ij, spin
       for (int c = 0; c < 3; ++c) gf[c] = g_force[3 * i + c] - g_force[3 * j + c];
@@ -308,8 +316,31 @@ bool over_rows(ffi::ThreadPool& pool, int64_t n, int64_t K, int64_t width, std::
   return parts->flag.load();
 }
 
-inline bool valid_shapes(ffi::Span<const int64_t> x, ffi::Span<const int64_t> idx) {
-  return idx.size() == 2 && x.size() == 2 && x[1] == 3 && x[0] == idx[0];
+// The shared inputs of a call, or false if x is not (N, 3) or idx not (N, K).
+template <ffi::DataType DT>
+bool decode(ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<DT> omega, ffi::Buffer<DT> radius,
+            ffi::Buffer<ffi::S32> idx, ffi::Buffer<DT> k_n, ffi::Buffer<DT> gamma_n, ffi::Buffer<DT> gamma_t,
+            ffi::Buffer<DT> mu, const Options& o, Pairs<ffi::NativeType<DT>>& in) {
+  using T = ffi::NativeType<DT>;
+  const auto xd = x.dimensions(), id = idx.dimensions();
+  if (!(id.size() == 2 && xd.size() == 2 && xd[1] == 3 && xd[0] == id[0])) return false;
+  in.n = id[0];
+  in.K = id[1];
+  in.x = x.typed_data();
+  in.v = v.typed_data();
+  in.w = omega.typed_data();
+  in.radius = radius.typed_data();
+  in.idx = idx.typed_data();
+  in.k_n = k_n.typed_data()[0];
+  in.gamma_n = gamma_n.typed_data()[0];
+  in.gamma_t = gamma_t.typed_data()[0];
+  in.mu = mu.typed_data()[0];
+  in.o = o;
+  for (int c = 0; c < 3; ++c) {
+    in.L[c] = T(o.box[c]);
+    in.inv_L[c] = T(1) / in.L[c];
+  }
+  return true;
 }
 
 template <ffi::DataType DT>
@@ -320,18 +351,15 @@ ffi::Error PairForces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v
                       ffi::ResultBuffer<ffi::S32> too_deep, bool periodic, double box_x, double box_y,
                       double box_z, bool clamp, bool friction, bool contact_point, double max_overlap) {
   using T = ffi::NativeType<DT>;
-  if (!valid_shapes(x.dimensions(), idx.dimensions())) {
+  Pairs<T> in;
+  if (!decode<DT>(x, v, omega, radius, idx, k_n, gamma_n, gamma_t, mu,
+                  {periodic, {box_x, box_y, box_z}, clamp, friction, contact_point, max_overlap}, in)) {
     return ffi::Error::InvalidArgument("jaxrot pair forces: expected x (N, 3) and idx (N, K)");
   }
-  const int64_t n = idx.dimensions()[0], K = idx.dimensions()[1];
-  const Options o{periodic, {box_x, box_y, box_z}, clamp, friction, contact_point, max_overlap};
-  const T kn = k_n.typed_data()[0], gn = gamma_n.typed_data()[0], gt = gamma_t.typed_data()[0],
-          m = mu.typed_data()[0];
-  const T *xp = x.typed_data(), *vp = v.typed_data(), *wp = omega.typed_data(), *rp = radius.typed_data();
-  const int32_t* ip = idx.typed_data();
+  const int64_t n = in.n;
   std::vector<T> sums;  // force (3N), torque (3N)
-  const bool deep = over_rows<T>(pool, n, K, 6 * n, sums, [&](int64_t begin, int64_t end, T* out) {
-    return rows<T>(begin, end, n, K, xp, vp, wp, rp, ip, kn, gn, gt, m, o, out, out + 3 * n);
+  const bool deep = over_rows<T>(pool, n, in.K, 6 * n, sums, [&](int64_t begin, int64_t end, T* out) {
+    return rows<T>(in, begin, end, out, out + 3 * n);
   });
   std::copy(sums.begin(), sums.begin() + 3 * n, force->typed_data());
   std::copy(sums.begin() + 3 * n, sums.end(), torque->typed_data());
@@ -348,20 +376,16 @@ ffi::Error PairForcesVjp(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
                          bool periodic, double box_x, double box_y, double box_z, bool clamp, bool friction,
                          bool contact_point, double max_overlap) {
   using T = ffi::NativeType<DT>;
-  if (!valid_shapes(x.dimensions(), idx.dimensions())) {
+  Pairs<T> in;
+  if (!decode<DT>(x, v, omega, radius, idx, k_n, gamma_n, gamma_t, mu,
+                  {periodic, {box_x, box_y, box_z}, clamp, friction, contact_point, max_overlap}, in)) {
     return ffi::Error::InvalidArgument("jaxrot pair forces vjp: expected x (N, 3) and idx (N, K)");
   }
-  const int64_t n = idx.dimensions()[0], K = idx.dimensions()[1];
-  const Options o{periodic, {box_x, box_y, box_z}, clamp, friction, contact_point, max_overlap};
-  const T kn = k_n.typed_data()[0], gn = gamma_n.typed_data()[0], gt = gamma_t.typed_data()[0],
-          m = mu.typed_data()[0];
-  const T *xp = x.typed_data(), *vp = v.typed_data(), *wp = omega.typed_data(), *rp = radius.typed_data();
+  const int64_t n = in.n;
   const T *gfp = g_force.typed_data(), *gtp = g_torque.typed_data();
-  const int32_t* ip = idx.typed_data();
   std::vector<T> sums;  // g_x, g_v, g_omega (3N each), g_params (4)
-  over_rows<T>(pool, n, K, 9 * n + 4, sums, [&](int64_t begin, int64_t end, T* out) {
-    rows_vjp<T>(begin, end, n, K, xp, vp, wp, rp, ip, kn, gn, gt, m, o, gfp, gtp, out, out + 3 * n,
-                out + 6 * n, out + 9 * n);
+  over_rows<T>(pool, n, in.K, 9 * n + 4, sums, [&](int64_t begin, int64_t end, T* out) {
+    rows_vjp<T>(in, begin, end, gfp, gtp, out, out + 3 * n, out + 6 * n, out + 9 * n);
     return false;
   });
   std::copy(sums.begin(), sums.begin() + 3 * n, g_x->typed_data());
