@@ -48,9 +48,10 @@ import numpy as np
 import optax
 
 from jaxrot import errors
-from jaxrot.contacts import pair_contacts, wall_contacts
+from jaxrot.contacts import pair_contacts, pair_offsets_now, wall_contacts
 from jaxrot.forces import total_forces
-from jaxrot.simulate import Trajectory, rebuild_neighbors, rollout
+from jaxrot.neighbors import rebuild_now
+from jaxrot.simulate import Trajectory, grow_neighbors, rollout
 from jaxrot.state import ContactParams, State
 from jaxrot.vector import safe_norm
 
@@ -184,7 +185,7 @@ def with_forces(scene, state: State, params: ContactParams) -> State:
     """
     params = params.astype(state.x.dtype)
     force, torque, history, _ = total_forces(
-        scene, state.x, state.v, state.omega, state.neighbors, state.history, params
+        scene, state.x, state.v, state.omega, state.neighbors, state.history, params, state.x_lo
     )
     return state.replace(force=force, torque=torque, history=history)
 
@@ -339,12 +340,12 @@ def window_states(scene, observed, window, params_dtype=None):
     while True:
         first = scene.init(x[0], get("v", 0), get("omega", 0), get("q", 0))
         if extra:
-            first = first.replace(neighbors=scene.allocate_neighbors(first.x, extra_capacity=extra))
+            first = grow_neighbors(scene, first, extra)
         states = []
         overflow = False
         for k in starts:
             s = scene.init(x[k], get("v", k), get("omega", k), get("q", k))
-            nb = rebuild_neighbors(scene, first.neighbors, s.x)
+            nb = rebuild_now(scene, first.neighbors, s.x)
             overflow |= bool(nb.did_buffer_overflow)
             states.append(s.replace(neighbors=nb, history=first.history))
         if not overflow:
@@ -554,7 +555,7 @@ def fit(
         # the line search sees NaN where the simulation raised flags: it steps back, and an
         # accepted NaN sends the loop to `value_and_grad`, which names the flags
         value, error = objective(u)
-        return jnp.where(error == 0, value, jnp.nan)
+        return jnp.where(errors.is_fatal(error), jnp.nan, value)
 
     # d loss / d value = d loss / d u / (d value / d u), for the history and messages
     dvalue_du = jax.jit(lambda u: {k: jax.grad(lambda x, k=k: transforms[k].forward(x))(u[k]) for k in names})
@@ -648,6 +649,7 @@ def _from_line_search(opt_state):
 
 def _check_step(it, value, error, grad, values, history):
     where = f"at iteration {it} with parameters {values}"
+    error &= errors.FATAL
     if error:
         raise CalibrationError(
             f"the simulation {where} raised error flags: {errors.describe(error)}. The optimiser stepped to "
@@ -781,7 +783,8 @@ def slip_statistics(scene, trajectory, params: ContactParams):
     def frame(x, v, omega, force, torque):
         v_seen = v - 0.5 * scene.dt * force / mass
         w_seen = omega - 0.5 * scene.dt * torque / inertia
-        pairs = pair_contacts(x, v_seen, w_seen, radius, idx, scene.box, scene.contact_arm)
+        d, offset = pair_offsets_now(x, idx, scene.box)
+        pairs = pair_contacts(d, v_seen, w_seen, radius, idx, offset, scene.contact_arm)
         upper = idx > jnp.arange(n)[:, None]  # each pair once
         walls = wall_contacts(x, v_seen, w_seen, radius, points, normals, scene.contact_arm)
         return counts(pairs, upper) + counts(walls, jnp.ones(walls.mask.shape, bool))

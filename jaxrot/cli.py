@@ -7,8 +7,9 @@
         ParaView index with the frames' times), energy.csv, checkpoint.npz
         and final.png. A killed run continues where its last checkpoint left
         off with --resume, bit-identically and without losing frames.
-    jaxrot bench [--spheres N] [--seconds T]
-        A few seconds of a small dense scene; prints particle-steps per second.
+    jaxrot bench [--per-side N] [--seconds T] [--float32]
+        A few seconds of a dense periodic fcc packing (4 N^3 spheres, 12 contacts
+        each); prints particle-steps per second.
     jaxrot calibrate CONFIG.toml [--out DIR]
         Fit contact parameters of a scene to an observed trajectory (the .vtu
         frames of a run); writes to DIR (default jaxrot-calibration/)
@@ -69,27 +70,27 @@ def settling_scene(n_spheres=2000, seed=0):
     return scene, x, params
 
 
-def dense_scene(n_per_side=8, seed=0):
-    """The benchmark scene: n^3 spheres nearly touching on a cubic lattice in a periodic box.
+def dense_scene(cells_per_side=5, seed=0):
+    """The benchmark scene: a dense periodic fcc packing, every sphere touching its 12 neighbours.
 
-    Radii 0.45..0.5 on a lattice of spacing 1 (about 6 contacts per sphere
-    once they move), random velocities of speed 0.5, restitution 0.8, no
-    gravity. Returns (scene, x, v, params).
+    4 n^3 unit spheres (diameter 1, mass 1) on an fcc lattice of nearest-neighbour
+    spacing 0.99 (each contact overlaps by 0.01), random velocities of speed
+    0.1 and spins of 0.2, restitution 0.8, gamma_t = 0.5, mu = 0.5, dt = t_c/50,
+    no gravity. Returns (scene, x, v, params).
     """
     import jaxrot
 
     rng = np.random.default_rng(seed)
-    n = n_per_side**3
-    radius = rng.uniform(0.45, 0.5, n)
-    mass = 4 / 3 * math.pi * radius**3
-    ijk = np.stack(np.meshgrid(*[np.arange(n_per_side)] * 3, indexing="ij"), -1).reshape(-1, 3)
-    x = ijk + 0.5
+    a = 0.99 * math.sqrt(2.0)  # the cube of the fcc cell; its face diagonal is the contact spacing
+    basis = np.array([[0, 0, 0], [0, 0.5, 0.5], [0.5, 0, 0.5], [0.5, 0.5, 0]])
+    cells = np.stack(np.meshgrid(*[np.arange(cells_per_side)] * 3, indexing="ij"), -1).reshape(-1, 1, 3)
+    x = (a * (cells + basis + 0.25)).reshape(-1, 3)
+    n = len(x)
     d = rng.normal(size=(n, 3))
-    v = 0.5 * d / np.linalg.norm(d, axis=1, keepdims=True)
-    light = np.sort(mass)[:2]
-    params = jaxrot.params_from_restitution(0.8, 1e-2, light[0], light[1], gamma_t=0.5, mu=0.5)
-    t_c = float(jaxrot.contact_duration(params, light[0], light[1]))
-    scene = jaxrot.Scene(radius, mass, box=[float(n_per_side)] * 3, dt=t_c / 50)
+    v = 0.1 * d / np.linalg.norm(d, axis=1, keepdims=True)
+    params = jaxrot.params_from_restitution(0.8, 1e-2, 1.0, 1.0, gamma_t=0.5, mu=0.5)
+    t_c = float(jaxrot.contact_duration(params, 1.0, 1.0))
+    scene = jaxrot.Scene(np.full(n, 0.5), np.ones(n), box=[cells_per_side * a] * 3, dt=t_c / 50)
     return scene, x, v, params
 
 
@@ -101,16 +102,18 @@ _ENERGY_FNS = {}
 def _energy_fn(scene, state):
     """Jitted energy of a frame (x, v, omega) with the neighbour list rebuilt at x (same capacity)."""
     import jax
+    import jax.numpy as jnp
 
     import jaxrot
-    from jaxrot.simulate import rebuild_neighbors
+    from jaxrot.neighbors import rebuild_now
 
     key = (id(scene), state.neighbors.idx.shape)
     if key not in _ENERGY_FNS:
 
         def fn(s, x, v, omega, params):
-            nb = rebuild_neighbors(scene, s.neighbors, x)
-            e = jaxrot.energy(scene, s.replace(x=x, v=v, omega=omega, neighbors=nb), params)
+            nb = rebuild_now(scene, s.neighbors, x)
+            lo = None if s.x_lo is None else jnp.zeros_like(x)  # a frame holds x rounded to its dtype
+            e = jaxrot.energy(scene, s.replace(x=x, v=v, omega=omega, neighbors=nb, x_lo=lo), params)
             return e, nb.did_buffer_overflow
 
         _ENERGY_FNS.clear()  # one scene at a time: keep the cache small
@@ -125,6 +128,7 @@ def frame_energies(scene, state, trajectory, params):
     neighbours do not fit gets a freshly allocated list.
     """
     import jaxrot
+    from jaxrot import neighbors as nlist
 
     fn = _energy_fn(scene, state)
     rows = []
@@ -132,7 +136,8 @@ def frame_energies(scene, state, trajectory, params):
         x, v, omega = trajectory.x[i], trajectory.v[i], trajectory.omega[i]
         e, overflow = fn(state, x, v, omega, params)
         if bool(overflow):
-            s = state.replace(x=x, v=v, omega=omega, neighbors=scene.allocate_neighbors(x))
+            s = state.replace(x=x, v=v, omega=omega, neighbors=nlist.allocate(scene, x),
+                              x_lo=None if state.x_lo is None else np.zeros_like(x))
             e = jaxrot.energy(scene, s, params)
         step = int(trajectory.step[i])
         rows.append({"step": step, "time": step * scene.dt, **{k: float(e[k]) for k in ENERGY_COLUMNS[2:]}})
@@ -169,6 +174,7 @@ def _clear_outputs(out):
         for p in list(traj.glob("frame_*.extxyz")) + list(traj.glob("frame_*.vtu")):
             p.unlink()
         (traj / io.PVD_NAME).unlink(missing_ok=True)
+        (traj / "walls.vtu").unlink(missing_ok=True)
 
 
 def run_to_folder(scene, x, v, params, n_steps, out, every, checkpoint_every, formats=("extxyz", "vtk"),
@@ -215,6 +221,8 @@ def run_to_folder(scene, x, v, params, n_steps, out, every, checkpoint_every, fo
     else:
         _clear_outputs(out)
         state = scene.init(x, v, params=params)
+        if scene.walls:
+            io.write_walls(traj_dir / "walls.vtu", scene, np.asarray(state.x))
         first = jaxrot.Trajectory.concatenate([jax.tree_util.tree_map(lambda a: np.asarray(a)[None], jaxrot.Trajectory.of(state))])
         io.write_frames(traj_dir, scene, first, formats)
         rows = frame_energies(scene, state, first, params)
@@ -264,12 +272,15 @@ def run_to_folder(scene, x, v, params, n_steps, out, every, checkpoint_every, fo
         import matplotlib
 
         matplotlib.use("Agg")  # files only, no display needed
-        fig = io.render_spheres(scene, io.frame(scene, state), color="speed",
-                                title=f"step {int(state.step)}, t = {int(state.step) * scene.dt:.4g}")
-        with io.atomic_path(out / "final.png") as tmp:
-            fig.savefig(tmp, dpi=120, format="png")
         import matplotlib.pyplot as plt
 
+        fig, (left, right) = plt.subplots(1, 2, figsize=(12, 5.5), layout="constrained")
+        f = io.frame(scene, state)
+        when = f"step {int(state.step)}, t = {int(state.step) * scene.dt:.4g}"
+        io.render_spheres(scene, f, color="speed", view="3d", ax=left, title=f"{when}: the spheres")
+        io.render_spheres(scene, f, color="speed", view="cut", ax=right, title="cut through the middle (plane y = mean y)")
+        with io.atomic_path(out / "final.png") as tmp:
+            fig.savefig(tmp, dpi=120, format="png")
         plt.close(fig)
     return {"state": state, "before": before, "after": after, "compile_s": compile_s,
             "timed_s": timed_s, "timed_steps": timed_steps}
@@ -301,6 +312,8 @@ def _report(scene, params, result, n_steps, out, picture=True, formats=("extxyz"
         log(f"  {key:<13} {before[key]:>14.6g} {after[key]:>14.6g}")
     log(f"  {'dissipated':<13} {'':>14} {before['total'] - after['total']:>14.6g}")
     frames = " and ".join({"extxyz": "frame_*.extxyz", "vtk": "frame_*.vtu with trajectory.pvd"}[f] for f in formats)
+    if scene.walls:
+        frames += ", walls.vtu"
     log(f"wrote {out}/: trajectory/ ({frames}), energy.csv, checkpoint.npz" + (", final.png" if picture else ""))
 
 
@@ -352,8 +365,10 @@ def _cmd_bench(args):
 
     jax.config.update("jax_enable_x64", not args.float32)
     scene, x, v, params = dense_scene(args.per_side)
+    omega = 0.2 * np.random.default_rng(1).normal(size=x.shape) / np.sqrt(3)
     dtype = np.float32 if args.float32 else np.float64
-    state = scene.init(x.astype(dtype), v.astype(dtype), params=params)
+    state = scene.init(x.astype(dtype), v.astype(dtype), omega.astype(dtype), params=params)
+    contacts = float(jaxrot.contacts_per_sphere(scene, state))
     state = jaxrot.run(scene, state, params, args.chunk, chunk_steps=args.chunk)  # compiles
     jax.block_until_ready(state.x)
     rates = []
@@ -365,8 +380,8 @@ def _cmd_bench(args):
         rates.append(scene.n * args.chunk / (time.perf_counter() - t0))
     rates = np.array(rates)
     print(f"{scene}")
-    print(f"dense periodic scene: {scene.n} spheres, {float(jaxrot.contacts_per_sphere(scene, state)):.2f} contacts "
-          f"per sphere, {np.dtype(dtype).name}, {jax.devices()[0].platform}")
+    print(f"dense periodic fcc packing: {scene.n} spheres, {contacts:.2f} contacts per sphere at the start, "
+          f"{np.dtype(dtype).name}, {jax.devices()[0].platform}")
     print(f"particle-steps per second: {np.median(rates):,.0f} (median of {rates.size} chunks of {args.chunk} steps; "
           f"min {rates.min():,.0f}, max {rates.max():,.0f})")
     return 0
@@ -522,8 +537,9 @@ def _parser():
     run.add_argument("--spheres", type=int, help="number of spheres of the default scene (default 2000)")
     run.add_argument("--float32", action="store_true", help="run the default scene in float32 (default float64)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
-    bench = sub.add_parser("bench", help="a few seconds of a small dense scene: particle-steps per second")
-    bench.add_argument("--per-side", type=int, default=8, help="spheres per side of the cubic lattice (default 8: 512)")
+    bench = sub.add_parser("bench", help="a few seconds of a dense periodic fcc packing: particle-steps per second")
+    bench.add_argument("--per-side", type=int, default=5,
+                       help="fcc cells per side; 4 N^3 spheres (default 5: 500)")
     bench.add_argument("--seconds", type=float, default=3.0, help="timed seconds after compilation (default 3)")
     bench.add_argument("--chunk", type=int, default=200, help="steps per timed chunk (default 200)")
     bench.add_argument("--float32", action="store_true", help="float32 (default float64)")

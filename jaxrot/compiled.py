@@ -41,6 +41,7 @@ import numpy as np
 from jax.extend.core import Primitive
 from jax.interpreters import ad, batching, mlir
 
+from jaxrot import errors
 from jaxrot.state import ContactParams
 
 
@@ -117,11 +118,10 @@ def check_available():
 
 def _options(scene):
     """The kernel's static attributes for `scene`."""
-    box = (1.0, 1.0, 1.0) if scene.box is None else tuple(float(b) for b in scene.box)
     return dict(
-        periodic=scene.box is not None, box_x=np.float64(box[0]), box_y=np.float64(box[1]),
-        box_z=np.float64(box[2]), clamp=bool(scene.law.clamp_normal), friction=bool(scene.law.friction),
+        clamp=bool(scene.law.clamp_normal), friction=bool(scene.law.friction),
         contact_point=scene.contact_arm == "contact_point", max_overlap=np.float64(scene.max_overlap),
+        dt=np.float64(scene.dt), unresolved_fraction=np.float64(errors.UNRESOLVED_FRACTION),
     )
 
 
@@ -129,88 +129,98 @@ def _params(params):
     return (params.k_n, params.gamma_n, params.gamma_t, params.mu)
 
 
-def _inputs(scene, x, v, omega, idx, params):
-    """The arguments both kernels start with: x, v, omega, radius, idx, then the four 0-d parameters."""
-    scalars = (jnp.asarray(p, x.dtype).reshape(()) for p in params)
-    return (x, v, omega, jnp.asarray(scene.radius, x.dtype), idx.astype(jnp.int32), *scalars)
+def _inputs(scene, d, v, omega, idx, offset, params):
+    """The arguments both kernels start with: d, v, omega, radius, idx, offset, then the four 0-d parameters."""
+    scalars = (jnp.asarray(p, d.dtype).reshape(()) for p in params)
+    return (d, v, omega, jnp.asarray(scene.radius, d.dtype), idx.astype(jnp.int32), offset.astype(d.dtype), *scalars)
 
 
-def _kernel(scene, x, v, omega, idx, params):
+def _kernel(scene, x, v, omega, idx, offset, params):
     shape = jax.ShapeDtypeStruct(x.shape, x.dtype)
     call = jax.ffi.ffi_call(
         TARGETS[np.dtype(x.dtype)], (shape, shape, jax.ShapeDtypeStruct((), jnp.int32)), vmap_method="sequential"
     )
-    force, torque, too_deep = call(*_inputs(scene, x, v, omega, idx, _params(params)), **_options(scene))
-    return force, torque, too_deep > 0
+    force, torque, overlap = call(*_inputs(scene, x, v, omega, idx, offset, _params(params)), **_options(scene))
+    # the kernel's bit 1: an overlap beyond the guard; bit 2: one that also grew too fast (jaxrot.errors)
+    flags = jnp.where((overlap & 1) != 0, errors.LARGE_OVERLAP, 0) | jnp.where((overlap & 2) != 0, errors.UNRESOLVED_CONTACT, 0)
+    return force, torque, flags.astype(jnp.int32)
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
-def pair_sums(reference, scene, x, v, omega, idx, params):
-    """`reference(scene, x, v, omega, idx, params)` computed by the compiled kernel.
+def pair_sums(reference, scene, d, v, omega, idx, offset, params):
+    """`reference(scene, d, v, omega, idx, offset, params)` computed by the compiled kernel.
 
     reference: the pure-JAX pair sums the kernel reproduces
     (`jaxrot.forces.lecture_pair_sums`): force (N, 3), torque (N, 3) and the
-    too-deep flag. Derivatives are the reference's.
+    overlap flags (`jaxrot.errors` bits). d: the displacements since the list
+    was built, offset: the list's pair offsets (`jaxrot.contacts.pair_contacts`);
+    the offsets carry no derivative. Derivatives are the reference's.
     """
-    return _kernel(scene, x, v, omega, idx, params)
+    return _pair_sums(reference, scene, d, v, omega, idx, jax.lax.stop_gradient(offset), params)
 
 
-@pair_sums.defjvp
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _pair_sums(reference, scene, x, v, omega, idx, offset, params):
+    return _kernel(scene, x, v, omega, idx, offset, params)
+
+
+@_pair_sums.defjvp
 def _pair_sums_jvp(reference, scene, primals, tangents):
-    x, v, omega, idx, params = primals
-    tx, tv, tomega, _, tparams = tangents
-    flat = (x, v, omega, idx, *_params(params))
+    x, v, omega, idx, offset, params = primals
+    tx, tv, tomega, _, _, tparams = tangents
+    flat = (x, v, omega, idx, offset, *_params(params))
     t_force, t_torque = pair_tangents_p.bind(
         *flat, tx, tv, tomega, *_params(tparams), scene=scene, reference=reference
     )
-    too_deep_tangent = np.zeros((), jax.dtypes.float0)
-    return pair_sums(reference, scene, *primals), (t_force, t_torque, too_deep_tangent)
+    flags_tangent = np.zeros((), jax.dtypes.float0)
+    return _pair_sums(reference, scene, *primals), (t_force, t_torque, flags_tangent)
 
 
 # Reverse mode through the kernel. Both primitives take the primals flat,
-# (x, v, omega, idx, k_n, gamma_n, gamma_t, mu), then
+# (d, v, omega, idx, offset, k_n, gamma_n, gamma_t, mu) (idx and offset carry no derivative), then
 #   pair_tangents_p:   the tangents (tx, tv, tomega, t_k_n, ..., t_mu) -> (t_force, t_torque),
 #   pair_cotangents_p: the cotangents (g_force, g_torque) -> (g_x, g_v, g_omega, g_k_n, ..., g_mu),
 # each linear in what follows the primals and the transpose of the other. The
 # first is evaluated by the reference's JVP, the second by the compiled reverse
 # loop; derivatives of either (second order) are the reference's. Under vmap
 # both run once per member, like the kernel.
-_N_PRIMALS = 8
+_N_PRIMALS = 9
+_FIXED = (3, 4)  # idx, offset
 pair_tangents_p = Primitive("jaxrot_pair_tangents")
 pair_cotangents_p = Primitive("jaxrot_pair_cotangents")
 pair_tangents_p.multiple_results = pair_cotangents_p.multiple_results = True
 
 
-def _reference_of(reference, scene, idx):
+def _reference_of(reference, scene, idx, offset):
     """The reference's (force, torque) as a function of the differentiable primals."""
 
     def f(x, v, omega, *params):
-        return tuple(reference(scene, x, v, omega, idx, ContactParams(*params))[:2])
+        return tuple(reference(scene, x, v, omega, idx, offset, ContactParams(*params))[:2])
 
     return f
 
 
 def _tangents_by_reference(*args, scene, reference):
-    x, v, omega, idx, *params = args[:_N_PRIMALS]
+    x, v, omega, idx, offset, *params = args[:_N_PRIMALS]
     primals = (x, v, omega, *params)
     tangents = tuple(jnp.asarray(t, p.dtype) for t, p in zip(args[_N_PRIMALS:], primals))
-    return list(jax.jvp(_reference_of(reference, scene, idx), primals, tangents)[1])
+    return list(jax.jvp(_reference_of(reference, scene, idx, offset), primals, tangents)[1])
 
 
 def _cotangents_by_reference(*args, scene, reference):
-    x, v, omega, idx, *params = args[:_N_PRIMALS]
-    _, vjp = jax.vjp(_reference_of(reference, scene, idx), x, v, omega, *params)
+    x, v, omega, idx, offset, *params = args[:_N_PRIMALS]
+    _, vjp = jax.vjp(_reference_of(reference, scene, idx, offset), x, v, omega, *params)
     return list(vjp(tuple(args[_N_PRIMALS:])))
 
 
 def _cotangents_by_kernel(*args, scene, reference):
-    x, v, omega, idx, *params = args[:_N_PRIMALS]
+    x, v, omega, idx, offset, *params = args[:_N_PRIMALS]
     g_force, g_torque = args[_N_PRIMALS:]
     dtype = x.dtype
     shape = jax.ShapeDtypeStruct(x.shape, dtype)
     call = jax.ffi.ffi_call(VJP_TARGETS[np.dtype(dtype)], (shape, shape, shape, jax.ShapeDtypeStruct((4,), dtype)))
     g_x, g_v, g_omega, g_params = call(
-        *_inputs(scene, x, v, omega, idx, params), g_force.astype(dtype), g_torque.astype(dtype), **_options(scene)
+        *_inputs(scene, x, v, omega, idx, offset, params), g_force.astype(dtype), g_torque.astype(dtype),
+        **_options(scene),
     )
     return [g_x, g_v, g_omega, *(g_params[k].reshape(jnp.shape(p)).astype(p.dtype) for k, p in enumerate(params))]
 
@@ -233,10 +243,10 @@ def _jvp_by_reference(fun):
     """JVP rule of a primitive evaluated by the pure-JAX `fun` (second derivatives)."""
 
     def rule(primals, tangents, **params):
-        idx = primals[3]
-        floats = tuple(primals[:3]) + tuple(primals[4:])
-        t_floats = tuple(ad.instantiate_zeros(t) for t in tuple(tangents[:3]) + tuple(tangents[4:]))
-        out, t_out = jax.jvp(lambda *a: fun(*a[:3], idx, *a[3:], **params), floats, t_floats)
+        idx, offset = (primals[k] for k in _FIXED)
+        floats = tuple(primals[:3]) + tuple(primals[5:])
+        t_floats = tuple(ad.instantiate_zeros(t) for t in tuple(tangents[:3]) + tuple(tangents[5:]))
+        out, t_out = jax.jvp(lambda *a: fun(*a[:3], idx, offset, *a[3:], **params), floats, t_floats)
         return list(out), list(t_out)
 
     return rule
@@ -267,7 +277,7 @@ ad.primitive_jvps[pair_tangents_p] = _jvp_by_reference(_tangents_by_reference)
 batching.primitive_batchers[pair_tangents_p] = _sequential(pair_tangents_p)
 
 pair_cotangents_p.def_impl(_cotangents_by_kernel)
-pair_cotangents_p.def_abstract_eval(lambda *args, **_: _avals_like(args[0], args[0], args[0], *args[4:_N_PRIMALS]))
+pair_cotangents_p.def_abstract_eval(lambda *args, **_: _avals_like(args[0], args[0], args[0], *args[5:_N_PRIMALS]))
 mlir.register_lowering(pair_cotangents_p, mlir.lower_fun(_cotangents_by_kernel, multiple_results=True), platform="cpu")
 ad.primitive_transposes[pair_cotangents_p] = functools.partial(_transpose, pair_tangents_p)
 ad.primitive_jvps[pair_cotangents_p] = _jvp_by_reference(_cotangents_by_reference)

@@ -11,7 +11,7 @@ A complete file (every table but [spheres], [contact] and [time] is optional)::
     seed = 0                        # random placement and jitter
     dtype = "float64"               # or "float32"
     gravity = [0.0, 0.0, -9.81]     # length / time^2; omit for none
-    floor = 0.0                     # height z of a floor plane (normal +z); omit for none
+    # floor = 0.0                   # height z of a floor plane (normal +z), without [box] (a box has its floor)
     # periodic = [20.0, 20.0, 20.0] # edges of a periodic box with its corner at the origin
 
     [spheres]                       # either count + radius + density ...
@@ -341,7 +341,9 @@ def load(path, model=None):
     try:
         raw = tomllib.loads(path.read_text())
     except FileNotFoundError:
-        raise ConfigError(f"{path}: no such file; give the path of a TOML scene file.") from None
+        what = "calibration file (scene, observed, [guess]; see jaxrot.config.CalibrationConfig)" if (
+            model is CalibrationConfig) else "scene file"
+        raise ConfigError(f"{path}: no such file; give the path of a TOML {what}.") from None
     except (OSError, UnicodeDecodeError) as e:
         raise ConfigError(f"{path}: cannot be read ({e}).") from None
     except tomllib.TOMLDecodeError as e:
@@ -480,6 +482,11 @@ def _build(config, base_dir):
     mass = sp.density * 4 / 3 * math.pi * radius**3
 
     walls = []
+    if config.floor is not None and config.box is not None and config.floor == config.box.lower[2]:
+        raise ValueError(
+            f"'floor' = {config.floor:g} is the floor of [box] already (lower z = {config.box.lower[2]:g}): "
+            "remove 'floor'; two identical floors would push every sphere on them twice"
+        )
     if config.floor is not None:
         walls.append(jaxrot.Plane((0.0, 0.0, config.floor), (0.0, 0.0, 1.0)))
     if config.box is not None:

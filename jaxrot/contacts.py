@@ -85,30 +85,45 @@ def _unit(d: Vec3):
 ARM_CHOICES = ("radius", "contact_point")
 
 
-def pair_contacts(x, v, omega, radius, idx, box=None, arm="radius") -> Contacts:
+def displacements(x, x_lo, reference, box):
+    """d (N, 3): how far each sphere has moved since the neighbour list was built at `reference`.
+
+    With the list's pair offsets (`jaxrot.neighbors.NeighborList.offset`), the
+    separation of a listed pair is offset + d_i - d_j: x + x_lo (the position,
+    `State.x_lo` in float32, None in float64) less the rebuild's position,
+    minimum image in a periodic box. |d| stays below about skin/2, so float32
+    holds it to ~1e-9 wherever the spheres are; x_lo carries no derivative.
+    """
+    d = minimum_image(x - reference, box)
+    return d if x_lo is None else d + jax.lax.stop_gradient(x_lo)
+
+
+def pair_contacts(d, v, omega, radius, idx, offset, arm="radius") -> Contacts:
     """Sphere-sphere candidates from a dense neighbour index (N, K); N marks an empty slot.
 
     Args:
-      x, v, omega: (N, 3).
+      d: (N, 3) the spheres' displacements since the list was built (`displacements`).
+      v, omega: (N, 3).
       radius: (N,).
       idx: (N, K) int neighbour indices.
-      box: periodic box edge lengths, or None for free space.
+      offset: (3, N, K) the pairs' separations x_i - x_j when the list was
+        built (`jaxrot.neighbors.NeighborList.offset`, minimum image); the
+        separation now is x_ij = offset + d_i - d_j. For an ad-hoc index,
+        `pair_offsets_now(x, idx, box)` gives (zero displacements, offsets).
       arm: "radius" takes R_i and R_j as the arms of the rotational term and the
         torque (the lecture); "contact_point" takes R_i - overlap/2 and
         R_j - overlap/2, the distances to a contact point between the centres,
         whose arms add up to |x_ij| so that total angular momentum is conserved.
     """
-    n = x.shape[0]
+    n = d.shape[0]
     valid = idx < n
     j = jnp.where(valid, idx, 0)
     # One (N, K) gather per component; everything after is fused (N, K) arithmetic.
     own = lambda c: c[:, None]
     partner = lambda c: c[j]
-    xs, vs, ws = Vec3.of(x), Vec3.of(v), Vec3.of(omega)
-    d = xs.map(own) - xs.map(partner)
-    if box is not None:
-        d = Vec3(*(dc - L * jnp.round(dc / L) for dc, L in zip(d, jnp.asarray(box, x.dtype))))
-    normal, r = _unit(d)
+    ds, vs, ws = Vec3.of(d), Vec3.of(v), Vec3.of(omega)
+    x_ij = Vec3(*offset) + ds.map(own) - ds.map(partner)
+    normal, r = _unit(x_ij)
     r_i = radius[:, None]
     r_j = radius[j]
     overlap = r_i + r_j - r
@@ -126,7 +141,16 @@ def pair_contacts(x, v, omega, radius, idx, box=None, arm="radius") -> Contacts:
     )
 
 
-def wall_contacts(x, v, omega, radius, points, normals, arm="radius") -> Contacts:
+def pair_offsets_now(x, idx, box=None):
+    """(zero displacements (N, 3), offsets (3, N, K)) of positions x for any dense index idx (N, K):
+    the arguments of `pair_contacts` for a list built at x."""
+    n = x.shape[0]
+    j = jnp.where(idx < n, idx, jnp.arange(n, dtype=idx.dtype)[:, None])
+    offset = jnp.stack([minimum_image(x[:, None] - x[j], box)[..., k] for k in range(3)])
+    return jnp.zeros_like(x), offset
+
+
+def wall_contacts(x, v, omega, radius, points, normals, arm="radius", x_lo=None) -> Contacts:
     """Sphere-plane candidates, (N, W); a wall is infinitely heavy and does not rotate.
 
     Args:
@@ -134,8 +158,12 @@ def wall_contacts(x, v, omega, radius, points, normals, arm="radius") -> Contact
       radius: (N,).
       points, normals: (W, 3) a point on each plane and its unit normal.
       arm: "radius" (R_i) or "contact_point" (R_i - overlap, the distance to the plane).
+      x_lo: (N, 3) or None, the low part of the positions (`State.x_lo`).
     """
-    distance = (x @ normals.T) - jnp.sum(points * normals, axis=1)  # (N, W)
+    # (x - p) . n: the difference first, exact near a plane far from the origin
+    distance = sum((x[:, k, None] - points[None, :, k]) * normals[None, :, k] for k in range(3))  # (N, W)
+    if x_lo is not None:
+        distance = distance + jax.lax.stop_gradient(x_lo) @ normals.T
     size = jnp.broadcast_to(radius[:, None], distance.shape)
     overlap = size - distance
     lever = distance if arm == "contact_point" else size

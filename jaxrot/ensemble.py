@@ -8,17 +8,16 @@ a scalar leaf is shared by all members. Either side may be unbatched: one
 state with B parameter sets is a parameter sweep, B states with one parameter
 set are B initial conditions.
 
-Why not just `jax.vmap(jaxrot.make_step(scene))`: the neighbour list decides
-with a `lax.cond` whether to rebuild, and under `vmap` a batched predicate
-turns that cond into a select that evaluates the rebuild on every step (and
-rebuilding every member whenever any one needs it, the next obvious fix,
-rebuilds B times as often). Here the forces and the integration are vmapped,
-but the rebuilds run in a loop over the members, each behind its own
-unbatched `lax.cond`: a member rebuilds exactly when it would alone. All
-members share one neighbour-list capacity (a static shape); `run` grows it for
-all when any member overflows. Members are stepped in groups (`group_size`):
-vmapped within a group, one group after another, so that a group's arrays stay
-in cache on a CPU; on a GPU one group of all members fills the device.
+The step is vmapped; its neighbour-list update keeps its rebuild decision per
+member under `vmap` (`jaxrot.neighbors.update`, `jaxrot.batching.per_member`:
+on a CPU the members' rebuilds run one after another, each behind its own
+`lax.cond`, so a member rebuilds exactly when it would alone), as it does for a
+plain `jax.vmap` of `jaxrot.make_step`'s step. What this module adds: the host
+driver (`run`), one shared neighbour-list capacity for members of a free-space
+scene (`stack_states`), grouping and sharding. Members are stepped in groups
+(`group_size`): vmapped within a group, one group after another, so that a
+group's arrays stay in cache on a CPU; on a GPU one group of all members fills
+the device.
 
 - `rollout(scene, states, params, n_steps)`: pure `lax.scan`s, differentiable.
 - `run(scene, states, params, n_steps)`: host driver with overflow recovery.
@@ -33,10 +32,11 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxrot import errors
+from jaxrot import neighbors as nlist
 from jaxrot.errors import SimulationError
 from jaxrot.simulate import (
     Trajectory, _check_count, _check_every, _chunk, _more_head_room, _remap_history,
-    finish_step, keep_if_flagged, kick_drift, needs_rebuild, over_frames, rebuild_neighbors,
+    finish_step, keep_if_flagged, kick_drift, over_frames, warn_flags,
 )
 from jaxrot.state import ContactParams, State
 
@@ -77,28 +77,21 @@ def member(tree, i):
 # ---- shared neighbour lists ---------------------------------------------------
 
 
-def _shared_neighbors(scene, x, extra_capacity=0, also_at=None):
-    """Neighbour lists for the members' positions x (B, N, 3), all with one capacity.
+def _shared_neighbors(scene, x, extra_capacity=0):
+    """Neighbour lists for the members' positions x (B, N, 3), all with one capacity and one domain.
 
-    The lists share one cell-list domain that covers all members (so their
-    static parts agree); each member's own needs (neighbours per sphere,
-    spheres per cell, plus `extra_capacity`) are measured on it, and on the
-    positions `also_at` (B, N, 3) if given (where a chunk overflowed), and
-    every member's list is rebuilt at x with the largest.
+    In free space the cell grid is fitted to the positions of all members (so
+    their static parts agree); the capacities are the largest any member gets
+    (they differ only for a measured capacity, `Scene(capacity_multiplier=...)`),
+    plus `extra_capacity` slots per sphere and per cell.
     """
     x = np.asarray(x)
-    measured = x if also_at is None else np.concatenate([x, np.asarray(also_at)])
-    # Two corners of the members' bounding box fix the domain; allocating on them
-    # (not on all B N positions, whose cells would overflow a dense list) registers it.
-    corners = jnp.asarray(np.stack([measured.min(axis=(0, 1)), measured.max(axis=(0, 1))]))
-    template = scene.allocate_neighbors(corners)
-    fns = scene.neighbor_fn(corners)
-    own = [fns.allocate(jnp.asarray(xm), extra_capacity=extra_capacity) for xm in measured]
-    cell_capacity = template.cell_list_capacity and max(nb.cell_list_capacity for nb in own)
-    template = dataclasses.replace(
-        template, max_occupancy=max(nb.max_occupancy for nb in own), cell_list_capacity=cell_capacity
-    )
-    return jax.vmap(lambda xm: rebuild_neighbors(scene, template, xm))(jnp.asarray(x))
+    corners = np.stack([x.min(axis=(0, 1)), x.max(axis=(0, 1))])
+    own = [nlist.capacities(scene, xm, like=corners) for xm in x]
+    k = max(c[0] for c in own) + extra_capacity
+    c = None if own[0][1] is None else max(c[1] for c in own) + extra_capacity
+    template = nlist.allocate(scene, x[0], capacity=k, cell_capacity=c, like=corners)
+    return jax.vmap(lambda xm: nlist.rebuild_now(scene, template, xm))(jnp.asarray(x))
 
 
 def _with_neighbors(states, neighbors):
@@ -185,41 +178,20 @@ def _broadcast(states, params):
 # ---- the batched step and scan ------------------------------------------------
 
 
-def _rebuild_members(scene, neighbors, x, need):
-    """Every member's list, rebuilt at x where need (B,) is true, kept where it is false.
-
-    Each member has its own `lax.cond` on an unbatched predicate: a member
-    pays for a rebuild only when its own spheres have moved far enough,
-    exactly as it would alone (rebuilding all members whenever any needs it
-    rebuilds B times as often, and a batched cond rebuilds all on every step).
-    The B conds are unrolled rather than looped over: a loop inside the step's
-    conds makes every step several times slower under XLA on the CPU, rebuild
-    or not (benchmarks/results/profile_neighbor_update.md).
-    """
-    for i in range(x.shape[0]):
-
-        def rebuild(lists, i=i):
-            new = rebuild_neighbors(scene, member(lists, i), x[i])
-            return jax.tree_util.tree_map(lambda a, b: a.at[i].set(b), lists, new)
-
-        neighbors = jax.lax.cond(need[i], rebuild, lambda lists: lists, neighbors)
-    return neighbors
-
-
 def _batched_step(scene, states, params):
-    """One step of every member; each member's neighbour list is rebuilt when it needs it.
+    """One step of every member (vmapped); each member's neighbour list is rebuilt when it needs it
+    (`jaxrot.neighbors.update` keeps the decision per member under vmap).
 
     Like `jaxrot.rollout`'s step, a member whose step raises a flag keeps its
     old state and records the flag.
     """
-    half = jax.vmap(lambda s: kick_drift(scene, s))(states)
-    need = jax.vmap(lambda nb, x: needs_rebuild(scene, nb, x))(states.neighbors, half.x)
-    neighbors = _rebuild_members(scene, states.neighbors, half.x, need)
 
-    def finish(old, h, nb, p):
-        return keep_if_flagged(finish_step(scene, old, h, nb, p), old)
+    def one(state, p):
+        half = kick_drift(scene, state)
+        new = finish_step(scene, state, half, nlist.update(scene, state.neighbors, half.x), p)
+        return keep_if_flagged(new, state)
 
-    return jax.vmap(finish)(states, half, neighbors, params)
+    return jax.vmap(one)(states, params)
 
 
 def _scan_vmapped(scene, states, params, n_frames, every, record):
@@ -353,7 +325,7 @@ def _check_members(scene, states, params):
         raise ValueError(
             f"states have x of shape {states.x.shape}; this scene of {scene.n} spheres needs (B, {scene.n}, 3)."
         )
-    bad = np.flatnonzero(_to_host(states.error))
+    bad = np.flatnonzero(_to_host(states.error) & errors.FATAL)
     if bad.size:
         raise ValueError(
             f"member {bad[0]} carries error flags ({errors.describe(int(_to_host(states.error)[bad[0]]))}); "
@@ -367,15 +339,16 @@ def _check_members(scene, states, params):
             raise ValueError(f"member {i}: {e}") from None
 
 
-def _grow(states, scene, extra_capacity, overflowed_at):
-    """Every member's neighbour list reallocated with `extra_capacity` more slots, history remapped.
-
-    The capacity is measured at the chunk's start and at `overflowed_at`,
-    the members' positions where the chunk stopped (each member's last good
-    state): one growth then covers what the chunk needs, instead of one
-    recomputed chunk per member that overflows.
-    """
-    neighbors = _shared_neighbors(scene, _to_host(states.x), extra_capacity, also_at=_to_host(overflowed_at))
+def _grow(states, scene, extra_capacity, cells=True):
+    """Every member's neighbour list reallocated with `extra_capacity` more slots per sphere (and
+    per cell unless `cells` is False), history remapped."""
+    nb = states.neighbors
+    k = nb.max_occupancy + extra_capacity
+    c = nb.cell_list_capacity if nb.cell_list_capacity is None or not cells else nb.cell_list_capacity + extra_capacity
+    x = _to_host(states.x)
+    corners = np.stack([x.min(axis=(0, 1)), x.max(axis=(0, 1))])
+    template = nlist.allocate(scene, x[0], capacity=k, cell_capacity=c, like=corners)
+    neighbors = jax.vmap(lambda xm: nlist.rebuild_now(scene, template, xm))(jnp.asarray(x))
     sharding = states.x.sharding
     if isinstance(sharding, NamedSharding):  # keep the members on their devices
         neighbors = jax.device_put(neighbors, NamedSharding(sharding.mesh, PartitionSpec(sharding.spec[0])))
@@ -416,17 +389,23 @@ def run(
     every = _check_every(n_steps, record_every) if record_every is not None else None
 
     frames, done, extra = [], 0, 0
+    warned = int(np.bitwise_or.reduce(_to_host(states.error)))
     while done < n_steps:
         n_frames, step_len = _chunk(n_steps, done, chunk_steps, every)
         new_states, chunk_frames = _compiled_scan(scene, n_frames, step_len, group_size, mesh)(states, params)
         member_errors = _to_host(new_states.error)
-        if np.any(member_errors & errors.NEIGHBOR_OVERFLOW):
+        fatal = member_errors & errors.FATAL
+        if np.any(fatal & errors.NEIGHBOR_OVERFLOW):
             extra = _more_head_room(extra, states.neighbors.idx.shape[-1])
-            states = _grow(states, scene, extra, new_states.x)
+            states = _grow(states, scene, extra, cells=nlist.cells_overflowed(new_states.neighbors))
             continue
-        if np.any(member_errors):
+        if np.any(fatal):
             trajectory = _concatenate_frames(frames) if frames else None
-            raise EnsembleError(member_errors, _to_host(new_states.step), states, trajectory, scene.dt)
+            raise EnsembleError(fatal, _to_host(new_states.step), states, trajectory, scene.dt)
+        new_bits = np.bitwise_or.reduce(member_errors) & ~warned
+        if new_bits:
+            warned |= int(new_bits)
+            warn_flags(new_bits, new_states, scene.dt)
         states = new_states
         done += n_frames * step_len
         if every is not None:

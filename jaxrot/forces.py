@@ -1,9 +1,22 @@
-"""Per-sphere force and torque: candidates -> law -> sums over candidates, plus gravity."""
+"""Per-sphere force and torque: candidates -> law -> sums over candidates, plus gravity.
 
+The pair candidates are the neighbour list's (N, K) slots, evaluated in blocks
+of `PAIR_BLOCK` columns. Rows are front-packed (a row's neighbours come first),
+so a block that no row reaches is empty everywhere: it is skipped by a
+`lax.cond`, which stays a decision under `vmap` (`jaxrot.batching.any_member`).
+The list's capacity is a bound no configuration within the overlap guard can
+exceed (`jaxrot.neighbors`); this keeps the work that of the slots in use.
+"""
+
+import jax
 import jax.numpy as jnp
 
-from jaxrot import compiled, contacts, errors
+from jaxrot import batching, compiled, contacts, errors
 from jaxrot.vector import cross
+
+# pair slots are evaluated PAIR_BLOCK columns at a time; a block runs only if some row has a neighbour
+# in it. The pure-JAX path pays for every slot of the blocks it runs, and a fixed cost per block run.
+PAIR_BLOCK = 4
 
 
 def _sum_over_candidates(mask, f):
@@ -11,8 +24,21 @@ def _sum_over_candidates(mask, f):
     return jnp.stack([jnp.sum(jnp.where(mask, c, 0.0), axis=-1) for c in f], axis=1)
 
 
+def overlap_flags(scene, block):
+    """The overlap guard's bits for one block of candidates (int32 scalar, `jaxrot.errors`).
+
+    LARGE_OVERLAP where a contact's overlap exceeds max_overlap x the smaller
+    radius; UNRESOLVED_CONTACT where such an overlap also changes by more than
+    UNRESOLVED_FRACTION of itself in this step (|v_n| dt, with the normal
+    velocity the law sees): too fast for dt, not a soft spring.
+    """
+    deep = block.mask & (block.overlap > scene.max_overlap * block.size)
+    fast = deep & (jnp.abs(block.normal_velocity()) * scene.dt > errors.UNRESOLVED_FRACTION * block.overlap)
+    return errors.flag(deep, errors.LARGE_OVERLAP) | errors.flag(fast, errors.UNRESOLVED_CONTACT)
+
+
 def _block_sums(scene, block, force, f_t):
-    """Sums over one block's candidates: force (N, 3); torque (N, 3), None without friction; too deep (bool).
+    """Sums over one block's candidates: force (N, 3); torque (N, 3), None without friction; overlap flags.
 
     Args:
       block: `contacts.Contacts`; force, f_t: the law's force and tangential force per candidate.
@@ -20,35 +46,67 @@ def _block_sums(scene, block, force, f_t):
     torque = None
     if f_t is not None:  # torque on i from F_t acting at -arm x_hat from its centre
         torque = _sum_over_candidates(block.mask, cross(block.normal, f_t) * -block.arm)
-    too_deep = jnp.any(block.mask & (block.overlap > scene.max_overlap * block.size))
-    return _sum_over_candidates(block.mask, force), torque, too_deep
+    return _sum_over_candidates(block.mask, force), torque, overlap_flags(scene, block)
 
 
-def lecture_pair_sums(scene, x, v, omega, idx, params):
-    """Force and torque (N, 3) on each sphere from its pairs under the lecture's law, and the too-deep flag.
+def pair_sums(scene, d, v, omega, idx, offset, params, history=(), blocks=True):
+    """Force and torque (N, 3) on each sphere from its pairs, the overlap flags, and the pair history.
 
-    Pure JAX: what `total_forces` computes for the pairs with
-    `SpringDashpotHaffWerner`, and the reference of the compiled kernel
-    (`jaxrot.compiled.pair_sums`), which takes its derivatives from it.
+    Pure JAX, the law's `block` on slot blocks of `PAIR_BLOCK` columns of the
+    dense neighbour index idx (N, K); a block past every row's last neighbour
+    is skipped. d (N, 3), offset (3, N, K): the displacements since the list
+    was built and the pair offsets then (`jaxrot.contacts.pair_contacts`).
+    history: the law's pair history, leaves (N, K, ...); blocks: False
+    evaluates all K slots at once, without the skipping conds.
     """
-    radius = jnp.asarray(scene.radius, x.dtype)
-    pairs = contacts.pair_contacts(x, v, omega, radius, idx, scene.box, scene.contact_arm)
-    force, torque, too_deep = _block_sums(scene, pairs, *scene.law._one_block(pairs, params))
-    return force, jnp.zeros_like(x) if torque is None else torque, too_deep
+    n, width = idx.shape
+    radius = jnp.asarray(scene.radius, d.dtype)
+    law = scene.law
+    carry = (jnp.zeros_like(d), jnp.zeros_like(d), jnp.int32(0)), history
+    bounds = batching.block_bounds(width, 0, PAIR_BLOCK) if blocks else [(0, width)] * (width > 0)
+    for b, (k0, k1) in enumerate(bounds):
+
+        def add(carry, k0=k0, k1=k1):
+            (force, torque, flags), hist = carry
+            block = contacts.pair_contacts(d, v, omega, radius, idx[:, k0:k1], offset[:, :, k0:k1], scene.contact_arm)
+            f, f_t, h = law.block(block, params, jax.tree_util.tree_map(lambda a: a[:, k0:k1], hist))
+            f, t, block_flags = _block_sums(scene, block, f, f_t)
+            hist = jax.tree_util.tree_map(lambda a, b: a.at[:, k0:k1].set(b), hist, h)
+            return (force + f, torque if t is None else torque + t, flags | block_flags), hist
+
+        if b == 0:
+            carry = add(carry)
+        else:  # slot k0 holds a neighbour in some row (rows are front-packed)
+            carry = jax.lax.cond(batching.any_member(jnp.any(idx[:, k0] < n)), add, lambda c: c, carry)
+    (force, torque, flags), history = carry
+    return force, torque, flags, history
 
 
-def total_forces(scene, x, v, omega, neighbors, history, params):
+def lecture_pair_sums(scene, d, v, omega, idx, offset, params):
+    """Force, torque (N, 3) and the overlap flags from the pairs under the lecture's law, pure JAX.
+
+    What `total_forces` computes for the pairs with `SpringDashpotHaffWerner`,
+    and the reference of the compiled kernel (`jaxrot.compiled.pair_sums`),
+    which takes its (forward-mode and second) derivatives from it: all slots
+    in one block, without the skipping conds (they make no difference to the
+    values, and a simpler program to differentiate twice).
+    """
+    return pair_sums(scene, d, v, omega, idx, offset, params, blocks=False)[:3]
+
+
+def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None):
     """Force and torque on every sphere at positions x, with the velocities the damping sees.
 
     Args:
       scene: the `Scene` (static).
       x, v, omega: (N, 3).
       neighbors: jax-md dense neighbour list valid for x.
-      history: the law's per-contact state.
+      history: the law's per-contact state, (pair history, wall history).
       params: `ContactParams` in the dtype of x, or None for gravity alone.
+      x_lo: the positions' low parts (`State.x_lo`), or None.
     Returns:
-      force (N, 3), torque (N, 3), the law's new history, and error bits
-      (excessive overlap).
+      force (N, 3), torque (N, 3), the law's new history, and the overlap
+      guard's bits (`overlap_flags`).
     """
     dtype = x.dtype
     mass = jnp.asarray(scene.mass, dtype)
@@ -59,23 +117,22 @@ def total_forces(scene, x, v, omega, neighbors, history, params):
     if params is None:
         return force, torque, history, jnp.int32(0)
 
+    pair_history, wall_history = history
     radius = jnp.asarray(scene.radius, dtype)
     walls = contacts.wall_contacts(
         x, v, omega, radius,
-        jnp.asarray(scene.wall_points, dtype), jnp.asarray(scene.wall_normals, dtype), scene.contact_arm,
+        jnp.asarray(scene.wall_points, dtype), jnp.asarray(scene.wall_normals, dtype), scene.contact_arm, x_lo,
     )
+    wall_force, wall_f_t, wall_history = scene.law.block(walls, params, wall_history)
+    wall = _block_sums(scene, walls, wall_force, wall_f_t)
+    d = contacts.displacements(x, x_lo, neighbors.reference_position, scene.box)
     if scene.pair_kernel == "cpu":  # the pairs by the compiled kernel (the lecture's law, history-free)
-        pair = compiled.pair_sums(lecture_pair_sums, scene, x, v, omega, neighbors.idx, params)
-        wall = _block_sums(scene, walls, *scene.law._one_block(walls, params))
+        pair = compiled.pair_sums(lecture_pair_sums, scene, d, v, omega, neighbors.idx, neighbors.offset, params)
     else:
-        pairs = contacts.pair_contacts(x, v, omega, radius, neighbors.idx, scene.box, scene.contact_arm)
-        pair_force, pair_f_t, wall_force, wall_f_t, history = scene.law(pairs, walls, params, history)
-        pair = _block_sums(scene, pairs, pair_force, pair_f_t)
-        wall = _block_sums(scene, walls, wall_force, wall_f_t)
+        *pair, pair_history = pair_sums(scene, d, v, omega, neighbors.idx, neighbors.offset, params, pair_history)
 
     force = force + pair[0] + wall[0]
     for block_torque in (pair[1], wall[1]):
         if block_torque is not None:
             torque = torque + block_torque
-    error = errors.flag(pair[2], errors.EXCESSIVE_OVERLAP) | errors.flag(wall[2], errors.EXCESSIVE_OVERLAP)
-    return force, torque, history, error
+    return force, torque, (pair_history, wall_history), pair[2] | wall[2]

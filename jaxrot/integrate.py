@@ -4,6 +4,7 @@ One step is: half kick (v, omega) -> drift (x, q) -> forces -> half kick. For
 spheres the inertia tensor is I 1, so d omega / dt = tau / I needs no body frame.
 """
 
+import jax
 import jax.numpy as jnp
 
 from jaxrot import quaternion
@@ -16,15 +17,43 @@ def half_kick(v, omega, force, torque, mass, inertia, dt):
     return v, omega
 
 
-def drift(x, q, v, omega, dt, box=None, orientation="lecture"):
+def compensated_add(x, x_lo, dx):
+    """(x, x_lo) + dx: x' + x_lo' = x + x_lo + dx, exactly up to roundoff of order |x| 2^-2p.
+
+    The exact error of s = x + dx (Knuth's two-sum) goes into x_lo, which is
+    then folded back (a fast two-sum, |x_lo| << |s|), so x' is the sum rounded
+    to the dtype and x_lo' what is left. x_lo carries no derivative: the
+    two-sum error has none, so the tangent of x' is that of x + dx. Computed
+    on flat arrays: on (N, 3) ones XLA's CPU loops over the short rows run
+    2.5x slower for these chains of dependent operations.
+    """
+    shape = x.shape
+    x, x_lo, dx = (jnp.ravel(a) for a in jnp.broadcast_arrays(x, x_lo, dx))
+    s = x + dx
+    back = s - x
+    err = (x - (s - back)) + (dx - back)
+    lo = jax.lax.stop_gradient(x_lo + err)
+    hi = s + lo
+    return hi.reshape(shape), jax.lax.stop_gradient(lo - (hi - s)).reshape(shape)
+
+
+def drift(x, q, v, omega, dt, box=None, orientation="lecture", x_lo=None):
     """x += dt v, wrapped into a periodic box; q advanced by omega with the chosen update.
 
     `orientation` is a key of `quaternion.ORIENTATION_UPDATES`, or None to
-    leave q as it is.
+    leave q as it is. With `x_lo` (float32 runs), the position is x + x_lo
+    and the drift and the wrap are compensated sums (`compensated_add`).
+    Returns (x, q), or (x, q, x_lo) with x_lo.
     """
-    x = x + dt * v
-    if box is not None:
-        x = jnp.mod(x, jnp.asarray(box, x.dtype))
+    if x_lo is None:
+        x = x + dt * v
+        if box is not None:
+            x = jnp.mod(x, jnp.asarray(box, x.dtype))
+    else:
+        x, x_lo = compensated_add(x, x_lo, dt * v)
+        if box is not None:  # move by whole boxes into [0, L), compensated too
+            side = jnp.asarray(box, x.dtype)
+            x, x_lo = compensated_add(x, x_lo, -side * jax.lax.stop_gradient(jnp.floor(x / side)))
     if orientation is not None:
         q = quaternion.ORIENTATION_UPDATES[orientation](q, omega, dt)
-    return x, q
+    return (x, q) if x_lo is None else (x, q, x_lo)

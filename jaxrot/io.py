@@ -32,7 +32,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-CHECKPOINT_VERSION = 1
+from jaxrot import neighbors as nlist
+
+CHECKPOINT_VERSION = 2
 _UMASK = os.umask(0o022)
 os.umask(_UMASK)
 
@@ -264,8 +266,10 @@ def scene_fingerprint(scene, dtype) -> str:
     add("wall_points", scene.wall_points)
     add("wall_normals", scene.wall_normals)
     add("gravity", np.zeros(3) if scene.gravity is None else scene.gravity)
-    for name in ("dt", "skin", "cutoff", "capacity_multiplier", "max_overlap"):
+    for name in ("dt", "skin", "cutoff", "max_overlap"):
         add(name, getattr(scene, name))
+    for name in ("capacity", "capacity_multiplier"):
+        add(name, repr(getattr(scene, name)))
     add("gravity_on", str(scene.gravity is not None))
     for name in ("orientation", "damping_velocity", "contact_arm"):
         add(name, str(getattr(scene, name)))
@@ -281,8 +285,7 @@ def _cells_per_side(neighbors):
     """The cell grid of a neighbour list's cell list, (3,) ints, or (-1, -1, -1) without a cell list."""
     if neighbors.cell_list_fn is None:
         return np.full(3, -1)
-    cl = neighbors.cell_list_fn.allocate(neighbors.reference_position)
-    return np.array(cl.id_buffer.shape[:3][::-1])
+    return np.array(neighbors.cell_list_fn.per_side)
 
 
 def save_checkpoint(path, scene, state, params=None, **metadata):
@@ -301,6 +304,7 @@ def save_checkpoint(path, scene, state, params=None, **metadata):
         "dt": np.array(scene.dt),
         "n_walls": np.array(len(scene.walls)),
         "x": state.x, "v": state.v, "q": state.q, "omega": state.omega,
+        "x_lo": np.zeros((0, 3)) if state.x_lo is None else state.x_lo,
         "force": state.force, "torque": state.torque,
         "step": state.step, "error": state.error,
         "n_history": np.array(len(leaves)),
@@ -348,14 +352,14 @@ def _allocate_like(scene, x, cells):
     on its ends, give that grid whatever x is.
     """
     if scene.box is not None or np.any(cells < 0):
-        return scene.allocate_neighbors(x)
+        return nlist.allocate(scene, x)
     c = scene.cutoff + scene.skin
     xs = np.asarray(x, float)
     lo = xs.min(axis=0)
     hi = lo + (cells - 2.5) * c
     probe = np.clip(xs, lo, hi)
     probe[0], probe[-1] = lo, hi
-    return scene.allocate_neighbors(jnp.asarray(probe, x.dtype))
+    return nlist.allocate(scene, jnp.asarray(probe, x.dtype))
 
 
 def load_checkpoint(path, scene, params=None):
@@ -375,7 +379,11 @@ def load_checkpoint(path, scene, params=None):
 
 def _restore(path, scene, params, z):
     if int(z["version"]) != CHECKPOINT_VERSION:
-        raise CheckpointError(f"{path} has checkpoint version {int(z['version'])}; this jaxrot reads {CHECKPOINT_VERSION}.")
+        raise CheckpointError(
+            f"{path} has checkpoint version {int(z['version'])}; this jaxrot reads version {CHECKPOINT_VERSION} "
+            "(version 2 added the low parts of float32 positions and warning flags): start the run afresh "
+            "without --resume, or resume it with the jaxrot version that wrote it."
+        )
     n, dtype = int(z["n"]), str(z["dtype"])
     if n != scene.n:
         raise CheckpointError(f"{path} holds {n} spheres but the scene has {scene.n}; it belongs to another scene.")
@@ -403,10 +411,12 @@ def _restore(path, scene, params, z):
     cl_capacity = int(z["neighbors_cell_list_capacity"])
     # the capacities and the recorded indices and reference positions decide
     # the next rebuild and its outcome: restore them exactly
+    idx, reference = jnp.asarray(z["neighbors_idx"]), jnp.asarray(z["neighbors_reference_position"])
     nb = dataclasses.replace(
         nb,
-        idx=jnp.asarray(z["neighbors_idx"]),
-        reference_position=jnp.asarray(z["neighbors_reference_position"]),
+        idx=idx,
+        offset=nlist.pair_offsets(reference, idx, scene.box),  # a function of the two: recomputed, bit for bit
+        reference_position=reference,
         error=dataclasses.replace(nb.error, code=jnp.asarray(z["neighbors_error"])),
         max_occupancy=int(z["neighbors_max_occupancy"]),
         cell_list_capacity=None if cl_capacity < 0 else cl_capacity,
@@ -417,7 +427,9 @@ def _restore(path, scene, params, z):
             f"for this scene (got {list(nb.idx.shape)}, {_cells_per_side(nb).tolist()})."
         )
 
-    template = scene.law.init_history(nb.idx.shape, len(scene.walls), x.dtype)
+    from jaxrot.scene import initial_history
+
+    template = initial_history(scene, nb.idx.shape, x.dtype)
     leaves, treedef = jax.tree_util.tree_flatten(template)
     if int(z["n_history"]) != len(leaves):
         raise CheckpointError(f"{path} holds {int(z['n_history'])} history arrays; the scene's law needs {len(leaves)}.")
@@ -430,6 +442,7 @@ def _restore(path, scene, params, z):
         force=jnp.asarray(z["force"]), torque=jnp.asarray(z["torque"]),
         neighbors=nb, history=history,
         step=jnp.asarray(z["step"]), error=jnp.asarray(z["error"]),
+        x_lo=jnp.asarray(z["x_lo"]) if z["x_lo"].shape[0] else None,
     )
     for name in ("x", "v", "q", "omega", "force", "torque"):
         a = getattr(state, name)
@@ -441,42 +454,121 @@ def _restore(path, scene, params, z):
 
 # ---- pictures ----------------------------------------------------------------------
 
-def render_spheres(scene, f, color="speed", view="side", ax=None, title=None, cmap="viridis"):
-    """A picture of frame `f` (see `frame`): the spheres as shaded discs at their true size.
+VIEWS = ("3d", "cut", "side", "top")
 
-    view "side" projects onto the x-z plane (looking along +y), "top" onto
-    x-y (looking down -z); nearer spheres are drawn over farther ones. color
-    "speed" colours by |v|, "spin" by |omega|. Returns the matplotlib figure.
+
+def _view_axes(view, x):
+    """(screen right, screen up, towards the viewer) unit vectors for a view of positions x."""
+    if view == "top":
+        return np.eye(3)[0], np.eye(3)[1], np.eye(3)[2]
+    if view in ("side", "cut"):
+        return np.eye(3)[0], np.eye(3)[2], -np.eye(3)[1]
+    # "3d": looking down at 25 degrees from a direction 35 degrees off the -y axis
+    az, el = np.radians(35.0), np.radians(25.0)
+    toward = np.array([-np.sin(az) * np.cos(el), -np.cos(az) * np.cos(el), np.sin(el)])
+    right = np.cross([0.0, 0.0, 1.0], toward)
+    right /= np.linalg.norm(right)
+    return right, np.cross(toward, right), toward
+
+
+def render_spheres(scene, f, color="speed", view="3d", ax=None, title=None, cmap="viridis"):
+    """A picture of frame `f` (see `frame`): the spheres at their true size, drawn back to front.
+
+    view "3d": an oblique view from above, spheres shaded darker with depth, so
+    the inner layers read as inner; "cut": the section of the packing by the
+    plane y = (mean y) through its middle, each sphere cut by it drawn as its
+    disc in that plane (what a physical cut of a pile shows); "side" projects
+    onto x-z (looking along +y) and "top" onto x-y, nearer spheres over farther.
+    color "speed" colours by |v|, "spin" by |omega|. Walls are drawn as grey
+    lines in "cut" and "side". Returns the matplotlib figure.
     """
     import matplotlib.pyplot as plt
+    from matplotlib import colors as mcolors
     from matplotlib.collections import PatchCollection
     from matplotlib.patches import Circle
 
     if color not in ("speed", "spin"):
         raise ValueError(f"color = {color!r}; choose 'speed' or 'spin'.")
-    if view not in ("side", "top"):
-        raise ValueError(f"view = {view!r}; choose 'side' or 'top'.")
+    if view not in VIEWS:
+        raise ValueError(f"view = {view!r}; choose one of {VIEWS}.")
     x = np.asarray(f["x"], float)
     r = np.asarray(f["radius"], float)
     value = np.linalg.norm(np.asarray(f["v"] if color == "speed" else f["omega"], float), axis=1)
-    (a, b), depth = ((0, 2), -x[:, 1]) if view == "side" else ((0, 1), x[:, 2])
-    order = np.argsort(depth)  # farthest first
-    pad = r.max()
-    span_a = np.ptp(x[:, a]) + 2 * pad
-    span_b = np.ptp(x[:, b]) + 2 * pad
+    right, up, toward = _view_axes(view, x)
+    keep = np.ones(len(x), bool)
+    if view == "cut":  # the spheres the mid-plane cuts, at the radius of their section
+        dy = x[:, 1] - x[:, 1].mean()
+        keep = np.abs(dy) < r
+        r = np.sqrt(np.maximum(r**2 - dy**2, 0.0))
+    if not keep.any():  # nothing crosses the mid-plane (a sparse gas): cut through the sphere nearest it
+        nearest = int(np.argmin(np.abs(dy) - np.asarray(f["radius"], float)))
+        keep[nearest], r[nearest] = True, float(np.asarray(f["radius"], float)[nearest])
+    a, b, depth = x @ right, x @ up, x @ toward
+    order = [i for i in np.argsort(depth) if keep[i]]  # farthest first
     if ax is None:
-        fig, ax = plt.subplots(figsize=(7, float(np.clip(6 * span_b / span_a, 3, 8))), layout="constrained")
+        span = (np.ptp(b) + 2 * r.max()) / max(np.ptp(a) + 2 * r.max(), 1e-12)
+        fig, ax = plt.subplots(figsize=(7, float(np.clip(6 * span, 3, 8))), layout="constrained")
     else:
         fig = ax.figure
-    discs = PatchCollection([Circle((x[i, a], x[i, b]), r[i]) for i in order], cmap=cmap, edgecolor="k", linewidth=0.3)
-    discs.set_array(value[order])
+    norm = mcolors.Normalize(float(value.min()), float(value.max()) if value.max() > value.min() else value.min() + 1)
+    rgba = plt.get_cmap(cmap)(norm(value))
+    if view == "3d":  # depth cue: the farthest spheres at 45% brightness
+        near = (depth - depth.min()) / max(np.ptp(depth), 1e-12)
+        rgba[:, :3] *= (0.45 + 0.55 * near)[:, None]
+    discs = PatchCollection([Circle((a[i], b[i]), r[i]) for i in order], facecolors=rgba[order], edgecolor="k",
+                            linewidth=0.3)
     ax.add_collection(discs)
-    ax.set_xlim(x[:, a].min() - pad, x[:, a].max() + pad)
-    ax.set_ylim(x[:, b].min() - pad, x[:, b].max() + pad)
+    pad = float(np.max(r))
+    ax.set_xlim(a[keep].min() - pad, a[keep].max() + pad)
+    ax.set_ylim(b[keep].min() - pad, b[keep].max() + pad)
+    if view in ("cut", "side"):
+        for wall in scene.walls:  # a plane seen edge-on when its normal lies in the picture
+            n2 = np.array([wall.normal @ right, wall.normal @ up])
+            if abs(wall.normal @ toward) < 1e-9 and np.linalg.norm(n2) > 0:
+                p2, t2 = np.array([wall.point @ right, wall.point @ up]), np.array([-n2[1], n2[0]])
+                ends = p2 + np.outer([-1e6, 1e6], t2)
+                ax.plot(ends[:, 0], ends[:, 1], color="0.4", linewidth=1.5)
     ax.set_aspect("equal")
-    ax.set_xlabel("xyz"[a])
-    ax.set_ylabel("xyz"[b])
-    fig.colorbar(discs, ax=ax, label="speed |v|" if color == "speed" else "spin |omega|")
+    if view == "3d":
+        ax.set_xticks([])
+        ax.set_yticks([])
+    else:
+        ax.set_xlabel("xyz"[int(np.argmax(np.abs(right)))])
+        ax.set_ylabel("xyz"[int(np.argmax(np.abs(up)))])
+    sm = plt.cm.ScalarMappable(norm=norm, cmap=cmap)
+    fig.colorbar(sm, ax=ax, label="speed |v|" if color == "speed" else "spin |omega|")
     if title:
         ax.set_title(title)
     return fig
+
+
+def write_walls(path, scene, x, margin=None):
+    """Write the scene's walls to `path` as a VTK surface (.vtu, through meshio): one quad per plane.
+
+    An infinite plane is drawn as the square on it, centred under the spheres,
+    that covers the spheres' extent (positions x (N, 3)) plus `margin` (default
+    two diameters). Cell data "wall" is the index in `scene.walls`. ParaView
+    shows it beside the frames (File > Open walls.vtu).
+    """
+    import meshio
+
+    x = np.asarray(x, float)
+    margin = 4 * float(np.max(scene.radius)) if margin is None else float(margin)
+    half = 0.5 * float(np.max(np.ptp(x, axis=0))) + margin
+    centre = x.mean(axis=0)
+    points, quads = [], []
+    for k, wall in enumerate(scene.walls):
+        n = wall.normal
+        c = centre - ((centre - wall.point) @ n) * n  # the centre projected onto the plane
+        t1 = np.cross(n, np.eye(3)[int(np.argmin(np.abs(n)))])
+        t1 /= np.linalg.norm(t1)
+        t2 = np.cross(n, t1)
+        points += [c + half * (s1 * t1 + s2 * t2) for s1, s2 in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
+        quads.append(np.arange(4 * k, 4 * k + 4))
+    mesh = meshio.Mesh(
+        points=np.asarray(points).reshape(-1, 3),
+        cells=[("quad", np.asarray(quads, int).reshape(-1, 4))],
+        cell_data={"wall": [np.arange(len(scene.walls), dtype=float)]},
+    )
+    with atomic_path(path) as tmp:
+        meshio.write(tmp, mesh, file_format="vtu")

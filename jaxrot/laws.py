@@ -1,18 +1,20 @@
 """Contact laws: pure functions from candidate contacts and parameters to forces.
 
-A law is an object with two methods:
+A law is an object with a bool attribute `friction` and two methods:
 
-- `init_history(pair_shape, n_walls, dtype)`: the per-contact state the law
-  carries between steps, as a pytree of arrays laid out like the candidates
-  ((N, K, ...) for pairs, (N, W, ...) for walls); `()` for history-free laws.
-- `__call__(pairs, walls, params, history) -> (pair_force, pair_f_t, wall_force, wall_f_t, history)`:
-  the force on sphere i of each candidate (a `jaxrot.vector.Vec3` of (N, K) /
-  (N, W) arrays), and its tangential part F_t, from which the torque
-  -arm x_hat x F_t is formed.
+- `init_history(shape, dtype)`: the per-contact state the law carries between
+  steps for a block of candidates of `shape` ((N, K) pairs or (N, W) walls),
+  a pytree of arrays (shape + ...); `()` for history-free laws.
+- `block(contacts, params, history) -> (force, f_t, history)`: for one block
+  of candidate contacts (`jaxrot.contacts.Contacts`, shape S), the force on
+  sphere i (a `jaxrot.vector.Vec3` of S arrays), its tangential part F_t
+  (from which the torque -arm x_hat x F_t is formed; None without friction)
+  and the new history.
 
-The drivers zero non-contacts, sum forces over candidates and remap pair
-history across neighbour-list rebuilds (`jaxrot.contacts.remap_pair_history`),
-so a law only describes the physics of one contact.
+The forces module zeroes non-contacts, sums over candidates (pair slots in
+blocks, skipping the empty ones) and remaps pair history across neighbour-list
+rebuilds (`jaxrot.contacts.remap_pair_history`), so a law only describes the
+physics of one contact.
 """
 
 import dataclasses
@@ -67,18 +69,13 @@ class SpringDashpotHaffWerner:
     clamp_normal: bool = False
     friction: bool = True
 
-    def init_history(self, pair_shape, n_walls, dtype):
+    def init_history(self, shape, dtype):
         return ()
 
-    def _one_block(self, c: Contacts, p: ContactParams):
+    def block(self, c: Contacts, p: ContactParams, history=()):
         f_n = spring_dashpot_normal(c.overlap, c.normal_velocity(), p.k_n, p.gamma_n, self.clamp_normal)
         force = c.normal * f_n
         if not self.friction:
-            return force, None
+            return force, None, history
         f_t = haff_werner_tangential(c.surface_velocity(), jnp.abs(f_n), p.gamma_t, p.mu)
-        return force + f_t, f_t
-
-    def __call__(self, pairs: Contacts, walls: Contacts, params: ContactParams, history):
-        pair_force, pair_f_t = self._one_block(pairs, params)
-        wall_force, wall_f_t = self._one_block(walls, params)
-        return pair_force, pair_f_t, wall_force, wall_f_t, history
+        return force + f_t, f_t, history

@@ -1,78 +1,347 @@
-"""Rebuilding jax-md dense neighbour lists inside a step, fast on the CPU.
+"""Neighbour lists: a capacity that cannot overflow, the in-step rebuild, and when to rebuild.
 
-jax-md allocates the list (on the host: it measures the capacity) and keeps
-its cell list; this module replaces only the in-step rebuild of a `Dense`
-list, whose jax-md form computes the distances of all 27 C candidates of every
-sphere twice on (N, 27 C, 3) arrays and compacts them with a scatter, and so
-costs 8-10 force evaluations. Here the distances are computed once, component
-by component on (N, 27 C) arrays, and the kept candidates are compacted with a
-running count and one scatter, loop-free so that the rebuild can sit in the
-step's `lax.cond` at no cost while it is not taken. The result is the
-same list, slot for slot (same candidate order as jax-md), in the same
-`NeighborList` with the same overflow flags, so everything downstream is
-unchanged.
+The list is jax-md's dense `NeighborList` (idx (N, K), N marking an empty
+slot, each row front-packed), on jax-md's cell list. This module owns its
+whole life: allocation, the rebuild inside a step, and the policy.
 
-A list without a cell list (a domain under three cells across) is rebuilt by
-jax-md itself.
+Capacity. The K slots per sphere and the C slots per cell are static shapes,
+so a list that runs out of them inside `jit` can only drop pairs (and flag
+it). By default both come from geometric bounds that no configuration within
+the overlap guard can exceed: the most centres that fit within the list's
+reach of a sphere, or in one cell, when no two centres are closer than
+s = (2 - max_overlap) r_min, the closest two spheres of the scene can be
+while their overlap stays within `Scene(max_overlap=...)`
+(`capacity_bound`, `cell_capacity_bound`). The bound is generous (a gas uses
+a fraction of it), so nothing pays for the empty slots: the rebuild gathers
+cell slots in blocks and skips the blocks no cell uses, the pure-JAX pair
+forces (`jaxrot.forces`) evaluate slot blocks only where some row uses
+them, and the compiled kernel stops at a row's first empty slot.
+
+Rebuild. jax-md's in-step rebuild of a `Dense` list computes the distances of
+all 27 C candidates of every sphere twice on (N, 27 C, 3) arrays and
+compacts them with a scatter; here the distances are computed once, component
+by component, per block of cell slots, and the kept candidates are compacted
+with a running count and one scatter per block, loop-free so that the rebuild
+can sit in the step's `lax.cond` at no cost while it is not taken
+(benchmarks/results/profile_neighbor_update.md). A domain under three cells
+across has no cell list: every sphere is a candidate.
+
+Policy. A list is rebuilt when a sphere has moved more than skin/2 since the
+last rebuild (`needs_rebuild`); `update` decides it with a `lax.cond` that
+stays a decision per member under `jax.vmap` (`jaxrot.batching.per_member`).
 """
 
 import dataclasses
+import math
+import warnings
+import weakref
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+from jax_md import dataclasses as jax_md_dataclasses
 from jax_md import partition
 
-def _candidates(cell_list, n):
-    """The ids (N, 27 C) of the spheres in the 27 cells around each sphere; n marks an empty slot.
+from jaxrot import batching
+from jaxrot.contacts import minimum_image, pair_offsets_now
 
-    Each cell's C slots are gathered as one block. The order of the 27 cells is jax-md's.
+# the rebuild gathers the cells' slots CELL_BLOCK layers at a time (layer k: every cell's k-th
+# sphere); a block runs only if some cell reaches it. Each candidate costs a slot of XLA's (slow,
+# ~15 ns) compaction scatter, used or not.
+CELL_BLOCK = 2
+# a list of more than this many slots in all (N K) falls back to a measured capacity
+MAX_BOUND_SLOTS = 2**27
+
+
+# ---- geometric bounds -------------------------------------------------------------
+
+
+def _fejes_toth(theta):
+    """The most points on a sphere at pairwise angular distance >= theta (Fejes Toth's bound, 1943).
+
+    N points at mutual angle >= theta need theta <= arccos((cot^2 w - 1) / 2),
+    w = N pi / (6 (N - 2)); exact for N = 3, 4, 6, 12.
     """
-    cells = cell_list.id_buffer  # (c_z, c_y, c_x, C, 1)
-    shape, capacity = cells.shape[:3], cells.shape[3]
-    per_side = jnp.asarray(shape[::-1], jnp.int32)
-    hash_mult = jnp.asarray([1, shape[2], shape[2] * shape[1]], jnp.int32)  # jax-md's cell hash, x fastest
-    shifts = jnp.stack(
-        [jax.lax.broadcasted_iota(jnp.int32, (3, 3, 3), d) - 1 for d in range(3)], axis=-1
-    ).reshape(27, 3)
-    neighbor_cells = jnp.mod(cell_list.particle_cell_id[:, None, :] + shifts[None], per_side)
-    flat = jnp.sum(neighbor_cells * hash_mult, axis=-1)  # (N, 27)
-    return cells.reshape(-1, capacity)[flat].reshape(n, 27 * capacity)
+    n = 3
+    while True:
+        w = n * math.pi / (6 * (n - 2))
+        limit = math.acos(max(-1.0, min(1.0, (1.0 / math.tan(w) ** 2 - 1.0) / 2.0)))
+        if limit < theta:
+            return n - 1
+        n += 1
 
 
-def _compact(keep, candidates, capacity, empty):
-    """The kept candidates of each row moved to its front, in order: (N, capacity), padded with
-    `empty`; and the number kept per row (N,).
+def _shell_angle(r0, r1):
+    """Smallest angle, seen from the centre, between two points of the shell r0 <= |p| <= r1
+    that are at least 1 apart; None when the shell is too thick for a bound (r1 - r0 >= 1)."""
+    if r1 - r0 >= 1.0:
+        return None
+    # |p - q|^2 = a^2 + b^2 - 2 a b cos(angle) >= 1 for |p| = a <= |q| = b: cos(angle) <= f(a, b) =
+    # (a^2 + b^2 - 1) / (2 a b), which grows with b and, at b = r1, has its maximum over a at an end
+    f = lambda a, b: (a * a + b * b - 1.0) / (2 * a * b)  # noqa: E731
+    return math.acos(min(1.0, max(f(r0, r1), f(r1, r1))))
 
-    A running count gives each kept candidate its slot, and one scatter
-    writes them; the candidates that do not fit go to a spare column that is
-    cut off. Loop-free on purpose: a `lax.cond` whose branch holds a loop
-    costs 2-3x a whole step on every step under XLA on the CPU, even when the
-    branch is not taken (benchmarks/results/profile_neighbor_update.md),
-    whereas this compaction costs nothing until it runs.
+
+def capacity_bound(reach, separation):
+    """The most centres within `reach` of a sphere's centre when no two centres are closer than `separation`.
+
+    In units of s = separation the neighbours lie in the shell 1 <= |p| < rho,
+    rho = reach / s. Two rigorous bounds, the smaller wins:
+    - volume: balls of radius 1/2 around them are disjoint, outside the
+      centre's own and inside radius rho + 1/2: (2 rho + 1)^3 - 1;
+    - angles: split the shell into m sub-shells of equal radius ratio; two
+      points of one sub-shell subtend at least its `_shell_angle`, so it holds
+      at most `_fejes_toth` of them (m = 1..5).
     """
-    n = keep.shape[0]
-    count = jnp.cumsum(keep.astype(jnp.int32), axis=1)  # (N, M): slot + 1 of each kept candidate
-    slot = jnp.where(keep & (count <= capacity), count - 1, capacity)
-    out = jnp.full((n, capacity + 1), empty, candidates.dtype)
-    out = out.at[jnp.arange(n)[:, None], slot].set(candidates)
-    return out[:, :capacity], count[:, -1]
+    rho = float(reach) / float(separation)
+    if rho <= 1.0:
+        return 0
+    best = (2 * rho + 1) ** 3 - 1
+    for m in range(1, 6):
+        edges = np.geomspace(1.0, rho, m + 1)
+        angles = [_shell_angle(r0, r1) for r0, r1 in zip(edges[:-1], edges[1:])]
+        if all(a is not None for a in angles):
+            best = min(best, sum(_fejes_toth(a) for a in angles))
+    return int(math.floor(best))
 
 
-def rebuild_dense(neighbors: partition.NeighborList, x, box, reach):
-    """`neighbors` rebuilt at positions x (N, 3), same capacity; overflow flagged as jax-md does.
+def cell_capacity_bound(cell_sides, separation):
+    """The most centres in a box with edges `cell_sides` (3,) when no two are closer than `separation`.
 
-    Args:
-      neighbors: a jax-md Dense neighbour list with a cell list
-        (`neighbors.cell_list_fn` not None).
-      box: (3,) periodic box lengths, or None for free space.
-      reach: pairs closer than this (cutoff + skin) are listed.
+    The smaller of two rigorous bounds: volume (balls of radius s/2 inside the
+    box grown by s/2 on every side: prod(L/s + 1) 6/pi), and sub-boxes (a box
+    of diagonal below s holds at most one centre: prod(ceil(L sqrt(3) / s))).
     """
+    lam = np.asarray(cell_sides, float) / float(separation)
+    volume = float(np.prod(lam + 1)) * 6 / math.pi
+    subcubes = float(np.prod(np.ceil(lam * math.sqrt(3) * (1 + 1e-12))))
+    return int(math.floor(min(volume, subcubes)))
+
+
+def separation(radius, max_overlap):
+    """The closest two centres of the scene can be with every overlap within the guard: (2 - f) r_min.
+
+    Spheres i, j with overlap at most f min(R_i, R_j) are at least
+    R_i + R_j - f min(R_i, R_j) >= (2 - f) min(R_i, R_j) apart.
+    """
+    return (2.0 - float(max_overlap)) * float(np.min(radius))
+
+
+# ---- the list ----------------------------------------------------------------------
+
+
+@jax_md_dataclasses.dataclass
+class NeighborList(partition.NeighborList):
+    """jax-md's dense `NeighborList` with the pairs' separations at the last rebuild.
+
+    offset: (3, N, K), component-major: offset[:, i, k] = x_i - x_j (minimum
+      image) at the positions `reference_position` the list was built at, for
+      j = idx[i, k] (anything for an empty slot). A pair's separation now is
+      offset + d_i - d_j with d the spheres' displacements since the rebuild
+      (`jaxrot.contacts.displacements`): small numbers, precise in float32
+      wherever the spheres are, and no periodic image to find per step.
+    """
+
+    offset: jax.Array = None
+
+
+def pair_offsets(x, idx, box):
+    """x_i - x_j (3, N, K) for the partners j = idx (N, K) of each i (minimum image; 0 for empty slots)."""
+    return pair_offsets_now(x, idx, box)[1]
+
+
+# ---- the cell grid ---------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class CellGrid:
+    """A grid of cells of edges >= the list's reach over a domain, C slots per cell (static).
+
+    Stands where jax-md's `NeighborList.cell_list_fn` stands. Cells are found
+    with floor(x / side) modulo the cells per side, so in free space spheres
+    that leave the domain wrap around onto it (still found, as the 27 cells
+    around each sphere are searched).
+
+    Attributes:
+      per_side: cells along x, y, z (each >= 3).
+      side: cell edges along x, y, z.
+    """
+
+    per_side: tuple
+    side: tuple
+
+    @property
+    def count(self):
+        return int(np.prod(self.per_side))
+
+    def bin(self, x, capacity):
+        """(slots (capacity, cells) of sphere ids: slots[k, c] is the k-th sphere of cell c, N where
+        cell c holds k or fewer; cell (N, 3) of each sphere; overflow: a cell held more than `capacity`)."""
+        n = x.shape[0]
+        per_side = jnp.asarray(self.per_side, jnp.int32)
+        cell = jnp.mod(jnp.floor(x / jnp.asarray(self.side, x.dtype)).astype(jnp.int32), per_side)
+        hashes = cell[:, 0] + per_side[0] * (cell[:, 1] + per_side[1] * cell[:, 2])
+        order = jnp.argsort(hashes).astype(jnp.int32)
+        sorted_hash = hashes[order]
+        # rank of each sphere within its cell: its place in the sorted order minus its cell's first
+        # place (a scatter-min; a cumulative max over N lowers to an O(N^2) window on the CPU)
+        i = jnp.arange(n, dtype=jnp.int32)
+        first = jnp.full((self.count,), n, jnp.int32).at[sorted_hash].min(i)
+        rank = i - first[sorted_hash]
+        # slot-major: layer k holds every cell's k-th sphere, so a block of layers is one contiguous slice
+        flat = jnp.where(rank < capacity, rank * self.count + sorted_hash, self.count * capacity)
+        slots = jnp.full((self.count * capacity + 1,), n, jnp.int32).at[flat].set(order)
+        return slots[:-1].reshape(capacity, self.count), cell, jnp.any(rank >= capacity)
+
+    def around(self, cell):
+        """Flat indices (N, 27) of the 27 cells around each sphere's cell."""
+        per_side = jnp.asarray(self.per_side, jnp.int32)
+        shifts = jnp.stack(
+            [jax.lax.broadcasted_iota(jnp.int32, (3, 3, 3), d) - 1 for d in range(3)], axis=-1
+        ).reshape(27, 3)
+        c = jnp.mod(cell[:, None, :] + shifts[None], per_side)
+        return c[..., 0] + per_side[0] * (c[..., 1] + per_side[1] * c[..., 2])
+
+
+_STATIC = weakref.WeakKeyDictionary()  # scene -> {domain key: (CellGrid or None, update_fn)}
+
+
+def domain(scene, x):
+    """The region the cell grid tiles: the periodic box, or in free space a whole number of
+    cells fitted to `x` (so that nearby initial configurations share one compiled function)."""
+    if scene.box is not None:
+        return np.asarray(scene.box, float)
+    cell = scene.cutoff + scene.skin
+    extent = np.ptp(np.asarray(x, float), axis=0) + 2 * cell
+    return cell * (np.maximum(3, np.ceil(extent / cell)) + 0.5)
+
+
+def _static(scene, x):
+    """(CellGrid or None, update_fn) for the domain of x, made once per scene and domain, so
+    that the lists of one scene share them (and their compiled code). A domain under three
+    cells across on some axis has no grid: every sphere is a candidate."""
+    dom = domain(scene, x)
+    key = tuple(np.round(dom, 12))
+    table = _STATIC.setdefault(scene, {})
+    if key not in table:
+        reach = scene.cutoff + scene.skin
+        per_side = np.floor(dom / reach).astype(int)
+        grid = CellGrid(tuple(int(p) for p in per_side), tuple(float(d) for d in dom / per_side))
+        if np.any(per_side < 3):
+            grid = None
+
+        def update_fn(position, neighbors, **unused):  # jax-md's NeighborList.update, with this policy
+            return update(scene, neighbors, position)
+
+        table[key] = (grid, update_fn)
+    return table[key]
+
+
+# ---- allocation ------------------------------------------------------------------
+
+
+def capacities(scene, x, like=None):
+    """(K, C): slots per sphere and per cell that scene.init allocates at x (in the domain of `like`,
+    default x; see `allocate`).
+
+    The geometric bounds for the scene (min with N - 1 and N), unless
+    `Scene(capacity=...)` asks for K, or `Scene(capacity_multiplier=...)` for
+    the occupancy measured at x times the multiplier (a list that can then
+    overflow: `State.error`), or the bound's list would exceed
+    `MAX_BOUND_SLOTS` in all (very small spheres beside large ones), where the
+    measured capacity is taken with a warning.
+    """
+    n = scene.n
+    s = separation(scene.radius, scene.max_overlap)
+    grid, _ = _static(scene, x if like is None else like)
+    c = min(n, cell_capacity_bound(grid.side, s)) if grid is not None else None
+    if scene.capacity is not None:
+        return min(max(n - 1, 0), scene.capacity), c
+    k = min(max(n - 1, 0), capacity_bound(scene.cutoff + scene.skin, s))
+    fits = n * (k + 3 * k) <= MAX_BOUND_SLOTS and (c is None or c * grid.count <= MAX_BOUND_SLOTS)
+    if scene.capacity_multiplier is None and fits:
+        return k, c
+    multiplier = 1.25 if scene.capacity_multiplier is None else scene.capacity_multiplier
+    neighbours, per_cell = _measure(scene, np.asarray(x, float), grid)
+    measured_k = min(max(n - 1, 0), math.ceil(neighbours * multiplier))
+    measured_c = None if grid is None else min(n, max(1, math.ceil(per_cell * multiplier)))
+    if scene.capacity_multiplier is None:
+        warnings.warn(
+            f"the neighbour capacity that no configuration within the overlap guard can exceed is {k} slots per "
+            f"sphere ({n * k:.3g} in all, radii {float(np.min(scene.radius)):g} to {float(np.max(scene.radius)):g}); "
+            f"allocating {measured_k}, measured at the start, instead. jaxrot.run grows it when it overflows; a "
+            "pure lax.scan of step can overflow: check state.error (jaxrot.errors.check).",
+            RuntimeWarning, stacklevel=4,
+        )
+    return measured_k, measured_c
+
+
+def _measure(scene, x, grid):
+    """(most neighbours within the reach of any sphere, most spheres in any cell of `grid`) at x (host side)."""
+    from scipy.spatial import cKDTree
+
+    reach = scene.cutoff + scene.skin
+    if scene.box is not None:
+        box = np.asarray(scene.box, float)
+        tree = cKDTree(np.mod(x, box), boxsize=box)
+    else:
+        tree = cKDTree(x)
+    neighbours = int(np.max(tree.query_ball_point(tree.data, reach * (1 - 1e-12), return_length=True))) - 1
+    per_cell = 0
+    if grid is not None:
+        cells = np.mod(np.floor(x / np.asarray(grid.side)).astype(np.int64), np.asarray(grid.per_side))
+        per_cell = int(np.max(np.unique(cells, axis=0, return_counts=True)[1]))
+    return neighbours, per_cell
+
+
+def _empty(scene, x, k, c, like=None):
+    grid, update_fn = _static(scene, x if like is None else like)
     n = x.shape[0]
-    cl = neighbors.cell_list_fn.update(x, neighbors.cell_list_capacity)
-    candidates = _candidates(cl, n)
+    return NeighborList(
+        idx=jnp.full((n, k), n, jnp.int32),
+        offset=jnp.zeros((3, n, k), x.dtype),
+        reference_position=x,
+        error=partition.PartitionError(jnp.zeros((), jnp.uint8)),
+        cell_list_capacity=c if grid is not None else None,
+        max_occupancy=k,
+        format=partition.Dense,
+        cell_size=scene.cutoff + scene.skin,
+        cell_list_fn=grid,
+        update_fn=update_fn,
+    )
+
+
+def allocate(scene, x, capacity=None, cell_capacity=None, like=None):
+    """A new list of `scene` built at x (N, 3): K = `capacity` slots per sphere and C =
+    `cell_capacity` per cell, by default `capacities(scene, x)`.
+
+    Lists allocated for the same domain share their static parts, so states
+    of one scene reuse compiled code. In free space the domain is fitted to
+    the positions `like` (default x): positions (M, 3) that span what the
+    list must cover, e.g. every member of an ensemble.
+    """
+    x = jnp.asarray(x)
+    k, c = capacities(scene, x, like) if capacity is None or cell_capacity is None else (None, None)
+    k = k if capacity is None else min(max(scene.n - 1, 0), int(capacity))
+    grid, _ = _static(scene, x if like is None else like)
+    c = (c if cell_capacity is None else min(scene.n, int(cell_capacity))) if grid is not None else None
+    return rebuild_now(scene, _empty(scene, x, k, c, like), x)
+
+
+# ---- the rebuild -----------------------------------------------------------------
+
+
+def _add_block(x, box, reach, candidates, out, count):
+    """Append the candidates (N, M) closer than reach to each row of out (N, K + 1), after count (N,).
+
+    A running count gives each kept candidate its slot, one scatter writes
+    them; the ones past the capacity go to the spare last column (cut off
+    later), and count keeps counting them (the overflow test).
+    """
+    n, width = out.shape[0], out.shape[1] - 1
     present = jnp.minimum(candidates, n - 1)
     d2 = 0.0
-    for k in range(3):  # component by component on (N, 27 C) arrays (gathers of (N, 27 C, 3) are slower)
+    for k in range(3):  # component by component on (N, M) arrays
         x_k = x[:, k]
         d = x_k[:, None] - x_k[present]
         if box is not None:
@@ -81,9 +350,120 @@ def rebuild_dense(neighbors: partition.NeighborList, x, box, reach):
         d2 = d2 + d * d
     self_id = jnp.arange(n, dtype=candidates.dtype)[:, None]
     keep = (d2 < reach**2) & (candidates < n) & (candidates != self_id)
-    # the capacity is the list's static max_occupancy (its idx may be a template's of other shape)
-    capacity = min(neighbors.max_occupancy, candidates.shape[1])
-    idx, occupancy = _compact(keep, candidates, capacity, n)
-    error = neighbors.error.update(partition.PEC.CELL_LIST_OVERFLOW, cl.did_buffer_overflow)
-    error = error.update(partition.PEC.NEIGHBOR_LIST_OVERFLOW, jnp.max(occupancy) > neighbors.max_occupancy)
-    return dataclasses.replace(neighbors, idx=idx, reference_position=x, error=error)
+    slot = count[:, None] + jnp.cumsum(keep.astype(jnp.int32), axis=1)  # slot + 1 of each kept candidate
+    slot = jnp.where(keep & (slot <= width), slot - 1, width)
+    out = out.at[jnp.arange(n)[:, None], slot].set(candidates)
+    return out, count + jnp.sum(keep, axis=1, dtype=jnp.int32)
+
+
+def _rows(neighbors, x, box, reach):
+    """The list's rows rebuilt at x: idx (N, K + 1) (last column spare), neighbours per row (N,),
+    and whether a cell held more spheres than its slots."""
+    n, k = x.shape[0], neighbors.max_occupancy
+    out = jnp.full((n, k + 1), n, jnp.int32)
+    count = jnp.zeros((n,), jnp.int32)
+    grid = neighbors.cell_list_fn
+    if grid is None:  # a small domain: every sphere is a candidate
+        everyone = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[None], (n, n))
+        return (*_add_block(x, box, reach, everyone, out, count), jnp.bool_(False))
+    slots, cell, cell_overflow = grid.bin(x, neighbors.cell_list_capacity)
+    around = grid.around(cell)
+    for b, (c0, c1) in enumerate(batching.block_bounds(slots.shape[0], 0, CELL_BLOCK)):
+
+        def add(carry, c0=c0, c1=c1):
+            candidates = jnp.concatenate([slots[k][around] for k in range(c0, c1)], axis=1)  # (N, 27 (c1 - c0))
+            return _add_block(x, box, reach, candidates, *carry)
+
+        if b == 0:
+            out, count = add((out, count))
+        else:  # some cell holds more than c0 spheres: gather their layers
+            used = batching.any_member(jnp.any(slots[c0] < n))
+            out, count = jax.lax.cond(used, add, lambda carry: carry, (out, count))
+    return out, count, cell_overflow
+
+
+def rebuild(neighbors, x, box, reach):
+    """`neighbors` rebuilt at positions x (N, 3), same capacities; overflows flagged in its error.
+
+    Args:
+      neighbors: a dense list of this module (`allocate`).
+      box: (3,) periodic box lengths, or None for free space.
+      reach: pairs closer than this (cutoff + skin) are listed.
+    """
+    out, count, cell_overflow = _rows(neighbors, x, box, reach)
+    error = neighbors.error.update(partition.PEC.NEIGHBOR_LIST_OVERFLOW, jnp.max(count) > neighbors.max_occupancy)
+    error = error.update(partition.PEC.CELL_LIST_OVERFLOW, cell_overflow)
+    idx = out[:, :-1]
+    return dataclasses.replace(neighbors, idx=idx, offset=pair_offsets(x, idx, box), reference_position=x, error=error)
+
+
+def cells_overflowed(neighbors):
+    """True (host side) if some cell of the list's grid held more spheres than its slots (any member)."""
+    code = np.bitwise_or.reduce(np.asarray(neighbors.error.code).reshape(-1))
+    return bool(int(code) & int(partition.PEC.CELL_LIST_OVERFLOW))
+
+
+# ---- the policy ------------------------------------------------------------------
+
+
+def needs_rebuild(scene, neighbors, x):
+    """True (a bool scalar) when a sphere has moved more than skin/2 since the list was built."""
+    d = minimum_image(x - neighbors.reference_position, scene.box)
+    return jnp.max(jnp.sum(d * d, axis=-1)) > (0.5 * scene.skin) ** 2
+
+
+def _updater(scene):
+    """update(neighbors, x) for `scene`: rebuild if needed, one decision per member under vmap."""
+    reach = scene.cutoff + scene.skin
+
+    def rebuilt(neighbors, x):
+        """The list rebuilt at x; if it no longer fits, the list as it was with the overflow flagged:
+        the step that needed it is then flagged fatal, and the state it freezes at keeps a list
+        that is complete for its positions."""
+        new = rebuild(neighbors, x, scene.box, reach)
+        fits = ~new.did_buffer_overflow
+        keep = jax.tree_util.tree_map(lambda a, b: jnp.where(fits, a, b), new, neighbors)
+        return dataclasses.replace(keep, error=new.error)
+
+    def one(neighbors, x):
+        return jax.lax.cond(needs_rebuild(scene, neighbors, x), lambda: rebuilt(neighbors, x), lambda: neighbors)
+
+    def batched(neighbors, x):  # off the CPU: rebuild all members when any needs it, keep the others' lists
+        need = jax.vmap(lambda nb, xm: needs_rebuild(scene, nb, xm))(neighbors, x)
+
+        def rebuild_needy():
+            new = jax.vmap(rebuilt)(neighbors, x)
+            pick = lambda a, b: jnp.where(need.reshape(need.shape + (1,) * (a.ndim - 1)), a, b)
+            return jax.tree_util.tree_map(pick, new, neighbors)
+
+        return jax.lax.cond(jnp.any(need), rebuild_needy, lambda: neighbors)
+
+    return batching.per_member(one, batched)
+
+
+_UPDATERS = weakref.WeakKeyDictionary()
+
+
+def update(scene, neighbors, x):
+    """The list for positions x: rebuilt if a sphere has moved more than skin/2 since it was built.
+
+    x carries no derivative here (`stop_gradient`): the list is integers and
+    the positions it was built at, which only enter comparisons.
+    """
+    if scene not in _UPDATERS:
+        _UPDATERS[scene] = _updater(scene)
+    return _UPDATERS[scene](neighbors, jax.lax.stop_gradient(x))
+
+
+def rebuild_now(scene, neighbors, x):
+    """The list rebuilt at x unconditionally, same capacities (and overflow flags if it no longer fits).
+    Jitted when called from the host (compiled once per list shape)."""
+    return _jitted_rebuild(neighbors, x, _static_box(scene.box), scene.cutoff + scene.skin)
+
+
+def _static_box(box):
+    return None if box is None else tuple(float(b) for b in box)
+
+
+_jitted_rebuild = jax.jit(rebuild, static_argnums=(2, 3))
+

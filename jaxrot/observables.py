@@ -27,10 +27,10 @@ def energy(scene, state: State, params: ContactParams = None):
     }
     if params is not None:
         radius = jnp.asarray(scene.radius, dtype)
-        pairs = contacts.pair_contacts(state.x, state.v, state.omega, radius, state.neighbors.idx, scene.box)
+        pairs = _pairs(scene, state)
         walls = contacts.wall_contacts(
             state.x, state.v, state.omega, radius,
-            jnp.asarray(scene.wall_points, dtype), jnp.asarray(scene.wall_normals, dtype),
+            jnp.asarray(scene.wall_points, dtype), jnp.asarray(scene.wall_normals, dtype), x_lo=state.x_lo,
         )
         k_n = jnp.asarray(params.k_n, dtype)
         spring = lambda c: jnp.sum(jnp.where(c.mask, 0.5 * k_n * c.overlap**2, 0.0))
@@ -55,6 +55,12 @@ def angular_momentum(scene, state: State, origin=(0.0, 0.0, 0.0)):
 
 def contacts_per_sphere(scene, state: State):
     """Average number of overlapping sphere-sphere pairs per sphere (each pair counted for both)."""
+    return jnp.sum(_pairs(scene, state).mask) / scene.n
+
+
+def _pairs(scene, state):
+    """The sphere-sphere candidates of `state`'s neighbour list."""
+    nb = state.neighbors
+    d = contacts.displacements(state.x, state.x_lo, nb.reference_position, scene.box)
     radius = jnp.asarray(scene.radius, state.x.dtype)
-    pairs = contacts.pair_contacts(state.x, state.v, state.omega, radius, state.neighbors.idx, scene.box)
-    return jnp.sum(pairs.mask) / scene.n
+    return contacts.pair_contacts(d, state.v, state.omega, radius, nb.idx, nb.offset, scene.contact_arm)

@@ -9,9 +9,12 @@
 // intermediates in registers. Rows are split over XLA's intra-op threads, each adding into its
 // own copy of the sums.
 //
-// Inputs:  x, v, omega (N, 3); radius (N,); idx (N, K) int32, N = empty slot;
+// Inputs:  d, v, omega (N, 3), d the displacements since the list was built; radius (N,); idx (N, K)
+//          int32, N = empty slot, each row's neighbours first (a row ends at its first empty slot);
+//          offset (3, N, K), the pairs' separations x_i - x_j when the list was built (minimum image),
+//          so that x_ij = offset + d_i - d_j (no periodic image to find here);
 //          k_n, gamma_n, gamma_t, mu: 0-d. Outputs: force, torque (N, 3) on each sphere from its
-//          pairs; too_deep: 0-d int32, 1 if a contact's overlap exceeds max_overlap x the smaller radius.
+//          pairs; overlap: 0-d int32, the overlap guard's bits (see evaluate).
 //
 // A second handler is the reverse pass (what jax.vjp of those sums gives): the same inputs plus
 // the cotangents g_force, g_torque (N, 3); outputs g_x, g_v, g_omega (N, 3) and g_params (4,),
@@ -34,38 +37,26 @@ namespace ffi = xla::ffi;
 namespace {
 
 struct Options {
-  bool periodic;
-  double box[3];
   bool clamp;
   bool friction;
   bool contact_point;
   double max_overlap;
+  double dt;
+  double unresolved_fraction;
 };
 
 template <typename T>
 T safe_sqrt(T s) { return s > T(0) ? std::sqrt(s) : T(0); }
 
-// t rounded to the nearest integer, ties to even (as jnp.round), for |t| < 2^(digits - 2): adding
-// and removing 1.5 x 2^(digits - 1) leaves no fraction bits in the default rounding mode. Inline,
-// where std::nearbyint is a library call on baseline x86-64.
-template <typename T>
-T round_half_even(T t) {
-  constexpr T magic = T(1.5) * T(1LL << (std::numeric_limits<T>::digits - 1));
-  return std::abs(t) < magic / T(3) ? (t + magic) - magic : std::nearbyint(t);
-}
-
 // The inputs both handlers share, decoded once per call.
 template <typename T>
 struct Pairs {
   int64_t n, K;
-  const T *x, *v, *w, *radius;
+  const T *x, *v, *w, *radius;  // x: the displacements d since the list was built
   const int32_t* idx;
+  const T* offset;  // (3, N, K): x_i - x_j at the rebuild (minimum image); x_ij = offset + d_i - d_j
   T k_n, gamma_n, gamma_t, mu;
   Options o;
-  // Multiplying by 1/L instead of dividing by L can change the rounded quotient only where it is
-  // within an ulp of a half-integer, i.e. for pairs about half a box apart, which are never in
-  // contact (the box exceeds twice the list's reach): the contacts' images are the same.
-  T L[3], inv_L[3];
 };
 
 // One touching pair (i, j) under the lecture's law: what the forward sums need (force f on i,
@@ -80,16 +71,16 @@ struct Contact {
 };
 
 // Evaluates pair (i, j) into p; false if it is not touching (then p is unspecified).
-// Sets too_deep if the overlap exceeds max_overlap x the smaller radius.
+// ORs into `flags` bit 1 if the overlap exceeds max_overlap x the smaller radius, and bit 2 if such an
+// overlap also changes by more than unresolved_fraction of itself in one step (|v_n| dt): the overlap
+// guard of jaxrot.forces.overlap_flags.
 template <typename T>
-inline bool evaluate(const Pairs<T>& in, int64_t i, int64_t j, Contact<T>& p, bool& too_deep) {
-  const T *x = in.x, *v = in.v, *w = in.w, *L = in.L, *inv_L = in.inv_L;
+inline bool evaluate(const Pairs<T>& in, int64_t i, int64_t k, int64_t j, Contact<T>& p, int& flags) {
+  const T *x = in.x, *v = in.v, *w = in.w;
   const Options& o = in.o;
+  const int64_t slot = i * in.K + k, plane = in.n * in.K;
   T d[3];
-  for (int c = 0; c < 3; ++c) {
-    d[c] = x[3 * i + c] - x[3 * j + c];
-    if (o.periodic) d[c] = d[c] - L[c] * round_half_even(d[c] * inv_L[c]);  // the minimum image
-  }
+  for (int c = 0; c < 3; ++c) d[c] = in.offset[c * plane + slot] + (x[3 * i + c] - x[3 * j + c]);
   const T sq = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
   p.r_i = in.radius[i];
   p.r_j = in.radius[j];
@@ -98,7 +89,7 @@ inline bool evaluate(const Pairs<T>& in, int64_t i, int64_t j, Contact<T>& p, bo
   const T r = safe_sqrt(sq);
   p.overlap = p.r_i + p.r_j - r;
   if (!(p.overlap > T(0))) return false;
-  if (p.overlap > T(o.max_overlap) * std::min(p.r_i, p.r_j)) too_deep = true;
+  const bool deep = p.overlap > T(o.max_overlap) * std::min(p.r_i, p.r_j);
   if (o.contact_point) {
     p.r_i = p.r_i - T(0.5) * p.overlap;
     p.r_j = p.r_j - T(0.5) * p.overlap;
@@ -109,6 +100,7 @@ inline bool evaluate(const Pairs<T>& in, int64_t i, int64_t j, Contact<T>& p, bo
     p.vij[c] = v[3 * i + c] - v[3 * j + c];
   }
   p.v_n = p.n[0] * p.vij[0] + p.n[1] * p.vij[1] + p.n[2] * p.vij[2];
+  if (deep) flags |= std::abs(p.v_n) * T(o.dt) > T(o.unresolved_fraction) * p.overlap ? 3 : 1;
   p.f_raw = in.k_n * p.overlap - in.gamma_n * p.v_n;
   p.f_n = o.clamp ? std::max(p.f_raw, T(0)) : p.f_raw;
   for (int c = 0; c < 3; ++c) p.f[c] = p.n[c] * p.f_n;
@@ -136,18 +128,19 @@ inline bool evaluate(const Pairs<T>& in, int64_t i, int64_t j, Contact<T>& p, bo
 // Rows [begin, end): every pair (i, j) with j > i in row i, once, added to both spheres
 // (Newton's third law: F_j = -F_i; the tangential force flips with the normal, so the torque on j
 // is the same n x F_t with j's arm). The list holds every pair in both rows, so this visits each
-// pair exactly once. Returns whether an overlap was too deep.
+// pair exactly once. Returns the overlap flags (see evaluate).
 template <typename T>
-bool rows(const Pairs<T>& in, int64_t begin, int64_t end, T* force, T* torque) {
-  bool too_deep = false;
+int rows(const Pairs<T>& in, int64_t begin, int64_t end, T* force, T* torque) {
+  int flags = 0;
   const int64_t n = in.n, K = in.K;
   Contact<T> p;
   for (int64_t i = begin; i < end; ++i) {
     T f[3] = {0, 0, 0}, tq[3] = {0, 0, 0};
     for (int64_t k = 0; k < K; ++k) {
       const int32_t j = in.idx[i * K + k];
-      if (j <= i || j >= n) continue;  // the pair's other row, itself, or an empty slot
-      if (!evaluate(in, i, j, p, too_deep)) continue;
+      if (j >= n) break;      // an empty slot: the rest of the row is empty (rows are front-packed)
+      if (j <= i) continue;   // the pair's other row, or itself
+      if (!evaluate(in, i, k, j, p, flags)) continue;
       for (int c = 0; c < 3; ++c) {
         f[c] += p.f[c];
         force[3 * j + c] -= p.f[c];
@@ -164,7 +157,7 @@ bool rows(const Pairs<T>& in, int64_t begin, int64_t end, T* force, T* torque) {
       torque[3 * i + c] += tq[c];
     }
   }
-  return too_deep;
+  return flags;
 }
 
 // The reverse pass of `rows`: given the cotangents g_force, g_torque (N, 3) of its sums, adds the
@@ -175,7 +168,7 @@ bool rows(const Pairs<T>& in, int64_t begin, int64_t end, T* force, T* torque) {
 template <typename T>
 void rows_vjp(const Pairs<T>& in, int64_t begin, int64_t end, const T* g_force, const T* g_torque, T* g_x,
               T* g_v, T* g_w, T* g_p) {
-  bool too_deep = false;  // the forward pass reports it
+  int flags = 0;  // the forward pass reports them
   const int64_t n = in.n, K = in.K;
   const T *w = in.w, k_n = in.k_n, gamma_n = in.gamma_n, mu = in.mu;
   const Options& o = in.o;
@@ -184,8 +177,9 @@ void rows_vjp(const Pairs<T>& in, int64_t begin, int64_t end, const T* g_force, 
   for (int64_t i = begin; i < end; ++i) {
     for (int64_t k = 0; k < K; ++k) {
       const int32_t j = in.idx[i * K + k];
-      if (j <= i || j >= n) continue;
-      if (!evaluate(in, i, j, p, too_deep)) continue;
+      if (j >= n) break;
+      if (j <= i) continue;
+      if (!evaluate(in, i, k, j, p, flags)) continue;
       const T* nn = p.n;
       T gf[3], gn[3] = {0, 0, 0}, gv[3], gs[3] = {0, 0, 0};  // cotangents of F, n, v_ij, spin
       for (int c = 0; c < 3; ++c) gf[c] = g_force[3 * i + c] - g_force[3 * j + c];
@@ -281,16 +275,16 @@ struct Parts {
   explicit Parts(int64_t count) : count(count) {}
   const int64_t count;
   std::atomic<int64_t> next{0}, done{0};
-  std::atomic<bool> flag{false};
+  std::atomic<int> flags{0};
 };
 
 // Runs body(begin, end, sums) over the rows in parts on the calling thread and XLA's intra-op
 // pool. Each worker adds into its own zeroed `width` sums (a pair adds to both of its spheres,
-// which other workers' rows may hold); returns the workers' sums added up, and whether any body
-// call returned true. Parallel only beyond a few tens of thousands of slots: a task hand-over
+// which other workers' rows may hold); returns the workers' sums added up, and the OR of what the
+// body calls returned. Parallel only beyond a few tens of thousands of slots: a task hand-over
 // costs microseconds.
 template <typename T, typename Body>
-bool over_rows(ffi::ThreadPool& pool, int64_t n, int64_t K, int64_t width, std::vector<T>& total, Body body) {
+int over_rows(ffi::ThreadPool& pool, int64_t n, int64_t K, int64_t width, std::vector<T>& total, Body body) {
   const int64_t threads = std::max<int64_t>(1, pool.num_threads());
   const int64_t count = std::max<int64_t>(1, std::min<int64_t>(4 * threads, n * K / 16384));
   const int64_t workers = std::min(threads, count);
@@ -299,7 +293,7 @@ bool over_rows(ffi::ThreadPool& pool, int64_t n, int64_t K, int64_t width, std::
   auto parts = std::make_shared<Parts>(count);
   auto claim = [=](Parts& p, T* sums) {
     for (int64_t part; (part = p.next.fetch_add(1)) < p.count;) {
-      if (body(n * part / p.count, n * (part + 1) / p.count, sums)) p.flag = true;
+      p.flags.fetch_or(body(n * part / p.count, n * (part + 1) / p.count, sums));
       p.done.fetch_add(1);
     }
   };
@@ -313,17 +307,18 @@ bool over_rows(ffi::ThreadPool& pool, int64_t n, int64_t K, int64_t width, std::
     const T* mine = scratch->data() + width * (t - 1);
     for (int64_t a = 0; a < width; ++a) total[a] += mine[a];
   }
-  return parts->flag.load();
+  return parts->flags.load();
 }
 
 // The shared inputs of a call, or false if x is not (N, 3) or idx not (N, K).
 template <ffi::DataType DT>
 bool decode(ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<DT> omega, ffi::Buffer<DT> radius,
-            ffi::Buffer<ffi::S32> idx, ffi::Buffer<DT> k_n, ffi::Buffer<DT> gamma_n, ffi::Buffer<DT> gamma_t,
+            ffi::Buffer<ffi::S32> idx, ffi::Buffer<DT> offset, ffi::Buffer<DT> k_n, ffi::Buffer<DT> gamma_n, ffi::Buffer<DT> gamma_t,
             ffi::Buffer<DT> mu, const Options& o, Pairs<ffi::NativeType<DT>>& in) {
   using T = ffi::NativeType<DT>;
-  const auto xd = x.dimensions(), id = idx.dimensions();
+  const auto xd = x.dimensions(), id = idx.dimensions(), od = offset.dimensions();
   if (!(id.size() == 2 && xd.size() == 2 && xd[1] == 3 && xd[0] == id[0])) return false;
+  if (!(od.size() == 3 && od[0] == 3 && od[1] == id[0] && od[2] == id[1])) return false;
   in.n = id[0];
   in.K = id[1];
   in.x = x.typed_data();
@@ -331,54 +326,51 @@ bool decode(ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<DT> omega, ffi::Bu
   in.w = omega.typed_data();
   in.radius = radius.typed_data();
   in.idx = idx.typed_data();
+  in.offset = offset.typed_data();
   in.k_n = k_n.typed_data()[0];
   in.gamma_n = gamma_n.typed_data()[0];
   in.gamma_t = gamma_t.typed_data()[0];
   in.mu = mu.typed_data()[0];
   in.o = o;
-  for (int c = 0; c < 3; ++c) {
-    in.L[c] = T(o.box[c]);
-    in.inv_L[c] = T(1) / in.L[c];
-  }
   return true;
 }
 
 template <ffi::DataType DT>
 ffi::Error PairForces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<DT> omega,
-                      ffi::Buffer<DT> radius, ffi::Buffer<ffi::S32> idx, ffi::Buffer<DT> k_n,
-                      ffi::Buffer<DT> gamma_n, ffi::Buffer<DT> gamma_t, ffi::Buffer<DT> mu,
+                      ffi::Buffer<DT> radius, ffi::Buffer<ffi::S32> idx, ffi::Buffer<DT> offset,
+                      ffi::Buffer<DT> k_n, ffi::Buffer<DT> gamma_n, ffi::Buffer<DT> gamma_t, ffi::Buffer<DT> mu,
                       ffi::ResultBuffer<DT> force, ffi::ResultBuffer<DT> torque,
-                      ffi::ResultBuffer<ffi::S32> too_deep, bool periodic, double box_x, double box_y,
-                      double box_z, bool clamp, bool friction, bool contact_point, double max_overlap) {
+                      ffi::ResultBuffer<ffi::S32> overlap, bool clamp, bool friction, bool contact_point,
+                      double max_overlap, double dt, double unresolved_fraction) {
   using T = ffi::NativeType<DT>;
   Pairs<T> in;
-  if (!decode<DT>(x, v, omega, radius, idx, k_n, gamma_n, gamma_t, mu,
-                  {periodic, {box_x, box_y, box_z}, clamp, friction, contact_point, max_overlap}, in)) {
+  if (!decode<DT>(x, v, omega, radius, idx, offset, k_n, gamma_n, gamma_t, mu,
+                  {clamp, friction, contact_point, max_overlap, dt, unresolved_fraction}, in)) {
     return ffi::Error::InvalidArgument("jaxrot pair forces: expected x (N, 3) and idx (N, K)");
   }
   const int64_t n = in.n;
   std::vector<T> sums;  // force (3N), torque (3N)
-  const bool deep = over_rows<T>(pool, n, in.K, 6 * n, sums, [&](int64_t begin, int64_t end, T* out) {
+  const int flags = over_rows<T>(pool, n, in.K, 6 * n, sums, [&](int64_t begin, int64_t end, T* out) {
     return rows<T>(in, begin, end, out, out + 3 * n);
   });
   std::copy(sums.begin(), sums.begin() + 3 * n, force->typed_data());
   std::copy(sums.begin() + 3 * n, sums.end(), torque->typed_data());
-  too_deep->typed_data()[0] = deep ? 1 : 0;
+  overlap->typed_data()[0] = flags;
   return ffi::Error::Success();
 }
 
 template <ffi::DataType DT>
 ffi::Error PairForcesVjp(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<DT> omega,
-                         ffi::Buffer<DT> radius, ffi::Buffer<ffi::S32> idx, ffi::Buffer<DT> k_n,
-                         ffi::Buffer<DT> gamma_n, ffi::Buffer<DT> gamma_t, ffi::Buffer<DT> mu,
+                         ffi::Buffer<DT> radius, ffi::Buffer<ffi::S32> idx, ffi::Buffer<DT> offset,
+                         ffi::Buffer<DT> k_n, ffi::Buffer<DT> gamma_n, ffi::Buffer<DT> gamma_t, ffi::Buffer<DT> mu,
                          ffi::Buffer<DT> g_force, ffi::Buffer<DT> g_torque, ffi::ResultBuffer<DT> g_x,
                          ffi::ResultBuffer<DT> g_v, ffi::ResultBuffer<DT> g_omega, ffi::ResultBuffer<DT> g_params,
-                         bool periodic, double box_x, double box_y, double box_z, bool clamp, bool friction,
-                         bool contact_point, double max_overlap) {
+                         bool clamp, bool friction, bool contact_point, double max_overlap, double dt,
+                         double unresolved_fraction) {
   using T = ffi::NativeType<DT>;
   Pairs<T> in;
-  if (!decode<DT>(x, v, omega, radius, idx, k_n, gamma_n, gamma_t, mu,
-                  {periodic, {box_x, box_y, box_z}, clamp, friction, contact_point, max_overlap}, in)) {
+  if (!decode<DT>(x, v, omega, radius, idx, offset, k_n, gamma_n, gamma_t, mu,
+                  {clamp, friction, contact_point, max_overlap, dt, unresolved_fraction}, in)) {
     return ffi::Error::InvalidArgument("jaxrot pair forces vjp: expected x (N, 3) and idx (N, K)");
   }
   const int64_t n = in.n;
@@ -386,7 +378,7 @@ ffi::Error PairForcesVjp(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
   std::vector<T> sums;  // g_x, g_v, g_omega (3N each), g_params (4)
   over_rows<T>(pool, n, in.K, 9 * n + 4, sums, [&](int64_t begin, int64_t end, T* out) {
     rows_vjp<T>(in, begin, end, gfp, gtp, out, out + 3 * n, out + 6 * n, out + 9 * n);
-    return false;
+    return 0;
   });
   std::copy(sums.begin(), sums.begin() + 3 * n, g_x->typed_data());
   std::copy(sums.begin() + 3 * n, sums.begin() + 6 * n, g_v->typed_data());
@@ -404,26 +396,25 @@ ffi::Error PairForcesVjp(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
       .Arg<ffi::Buffer<DT>>()       /* omega */   \
       .Arg<ffi::Buffer<DT>>()       /* radius */  \
       .Arg<ffi::Buffer<ffi::S32>>() /* idx */     \
+      .Arg<ffi::Buffer<DT>>()       /* offset */  \
       .Arg<ffi::Buffer<DT>>()       /* k_n */     \
       .Arg<ffi::Buffer<DT>>()       /* gamma_n */ \
       .Arg<ffi::Buffer<DT>>()       /* gamma_t */ \
       .Arg<ffi::Buffer<DT>>()       /* mu */
 
 #define JAXROT_PAIR_OPTIONS                       \
-      .Attr<bool>("periodic")                     \
-      .Attr<double>("box_x")                      \
-      .Attr<double>("box_y")                      \
-      .Attr<double>("box_z")                      \
       .Attr<bool>("clamp")                        \
       .Attr<bool>("friction")                     \
       .Attr<bool>("contact_point")                \
-      .Attr<double>("max_overlap")
+      .Attr<double>("max_overlap")                \
+      .Attr<double>("dt")                         \
+      .Attr<double>("unresolved_fraction")
 
 #define JAXROT_PAIR_FORCES_BINDING(DT)            \
   ffi::Ffi::Bind() JAXROT_PAIR_INPUTS(DT)         \
       .Ret<ffi::Buffer<DT>>()       /* force */   \
       .Ret<ffi::Buffer<DT>>()       /* torque */  \
-      .Ret<ffi::Buffer<ffi::S32>>() /* too_deep */ \
+      .Ret<ffi::Buffer<ffi::S32>>() /* overlap flags */ \
       JAXROT_PAIR_OPTIONS
 
 #define JAXROT_PAIR_FORCES_VJP_BINDING(DT)        \

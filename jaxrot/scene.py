@@ -15,9 +15,8 @@ from typing import Optional, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax_md import partition
-
 from jaxrot import compiled, contacts, quaternion, stability
+from jaxrot import neighbors as nlist
 from jaxrot.forces import total_forces
 from jaxrot.laws import SpringDashpotHaffWerner
 from jaxrot.stability import DAMPING_VELOCITY_CHOICES
@@ -67,6 +66,20 @@ class Plane:
         return (np.asarray(x) - self.point) @ self.normal
 
 
+def _check_distinct(walls):
+    """Refuse two walls that are the same plane: each would push, so its force would count twice."""
+    for j, b in enumerate(walls):
+        for i, a in enumerate(walls[:j]):
+            offset_a, offset_b = a.point @ a.normal, b.point @ b.normal
+            scale = max(1.0, abs(offset_a), abs(offset_b))
+            if np.allclose(a.normal, b.normal, rtol=0, atol=1e-12) and abs(offset_a - offset_b) <= 1e-12 * scale:
+                raise ValueError(
+                    f"walls[{i}] and walls[{j}] are the same plane (normal {a.normal.tolist()}, through "
+                    f"{a.point.tolist()}): a sphere touching it would feel its force twice. Remove one of them "
+                    "(a box from box_walls already has its floor)."
+                )
+
+
 def box_walls(lower, upper):
     """The six inward-facing planes of the closed box lower <= x <= upper."""
     lower = _vector3(lower, "box_walls lower")
@@ -76,6 +89,12 @@ def box_walls(lower, upper):
         e = np.eye(3)[axis]
         walls += [Plane(lower, e), Plane(upper, -e)]
     return tuple(walls)
+
+
+def initial_history(scene, pair_shape, dtype):
+    """The law's per-contact state at the start: (pair history (N, K, ...), wall history (N, W, ...))."""
+    n = pair_shape[0]
+    return scene.law.init_history(tuple(pair_shape), dtype), scene.law.init_history((n, len(scene.walls)), dtype)
 
 
 def _positive_per_sphere(value, name, n=None):
@@ -126,12 +145,23 @@ class Scene:
       skin: neighbour-list skin; the list holds pairs closer than
         2 max(R) + skin and is rebuilt when a sphere has moved skin/2.
         Default: half the largest radius.
-      capacity_multiplier: head-room of neighbour-list allocation.
-      max_overlap: flag an error when an overlap exceeds this fraction of the
-        smaller radius of the pair (a sign that dt is too large).
+      capacity: neighbour slots per sphere. Default None: the most neighbours
+        any configuration can have while every overlap stays within
+        `max_overlap` (`jaxrot.neighbors.capacity_bound`), so that no list
+        overflows, in `run` or in a plain `lax.scan` of `step`; the empty
+        slots cost (almost) nothing. A smaller number saves memory and can
+        overflow: `run` then grows the list, a pure scan stops and flags it
+        in `state.error` (`jaxrot.errors.check`).
+      capacity_multiplier: instead of the bound, the neighbours counted at
+        `init` times this factor (jax-md's way): smaller, and can overflow as
+        `capacity` can.
+      max_overlap: the largest overlap, as a fraction of the smaller radius of
+        the pair, that the scene is sized for (the neighbour capacity) and
+        that counts as normal; beyond it the step flags the overlap
+        (`jaxrot.errors`).
       law: a contact law object (see `jaxrot.laws`) to use instead of the
         lecture's `SpringDashpotHaffWerner(clamp_normal, friction)`; it must
-        have `init_history`, `__call__` and a boolean `friction` attribute.
+        have `block`, `init_history` and a boolean `friction` attribute.
       contact_arm: "radius", the lecture's arms R_i, R_j in the surface velocity
         and the torques; or "contact_point", the distances from the centres to
         the contact point (R_i - overlap/2 for a pair, the distance to the plane
@@ -161,7 +191,8 @@ class Scene:
         orientation: Optional[str] = "exponential",
         damping_velocity: str = "predicted",
         skin: Optional[float] = None,
-        capacity_multiplier: float = 1.25,
+        capacity: Optional[int] = None,
+        capacity_multiplier: Optional[float] = None,
         max_overlap: float = 0.3,
         contact_arm: str = "radius",
         law=None,
@@ -206,6 +237,7 @@ class Scene:
         for k, w in enumerate(walls):
             if not isinstance(w, Plane):
                 raise ValueError(f"walls[{k}] is a {type(w).__name__}; give jaxrot.Plane(point, normal) objects.")
+        _check_distinct(walls)
         self.walls = walls
         self.gravity = None if gravity is None else _vector3(gravity, "gravity")
 
@@ -213,8 +245,16 @@ class Scene:
             raise ValueError(f"orientation = {orientation!r}; choose one of {ORIENTATION_CHOICES}.")
         if damping_velocity not in DAMPING_VELOCITY_CHOICES:
             raise ValueError(f"damping_velocity = {damping_velocity!r}; choose one of {DAMPING_VELOCITY_CHOICES}.")
-        if not capacity_multiplier >= 1:
-            raise ValueError(f"capacity_multiplier = {capacity_multiplier} must be >= 1.")
+        if capacity is not None and (
+            isinstance(capacity, (bool, np.bool_)) or not isinstance(capacity, (int, np.integer)) or capacity < 1
+        ):
+            raise ValueError(f"capacity = {capacity!r} must be a whole number of neighbour slots >= 1, or None.")
+        if capacity_multiplier is not None and not (
+            isinstance(capacity_multiplier, (int, float, np.floating)) and capacity_multiplier >= 1
+        ):
+            raise ValueError(f"capacity_multiplier = {capacity_multiplier!r} must be a number >= 1, or None.")
+        if capacity is not None and capacity_multiplier is not None:
+            raise ValueError("give capacity or capacity_multiplier, not both.")
         if not (max_overlap > 0):
             raise ValueError(f"max_overlap = {max_overlap} must be > 0 (a fraction of the smaller radius).")
         if contact_arm not in contacts.ARM_CHOICES:
@@ -222,14 +262,16 @@ class Scene:
         self.contact_arm = contact_arm
         self.orientation = orientation
         self.damping_velocity = damping_velocity
-        self.capacity_multiplier = float(capacity_multiplier)
+        self.capacity = None if capacity is None else int(capacity)
+        self.capacity_multiplier = None if capacity_multiplier is None else float(capacity_multiplier)
         self.max_overlap = float(max_overlap)
         if law is None:
             law = SpringDashpotHaffWerner(clamp_normal=bool(clamp_normal), friction=bool(friction))
-        elif not (callable(law) and hasattr(law, "init_history") and isinstance(getattr(law, "friction", None), bool)):
+        elif not (callable(getattr(law, "block", None)) and callable(getattr(law, "init_history", None))
+                  and isinstance(getattr(law, "friction", None), bool)):
             raise ValueError(
-                f"law = {law!r} is not a contact law: it needs __call__, init_history and a bool attribute "
-                "friction (see jaxrot.laws.SpringDashpotHaffWerner)."
+                f"law = {law!r} is not a contact law: it needs the methods block and init_history and a bool "
+                "attribute friction (see jaxrot.laws)."
             )
         self.law = law
         if pair_kernel not in PAIR_KERNEL_CHOICES:
@@ -242,9 +284,6 @@ class Scene:
                 )
             compiled.check_available()
         self.pair_kernel = pair_kernel
-        self._neighbor_fns = {}
-        self._always_rebuild = {}
-        self._cell_list_fns = {}
         self._compiled = {}
 
     # Scenes are immutable and compared by identity, so they can key jit caches.
@@ -328,69 +367,6 @@ class Scene:
                     f"{wall.normal.tolist()} points to, at least a radius away."
                 )
 
-    # ---- neighbour search -------------------------------------------------
-
-    def _domain(self, x):
-        """The region the cell list tiles: the periodic box, or in free space a
-        whole number of cells fitted to `x` (so that nearby initial
-        configurations share one compiled function); spheres that later leave
-        it are still found, the cell indices wrap around."""
-        if self.box is not None:
-            return self.box
-        cell = self.cutoff + self.skin
-        extent = np.ptp(np.asarray(x), axis=0) + 2 * cell
-        return cell * (np.maximum(3, np.ceil(extent / cell)) + 0.5)
-
-    def _neighbor_fns_for(self, x):
-        """(conditional, always-rebuilding) jax-md dense neighbour-list functions, cached per domain.
-
-        Both cover the same reach, cutoff + skin; the first rebuilds when a
-        sphere has moved more than skin/2, the second on every update. They are
-        made outside any trace so that no tracer is captured in their closures.
-        """
-        domain = self._domain(x)
-        key = tuple(np.round(domain, 12))
-        if key not in self._neighbor_fns:
-            with jax.ensure_compile_time_eval():
-                self._neighbor_fns[key] = tuple(
-                    partition.neighbor_list(
-                        contacts.displacement_fn(self.box),
-                        np.asarray(domain),
-                        cutoff,
-                        dr_threshold=threshold,
-                        capacity_multiplier=self.capacity_multiplier,
-                        format=partition.Dense,
-                    )
-                    for cutoff, threshold in ((self.cutoff, self.skin), (self.cutoff + self.skin, 0.0))
-                )
-        return self._neighbor_fns[key]
-
-    def neighbor_fn(self, x):
-        """The jax-md dense neighbour-list functions for this scene (cached).
-
-        The list holds pairs closer than cutoff + skin and its `update`
-        rebuilds it when a sphere has moved more than skin/2.
-        """
-        return self._neighbor_fns_for(x)[0]
-
-    def rebuild_fn(self, neighbors):
-        """Functions whose `update` always rebuilds `neighbors` (allocated by this scene), same reach."""
-        return self._always_rebuild[neighbors.update_fn]
-
-    def allocate_neighbors(self, x, extra_capacity=0):
-        """A new dense neighbour list at x with `extra_capacity` slots of head-room per sphere.
-
-        Lists allocated for the same domain share their static parts (the
-        cell-list functions), so states of one scene reuse compiled code.
-        """
-        conditional, always = self._neighbor_fns_for(x)
-        neighbors = conditional.allocate(x, extra_capacity=extra_capacity)
-        self._always_rebuild[neighbors.update_fn] = always
-        if neighbors.cell_list_fn is not None:
-            shared = self._cell_list_fns.setdefault(neighbors.update_fn, neighbors.cell_list_fn)
-            neighbors = dataclasses.replace(neighbors, cell_list_fn=shared)
-        return neighbors
-
     # ---- the initial state -------------------------------------------------
 
     def init(self, x, v=None, omega=None, q=None, params: Optional[ContactParams] = None) -> State:
@@ -420,18 +396,21 @@ class Scene:
             x = jnp.mod(x, jnp.asarray(self.box, dtype))
         self._check_walls(np.asarray(x))
 
-        neighbors = self.allocate_neighbors(x)
-        history = self.law.init_history(neighbors.idx.shape, len(self.walls), dtype)
+        neighbors = nlist.allocate(self, x)
+        history = initial_history(self, neighbors.idx.shape, dtype)
+        # float32 positions get a low part (State.x_lo): a step's drift far from the origin
+        # falls below float32's spacing there
+        x_lo = jnp.zeros_like(x) if dtype == jnp.float32 else None
         state = State(
             x=x, v=v, q=q, omega=omega,
             force=jnp.zeros_like(x), torque=jnp.zeros_like(x),
             neighbors=neighbors, history=history,
-            step=jnp.zeros((), jnp.int32), error=jnp.zeros((), jnp.int32),
+            step=jnp.zeros((), jnp.int32), error=jnp.zeros((), jnp.int32), x_lo=x_lo,
         )
         if params is not None:
             self.check_params(params)
             params = params.astype(dtype)
         if "init_forces" not in self._compiled:
             self._compiled["init_forces"] = jax.jit(functools.partial(total_forces, self))
-        force, torque, history, _ = self._compiled["init_forces"](x, v, omega, neighbors, history, params)
+        force, torque, history, _ = self._compiled["init_forces"](x, v, omega, neighbors, history, params, x_lo)
         return state.replace(force=force, torque=torque, history=history)

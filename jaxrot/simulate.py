@@ -13,25 +13,26 @@
 
 import dataclasses
 import functools
+import warnings
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxrot import errors
-from jaxrot.contacts import minimum_image, remap_pair_history
+from jaxrot import neighbors as nlist
+from jaxrot.contacts import remap_pair_history
 from jaxrot.errors import SimulationError
 from jaxrot.forces import total_forces
 from jaxrot.integrate import drift, half_kick
-from jaxrot.neighbors import rebuild_dense
 from jaxrot.state import ContactParams, State
 
 
 def _remap_history(history, old_idx, new_idx):
-    """Histories are () or (pair_history, wall_history); only pair slots move."""
-    if not jax.tree_util.tree_leaves(history):
-        return history
+    """Histories are (pair_history, wall_history); only pair slots move."""
     pair_history, wall_history = history
+    if not jax.tree_util.tree_leaves(pair_history):
+        return history
     return remap_pair_history(pair_history, old_idx, new_idx), wall_history
 
 
@@ -49,8 +50,11 @@ def kick_drift(scene, state: State) -> State:
     )
     if not scene.law.friction:  # without friction no torque ever acts
         omega = state.omega
-    x, q = drift(state.x, state.q, v, omega, dt, scene.box, scene.orientation)
-    return state.replace(x=x, q=q, v=v, omega=omega)
+    if state.x_lo is None:
+        x, q = drift(state.x, state.q, v, omega, dt, scene.box, scene.orientation)
+        return state.replace(x=x, q=q, v=v, omega=omega)
+    x, q, x_lo = drift(state.x, state.q, v, omega, dt, scene.box, scene.orientation, state.x_lo)
+    return state.replace(x=x, q=q, v=v, omega=omega, x_lo=x_lo)
 
 
 def finish_step(scene, old: State, half: State, neighbors, params: ContactParams) -> State:
@@ -75,7 +79,9 @@ def finish_step(scene, old: State, half: State, neighbors, params: ContactParams
     v_seen, omega_seen = v, omega
     if scene.damping_velocity == "predicted":
         v_seen, omega_seen = half_kick(v, omega, old.force, old.torque, mass, inertia, dt)
-    force, torque, history, overlap_error = total_forces(scene, x, v_seen, omega_seen, neighbors, history, params)
+    force, torque, history, overlap_flags = total_forces(
+        scene, x, v_seen, omega_seen, neighbors, history, params, half.x_lo
+    )
 
     v, new_omega = half_kick(v, omega, force, torque, mass, inertia, dt)
     if scene.law.friction:
@@ -83,59 +89,98 @@ def finish_step(scene, old: State, half: State, neighbors, params: ContactParams
     finite = jnp.isfinite(x).all() & jnp.isfinite(v).all() & jnp.isfinite(omega).all()
     error = (
         old.error
-        | overlap_error
+        | overlap_flags
         | errors.flag(neighbors.did_buffer_overflow, errors.NEIGHBOR_OVERFLOW)
         | errors.flag(~finite, errors.NON_FINITE)
     )
     return State(
         x=x, v=v, q=half.q, omega=omega, force=force, torque=torque,
-        neighbors=neighbors, history=history, step=old.step + 1, error=error,
-    )
-
-
-def needs_rebuild(scene, neighbors, x):
-    """True (a bool scalar) when a sphere has moved more than skin/2 since the list was built."""
-    d = minimum_image(x - neighbors.reference_position, scene.box)
-    return jnp.max(jnp.sum(d * d, axis=-1)) > (0.5 * scene.skin) ** 2
-
-
-def rebuild_neighbors(scene, neighbors, x):
-    """The list rebuilt at x unconditionally, with the same capacity (and overflow flag if it no longer fits).
-
-    Together with `needs_rebuild` this lets a caller decide the rebuild once
-    for a whole batch instead of per member (a batched `lax.cond` would
-    rebuild on every step). Lists with a cell list are rebuilt by
-    `jaxrot.neighbors.rebuild_dense` (the same list as jax-md's, several times
-    faster on the CPU), others by jax-md.
-    """
-    if neighbors.cell_list_fn is not None:
-        return rebuild_dense(neighbors, x, scene.box, scene.cutoff + scene.skin)
-    return scene.rebuild_fn(neighbors).update(x, neighbors)
-
-
-def update_neighbors(scene, neighbors, x):
-    """The list for positions x: rebuilt if a sphere has moved more than skin/2 since it was built."""
-    return jax.lax.cond(
-        needs_rebuild(scene, neighbors, x), lambda: rebuild_neighbors(scene, neighbors, x), lambda: neighbors
+        neighbors=neighbors, history=history, step=old.step + 1, error=error, x_lo=half.x_lo,
     )
 
 
 def _step(scene, state: State, params: ContactParams) -> State:
     half = kick_drift(scene, state)
-    return finish_step(scene, state, half, update_neighbors(scene, state.neighbors, half.x), params)
+    return finish_step(scene, state, half, nlist.update(scene, state.neighbors, half.x), params)
+
+
+def _guarded_step(scene, state: State, params: ContactParams) -> State:
+    return keep_if_flagged(_step(scene, state, params), state)
+
+
+class _ParamsChecked:
+    """`scene.check_params` for concrete parameters, once per parameter set (by identity or value);
+    traced parameters (inside jit, scan, vmap, grad) are checked where they came in."""
+
+    def __init__(self, scene):
+        self.scene, self.seen = scene, {}
+
+    def __call__(self, params):
+        leaves = jax.tree_util.tree_leaves(params)
+        if any(isinstance(a, jax.core.Tracer) for a in leaves):
+            return
+        key = (type(params),) + tuple(
+            ("value", type(a), a) if isinstance(a, (int, float, np.generic)) else ("id", id(a)) for a in leaves
+        )
+        if key in self.seen:
+            return
+        self.scene.check_params(params)
+        if len(self.seen) > 32:
+            self.seen.pop(next(iter(self.seen)))
+        self.seen[key] = params  # held, so that an id is not reused while it is a key
 
 
 def make_step(scene):
-    """The pure step of `scene`: `step(state, params) -> state`, jitted, cached per scene."""
+    """The pure step of `scene`: `step(state, params) -> state`, jitted, cached per scene.
+
+    Called with concrete parameters (not traced), it first checks them as
+    `Scene.init` and `run` do: it refuses dt above a tenth of the shortest
+    contact duration and warns where the friction would chatter (once per
+    parameter set). Inside `jit`, `lax.scan`, `vmap` or `grad` the parameters
+    are traced and checked where they entered (`scene.check_params`).
+    A step that raises a fatal flag (`jaxrot.errors.FATAL`: a neighbour
+    overflow, a non-finite value, an unresolved contact) returns the state it
+    was given with the flag in `state.error`, so a scan stops changing there;
+    `jaxrot.errors.check(state)` turns it into an exception.
+    """
     if "step" not in scene._compiled:
-        scene._compiled["step"] = jax.jit(functools.partial(_step, scene))
+        jitted = jax.jit(functools.partial(_guarded_step, scene))
+        checked = _ParamsChecked(scene)
+
+        @functools.wraps(jitted)
+        def step(state, params):
+            checked(params)
+            return jitted(state, params)
+
+        step.jitted = jitted
+        for name in ("lower", "trace", "eval_shape", "_cache_size", "clear_cache"):  # as jax.jit's functions have
+            setattr(step, name, getattr(jitted, name))
+        scene._compiled["step"] = step
     return scene._compiled["step"]
 
 
 def keep_if_flagged(new: State, old: State) -> State:
-    """`new`, or `old` with new's error flags if a flag is set: a flagged run stops changing."""
-    kept = jax.tree_util.tree_map(lambda a, b: jnp.where(new.error == 0, a, b), new, old)
-    return kept.replace(error=new.error)
+    """`new`, or `old` with new's error flags if a fatal flag is set: a run stops changing at the
+    first fatal flag (`jaxrot.errors.FATAL`); warnings only accumulate.
+
+    Only the per-sphere leaves (and the law's history) are selected: the
+    neighbour list of `new` is kept either way. It equals old's unless the
+    step rebuilt it, and then it is complete for old's positions too (a list
+    that overflowed was not taken, `jaxrot.neighbors.update`), so the frozen
+    state is old's motion with a valid list, at a cost per step of what
+    changes every step rather than of the (N, K) list.
+    """
+    good = ~errors.is_fatal(new.error)
+    pick = lambda a, b: jnp.where(good, a, b)  # noqa: E731
+    history = old.history
+    if jax.tree_util.tree_leaves(history):  # laid out for old's slots: move it to new's
+        history = _remap_history(history, old.neighbors.idx, new.neighbors.idx)
+    return new.replace(
+        x=pick(new.x, old.x), v=pick(new.v, old.v), q=pick(new.q, old.q), omega=pick(new.omega, old.omega),
+        force=pick(new.force, old.force), torque=pick(new.torque, old.torque), step=pick(new.step, old.step),
+        x_lo=None if new.x_lo is None else pick(new.x_lo, old.x_lo),
+        history=jax.tree_util.tree_map(pick, new.history, history),
+    )
 
 
 @jax.tree_util.register_dataclass
@@ -192,8 +237,7 @@ def _differentiable_step(scene, params, remat):
 
     def step(state, _):
         half = kick_drift(scene, state)
-        neighbors = update_neighbors(scene, state.neighbors, jax.lax.stop_gradient(half.x))
-        return keep_if_flagged(physics(state, half, neighbors), state), None
+        return keep_if_flagged(physics(state, half, nlist.update(scene, state.neighbors, half.x)), state), None
 
     return step
 
@@ -364,18 +408,29 @@ def _check_state(scene, state):
         raise ValueError(f"state is a {type(state).__name__}; make one with scene.init(x, ...).")
     if state.x.shape != (scene.n, 3):
         raise ValueError(f"state has {state.x.shape[0]} spheres but the scene has {scene.n}; use scene.init.")
-    if int(state.error):
+    if int(state.error) & errors.FATAL:
         raise ValueError(
-            f"state carries error flags ({errors.describe(int(state.error))}); "
+            f"state carries error flags ({errors.describe(int(state.error) & errors.FATAL)}); "
             "continue from a good state (a SimulationError's .state)."
         )
 
 
-def grow_neighbors(scene, state: State, extra_capacity: int) -> State:
-    """`state` with its neighbour list reallocated at `extra_capacity` and the history remapped."""
-    neighbors = scene.allocate_neighbors(state.x, extra_capacity=int(extra_capacity))
-    history = _remap_history(state.history, state.neighbors.idx, neighbors.idx)
-    return state.replace(neighbors=neighbors, history=history)
+def warn_flags(error, state, dt):
+    """A RuntimeWarning for the warning bits of `error` (raised in the chunk that ends at `state`)."""
+    bits = int(error) & errors.WARNINGS
+    if bits:
+        step = int(np.max(np.asarray(state.step)))
+        warnings.warn(f"by step {step} (t = {step * dt:.6g}): {errors.describe(bits)}.", RuntimeWarning, stacklevel=3)
+
+
+def grow_neighbors(scene, state: State, extra_capacity: int, cells=True) -> State:
+    """`state` with `extra_capacity` more neighbour slots per sphere (and per cell unless `cells` is
+    False), history remapped."""
+    nb = state.neighbors
+    extra = int(extra_capacity)
+    cells = nb.cell_list_capacity if nb.cell_list_capacity is None or not cells else nb.cell_list_capacity + extra
+    new = nlist.allocate(scene, state.x, capacity=nb.max_occupancy + extra, cell_capacity=cells)
+    return state.replace(neighbors=new, history=_remap_history(state.history, nb.idx, new.idx))
 
 
 def _chunk(n_steps, done, chunk_steps, every):
@@ -426,26 +481,31 @@ def run(
     done = 0
     extra = 0
     retries = 0
+    warned = int(state.error) & errors.WARNINGS
     while done < n_steps:
         n_frames, step_len = _chunk(n_steps, done, chunk_steps, every)
         new_state, chunk_frames = _compiled_scan(scene, n_frames, step_len)(state, params)
         error = int(new_state.error)
-        if error == errors.NEIGHBOR_OVERFLOW:
+        fatal = error & errors.FATAL
+        if fatal == errors.NEIGHBOR_OVERFLOW:
             # recompute the chunk with more head-room
             retries += 1
             if retries > 30:
                 raise SimulationError(error, state, Trajectory.concatenate(frames) if frames else None, scene.dt)
             extra = _more_head_room(extra, state.neighbors.idx.shape[1])
-            state = grow_neighbors(scene, state, extra)
+            state = grow_neighbors(scene, state, extra, cells=nlist.cells_overflowed(new_state.neighbors))
             continue
-        if error:
-            good = new_state.replace(error=jnp.zeros((), jnp.int32))
+        if fatal:
+            good = new_state.replace(error=jnp.int32(error & ~errors.FATAL))
             if every is not None:
                 # frames after the flag repeat the frozen state: keep those taken on schedule
                 scheduled = int(state.step) + every * np.arange(1, n_frames + 1)
                 keep = np.asarray(chunk_frames.step) == scheduled
                 frames.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[keep], chunk_frames))
             raise SimulationError(error, good, Trajectory.concatenate(frames) if frames else None, scene.dt)
+        if error & ~warned:
+            warned |= error
+            warn_flags(error, new_state, scene.dt)
         state = new_state
         retries = 0
         done += n_frames * step_len

@@ -90,10 +90,10 @@ class SmoothSpringDashpotHaffWerner:
         if self.smooth_onset and self.smoothing == 0:
             raise ValueError("smooth_onset=True needs smoothing > 0 (the ramp width is smoothing * radius).")
 
-    def init_history(self, pair_shape, n_walls, dtype):
+    def init_history(self, shape, dtype):
         return ()
 
-    def _one_block(self, c: Contacts, p: ContactParams):
+    def block(self, c: Contacts, p: ContactParams, history=()):
         v_n = c.normal_velocity()
         if self.smooth_onset:
             # the dashpot grows from 0 at first touch, so F_n has no jump at the onset
@@ -104,11 +104,6 @@ class SmoothSpringDashpotHaffWerner:
             f_n = spring_dashpot_normal(c.overlap, v_n, p.k_n, p.gamma_n, self.clamp_normal)
         force = c.normal * f_n
         if not self.friction:
-            return force, None
+            return force, None, history
         f_t = smooth_haff_werner_tangential(c.surface_velocity(), jnp.abs(f_n), p.gamma_t, p.mu, self.smoothing)
-        return force + f_t, f_t
-
-    def __call__(self, pairs: Contacts, walls: Contacts, params: ContactParams, history):
-        pair_force, pair_f_t = self._one_block(pairs, params)
-        wall_force, wall_f_t = self._one_block(walls, params)
-        return pair_force, pair_f_t, wall_force, wall_f_t, history
+        return force + f_t, f_t, history

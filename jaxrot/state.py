@@ -34,6 +34,20 @@ class ContactParams:
     gamma_t: Any = 0.0
     mu: Any = 0.0
 
+    def __post_init__(self):
+        # values come in here (also when JAX rebuilds the pytree with tracers or placeholders):
+        # refuse only what is certainly not a number, so that a typo fails now, not deep in a run
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, (str, bytes, bool, np.bool_)) or (
+                isinstance(value, np.ndarray) and value.dtype.kind in "USOb"
+            ):
+                raise ValueError(
+                    f"ContactParams.{f.name} = {value!r} is a {type(value).__name__}"
+                    + (f" of {value.dtype}" if isinstance(value, np.ndarray) else "")
+                    + "; give a number or an array of numbers (e.g. 0.3)."
+                )
+
     def astype(self, dtype):
         """The same parameters as arrays of `dtype`."""
         return jax.tree_util.tree_map(lambda p: jnp.asarray(p, dtype), self)
@@ -45,7 +59,7 @@ class State:
     """Dynamical state of N spheres.
 
     Attributes:
-      x: (N, 3) positions [length].
+      x: (N, 3) positions [length], world coordinates (wrapped into a periodic box).
       v: (N, 3) velocities [length / time].
       q: (N, 4) unit quaternions, scalar first, rotating body frame to world frame.
       omega: (N, 3) angular velocities in the world frame [1 / time].
@@ -55,7 +69,15 @@ class State:
       history: per-contact state of the contact law (an empty tuple for
         history-free laws such as the lecture's), laid out like the candidates.
       step: number of steps taken (int32 scalar).
-      error: bit flags of `jaxrot.errors` raised since the last check (int32 scalar).
+      error: bit flags of `jaxrot.errors` raised so far (int32 scalar): fatal
+        ones stop the state changing, warnings only accumulate.
+      x_lo: (N, 3) in float32, None in float64: the part of each position below
+        float32's resolution at x, so that the position is x + x_lo to about
+        2^-48 of |x| (a compensated, "double-float" sum). Far from the origin a
+        step's drift v dt falls below the spacing of float32 numbers near x;
+        the drift and the contact geometry use x + x_lo, so a scene 1e4 radii
+        out is as accurate as at the origin. x alone is the position rounded
+        to float32; it carries all derivatives (x_lo none).
     """
 
     x: jax.Array
@@ -68,6 +90,7 @@ class State:
     history: Any
     step: jax.Array
     error: jax.Array
+    x_lo: Any = None
 
     def replace(self, **changes):
         return dataclasses.replace(self, **changes)

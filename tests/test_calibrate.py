@@ -406,8 +406,12 @@ def test_non_finite_loss_or_gradient_raises_with_iteration_and_parameters():
 
 
 def test_a_simulation_error_flag_during_a_fit_raises():
-    state, heights = bounce_data(TRUE1)
-    residuals = calibrate.observable_residuals(BOUNCE_SCENE, state, N1, bounce_heights, heights, record_every=EVERY1)
-    # k_n = 100 lets the sphere sink 0.3 m into the floor: beyond max_overlap
-    with pytest.raises(calibrate.CalibrationError, match=r"raised error flags: .*overlapped by more than"):
-        calibrate.fit(calibrate.mean_squared(residuals), TRUE1, {"k_n": 100.0})
+    # a neighbour list made small on purpose (measured at the start, where the spheres are out of
+    # each other's reach): the collision overflows it, a fatal flag in every rollout of the fit
+    scene = jaxrot.Scene([R, R], [M, M], dt=DT1, capacity_multiplier=1.0)
+    state = scene.init([[0.0, 0, 0], [2 * R + 0.6, 0.01, 0]], v=[[1.0, 0, 0], [-1.0, 0, 0]], params=TRUE1)
+    assert state.neighbors.idx.shape[1] == 0
+    residuals = calibrate.observable_residuals(scene, state, 600, lambda s: s.v[:, 0], np.array([-0.8, 0.8]))
+    with pytest.raises(calibrate.CalibrationError, match=r"iteration 0 .*raised error flags: .*neighbour list overflowed"):
+        calibrate.fit(calibrate.mean_squared(residuals), TRUE1, {"gamma_n": 3.0})
+

@@ -214,7 +214,8 @@ def test_resume_errors_name_the_file(tmp_path, capsys):
 def test_bench_prints_particle_steps_per_second(capsys):
     rc, text, err = run_cli(capsys, "bench", "--per-side", "3", "--seconds", "0.2", "--chunk", "50")
     assert rc == 0, err
-    assert "dense periodic scene: 27 spheres" in text
+    # 4 x 3^3 spheres on an fcc lattice at spacing 0.99 diameters: each touches its 12 neighbours
+    assert "dense periodic fcc packing: 108 spheres, 12.00 contacts per sphere at the start" in text
     rate = float(text.split("particle-steps per second: ")[1].split()[0].replace(",", ""))
     assert rate > 0
 

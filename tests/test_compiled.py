@@ -61,8 +61,11 @@ def test_kernel_gives_the_reference_pair_forces_and_torques(dtype, options):
     scenes, states = _both(dtype, **options)
     scene, s = scenes["cpu"], states["cpu"]
     p = PARAMS.astype(dtype)
-    ref = lecture_pair_sums(scene, s.x, s.v, s.omega, s.neighbors.idx, p)
-    got = jax.jit(lambda s, p: compiled.pair_sums(lecture_pair_sums, scene, s.x, s.v, s.omega, s.neighbors.idx, p))(s, p)
+    # the spheres moved a little since the list was built: the kernel adds the displacements to the offsets
+    d = jnp.asarray(np.random.default_rng(5).normal(0, 0.01, s.x.shape), dtype)
+    nb = s.neighbors
+    ref = lecture_pair_sums(scene, d, s.v, s.omega, nb.idx, nb.offset, p)
+    got = jax.jit(lambda s, p: compiled.pair_sums(lecture_pair_sums, scene, d, s.v, s.omega, nb.idx, nb.offset, p))(s, p)
     contacts = float(jnp.mean(jaxrot.contacts_per_sphere(scene, s)))
     assert contacts > 3  # a scene with many contacts, some sliding and some sticking
     rtol = 1e-12 if dtype == "float64" else 2e-5
@@ -75,15 +78,17 @@ def test_kernel_gives_the_reference_pair_forces_and_torques(dtype, options):
         assert float(jnp.max(jnp.abs(got[1]))) == 0.0
 
 
-def _kernel_sums(scene, x, v, omega, idx, params):
-    return compiled.pair_sums(lecture_pair_sums, scene, x, v, omega, idx, params)
+def _kernel_sums(scene, d, v, omega, idx, offset, params):
+    return compiled.pair_sums(lecture_pair_sums, scene, d, v, omega, idx, offset, params)
 
 
-def _projected(sums, scene, idx, g_force, g_torque):
-    """sum(force g_force + torque g_torque) of the pair sums, a function of (x, v, omega, params)."""
+def _projected(sums, scene, nb, g_force, g_torque):
+    """sum(force g_force + torque g_torque) of the pair sums over the list nb, a function of
+    (x, v, omega, params), the positions entering through the displacements since nb was built."""
 
     def loss(x, v, omega, params):
-        force, torque, _ = sums(scene, x, v, omega, idx, params)
+        d = jaxrot.contacts.displacements(x, None, nb.reference_position, scene.box)
+        force, torque, _ = sums(scene, d, v, omega, nb.idx, nb.offset, params)
         return jnp.sum(force * g_force) + jnp.sum(torque * g_torque)
 
     return loss
@@ -117,7 +122,8 @@ def test_kernel_cotangents_equal_the_reference_vjp(dtype, options):
 
     def grads(sums, dtype):
         args = (s.x.astype(dtype), s.v.astype(dtype), s.omega.astype(dtype), PARAMS.astype(dtype))
-        loss = _projected(sums, scene, s.neighbors.idx, jnp.asarray(g_force, dtype), jnp.asarray(g_torque, dtype))
+        nb = jax.tree_util.tree_map(lambda a: a.astype(dtype) if a.dtype.kind == "f" else a, s.neighbors)
+        loss = _projected(sums, scene, nb, jnp.asarray(g_force, dtype), jnp.asarray(g_torque, dtype))
         return jax.jit(jax.grad(loss, argnums=(0, 1, 2, 3)))(*args)
 
     got = grads(_kernel_sums, dtype)
@@ -146,8 +152,8 @@ def test_kernel_cotangents_are_the_reference_ones_where_naive_code_gives_nan(cas
     s = scene.init(jnp.asarray(x), jnp.asarray(v))
     g = jnp.asarray([[0.3, -1.2, 0.7], [1.1, 0.4, -0.5]])
     args = (s.x, s.v, s.omega, params.astype(jnp.float64))
-    want = jax.grad(_projected(lecture_pair_sums, scene, s.neighbors.idx, g, 2 * g), (0, 1, 2, 3))(*args)
-    got = jax.grad(_projected(_kernel_sums, scene, s.neighbors.idx, g, 2 * g), (0, 1, 2, 3))(*args)
+    want = jax.grad(_projected(lecture_pair_sums, scene, s.neighbors, g, 2 * g), (0, 1, 2, 3))(*args)
+    got = jax.grad(_projected(_kernel_sums, scene, s.neighbors, g, 2 * g), (0, 1, 2, 3))(*args)
     _assert_trees_close(got, want, 1e-12, case)
     largest = max(float(jnp.max(jnp.abs(a))) for a in got[:3])
     if case == "clamp_on":  # no force, so no derivative: F_n = max(., 0) = 0 and the cap mu |F_n| = 0
@@ -160,7 +166,7 @@ def test_kernel_cotangents_are_the_reference_ones_where_naive_code_gives_nan(cas
 def test_reverse_mode_through_the_kernel_never_evaluates_the_reference():
     scenes, states = _both()
     scene, s = scenes["cpu"], states["cpu"]
-    loss = _projected(_kernel_sums, scene, s.neighbors.idx, s.v, s.omega)
+    loss = _projected(_kernel_sums, scene, s.neighbors, s.v, s.omega)
     program = str(jax.make_jaxpr(jax.grad(loss, (0, 1, 2, 3)))(s.x, s.v, s.omega, PARAMS))
     assert "jaxrot_pair_cotangents" in program
     assert "jaxrot_pair_tangents" not in program and "gather" not in program  # the reference gathers partners
@@ -172,7 +178,7 @@ def test_second_derivatives_vmap_and_eager_gradients_through_the_kernel_are_the_
     scene, s = scenes["cpu"], states["cpu"]
 
     def of_mu(sums):
-        loss = _projected(sums, scene, s.neighbors.idx, s.v, s.omega)
+        loss = _projected(sums, scene, s.neighbors, s.v, s.omega)
         return lambda mu, x: loss(x, s.v, s.omega, dataclasses.replace(PARAMS, mu=mu))
 
     kernel, reference = of_mu(_kernel_sums), of_mu(lecture_pair_sums)

@@ -98,15 +98,20 @@ def test_bad_group_size(group_size, match):
 def test_overflow_in_one_member_grows_the_capacity_for_all():
     # Every member starts with no neighbours in reach (centres 1.33 apart > cutoff + skin
     # = 1.25: capacity 0); only member 1's spheres 0 and 1 approach, so only its list overflows.
+    # (a capacity measured at the start, Scene(capacity_multiplier=1.0), instead of the bound: N - 1 = 2)
+    tight = jaxrot.Scene(np.full(3, 0.5), np.ones(3), dt=4e-4, capacity_multiplier=1.0)
     v_still = np.zeros((3, 3))
-    members = [SCENE.init(positions(0.3), V if i == 1 else v_still, params=ensemble.member(PARAMS, i)) for i in range(4)]
-    small = ensemble.stack_states(SCENE, members)
+    members = [tight.init(positions(0.3), V if i == 1 else v_still, params=ensemble.member(PARAMS, i)) for i in range(4)]
+    small = ensemble.stack_states(tight, members)
     assert small.neighbors.idx.shape == (4, 3, 0)
-    out = ensemble.run(SCENE, small, PARAMS, 600, chunk_steps=200)
+    out = ensemble.run(tight, small, PARAMS, 600, chunk_steps=200)
     # the run can only have grown the list on an overflow: member 1's pair came into reach
     assert out.neighbors.idx.shape == (4, 3, 2)
-    # the same run allocated with enough capacity from the start (N - 1 = 2 slots) never overflows
-    roomy = ensemble.run(SCENE, ensemble.stack_states(SCENE, members, extra_capacity=2), PARAMS, 600, chunk_steps=200)
+    # the same run with the default capacity (the bound, N - 1 = 2 slots here) never overflows
+    roomy_members = [SCENE.init(np.asarray(m.x), np.asarray(m.v), params=ensemble.member(PARAMS, i))
+                     for i, m in enumerate(members)]
+    roomy = ensemble.run(SCENE, ensemble.stack_states(SCENE, roomy_members), PARAMS, 600, chunk_steps=200)
+    assert roomy.neighbors.idx.shape == (4, 3, 2)
     for i in range(len(GAPS)):
         assert_states_close(out, i, ensemble.member(roomy, i))
     assert float(jnp.abs(out.v[1, 0, 0] - V[0, 0])) > 0.1  # member 1 did collide
@@ -138,14 +143,16 @@ def test_batched_gradients_equal_member_gradients():
 
 
 def test_error_names_the_member_and_keeps_the_last_good_batch():
-    # member 2 is thrown at sphere 0 so fast (relative speed 30) that the overlap would
-    # reach ~30 sqrt(m_eff / k_n) = 0.21 > max_overlap R = 0.15, some 30 steps in
-    v = np.stack([V, V, V * 15, V])
-    states = ensemble.stack_states(SCENE, [SCENE.init(positions(g), v[i]) for i, g in enumerate(GAPS)])
-    with pytest.raises(jaxrot.SimulationError, match=r"ensemble member 2 stopped at step \d+ .*excessive|ensemble member 2 stopped .*overlapped") as info:
+    # member 2 is thrown at sphere 0 from 2 away so fast (relative speed 150, 0.06 per step) that its
+    # overlap passes max_overlap R = 0.15 within three steps of contact, some 33 steps in: an
+    # unresolved collision (fatal)
+    v = np.stack([V, V, V * 75, V])
+    gaps = [2.0 if i == 2 else g for i, g in enumerate(GAPS)]
+    states = ensemble.stack_states(SCENE, [SCENE.init(positions(g, far=6.0), v[i]) for i, g in enumerate(gaps)])
+    with pytest.raises(jaxrot.SimulationError, match=r"ensemble member 2 stopped at step \d+ .*too fast for dt") as info:
         ensemble.run(SCENE, states, PARAMS, N_STEPS, chunk_steps=10)
     err = info.value
-    assert err.members == [2] and err.error & errors.EXCESSIVE_OVERLAP
+    assert err.members == [2] and err.error & errors.UNRESOLVED_CONTACT
     assert np.all(np.asarray(err.state.error) == 0)
     steps = np.asarray(err.state.step)
     assert np.all(steps == steps[0]) and steps[0] % 10 == 0 and steps[0] > 0
@@ -181,7 +188,7 @@ SHARDED_SCRIPT = textwrap.dedent(
     assert len(jax.devices()) == 2, jax.devices()
     import jaxrot
     from jaxrot import ensemble
-    scene = jaxrot.Scene(np.full(3, 0.5), np.ones(3), dt=4e-4)
+    scene = jaxrot.Scene(np.full(3, 0.5), np.ones(3), dt=4e-4, capacity_multiplier=1.0)
     params = jaxrot.ContactParams(k_n=1e4, gamma_n=np.array([2.0, 5, 10, 20]), gamma_t=3.0,
                                   mu=np.array([0.05, 0.2, 0.5, 1.0]))
     v = np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 0, 0]])

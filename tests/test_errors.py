@@ -131,24 +131,41 @@ def test_non_finite_mid_run_stops_with_the_last_good_state():
     assert len(info.value.trajectory) == 0
 
 
-def test_excessive_overlap_is_flagged_naming_dt_and_keeps_frames():
-    # a head-on impact so fast that the spheres would pass through each other
+def test_an_unresolved_collision_stops_naming_dt_and_keeps_frames():
+    # at dt = t_c / 10 a head-on impact that reaches ~60% overlap gains more than a quarter of its
+    # overlap per step past the guard: the integration does not resolve it
     k = 1e4
     t_c = jaxrot.contact_duration(jaxrot.ContactParams(k_n=k), 1.0, 1.0)
-    scene = jaxrot.Scene(R2, M2, dt=t_c / 20)
+    scene = jaxrot.Scene(R2, M2, dt=0.0999 * t_c)
     params = jaxrot.ContactParams(k_n=k)
-    v0 = 20.0
+    v0 = 21.0  # peak overlap v_rel sqrt(m_eff / k) = 0.3 = 60% of the radius
     state = scene.init(np.array([[0.0, 0, 0], [1.5, 0, 0]]), v=np.array([[v0, 0, 0], [-v0, 0, 0]]), params=params)
-    with pytest.raises(jaxrot.SimulationError, match=r"overlapped by more than .*reduce dt") as info:
+    with pytest.raises(jaxrot.SimulationError, match=r"too fast for dt.*reduce dt") as info:
         jaxrot.run(scene, state, params, 200, record_every=1)
     err = info.value
-    assert err.error == jaxrot.errors.EXCESSIVE_OVERLAP
+    assert err.error & jaxrot.errors.UNRESOLVED_CONTACT
     assert f"dt = {scene.dt:g}" in str(err)
     last = err.state
     overlap = 1.0 - float(np.linalg.norm(np.asarray(last.x[1] - last.x[0])))
-    assert 0 < overlap <= scene.max_overlap * 0.5  # the last good state is still sane
+    assert 0 < overlap <= scene.max_overlap * 0.5  # the last good state is still within the guard
     assert len(err.trajectory) == int(last.step)  # every frame up to it is kept
     assert int(err.trajectory.step[-1]) == int(last.step)
+
+
+def test_a_soft_spring_is_a_warning_that_advises_stiffening_not_a_stop():
+    # the same impact at dt = t_c / 50: the overlap passes the guard over many steps (v sqrt(m/k)):
+    # LAMMPS runs it, so does jaxrot, with a warning whose advice is the spring, not dt
+    k = 1e4
+    t_c = jaxrot.contact_duration(jaxrot.ContactParams(k_n=k), 1.0, 1.0)
+    scene = jaxrot.Scene(R2, M2, dt=t_c / 50)
+    params = jaxrot.ContactParams(k_n=k)
+    state = scene.init(np.array([[0.0, 0, 0], [1.5, 0, 0]]), v=np.array([[21.0, 0, 0], [-21.0, 0, 0]]), params=params)
+    with pytest.warns(RuntimeWarning, match=r"soft for these impact speeds.*stiffen k_n") as caught:
+        final = jaxrot.run(scene, state, params, 600)
+    assert not any("reduce dt" in str(w.message) for w in caught)
+    assert int(final.error) == jaxrot.errors.LARGE_OVERLAP  # recorded, not fatal
+    # an elastic collision: the spheres bounced back with their speed (energy to 0.2 (dt/t_c)^2)
+    np.testing.assert_allclose(np.asarray(final.v[:, 0]), [-21.0, 21.0], rtol=1e-3)
 
 
 def test_law_must_be_a_contact_law():
@@ -156,3 +173,26 @@ def test_law_must_be_a_contact_law():
         scene2(law=3)
     law = jaxrot.SpringDashpotHaffWerner(clamp_normal=True, friction=False)
     assert scene2(law=law).law is law
+
+
+def test_a_soft_pour_that_lammps_runs_is_not_stopped():
+    # 216 spheres dropped into an open box from up to 7.5 (k_n = 2e3, m = 1, dt = t_c / 50): the
+    # impacts pass 30% overlap around step 900 (measured 34.6%) over tens of steps each. Before, the
+    # guard stopped this run with the advice to reduce dt; now it warns and the pile settles.
+    rng = np.random.default_rng(0)
+    g = np.stack(np.meshgrid(*[np.arange(6)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    x = np.empty((216, 3))
+    x[:, :2] = 1.2 * g[:, :2] + 0.6 + rng.uniform(-0.1, 0.1, (216, 2))
+    x[:, 2] = 1.0 + 1.3 * g[:, 2]
+    params = jaxrot.ContactParams(k_n=2e3, gamma_n=1.0, gamma_t=5.0, mu=0.5)
+    walls = [w for w in jaxrot.box_walls((0, 0, 0), (7.2, 7.2, 20)) if w.normal[2] >= 0]
+    t_c = float(jaxrot.contact_duration(params, 1.0, 1.0))
+    scene = jaxrot.Scene(np.full(216, 0.5), np.ones(216), walls=walls, gravity=(0, 0, -9.81), dt=t_c / 50)
+    state = scene.init(x, params=params)
+    with pytest.warns(RuntimeWarning, match="soft for these impact speeds") as caught:
+        final = jaxrot.run(scene, state, params, 4000)
+    assert not any("reduce dt" in str(w.message) for w in caught)
+    assert int(final.error) == jaxrot.errors.LARGE_OVERLAP and int(final.step) == 4000
+    energy = jaxrot.energy(scene, final, params)
+    assert float(energy["kinetic"]) < 0.02 * float(jaxrot.energy(scene, state, params)["gravitational"])
+    assert float(np.min(np.asarray(final.x[:, 2]))) > 0.3  # everything rests on the floor, in the box

@@ -141,32 +141,43 @@ def test_undamped_dense_packing_keeps_its_energy_for_10000_steps():
 # ---- float32 far from the origin ----------------------------------------------------
 
 OBLIQUE = jaxrot.ContactParams(k_n=1e4, gamma_n=10.0, gamma_t=5.0, mu=0.3)
-OBLIQUE_SCENE = jaxrot.Scene([0.5, 0.5], [1.0, 1.0], dt=float(jaxrot.contact_duration(OBLIQUE, 1.0, 1.0)) / 50)
+OBLIQUE_SCENE = jaxrot.Scene([0.5, 0.5], [1.0, 1.0], dt=float(jaxrot.contact_duration(OBLIQUE, 1.0, 1.0)) / 200)
 
 
-def oblique_collision(offset, dtype):
-    """Relative velocity and spins after an oblique, spinning, frictional collision shifted by `offset`."""
-    x = np.array([[0.0, 0, 0], [1.02, 0.3, 0.1]]) + np.asarray(offset)
+def oblique_collision(offset, dtype, compensated=True):
+    """Relative velocity and spins after an oblique, spinning, frictional collision shifted by `offset`.
+
+    The positions are multiples of 2^-7, so that shifted by up to 10^4 they are exact in float32:
+    every run starts from the same collision. `compensated=False` drops the float32 positions'
+    low parts (`State.x_lo`), the simulator without its compensated positions.
+    """
+    x = np.array([[0.0, 0, 0], [1.0234375, 0.296875, 0.1015625]]) + np.asarray(offset)
     v = np.array([[1.0, 0, 0], [-1.0, 0, 0]])
     omega = np.array([[0.0, 0, 5.0], [1.0, 0, 0]])
-    state = OBLIQUE_SCENE.init(x.astype(dtype), v.astype(dtype), omega.astype(dtype), params=OBLIQUE)
-    final = jaxrot.run(OBLIQUE_SCENE, state, OBLIQUE, 600)
+    scene = OBLIQUE_SCENE
+    state = scene.init(x.astype(dtype), v.astype(dtype), omega.astype(dtype), params=OBLIQUE)
+    if not compensated:
+        state = state.replace(x_lo=None)
+    final = jaxrot.run(scene, state, OBLIQUE, 2400)
     return np.asarray(final.v[1] - final.v[0], float), np.asarray(final.omega, float)
 
 
-def test_float32_collision_far_from_the_origin():
+def test_float32_collision_far_from_the_origin_is_as_accurate_as_at_it():
+    # dt = t_c/200: a step's drift v dt = 1.1e-4 is below float32's spacing 4.9e-4 at 10^4 radii
     ref_v, ref_omega = oblique_collision((0, 0, 0), np.float64)
     assert np.abs(ref_omega - [[0, 0, 5.0], [1.0, 0, 0]]).max() > 0.5  # the friction changed the spins
-    near_v, near_omega = oblique_collision((0, 0, 0), np.float32)
-    far_v, far_omega = oblique_collision((500.0, -500.0, 500.0), np.float32)  # 10^3 radii away
     scale_v, scale_omega = np.abs(ref_v).max(), np.abs(ref_omega).max()
-    # at the origin float32 matches float64 closely
-    assert np.abs(near_v - ref_v).max() < 5e-5 * scale_v and np.abs(near_omega - ref_omega).max() < 5e-5 * scale_omega
-    # 10^3 radii away a position ulp is 3e-5, 1/7 of a step's motion (v dt = 2.2e-4): the quantised
-    # drift costs about 1.5% (measured); the remedy is to keep coordinates near the origin
-    # (subtract a reference point on the host) or to run in float64 (README, "Choosing dt")
-    far_error = max(np.abs(far_v - ref_v).max() / scale_v, np.abs(far_omega - ref_omega).max() / scale_omega)
-    assert 1e-4 < far_error < 3e-2
+
+    def error(offset, **kw):
+        v, omega = oblique_collision(offset, np.float32, **kw)
+        return max(np.abs(v - ref_v).max() / scale_v, np.abs(omega - ref_omega).max() / scale_omega)
+
+    near, far_1e3, far_1e4 = (error(o) for o in ((0, 0, 0), (500.0, -500.0, 500.0), (5000.0, -5000.0, 5000.0)))
+    # measured 8e-7, 1.3e-6, 1.1e-6 against float64: the compensated positions keep float32's own
+    # arithmetic error wherever the collision is; bound with a margin of ~8x
+    assert near < 1e-5 and far_1e3 < 1e-5 and far_1e4 < 1e-5, (near, far_1e3, far_1e4)
+    # without the low parts the drift is lost there (measured 0.4% at 10^3 radii, 243% at 10^4)
+    assert error((5000.0, -5000.0, 5000.0), compensated=False) > 0.5
 
 
 # ---- strong viscous friction --------------------------------------------------------
@@ -345,7 +356,7 @@ def test_clustering_overflows_the_list_several_times_and_loses_no_contact(monkey
 
     growths = []
     grow = jaxrot.simulate.grow_neighbors
-    monkeypatch.setattr(jaxrot.simulate, "grow_neighbors", lambda *a: growths.append(a[2]) or grow(*a))
+    monkeypatch.setattr(jaxrot.simulate, "grow_neighbors", lambda *a, **kw: growths.append(a[2]) or grow(*a, **kw))
     start = tight.init(x, v, params=params)
     end, traj = jaxrot.run(tight, start, params, 2000, record_every=10, chunk_steps=100)
     assert len(growths) >= 3, growths  # it overflowed, grew, and overflowed again, several times in one run

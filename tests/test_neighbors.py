@@ -1,6 +1,8 @@
 """Contacts are never lost: far-apart spheres meet, the list grows when it overflows, periodic images."""
 
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -103,84 +105,128 @@ def test_remap_pair_history_follows_partners():
     np.testing.assert_array_equal(out_vec[..., 1], -expected)
 
 
-# ---- jaxrot.neighbors.rebuild_dense against jax-md's own rebuild ---------------------------
+# ---- the in-step rebuild against brute force and against jax-md --------------------------
 
 
-def _jax_md_rebuild(scene, neighbors, x):
-    return scene.rebuild_fn(neighbors).update(x, neighbors)
+def _listed(idx, n):
+    listed = np.zeros((n, n + 1), bool)
+    listed[np.arange(n)[:, None], np.asarray(idx)] = True
+    return listed[:, :n]
 
 
 @pytest.mark.parametrize("periodic", [True, False], ids=["periodic", "free space"])
 @pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
-def test_fast_rebuild_gives_jax_mds_list_slot_for_slot(periodic, dtype):
-    from jaxrot.neighbors import rebuild_dense
+def test_rebuild_lists_exactly_the_pairs_within_reach(periodic, dtype):
+    from jax_md import partition
+
+    from jaxrot import neighbors
 
     rng = np.random.default_rng(3)
     n, side = 300, 8.0
     x0 = rng.uniform(0, side, (n, 3))
     radius = rng.uniform(0.3, 0.6, n)
-    scene = jaxrot.Scene(radius, np.ones(n), box=np.full(3, side) if periodic else None, dt=1e-3, skin=0.3)
+    box = np.full(3, side) if periodic else None
+    scene = jaxrot.Scene(radius, np.ones(n), box=box, dt=1e-3, skin=0.3)
     state = scene.init(jnp.asarray(x0, dtype))
-    assert state.neighbors.cell_list_fn is not None  # the case rebuild_dense is for
+    assert state.neighbors.cell_list_fn is not None  # a cell grid, not all pairs
     # moved by up to half a cell, some across the periodic edge (wrapped) or out of the first domain
     x1 = x0 + rng.uniform(-0.7, 0.7, x0.shape)
     x1 = jnp.asarray(np.mod(x1, side) if periodic else x1, dtype)
     reach = scene.cutoff + scene.skin
-    ours = rebuild_dense(state.neighbors, x1, scene.box, reach)
-    theirs = _jax_md_rebuild(scene, state.neighbors, x1)
-    assert ours.idx.shape == theirs.idx.shape
-    np.testing.assert_array_equal(np.asarray(ours.idx), np.asarray(theirs.idx))
-    assert int(ours.error.code) == int(theirs.error.code) == 0
+    ours = neighbors.rebuild_now(scene, state.neighbors, x1)
+    assert int(ours.error.code) == 0
     np.testing.assert_array_equal(np.asarray(ours.reference_position), np.asarray(x1))
-    # and it lists exactly the pairs closer than the reach (brute force)
+    idx = np.asarray(ours.idx)
+    occupied = idx < n
+    assert np.all(occupied[:, :-1] >= occupied[:, 1:])  # rows are front-packed
+    # exactly the pairs closer than the reach: brute force ...
     d = np.asarray(x1, float)[:, None] - np.asarray(x1, float)[None]
     if periodic:
         d -= side * np.round(d / side)
     close = (np.sum(d * d, -1) < reach**2) & ~np.eye(n, dtype=bool)
-    listed = np.zeros((n, n + 1), bool)
-    listed[np.arange(n)[:, None], np.asarray(ours.idx)] = True
-    np.testing.assert_array_equal(listed[:, :n], close)
+    np.testing.assert_array_equal(_listed(idx, n), close)
+    # ... and jax-md's own dense list of the same reach, as sets per row
+    displacement = jaxrot.contacts.displacement_fn(box)
+    domain = box if periodic else np.ptp(np.asarray(x1), axis=0) + 3 * reach
+    origin = 0.0 if periodic else np.asarray(x1).min(axis=0) - reach
+    theirs = partition.neighbor_list(displacement, domain, reach, format=partition.Dense).allocate(x1 - origin)
+    np.testing.assert_array_equal(_listed(idx, n), _listed(theirs.idx, n))
 
 
-def test_fast_rebuild_flags_overflow_as_jax_md_does():
-    from jaxrot.neighbors import rebuild_dense
+def test_rebuild_flags_overflow_of_the_list_and_of_the_cells():
+    from jaxrot import errors, neighbors
 
     x, _ = _cluster()
-    scene = jaxrot.Scene(np.full(len(x), 0.5), np.ones(len(x)), dt=1e-3)
-    state = scene.init(x)
     clumped = jnp.asarray(x.mean(0) + 0.3 * (x - x.mean(0)))  # far more neighbours per sphere, and per cell
-    ours = rebuild_dense(state.neighbors, clumped, scene.box, scene.cutoff + scene.skin)
-    theirs = _jax_md_rebuild(scene, state.neighbors, clumped)
-    assert bool(ours.did_buffer_overflow) and bool(theirs.did_buffer_overflow)
-    assert int(ours.error.code) == int(theirs.error.code)
+    scene = jaxrot.Scene(np.full(len(x), 0.5), np.ones(len(x)), dt=1e-3, capacity=4)
+    state = scene.init(x)
+    assert not bool(state.neighbors.did_buffer_overflow)
+    tight = neighbors.rebuild_now(scene, state.neighbors, clumped)
+    assert int(tight.error.code) & int(neighbors.partition.PEC.NEIGHBOR_LIST_OVERFLOW)
+    few_cells = neighbors.allocate(scene, x, capacity=63, cell_capacity=2)
+    crowded = neighbors.rebuild_now(scene, few_cells, clumped)
+    assert int(crowded.error.code) == int(neighbors.partition.PEC.CELL_LIST_OVERFLOW)
+    # in a step both become the neighbour-overflow flag
+    assert errors.NEIGHBOR_OVERFLOW & int(errors.flag(crowded.did_buffer_overflow, errors.NEIGHBOR_OVERFLOW))
 
 
-def test_fast_rebuild_compiles_to_code_whose_size_does_not_grow_with_the_candidates():
-    # An earlier compaction, unrolled over the 27 C candidate columns, made a dense scene's
-    # rollout compile for a minute. The program must be the same size for any cell capacity C.
-    from jaxrot.neighbors import rebuild_dense
-
-    def program_lines(n, side):
-        x = np.random.default_rng(0).uniform(0, side, (n, 3))
-        scene = jaxrot.Scene(np.full(n, 0.5), np.ones(n), box=np.full(3, side), dt=1e-3, skin=0.2)
-        nb = scene.init(x).neighbors
-        text = jax.jit(lambda nb, x: rebuild_dense(nb, x, scene.box, 1.2)).lower(nb, jnp.asarray(x)).as_text()
-        return nb.cell_list_capacity, len(text.splitlines())
-
-    sparse_c, sparse_lines = program_lines(100, 8.0)
-    dense_c, dense_lines = program_lines(400, 5.0)
-    assert dense_c >= 3 * sparse_c  # many more candidates per sphere
-    assert dense_lines <= 1.1 * sparse_lines, (sparse_lines, dense_lines)
-
-
-def test_fast_rebuild_has_no_loop_so_the_steps_cond_costs_nothing_while_it_is_not_taken():
+def test_rebuild_has_no_loop_so_the_steps_cond_costs_nothing_while_it_is_not_taken():
     # A lax.cond whose branch holds a loop made every step of a 32k-sphere scene 2-3x slower
     # under XLA on the CPU, rebuild or not (benchmarks/results/profile_neighbor_update.md).
-    from jaxrot.neighbors import rebuild_dense
+    from jaxrot import neighbors
 
     x = np.random.default_rng(0).uniform(0, 8.0, (100, 3))
     scene = jaxrot.Scene(np.full(100, 0.5), np.ones(100), box=np.full(3, 8.0), dt=1e-3, skin=0.2)
     nb = scene.init(x).neighbors
-    text = jax.jit(lambda nb, x: rebuild_dense(nb, x, scene.box, 1.2)).lower(nb, jnp.asarray(x)).as_text()
+    text = jax.jit(lambda nb, x: neighbors.rebuild_now(scene, nb, x)).lower(nb, jnp.asarray(x)).as_text()
     assert "stablehlo.while" not in text
-    assert "stablehlo.scatter" in text  # the compaction is there, as one scatter
+    assert "stablehlo.scatter" in text  # the compaction is there, as scatters
+
+
+# ---- the capacity bounds ------------------------------------------------------------------
+
+
+def test_fejes_toth_count_is_exact_for_the_icosahedron():
+    from jaxrot.neighbors import _fejes_toth
+
+    icosahedron = math.acos(1 / math.sqrt(5))  # 63.43 degrees between neighbouring vertices
+    assert _fejes_toth(icosahedron) == 12 and _fejes_toth(icosahedron * 1.001) == 11
+    assert _fejes_toth(math.pi / 2) == 6 and _fejes_toth(2 * math.pi / 3 + 1e-9) == 2
+
+
+@pytest.mark.parametrize("reach, s", [(1.25, 0.85), (1.1, 0.85), (1.25, 0.765), (2.0, 0.85)])
+def test_no_packing_found_exceeds_the_capacity_bound(reach, s):
+    from jaxrot.neighbors import capacity_bound, cell_capacity_bound
+
+    bound = capacity_bound(reach, s)
+    # an fcc crystal compressed until its neighbours are s apart (the densest packing of equal spheres)
+    g = np.stack(np.meshgrid(*[np.arange(-4, 5)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    fcc = g[g.sum(axis=1) % 2 == 0] * (s / math.sqrt(2))
+    r = np.linalg.norm(fcc, axis=1)
+    assert 0 < np.sum((r > 0) & (r < reach)) <= bound
+    # greedy random packings: points added around a centre wherever they keep s from all others
+    rng = np.random.default_rng(7)
+    for _ in range(3):
+        points = np.zeros((1, 3))
+        for p in rng.uniform(-reach, reach, (20000, 3)):
+            if np.linalg.norm(p) < reach and np.min(np.linalg.norm(points - p, axis=1)) >= s:
+                points = np.vstack([points, p])
+        assert len(points) - 1 <= bound, (len(points) - 1, bound)
+    # and in a cell: the fcc crystal's most centres in any cube of side reach
+    cells = np.floor((fcc + 100 * reach) / reach).astype(int)
+    _, per_cell = np.unique(cells, axis=0, return_counts=True)
+    assert per_cell.max() <= cell_capacity_bound([reach] * 3, s)
+
+
+def test_the_default_capacity_is_the_bound_and_fits_a_dense_scene():
+    n = 64
+    x, _ = _cluster(n)
+    scene = jaxrot.Scene(np.full(n, 0.5), np.ones(n), dt=1e-3)  # skin 0.25, max_overlap 0.3
+    state = scene.init(x)
+    assert state.neighbors.idx.shape == (n, 30)  # capacity_bound(1.25, 0.85)
+    tight = jaxrot.Scene(np.full(n, 0.5), np.ones(n), dt=1e-3, capacity=5)
+    assert tight.init(x).neighbors.idx.shape == (n, 5)
+    with pytest.raises(ValueError, match="capacity = 0 must be a whole number"):
+        jaxrot.Scene(np.full(n, 0.5), np.ones(n), dt=1e-3, capacity=0)
+    with pytest.raises(ValueError, match="give capacity or capacity_multiplier, not both"):
+        jaxrot.Scene(np.full(n, 0.5), np.ones(n), dt=1e-3, capacity=5, capacity_multiplier=1.5)
