@@ -24,6 +24,11 @@ Problems with known answers (all float64 references are closed forms):
               rotation angle between q and the exact exp(t/2 (0, omega)).
 
 dt is given as a fraction of t_c (impact, oblique, packing) or as |omega| dt (spin).
+For the impact and the oblique impact each error is the worst over a window of dt,
+dt / t_c = f (1 + u), u in WINDOW (0 to 0.2): a collision's error depends on where its
+start and end fall between steps, and at a whole number of steps per contact (f = 1/50,
+1/100, ...) the two partly cancel, most for "predicted" (measured: at f = 1/50 exactly
+0.08% of the restitution, 0.59% at its worst in the window).
 The observed order of convergence is the least-squares slope of log(error) against
 log(dt) over the points above the dtype's roundoff floor (1e-12 float64, 1e-5 float32).
 
@@ -34,8 +39,8 @@ ratio to the default (lecture, half_step, same dtype) in the same round. The
 Pareto plots put error against the cost of simulating one contact duration,
 (t_c / dt) x time per step (for spin: one unit of time).
 
-Run:  /tmp/venv/bin/python benchmarks/accuracy.py          (19 min measured on 2 cores shared at load ~8)
-      /tmp/venv/bin/python benchmarks/accuracy.py --quick  (5 min at that load; writes under $TMPDIR/accuracy_quick/)
+Run:  python benchmarks/accuracy.py          (19 min measured on 2 cores shared at load ~8)
+      python benchmarks/accuracy.py --quick  (5 min at that load; writes under $TMPDIR/accuracy_quick/)
 Writes benchmarks/results/accuracy.{md,json} and accuracy_dt.png, accuracy_pareto.png.
 """
 
@@ -106,18 +111,37 @@ def fit_order(dts, errors, dtype):
 K_IMPACT = 1e4
 
 
-def impact(fraction, zeta, damping_velocity, dtype):
+# dt / t_c = f (1 + u) for these u: the errors depend on how a contact's start and end fall between
+# steps, and at whole numbers of steps per contact (f = 1/50, 1/100, ...) they partly cancel
+# (benchmarks/results/accuracy.md, "Why a window of dt"); each reported error is the worst over them
+WINDOW = (0.0, 0.0371, 0.0883, 0.1437, 0.2011)
+
+
+def impact(fraction, zeta, damping_velocity, dtype, window=WINDOW):
     gamma = 2 * 0.5 * zeta * math.sqrt(K_IMPACT / 0.5)
     e_exact, t_exact = damped_impact(K_IMPACT, gamma, 0.5, clamp=False)
-    e, t_c, _, _ = head_on(fraction * t_exact, K_IMPACT, gamma, clamp=False, dtype=np.dtype(dtype),
-                           damping_velocity=damping_velocity)
-    return {"restitution": abs(e / e_exact - 1), "duration": abs(t_c / t_exact - 1)}
+    worst = {"restitution": 0.0, "duration": 0.0}
+    for u in window:
+        e, t_c, _, _ = head_on(fraction * (1 + u) * t_exact, K_IMPACT, gamma, clamp=False, dtype=np.dtype(dtype),
+                               damping_velocity=damping_velocity)
+        worst["restitution"] = max(worst["restitution"], abs(e / e_exact - 1))
+        worst["duration"] = max(worst["duration"], abs(t_c / t_exact - 1))
+    return worst
 
 
 OBLIQUE = dict(R=0.5, m=1.0, v_t=4.0, v_n=1.0, mu=0.3, gamma_t=200.0, t_c=1e-2)
 
 
-def oblique(fraction, damping_velocity, dtype, orientation="lecture", return_state=False):
+def oblique(fraction, damping_velocity, dtype, orientation="lecture", return_state=False, window=WINDOW):
+    """Errors of the sliding oblique impact, the worst over dt = fraction (1 + u) t_c for u in `window`;
+    with return_state, of dt = fraction t_c alone, and its final state."""
+    if return_state:
+        return _oblique(fraction, damping_velocity, dtype, orientation, True)
+    runs = [_oblique(fraction * (1 + u), damping_velocity, dtype, orientation) for u in window]
+    return {k: max(r[k] for r in runs) for k in runs[0]}
+
+
+def _oblique(fraction, damping_velocity, dtype, orientation="lecture", return_state=False):
     o = OBLIQUE
     base = jaxrot.params_from_restitution(0.8, o["t_c"], o["m"])
     params = jaxrot.ContactParams(k_n=base.k_n, gamma_n=base.gamma_n, gamma_t=o["gamma_t"], mu=o["mu"])
@@ -380,7 +404,7 @@ def main():
     table = recommendation(curves)
     results = pathlib.Path(tempfile.gettempdir()) / "accuracy_quick" if args.quick else HERE / "results"
     results.mkdir(exist_ok=True)
-    command = " ".join(["/tmp/venv/bin/python", "benchmarks/accuracy.py", *sys.argv[1:]])
+    command = " ".join(["python", "benchmarks/accuracy.py", *sys.argv[1:]])
     payload = {"command": command, "machine": info, "curves": curves, "cost": cost,
                "worst_float64_table": [{"damping_velocity": dv, "quantity": q, "dt_over_t_c": f, "error": e}
                                        for (dv, q, f), e in table.items()],

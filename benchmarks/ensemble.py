@@ -26,8 +26,8 @@ Also writes the README's mu sweep: one sphere hits a floor at 45 degrees; 41
 members with mu in [0, 0.5] in one `ensemble.run`; its rebound spin against mu,
 with the closed form of rigid-body impact theory.
 
-Run:  /tmp/venv/bin/python benchmarks/ensemble.py                 (about 20 min on 2 shared cores)
-      /tmp/venv/bin/python benchmarks/ensemble.py --quick         (8 members, 250 spheres: a smoke test)
+Run:  python benchmarks/ensemble.py                 (about 20 min on 2 shared cores)
+      python benchmarks/ensemble.py --quick         (8 members, 250 spheres: a smoke test)
 Writes benchmarks/results/ensemble.{md,json} and ensemble_mu_sweep.png (--quick: under $TMPDIR).
 """
 
@@ -308,7 +308,7 @@ def main(argv=None):
     args = parse_args(argv)
     out_dir = HERE / "results" if not args.quick else pathlib.Path(tempfile.gettempdir()) / "ensemble_quick"
     out_dir.mkdir(parents=True, exist_ok=True)
-    command = "/tmp/venv/bin/python benchmarks/ensemble.py" + (" " + " ".join(argv if argv else sys.argv[1:])).rstrip()
+    command = "python benchmarks/ensemble.py" + (" " + " ".join(argv if argv else sys.argv[1:])).rstrip()
     results = {"machine": machine_info(), "command": command}
     results["sweep"] = mu_sweep(out_dir / "ensemble_mu_sweep.png")
     print("sweep:", {k: v for k, v in results["sweep"].items() if not isinstance(v, list)}, flush=True)

@@ -35,10 +35,10 @@ What it measures
     (`jaxrot.calibrate.windowed_residuals`, 100-step windows started from the
     observed states) does to it: |d loss / d gamma_n| against the horizon.
 
-Run:   /tmp/venv/bin/python benchmarks/gradient_memory.py                 (~30 min a round on 2 loaded, shared cores)
-       /tmp/venv/bin/python benchmarks/gradient_memory.py --quick         (N=216, 200 and 400 steps: a smoke test)
-       /tmp/venv/bin/python benchmarks/gradient_memory.py --horizons      (adds the horizon table)
-       /tmp/venv/bin/python benchmarks/gradient_memory.py --pair-kernels cpu --configs forward,grad_step,grad_nested \
+Run:   python benchmarks/gradient_memory.py                 (~30 min a round on 2 loaded, shared cores)
+       python benchmarks/gradient_memory.py --quick         (N=216, 200 and 400 steps: a smoke test)
+       python benchmarks/gradient_memory.py --horizons      (adds the horizon table)
+       python benchmarks/gradient_memory.py --pair-kernels cpu --configs forward,grad_step,grad_nested \
            --rounds 3 --short 0 --reps 2 --name gradient_memory_cpu   (the issue's targets with the compiled kernel)
 Writes benchmarks/results/<--name, default gradient_memory>.{md,json} (--quick: under $TMPDIR).
 """

@@ -28,8 +28,8 @@ How
     error 0 and finite positions; friction=False leaves omega bitwise equal to
     the initial omega; orientation=None leaves q bitwise equal to the initial q.
 
-Run:  /tmp/venv/bin/python benchmarks/physics_toggles.py            (about 8 min on 2 cores)
-      /tmp/venv/bin/python benchmarks/physics_toggles.py --quick    (N=500, float32, < 1 min)
+Run:  python benchmarks/physics_toggles.py            (about 8 min on 2 cores)
+      python benchmarks/physics_toggles.py --quick    (N=500, float32, < 1 min)
 Writes benchmarks/results/physics_toggles.{md,json,png} (--quick: the same files under $TMPDIR/physics_toggles_quick/).
 """
 
@@ -280,7 +280,7 @@ def main():
     results = pathlib.Path(tempfile.gettempdir()) / "physics_toggles_quick" if args.quick else HERE / "results"
     results.mkdir(exist_ok=True)
     stem = "physics_toggles"
-    command = " ".join(["/tmp/venv/bin/python", "benchmarks/physics_toggles.py", *sys.argv[1:]])
+    command = " ".join(["python", "benchmarks/physics_toggles.py", *sys.argv[1:]])
     (results / f"{stem}.json").write_text(json.dumps({"command": command, "machine": info, "sizes": sizes}, indent=1))
     write_markdown(results / f"{stem}.md", command, info, sizes)
     plot(results / f"{stem}.png", sizes)

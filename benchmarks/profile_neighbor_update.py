@@ -11,7 +11,7 @@ the step, interleaved over 5 rounds (medians):
 
 and counts how many of the 100 steps really rebuilt.
 
-Run:    /tmp/venv/bin/python benchmarks/profile_neighbor_update.py S1 32k
+Run:    python benchmarks/profile_neighbor_update.py S1 32k
 Prints a markdown table row per scene (results: benchmarks/results/profile_neighbor_update.md).
 """
 

@@ -13,8 +13,8 @@ It also reports the pair slots evaluated per second (N x capacity per step:
 the dense list holds each pair in both rows) and the real contacts, so the
 work can be set against LAMMPS', whose half list evaluates each pair once.
 
-Run:    /tmp/venv/bin/python benchmarks/profile_step.py S1 32k [float32|float64] [rounds] [jax|cpu]
-        taskset -c 0 /tmp/venv/bin/python benchmarks/profile_step.py S1 32k   (one core)
+Run:    python benchmarks/profile_step.py S1 32k [float32|float64] [rounds] [jax|cpu]
+        taskset -c 0 python benchmarks/profile_step.py S1 32k   (one core)
 Prints a markdown table row (results: benchmarks/results/profile_step.md).
 """
 

@@ -44,9 +44,9 @@ How it measures
       jaxrot vs LAMMPS (1 thread): contacts per sphere, kinetic and
       rotational energy, max |dx|, |dv|, |d omega|.
 
-Run:  /tmp/venv/bin/python benchmarks/suite.py                        (1k, 4k, 32k; all scenes)
-      /tmp/venv/bin/python benchmarks/suite.py --sizes 1k,4k,32k,108k --scenes S1,S2 --reps 5
-      /tmp/venv/bin/python benchmarks/suite.py --quick                (1k, S1+S2, float32, 3 reps, < 2 min)
+Run:  python benchmarks/suite.py                        (1k, 4k, 32k; all scenes)
+      python benchmarks/suite.py --sizes 1k,4k,32k,108k --scenes S1,S2 --reps 5
+      python benchmarks/suite.py --quick                (1k, S1+S2, float32, 3 reps, < 2 min)
 Writes benchmarks/results/suite.{md,json} (--quick: $TMPDIR/suite_quick/ unless --out).
 """
 
@@ -749,7 +749,7 @@ def main():
     out = pathlib.Path(args.out) if args.out else (
         pathlib.Path(tempfile.gettempdir()) / "suite_quick" if args.quick else HERE / "results")
     out.mkdir(parents=True, exist_ok=True)
-    command = " ".join(["/tmp/venv/bin/python", "benchmarks/suite.py", *sys.argv[1:]])
+    command = " ".join(["python", "benchmarks/suite.py", *sys.argv[1:]])
     t_start = time.time()
     log = lambda msg: print(f"[{time.time() - t_start:7.1f} s] {msg}", flush=True)
     data = {"command": command, "machine": machine_info(), "load_start": load_average(),

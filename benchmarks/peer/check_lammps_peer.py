@@ -1,6 +1,6 @@
 """Self-check of the LAMMPS peer.  Run with the Python that has lammps installed:
 
-    /tmp/venv/bin/python benchmarks/peer/check_lammps_peer.py [--quick]
+    python benchmarks/peer/check_lammps_peer.py [--quick]
 
 1. Two-sphere head-on restitution vs the analytic spring-dashpot value, with and
    without LAMMPS's ``limit_damping`` (clamping of attractive normal force).

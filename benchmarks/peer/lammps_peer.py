@@ -6,7 +6,7 @@ only; jaxrot is never imported.
 
 Install (PyPI wheel, GRANULAR and OPENMP included)::
 
-    /tmp/venv/bin/pip install lammps mpich
+    pip install lammps mpich
 
 Why a child process
     * ``liblammps.so`` from the wheel needs ``libmpi.so.12``, which the ``mpich``
