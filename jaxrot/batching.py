@@ -24,15 +24,23 @@ import jax.numpy as jnp
 from jax.custom_batching import custom_vmap
 
 
-def block_bounds(width, singles, block):
-    """[(k0, k1), ...] covering range(width): `singles` blocks of one, then blocks of `block`.
+def block_bounds(width, first, double_after=None):
+    """[(k0, k1), ...] covering range(width): blocks of `first` up to slot double_after, then
+    blocks that double (blocks of `first` throughout if double_after is None).
 
     The slots of a front-packed table (a row's entries first) are worked in
     these blocks, each only if some row reaches it: the work is that of the
-    slots in use, rounded up to a block once past the singles.
+    slots in use rounded up to a block, and each block is one more copy of
+    its work to compile and one more `cond` to pay per step, so past the
+    counts that matter (a dense packing's 12 contacts) the blocks grow.
     """
-    starts = list(range(min(width, singles))) + list(range(singles, width, block))
-    return list(zip(starts, starts[1:] + [width]))
+    bounds, k0, size = [], 0, first
+    while k0 < width:
+        bounds.append((k0, min(width, k0 + size)))
+        k0 += size
+        if double_after is not None and k0 >= double_after:
+            size = k0
+    return bounds
 
 
 @custom_vmap

@@ -1,7 +1,8 @@
 """Per-sphere force and torque: candidates -> law -> sums over candidates, plus gravity.
 
 The pair candidates are the neighbour list's (N, K) slots, evaluated in blocks
-of `PAIR_BLOCK` columns. Rows are front-packed (a row's neighbours come first),
+of columns (`PAIR_BLOCK` wide, wider past `PAIR_DOUBLE_AFTER`; one block for
+fewer than `PAIR_BLOCKS_FROM` spheres). Rows are front-packed (a row's neighbours come first),
 so a block that no row reaches is empty everywhere: it is skipped by a
 `lax.cond`, which stays a decision under `vmap` (`jaxrot.batching.any_member`).
 The list's capacity is a bound no configuration within the overlap guard can
@@ -15,8 +16,15 @@ from jaxrot import batching, compiled, contacts, errors
 from jaxrot.vector import cross
 
 # pair slots are evaluated PAIR_BLOCK columns at a time; a block runs only if some row has a neighbour
-# in it. The pure-JAX path pays for every slot of the blocks it runs, and a fixed cost per block run.
+# in it (benchmarks/pure_path_cost.py measures what that costs against a tight list). The pure-JAX path pays for every slot of the blocks it runs, and a fixed cost per block run.
 PAIR_BLOCK = 4
+# past this many slots (a dense packing's 12 contacts and some) the blocks double: 4 blocks to
+# slot 16, then 16-32, 32-64, ... (fewer copies of the law to compile for a roomy capacity)
+PAIR_DOUBLE_AFTER = 16
+# below this many spheres all slots are one block: the skipped work is too little to pay for a
+# cond per block and a copy of the law per block to compile (measured: ~0.35 s of compile per block;
+# at 1000 spheres the blocks already make a gas's step 3.4x and a dense packing's 1.4x faster)
+PAIR_BLOCKS_FROM = 256
 
 
 def _sum_over_candidates(mask, f):
@@ -52,8 +60,8 @@ def _block_sums(scene, block, force, f_t):
 def pair_sums(scene, d, v, omega, idx, offset, params, history=(), blocks=True):
     """Force and torque (N, 3) on each sphere from its pairs, the overlap flags, and the pair history.
 
-    Pure JAX, the law's `block` on slot blocks of `PAIR_BLOCK` columns of the
-    dense neighbour index idx (N, K); a block past every row's last neighbour
+    Pure JAX, the law's `block` on blocks of slot columns (module docstring) of
+    the dense neighbour index idx (N, K); a block past every row's last neighbour
     is skipped. d (N, 3), offset (3, N, K): the displacements since the list
     was built and the pair offsets then (`jaxrot.contacts.pair_contacts`).
     history: the law's pair history, leaves (N, K, ...); blocks: False
@@ -63,7 +71,10 @@ def pair_sums(scene, d, v, omega, idx, offset, params, history=(), blocks=True):
     radius = jnp.asarray(scene.radius, d.dtype)
     law = scene.law
     carry = (jnp.zeros_like(d), jnp.zeros_like(d), jnp.int32(0)), history
-    bounds = batching.block_bounds(width, 0, PAIR_BLOCK) if blocks else [(0, width)] * (width > 0)
+    if blocks and n >= PAIR_BLOCKS_FROM:
+        bounds = batching.block_bounds(width, PAIR_BLOCK, double_after=PAIR_DOUBLE_AFTER)
+    else:
+        bounds = [(0, width)] * (width > 0)
     for b, (k0, k1) in enumerate(bounds):
 
         def add(carry, k0=k0, k1=k1):

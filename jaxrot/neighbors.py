@@ -368,7 +368,7 @@ def _rows(neighbors, x, box, reach):
         return (*_add_block(x, box, reach, everyone, out, count), jnp.bool_(False))
     slots, cell, cell_overflow = grid.bin(x, neighbors.cell_list_capacity)
     around = grid.around(cell)
-    for b, (c0, c1) in enumerate(batching.block_bounds(slots.shape[0], 0, CELL_BLOCK)):
+    for b, (c0, c1) in enumerate(batching.block_bounds(slots.shape[0], CELL_BLOCK)):
 
         def add(carry, c0=c0, c1=c1):
             candidates = jnp.concatenate([slots[k][around] for k in range(c0, c1)], axis=1)  # (N, 27 (c1 - c0))

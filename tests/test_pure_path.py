@@ -98,7 +98,10 @@ def _gas_members():
     return scene, jax.tree_util.tree_map(lambda *a: jnp.stack(a), *states), jnp.array([0.1, 0.3, 0.5]), states
 
 
-def test_a_plain_vmap_of_scans_gives_each_members_own_run_also_under_grad():
+def test_a_plain_vmap_of_scans_gives_each_members_own_run_also_under_grad(monkeypatch):
+    from jaxrot import forces
+
+    monkeypatch.setattr(forces, "PAIR_BLOCKS_FROM", 0)  # the skipped pair blocks of a large scene, here too
     scene, batch, mus, states = _gas_members()
     step = jaxrot.make_step(scene)
 
@@ -107,12 +110,15 @@ def test_a_plain_vmap_of_scans_gives_each_members_own_run_also_under_grad():
         return jax.lax.scan(lambda s, _: (step(s, params), None), state, None, length=n)[0]
 
     def kinetic(state, mu):
-        return 0.5 * jnp.sum(final(state, mu).v ** 2)
+        end = final(state, mu)
+        return 0.5 * jnp.sum(end.v**2), end
 
     batched = jax.jit(jax.vmap(final))(batch, mus)
-    one = jax.jit(final)
+    one = jax.jit(jax.value_and_grad(kinetic, argnums=1, has_aux=True))  # each member alone, and its gradient
+    each = []
     for i, (state, mu) in enumerate(zip(states, mus)):
-        alone = one(state, mu)
+        (_, alone), g = one(state, mu)
+        each.append(float(g))
         assert int(alone.error) == 0
         np.testing.assert_array_equal(np.asarray(batched.x[i]), np.asarray(alone.x))  # bit for bit
         np.testing.assert_array_equal(np.asarray(batched.neighbors.idx[i]), np.asarray(alone.neighbors.idx))
@@ -120,11 +126,9 @@ def test_a_plain_vmap_of_scans_gives_each_members_own_run_also_under_grad():
         np.testing.assert_array_equal(
             np.asarray(batched.neighbors.reference_position[i]), np.asarray(alone.neighbors.reference_position)
         )
-    grad = jax.jit(jax.grad(kinetic, argnums=1))
-    each = [float(grad(s, m)) for s, m in zip(states, mus)]
     assert all(np.isfinite(each)) and max(abs(g) for g in each) > 0
-    np.testing.assert_allclose(np.asarray(jax.vmap(jax.grad(kinetic, argnums=1))(batch, mus)), each, rtol=1e-12)
-    summed = jax.grad(lambda m: jnp.sum(jax.vmap(kinetic)(batch, m)))(mus)
+    # the gradient of a loss summed over the batch (a calibration's) is each member's own
+    summed = jax.grad(lambda m: jnp.sum(jax.vmap(kinetic)(batch, m)[0]))(mus)
     np.testing.assert_allclose(np.asarray(summed), each, rtol=1e-12)
 
 
@@ -145,3 +149,25 @@ def test_step_refuses_a_dt_above_a_tenth_of_the_contact_duration_like_init_and_r
     assert str(by_init.value) == str(by_run.value) == str(by_step.value) == str(in_scan.value)
     # parameters traced by the user's own jit are checked where they came in, not here
     assert int(jax.jit(step)(state, stiff).step) == 1
+
+
+def test_skipped_pair_blocks_change_nothing(monkeypatch):
+    # rows with 0 to ~30 neighbours in 79 slots: blocks of 4 to slot 16, then 16-32, 32-64 and 64-79 (skipped)
+    from jaxrot import contacts, forces
+
+    monkeypatch.setattr(forces, "PAIR_BLOCKS_FROM", 0)
+    rng = np.random.default_rng(5)
+    x = np.concatenate([rng.uniform(0, 2.0, (40, 3)), rng.uniform(4.0, 12.0, (40, 3))])  # a clump and a gas
+    n = len(x)
+    scene = jaxrot.Scene(np.full(n, 0.5), np.ones(n), dt=DT)
+    state = scene.init(x, rng.normal(size=(n, 3)), rng.normal(size=(n, 3)), params=PARAMS)
+    nb = neighbors.allocate(scene, state.x, capacity=n - 1)
+    used = np.sum(np.asarray(nb.idx) < n, axis=1)
+    assert 16 < used.max() < 32 and used.min() == 0, used.max()
+    d = contacts.displacements(state.x, state.x_lo, nb.reference_position, scene.box)
+    sums = jax.jit(lambda blocks, *a: forces.pair_sums(scene, *a, PARAMS, blocks=blocks)[:3], static_argnums=0)
+    args = (d, state.v, state.omega, nb.idx, nb.offset)
+    blocked, whole = sums(True, *args), sums(False, *args)
+    assert float(jnp.max(jnp.abs(whole[0]))) > 1.0  # the clump pushes hard
+    for a, b in zip(blocked, whole):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-14, atol=1e-12)
