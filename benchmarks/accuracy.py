@@ -25,10 +25,12 @@ Problems with known answers (all float64 references are closed forms):
 
 dt is given as a fraction of t_c (impact, oblique, packing) or as |omega| dt (spin).
 For the impact and the oblique impact each error is the worst over a window of dt,
-dt / t_c = f (1 + u), u in WINDOW (0 to 0.2): a collision's error depends on where its
-start and end fall between steps, and at a whole number of steps per contact (f = 1/50,
-1/100, ...) the two partly cancel, most for "predicted" (measured: at f = 1/50 exactly
-0.08% of the restitution, 0.59% at its worst in the window).
+dt / t_c = f / (1 + u), u in WINDOW (0 to 0.2; below f t_c, so that t_c/10 stays allowed):
+a collision's error depends on where its start and end fall between steps, and at a whole
+number of steps per contact (f = 1/50, 1/100, ...) the two partly cancel, most for
+"predicted". The contact starts 0.3 dt after a step here; the worst case over the start
+phase too, which sets `recommend_dt`, is benchmarks/restitution_table.py (larger errors,
+first order for both damping velocities).
 The observed order of convergence is the least-squares slope of log(error) against
 log(dt) over the points above the dtype's roundoff floor (1e-12 float64, 1e-5 float32).
 
@@ -111,7 +113,7 @@ def fit_order(dts, errors, dtype):
 K_IMPACT = 1e4
 
 
-# dt / t_c = f (1 + u) for these u: the errors depend on how a contact's start and end fall between
+# dt / t_c = f / (1 + u) for these u: the errors depend on how a contact's start and end fall between
 # steps, and at whole numbers of steps per contact (f = 1/50, 1/100, ...) they partly cancel
 # (benchmarks/results/accuracy.md, "Why a window of dt"); each reported error is the worst over them
 WINDOW = (0.0, 0.0371, 0.0883, 0.1437, 0.2011)
@@ -122,10 +124,11 @@ def impact(fraction, zeta, damping_velocity, dtype, window=WINDOW):
     e_exact, t_exact = damped_impact(K_IMPACT, gamma, 0.5, clamp=False)
     worst = {"restitution": 0.0, "duration": 0.0}
     for u in window:
-        e, t_c, _, _ = head_on(fraction * (1 + u) * t_exact, K_IMPACT, gamma, clamp=False, dtype=np.dtype(dtype),
+        e, t_c, _, _ = head_on(fraction / (1 + u) * t_exact, K_IMPACT, gamma, clamp=False, dtype=np.dtype(dtype),
                                damping_velocity=damping_velocity)
         worst["restitution"] = max(worst["restitution"], abs(e / e_exact - 1))
         worst["duration"] = max(worst["duration"], abs(t_c / t_exact - 1))
+    jax.clear_caches()  # each dt is a Scene of its own: without this the compiled programs fill the memory
     return worst
 
 
@@ -133,11 +136,12 @@ OBLIQUE = dict(R=0.5, m=1.0, v_t=4.0, v_n=1.0, mu=0.3, gamma_t=200.0, t_c=1e-2)
 
 
 def oblique(fraction, damping_velocity, dtype, orientation="lecture", return_state=False, window=WINDOW):
-    """Errors of the sliding oblique impact, the worst over dt = fraction (1 + u) t_c for u in `window`;
+    """Errors of the sliding oblique impact, the worst over dt = fraction t_c / (1 + u) for u in `window`;
     with return_state, of dt = fraction t_c alone, and its final state."""
     if return_state:
         return _oblique(fraction, damping_velocity, dtype, orientation, True)
-    runs = [_oblique(fraction * (1 + u), damping_velocity, dtype, orientation) for u in window]
+    runs = [_oblique(fraction / (1 + u), damping_velocity, dtype, orientation) for u in window]
+    jax.clear_caches()
     return {k: max(r[k] for r in runs) for k in runs[0]}
 
 

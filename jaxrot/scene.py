@@ -136,12 +136,14 @@ class Scene:
         (a scene that never reads orientations). Both cost the same.
       damping_velocity: which velocity the dashpot and the friction see at the
         force evaluation of step n+1: "predicted" (default) uses the explicit
-        estimate v(t + dt/2) + dt/2 F(t)/m (likewise for omega), which makes a
-        damped collision's restitution and duration second order in dt;
-        "half_step" uses v(t + dt/2) and omega(t + dt/2), as LAMMPS' velocity
-        Verlet does (first order, about 20x the error at dt = t_c/50; see
-        benchmarks/results/accuracy.md). "predicted" halves the stability
-        margin of the explicit damping (`jaxrot.stability`).
+        estimate v(t + dt/2) + dt/2 F(t)/m (likewise for omega); "half_step"
+        uses v(t + dt/2) and omega(t + dt/2), as LAMMPS' velocity Verlet does.
+        Over arbitrary dt and contact start times both give a damped
+        collision's restitution to first order in dt, "predicted" with about
+        half the worst error (6% against 14% at dt = t_c/50, zeta = 0.6;
+        benchmarks/results/restitution_table.md); at a whole number of steps
+        per contact "predicted" is second order. "predicted" halves the
+        stability margin of the explicit damping (`jaxrot.stability`).
       skin: neighbour-list skin; the list holds pairs closer than
         2 max(R) + skin and is rebuilt when a sphere has moved skin/2.
         Default: half the largest radius.
@@ -335,8 +337,8 @@ class Scene:
             raise ValueError(
                 f"dt = {self.dt:g} exceeds {MAX_DT_FRACTION:g} of the shortest contact duration "
                 f"t_c = {t_c:.6g} (lightest pair); the collision would be resolved in fewer than "
-                f"{1 / MAX_DT_FRACTION:g} steps. Use dt <= {MAX_DT_FRACTION * t_c:.4g} (t_c/50 resolves a "
-                "collision's restitution to about 0.2%), or soften k_n."
+                f"{1 / MAX_DT_FRACTION:g} steps. Use dt <= {MAX_DT_FRACTION * t_c:.4g}, or soften k_n "
+                "(jaxrot.stability.recommend_dt gives the dt for a target error of the restitution)."
             )
         # within the refusal limit, explicit friction can still chatter: warn, naming the limit
         for message in stability.time_step_warnings(self, params):

@@ -50,14 +50,17 @@ from jaxrot.state import ContactParams, contact_duration, effective_mass
 DAMPING_VELOCITY_CHOICES = ("half_step", "predicted")
 CRITERIA = ("monotone", "bounded")
 
-# Measured by benchmarks/accuracy.py (benchmarks/results/accuracy.md): the
-# worst relative restitution error, float64, over the damped head-on impacts
-# (zeta = 0.1, 0.3, 0.6) and the sliding oblique wall impact, per dt / t_c.
+# Measured by benchmarks/restitution_table.py (benchmarks/results/restitution_table.md): the
+# worst relative restitution error, float64, of damped head-on impacts over zeta = 0.1, 0.3, 0.6,
+# dt / t_c within 20% below each entry and the contact starting at any phase of a step, per dt / t_c.
+# Both schemes are first order in that worst case (the dashpot's jump at the contact's start and
+# end falls between steps); "predicted" has about half the error. The worst is at zeta = 0.6,
+# where e ~ 0.1 makes a relative error large.
 RESTITUTION_ERROR_TABLE = {
-    "half_step": ((0.1, 3.08e-01), (0.05, 1.27e-01), (0.02, 4.48e-02), (0.01, 2.14e-02), (0.005, 1.05e-02),
-                  (0.002, 4.14e-03)),
-    "predicted": ((0.1, 5.58e-02), (0.05, 1.33e-02), (0.02, 2.04e-03), (0.01, 7.61e-04), (0.005, 4.03e-04),
-                  (0.002, 1.67e-04)),
+    "half_step": ((0.1, 0.636), (0.05, 0.364), (0.02, 0.142), (0.01, 0.0776), (0.005, 0.0383), (0.002, 0.0135),
+                  (0.001, 0.00715)),
+    "predicted": ((0.1, 0.359), (0.05, 0.202), (0.02, 0.0634), (0.01, 0.034), (0.005, 0.0154), (0.002, 0.00732),
+                  (0.001, 0.00302)),
 }
 # dt above this fraction of t_c is refused by Scene.check_params.
 MAX_DT_FRACTION = 0.1
@@ -307,7 +310,7 @@ def time_step_warnings(scene, params: ContactParams, coordination=1):
 
 
 def restitution_error(fraction, damping_velocity="half_step"):
-    """The measured worst relative restitution error at dt = fraction x t_c.
+    """The measured worst relative restitution error at dt = fraction x t_c (RESTITUTION_ERROR_TABLE).
 
     Log-log interpolation in `RESTITUTION_ERROR_TABLE`; below its finest dt,
     extrapolated with the order of the two finest entries.

@@ -43,7 +43,11 @@ def test_restitution_and_duration_converge_with_half_step_damping(clamp, zeta):
 @pytest.mark.parametrize("clamp", [False, True], ids=["lecture", "clamped"])
 @pytest.mark.parametrize("zeta", [0.1, 0.3, 0.6])
 def test_restitution_and_duration_converge_with_predicted_damping(clamp, zeta):
-    """The default damping velocity: second order for the lecture's law; the clamp's kink leaves order 1."""
+    """The default damping velocity at a whole number of steps per contact, the contact starting 0.3 dt
+    after a step: second order for the lecture's law (the errors of the start and the end cancel to
+    first order there; over other dt and start phases the worst error is first order, see
+    test_stability.test_recommended_dt_gives_the_target_error_in_simulated_impacts); the clamp's
+    kink leaves order 1."""
     gamma = gamma_for(zeta)
     e_exact, t_exact = damped_impact(K, gamma, M_EFF, clamp)
     errors_e, errors_t = [], []

@@ -171,3 +171,31 @@ def test_recommend_dt_follows_the_measured_table():
 def test_bad_inputs(call, match):
     with pytest.raises(ValueError, match=match):
         call()
+
+
+@pytest.mark.parametrize("damping_velocity", ["half_step", "predicted"])
+def test_recommended_dt_gives_the_target_error_in_simulated_impacts(damping_velocity):
+    # Independent of the table: head-on impacts (zeta 0.1, 0.3, 0.6) simulated at the recommended dt
+    # and below it, at dt / t_c and contact-start phases other than those the table was measured at.
+    # One ensemble: dt fixed, each member's k_n, gamma_n set so that dt = f t_c / (1 + u).
+    from helpers import damped_impact
+    from jaxrot import ensemble
+
+    target, dt, v0, m_eff = 0.01, 1e-5, 1.0, 0.5  # t_c up to ~1e-3: small overlaps
+    probe = jaxrot.params_from_restitution(0.7, 1e-2, 1.0, 1.0)
+    f = stability.recommend_dt(probe, 1.0, 1.0, target, damping_velocity=damping_velocity) / 1e-2
+    members = [(z, u, phase) for z in (0.1, 0.3, 0.6) for u in (0.0, 0.013, 0.061, 0.117, 0.171) for phase in (0.3, 0.8)]
+    t_c = np.array([dt * (1 + u) / f for _, u, _ in members])
+    zeta = np.array([z for z, _, _ in members])
+    omega_0 = np.pi / t_c / np.sqrt(1 - zeta**2)  # the damped frequency is pi / t_c
+    k_n, gamma_n = m_eff * omega_0**2, 2 * m_eff * zeta * omega_0
+    scene = jaxrot.Scene([0.5, 0.5], [1.0, 1.0], dt=dt, damping_velocity=damping_velocity)
+    starts = [scene.init([[0.0, 0, 0], [1.0 + v0 * (0.5 * tc + phase * dt), 0, 0]], [[v0 / 2, 0, 0], [-v0 / 2, 0, 0]])
+              for tc, (_, _, phase) in zip(t_c, members)]
+    final = ensemble.run(scene, ensemble.stack_states(scene, starts), jaxrot.ContactParams(k_n=k_n, gamma_n=gamma_n),
+                         int(2.5 * t_c.max() / dt))
+    e = np.asarray(final.v[:, 1, 0] - final.v[:, 0, 0]) / v0
+    exact = np.array([damped_impact(k, g, m_eff, clamp=False)[0] for k, g in zip(k_n, gamma_n)])
+    worst = float(np.max(np.abs(e / exact - 1)))
+    # the target holds, and the recommendation is not needlessly small (within 4x of the target)
+    assert target / 4 < worst <= 1.1 * target, (f, worst)
