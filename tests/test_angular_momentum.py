@@ -25,11 +25,12 @@ def oblique(contact_arm):
 def test_contact_point_arms_conserve_angular_momentum_to_roundoff():
     violation, spin_change = oblique("contact_point")
     assert spin_change > 0.1  # friction really acted
-    assert violation < 1e-13
+    assert violation < 2e-14  # measured 4.0e-15 (|L| ~ 1): a margin of 5x
 
 
 def test_lecture_arms_violate_it_by_the_overlap_torque():
     violation, spin_change = oblique("radius")
     assert spin_change > 0.1
     # the arms R_i + R_j exceed |x_ij| by the overlap: a small but visible violation
-    assert 1e-6 < violation < 1e-2
+    # (measured 3.7e-4; a band of 2x either way)
+    assert 1.9e-4 < violation < 7.5e-4

@@ -6,6 +6,7 @@ are covered in test_errors.py, test_angular_momentum.py and test_neighbors.py.)
 """
 
 import math
+import warnings
 
 import jax.numpy as jnp
 import numpy as np
@@ -190,8 +191,12 @@ def sliding_with_rate(z, damping_velocity="half_step", n_steps=1500):
     params = jaxrot.ContactParams(k_n=K, gamma_n=REST.gamma_n, gamma_t=gamma_t, mu=0.5)
     scene = jaxrot.Scene([R], [M], walls=[FLOOR], gravity=[0, 0, -G], dt=dt, damping_velocity=damping_velocity)
     assert stability.tangential_rate(params, M, R) * dt == pytest.approx(z, rel=1e-12)
-    state = scene.init([[0.0, 0.0, R - M * G / K]], v=[[1.0, 0, 0]], params=params)
-    _, traj = jaxrot.run(scene, state, params, n_steps, record_every=1)
+    expected = stability.time_step_warnings(scene, params)
+    with warnings.catch_warnings(record=True) as caught:  # init and run warn as time_step_warnings says
+        warnings.simplefilter("always")
+        state = scene.init([[0.0, 0.0, R - M * G / K]], v=[[1.0, 0, 0]], params=params)
+        _, traj = jaxrot.run(scene, state, params, n_steps, record_every=1)
+    assert [str(w.message) for w in caught] == 2 * expected, [str(w.message) for w in caught]
     slip = np.asarray(traj.v[:, 0, 0]) - R * np.asarray(traj.omega[:, 0, 1])
     return scene, params, slip, np.asarray(traj.v[:, 0, 0]), np.asarray(traj.force[:, 0, 0])
 
@@ -206,19 +211,19 @@ STRONG_SCENES = {}
 def test_strong_viscous_friction_is_detected_where_it_chatters(damping_velocity, z, expected):
     scene, params, slip, v, f_t = sliding_with_rate(z, damping_velocity)
     flips = int(np.sum(np.sign(slip[1:]) * np.sign(slip[:-1]) < 0))
-    warnings = stability.time_step_warnings(scene, params)
+    advice = stability.time_step_warnings(scene, params)
     if expected == "monotone":
-        assert flips == 0 and abs(slip[-1]) < 1e-12 and warnings == []
+        assert flips == 0 and abs(slip[-1]) < 1e-12 and advice == []
     elif expected == "flips, decays":
         assert flips > 3 and abs(slip[-1]) < 1e-12
-        assert len(warnings) == 1 and "changes sign every step" in warnings[0]
+        assert len(advice) == 1 and "changes sign every step" in advice[0]
     else:
         # the viscous branch overshoots and the Coulomb cap catches it: the friction force flips
         # sign every step for ever and a spurious slip (a few Coulomb steps) never decays
         force_flips = int(np.sum(np.sign(f_t[-101:-1]) * np.sign(f_t[-100:]) < 0))
         assert force_flips >= 90
         assert 1e-5 < np.abs(slip[-100:]).min() and np.abs(slip[-100:]).max() < 10 * 3.5 * 0.5 * G * scene.dt
-        assert len(warnings) == 1 and "only the Coulomb cap" in warnings[0]
+        assert len(advice) == 1 and "only the Coulomb cap" in advice[0]
     assert v[-1] == pytest.approx(5 / 7, abs=1e-2)  # in every case the sphere ends up (nearly) rolling
 
 

@@ -196,3 +196,36 @@ def test_render_refuses_an_unknown_colouring(runs):
     f = io.frame(SCENE, runs[0][1])
     with pytest.raises(ValueError, match="color = 'heat'; choose 'speed' or 'spin'"):
         io.render_spheres(SCENE, f, color="heat")
+
+
+def test_extxyz_of_a_periodic_scene_carries_its_cell_and_pbc(tmp_path):
+    import ase.io
+
+    box = (3.0, 4.0, 5.0)
+    scene = jaxrot.Scene([0.5, 0.5], [1.0, 1.0], box=box, dt=1e-3)
+    state = scene.init([[0.5, 0.5, 0.5], [2.0, 3.0, 4.0]])
+    io.write_frames(tmp_path, scene, one_frame(state), formats=("extxyz",))
+    (path,) = sorted(tmp_path.glob("*.extxyz"))
+    atoms = ase.io.read(path)
+    assert atoms.pbc.tolist() == [True, True, True]
+    np.testing.assert_array_equal(atoms.cell.lengths(), box)
+    free = io.frame(SCENE, one_frame(SCENE.init(X0, V0, params=PARAMS)), 0)  # the closed box: no cell
+    io.write_extxyz(tmp_path / "free.extxyz", SCENE, free)
+    assert ase.io.read(tmp_path / "free.extxyz").pbc.tolist() == [False, False, False]
+
+
+def test_walls_are_written_as_one_quad_per_plane_on_the_plane(tmp_path):
+    import meshio
+
+    io.write_walls(tmp_path / "walls.vtu", SCENE, X0)
+    mesh = meshio.read(tmp_path / "walls.vtu")
+    quads = mesh.cells_dict["quad"]
+    assert len(quads) == len(SCENE.walls) == 5  # the open box: floor and four sides
+    for k, wall in enumerate(SCENE.walls):
+        corners = mesh.points[quads[k]]
+        np.testing.assert_allclose((corners - wall.point) @ wall.normal, 0.0, atol=1e-12)  # on its plane
+        # it covers every sphere's projection onto the plane
+        on_plane = X0 - ((X0 - wall.point) @ wall.normal)[:, None] * wall.normal
+        lo, hi = corners.min(0), corners.max(0)
+        assert np.all(on_plane >= lo - 1e-9) and np.all(on_plane <= hi + 1e-9), k
+    np.testing.assert_array_equal(mesh.cell_data["wall"][0], np.arange(5))

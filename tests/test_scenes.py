@@ -44,8 +44,9 @@ def test_float32_in_float32_out_and_close_to_float64():
     s32 = jaxrot.run(scene32, s32, PARAMS, 200)
     for name in ("x", "v", "q", "omega", "force", "torque"):
         assert getattr(s32, name).dtype == jnp.float32, name
-    # 200 steps of a chaotic gas: float32 stays within a small distance of float64
-    np.testing.assert_allclose(np.asarray(s32.x), np.asarray(s64.x), atol=1e-3)
+    # 200 steps of a gas (the spheres move up to 0.32): float32 stays within its roundoff, grown by
+    # the collisions, of float64 (measured 2.2e-7; bound with a margin of ~9x)
+    np.testing.assert_allclose(np.asarray(s32.x), np.asarray(s64.x), rtol=0, atol=2e-6)
 
 
 def test_energy_budget_of_an_undamped_frictionless_gas_is_conserved():
