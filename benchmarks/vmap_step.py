@@ -109,7 +109,13 @@ def main(argv=None):
         fn()
         first[k] = time.perf_counter() - t0
     batched = vmapped(mus)
-    equal = all(np.array_equal(np.asarray(batched.x[i]), np.asarray(single(m).x)) for i, m in enumerate(mus))
+    alone = [np.asarray(single(m).x) for m in mus]
+    equal = all(np.array_equal(np.asarray(batched.x[i]), x) for i, x in enumerate(alone))
+    # float32 under vmap may round differently (XLA vectorises the batched shapes its own way), and
+    # thousands of collisions amplify a last-bit difference: report its size, and the spread of the
+    # members themselves (how far chaos takes runs that differ in mu) for scale
+    deviation = max(float(np.max(np.abs(np.asarray(batched.x[i]) - x))) for i, x in enumerate(alone))
+    spread = float(np.max(np.abs(alone[0] - alone[-1])))
     times = {k: [] for k in variants}
     for r in range(a.rounds):
         order = list(variants)[r % 3:] + list(variants)[:r % 3]
@@ -127,7 +133,7 @@ def main(argv=None):
         cpu=cpu_model(), cores=len(os.sched_getaffinity(0)), jax=jax.__version__, backend=jax.default_backend(),
         members=a.members, spheres=n, steps=a.steps, rounds=a.rounds, dtype="float32",
         member_steps_per_s=rate, ratio_to_loop=ratio, ratio_range=span, first_call_s=first,
-        vmap_equals_loop_bitwise=bool(equal), load=list(os.getloadavg()),
+        vmap_equals_loop_bitwise=bool(equal), max_position_deviation=deviation, members_spread=spread, load=list(os.getloadavg()),
     )
     (out / "vmap_step.json").write_text(json.dumps(record, indent=1))
     lines = [
@@ -143,7 +149,8 @@ def main(argv=None):
     ]
     for k in variants:
         lines.append(f"| {k} | {rate[k]:.0f} | {ratio[k]:.2f} | {span[k][0]:.2f}-{span[k][1]:.2f} | {first[k]:.1f} |")
-    lines += ["", f"vmapped members equal the loop's runs bit for bit: {equal}.", ""]
+    lines += ["", f"vmapped members equal the loop's runs bit for bit: {equal}; largest position difference "
+              f"{deviation:.3g} (between the first and the last member: {spread:.3g}).", ""]
     (out / "vmap_step.md").write_text("\n".join(lines))
     print("\n".join(lines))
 

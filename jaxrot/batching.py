@@ -65,13 +65,16 @@ def sequential_on_cpu():
     return jax.default_backend() == "cpu"
 
 
-def per_member(f, batched=None):
+def per_member(f, batched=None, needed=None, unchanged=None):
     """`f(*args)`, which under `vmap` runs once per member on a CPU (a `lax.map`), batched elsewhere.
 
     `f` must be pure and its arguments free of derivatives. Nested `vmap`s
     recurse: each member's call goes through the same rule. `batched(*args)`
     (arguments with a leading member axis) is what runs elsewhere; default
-    `jax.vmap(f)`.
+    `jax.vmap(f)`. With `needed(*member_args)` (a bool scalar) and
+    `unchanged(*args)` (f's output where no member needs it), the members'
+    `lax.map` runs only on the steps where some member needs it (a map's
+    every step costs a copy of all members' outputs).
     """
     wrapped = custom_vmap(f)
     batched = batched or jax.vmap(f)
@@ -80,7 +83,11 @@ def per_member(f, batched=None):
     def rule(axis_size, in_batched, *args):
         args = _broadcast(args, tuple(in_batched), axis_size)
         if sequential_on_cpu():
-            out = jax.lax.map(lambda member: wrapped(*member), args)
+            each = lambda: jax.lax.map(lambda member: wrapped(*member), args)
+            if needed is None:
+                out = each()
+            else:
+                out = jax.lax.cond(jnp.any(jax.vmap(needed)(*args)), each, lambda: unchanged(*args))
         else:
             out = batched(*args)
         return out, jax.tree_util.tree_map(lambda _: True, out)

@@ -438,7 +438,8 @@ def _updater(scene):
 
         return jax.lax.cond(jnp.any(need), rebuild_needy, lambda: neighbors)
 
-    return batching.per_member(one, batched)
+    return batching.per_member(one, batched, needed=lambda nb, x: needs_rebuild(scene, nb, x),
+                               unchanged=lambda nb, x: nb)
 
 
 _UPDATERS = weakref.WeakKeyDictionary()
