@@ -2,8 +2,8 @@
 
 The pair candidates are the neighbour list's (N, K) slots, evaluated in blocks
 of columns (`PAIR_BLOCK` wide, wider past `PAIR_DOUBLE_AFTER`; one block for
-fewer than `PAIR_BLOCKS_FROM` spheres). Rows are front-packed (a row's neighbours come first),
-so a block that no row reaches is empty everywhere: it is skipped by a
+fewer than `PAIR_BLOCKS_FROM` spheres). Rows are front-packed (a row's
+neighbours come first), so a block that no row reaches is empty everywhere: it is skipped by a
 `lax.cond`, which stays a decision under `vmap` (`jaxrot.batching.any_member`).
 The list's capacity is a bound no configuration within the overlap guard can
 exceed (`jaxrot.neighbors`); this keeps the work that of the slots in use.
@@ -16,7 +16,8 @@ from jaxrot import batching, compiled, contacts, errors
 from jaxrot.vector import cross
 
 # pair slots are evaluated PAIR_BLOCK columns at a time; a block runs only if some row has a neighbour
-# in it (benchmarks/pure_path_cost.py measures what that costs against a tight list). The pure-JAX path pays for every slot of the blocks it runs, and a fixed cost per block run.
+# in it. The pure-JAX path pays for every slot of the blocks it runs, and a fixed cost per block run
+# (benchmarks/pure_path_cost.py measures both against a list grown just enough).
 PAIR_BLOCK = 4
 # past this many slots (a dense packing's 12 contacts and some) the blocks double: 4 blocks to
 # slot 16, then 16-32, 32-64, ... (fewer copies of the law to compile for a roomy capacity)
