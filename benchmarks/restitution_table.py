@@ -2,14 +2,16 @@
 
 A collision's restitution error depends not only on dt / t_c but on where the
 contact's start and end fall between steps. At a whole number of steps per
-contact, or with the contact always starting at the same phase of a step, the
+contact, with the contact always starting at the same point between steps, the
 errors of the start and the end partly cancel and the scheme looks more
 accurate than it is. So for each damping_velocity and each dt / t_c = f, this
 measures the worst relative error over
 
     zeta  in (0.1, 0.3, 0.6)                          damping ratio
-    u     in WINDOW                                    dt = f t_c / (1 + u)
-    phase in PHASES                                    the contact starts phase x dt after a step
+    u      in WINDOW                                   dt = f t_c / (1 + u), up to 17% below f t_c
+    offset in PHASES                                   the contact starts 0.5 t_c + offset x dt after
+                                                       the first step, so where it starts between two
+                                                       steps varies with offset and with u
 
 of two unit spheres (R = 0.5, m = 1) hitting head on at 1 m/s, the lecture's
 (unclamped) spring-dashpot law, float64, against the closed form
@@ -81,7 +83,7 @@ def main():
             worst = max(pick, key=lambda i: err[i])
             at_grid = [i for i in pick if table[i][2] == 0.0 and table[i][3] == 0.3]  # the old fixed sampling
             rows.append(dict(fraction=f, worst=float(err[worst]), median=float(np.median(err[pick])),
-                             worst_at=dict(zip(("zeta", "u", "phase"), table[worst][1:])),
+                             worst_at=dict(zip(("zeta", "u", "offset"), table[worst][1:])),
                              worst_whole_steps_phase_0_3=float(max(err[i] for i in at_grid))))
         fs, ws = np.log([r["fraction"] for r in rows]), np.log([r["worst"] for r in rows])
         results[dv] = dict(rows=rows, order_of_worst=float(np.polyfit(fs, ws, 1)[0]))
@@ -96,18 +98,18 @@ def main():
         "Produced by: `python benchmarks/restitution_table.py` "
         f"({meta['date']}, jax {meta['jax']}, float64, CPU).",
         f"Worst over zeta in {ZETAS}, dt = f t_c / (1 + u) for u in {WINDOW}, and the contact starting",
-        f"phase x dt after a step for phase in {PHASES}; two unit spheres, the lecture's unclamped law.",
-        "\"whole steps\": the worst over zeta alone at u = 0, phase = 0.3 (a whole number of steps per",
-        "contact and one fixed start phase, the sampling that makes a scheme look more accurate than it is).",
+        f"0.5 t_c + offset x dt after the first step, offset in {PHASES}; two unit spheres, the lecture's unclamped law.",
+        "\"whole steps\": the worst over zeta alone at u = 0, offset = 0.3 (a whole number of steps per",
+        "contact and one fixed start, the sampling that makes a scheme look more accurate than it is).",
         "",
-        "| damping_velocity | dt / t_c | worst | median | worst at (zeta, u, phase) | whole steps |",
+        "| damping_velocity | dt / t_c | worst | median | worst at (zeta, u, offset) | whole steps |",
         "|---|---:|---:|---:|---|---:|",
     ]
     for dv, res in results.items():
         for r in res["rows"]:
             w = r["worst_at"]
             lines.append(f"| {dv} | 1/{round(1 / r['fraction'])} | {r['worst']:.3g} | {r['median']:.3g} | "
-                         f"({w['zeta']}, {w['u']}, {w['phase']}) | {r['worst_whole_steps_phase_0_3']:.3g} |")
+                         f"({w['zeta']}, {w['u']}, {w['offset']}) | {r['worst_whole_steps_phase_0_3']:.3g} |")
     lines += ["", "Fitted order of the worst error against dt / t_c: "
               + ", ".join(f"{dv} {res['order_of_worst']:.2f}" for dv, res in results.items()) + ".", ""]
     lines += ["`jaxrot.stability.RESTITUTION_ERROR_TABLE` (for `recommend_dt`):", "", "```python"]

@@ -20,7 +20,9 @@ What it measures (issue 13, item 2)
     Every variant is compiled first; then ROUNDS rounds time each once, in an
     order rotated each round. Reported: medians of member-steps per second and
     the median over rounds of the ratio to the loop in the same round.
-    Before timing: the vmapped members equal the loop's runs bit for bit.
+    Before timing: how far the vmapped members are from the loop's runs (bit for
+    bit in float64; in float32 XLA may round the batched arithmetic differently,
+    and the collisions amplify it).
 
 Run:  python benchmarks/vmap_step.py [--members 8] [--spheres 512] [--steps 2000] [--rounds 5] [--quick]
 Writes benchmarks/results/vmap_step.{md,json} (--quick: under $TMPDIR).

@@ -49,7 +49,7 @@ from jaxrot.contacts import minimum_image, pair_offsets_now
 # sphere); a block runs only if some cell reaches it. Each candidate costs a slot of XLA's (slow,
 # ~15 ns) compaction scatter, used or not.
 CELL_BLOCK = 2
-# a list of more than this many slots in all (N K) falls back to a measured capacity
+# a list of more than this many entries in all (N K slots and 3 N K pair offsets) falls back to a measured capacity
 MAX_BOUND_SLOTS = 2**27
 
 
@@ -448,12 +448,17 @@ _UPDATERS = weakref.WeakKeyDictionary()
 def update(scene, neighbors, x):
     """The list for positions x: rebuilt if a sphere has moved more than skin/2 since it was built.
 
-    x carries no derivative here (`stop_gradient`): the list is integers and
-    the positions it was built at, which only enter comparisons.
+    Neither x nor the list carries a derivative here (`stop_gradient`): the
+    list is integers and the positions it was built at, which only enter
+    comparisons, and its pair offsets, whose derivative reaches the forces
+    through the displacements since (`jaxrot.contacts.pair_contacts`). The
+    per-member rule (`jaxrot.batching.per_member`) has no reverse mode, so
+    nothing that reaches it may carry one, also when a user differentiates
+    with respect to a whole `State`.
     """
     if scene not in _UPDATERS:
         _UPDATERS[scene] = _updater(scene)
-    return _UPDATERS[scene](neighbors, jax.lax.stop_gradient(x))
+    return _UPDATERS[scene](jax.tree_util.tree_map(jax.lax.stop_gradient, neighbors), jax.lax.stop_gradient(x))
 
 
 def rebuild_now(scene, neighbors, x):

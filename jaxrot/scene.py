@@ -257,8 +257,11 @@ class Scene:
             raise ValueError(f"capacity_multiplier = {capacity_multiplier!r} must be a number >= 1, or None.")
         if capacity is not None and capacity_multiplier is not None:
             raise ValueError("give capacity or capacity_multiplier, not both.")
-        if not (max_overlap > 0):
-            raise ValueError(f"max_overlap = {max_overlap} must be > 0 (a fraction of the smaller radius).")
+        if isinstance(max_overlap, bool) or not (isinstance(max_overlap, (int, float, np.floating)) and 0 < max_overlap < 2):
+            raise ValueError(
+                f"max_overlap = {max_overlap!r} must be a number in (0, 2): the largest overlap as a fraction of the "
+                "smaller radius (at 2 a sphere's centre could reach the other's far side; the default is 0.3)."
+            )
         if contact_arm not in contacts.ARM_CHOICES:
             raise ValueError(f"contact_arm = {contact_arm!r}; choose one of {contacts.ARM_CHOICES}.")
         self.contact_arm = contact_arm

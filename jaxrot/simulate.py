@@ -136,8 +136,10 @@ def make_step(scene):
     Called with concrete parameters (not traced), it first checks them as
     `Scene.init` and `run` do: it refuses dt above a tenth of the shortest
     contact duration and warns where the friction would chatter (once per
-    parameter set). Inside `jit`, `lax.scan`, `vmap` or `grad` the parameters
-    are traced and checked where they entered (`scene.check_params`).
+    parameter set), also when a scan or a loop closes over them. Parameters
+    traced by the caller's own `jit`, `vmap` or `grad` are not checked here:
+    check them where they enter (`scene.check_params(params)`), as `run`,
+    `rollout`, `ensemble` and `calibrate` do.
     A step that raises a fatal flag (`jaxrot.errors.FATAL`: a neighbour
     overflow, a non-finite value, an unresolved contact) returns the state it
     was given with the flag in `state.error`, so a scan stops changing there;

@@ -42,6 +42,7 @@ exact pair rates are used instead.
 """
 
 import math
+import warnings
 
 import numpy as np
 
@@ -52,7 +53,7 @@ CRITERIA = ("monotone", "bounded")
 
 # Measured by benchmarks/restitution_table.py (benchmarks/results/restitution_table.md): the
 # worst relative restitution error, float64, of damped head-on impacts over zeta = 0.1, 0.3, 0.6,
-# dt / t_c within 20% below each entry and the contact starting at any phase of a step, per dt / t_c.
+# dt / t_c up to 17% below each entry (five values) and four contact start times, per dt / t_c.
 # Both schemes are first order in that worst case (the dashpot's jump at the contact's start and
 # end falls between steps); "predicted" has about half the error. The worst is at zeta = 0.6,
 # where e ~ 0.1 makes a relative error large.
@@ -62,6 +63,8 @@ RESTITUTION_ERROR_TABLE = {
     "predicted": ((0.1, 0.359), (0.05, 0.202), (0.02, 0.0634), (0.01, 0.034), (0.005, 0.0154), (0.002, 0.00732),
                   (0.001, 0.00302)),
 }
+# the largest damping ratio of the table's impacts
+TABLE_MAX_ZETA = 0.6
 # dt above this fraction of t_c is refused by Scene.check_params.
 MAX_DT_FRACTION = 0.1
 
@@ -351,6 +354,13 @@ def recommend_dt(params: ContactParams, mass_i, mass_j=math.inf, target="1%", ra
     t_c = float(contact_duration(params, _positive(mass_i, "mass_i"), _positive(mass_j, "mass_j", allow_inf=True)))
     if not math.isfinite(t_c):
         raise ValueError("params.k_n = 0: there is no contact duration to resolve; give k_n > 0.")
+    m_eff = float(effective_mass(_positive(mass_i, "mass_i"), _positive(mass_j, "mass_j", allow_inf=True)))
+    zeta = float(params.gamma_n) / (2 * math.sqrt(float(params.k_n) * m_eff))
+    if zeta > TABLE_MAX_ZETA:
+        warnings.warn(
+            f"the damping ratio zeta = {zeta:.3g} exceeds {TABLE_MAX_ZETA}, the largest the error table was measured "
+            "at (the error grows with zeta): the recommended dt may give a larger error than the target; check it "
+            "with a simulated impact (benchmarks/restitution_table.py).", RuntimeWarning, stacklevel=2)
     if restitution_error(MAX_DT_FRACTION, damping_velocity) <= target:
         fraction = MAX_DT_FRACTION
     else:  # the error grows with dt: bisect in log(fraction)

@@ -48,6 +48,9 @@ def test_bad_radius_or_mass(radius, mass, match):
         (dict(damping_velocity="full"), "damping_velocity = 'full'; choose one of"),
         (dict(skin=0.0), "skin = 0.0 must be finite and > 0"),
         (dict(inertia=[1.0, -1.0]), r"inertia\[1\] = -1.0 must be finite and > 0"),
+        (dict(max_overlap=2.0), r"max_overlap = 2.0 must be a number in \(0, 2\)"),
+        (dict(max_overlap=float("inf")), r"max_overlap = inf must be a number in \(0, 2\)"),
+        (dict(max_overlap="0.3"), r"max_overlap = '0.3' must be a number in \(0, 2\)"),
     ],
 )
 def test_bad_scene_options(kw, match):

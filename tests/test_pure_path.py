@@ -171,3 +171,45 @@ def test_skipped_pair_blocks_change_nothing(monkeypatch):
     assert float(jnp.max(jnp.abs(whole[0]))) > 1.0  # the clump pushes hard
     for a, b in zip(blocked, whole):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-14, atol=1e-12)
+
+
+def test_grad_with_respect_to_a_whole_state():
+    # the list's float leaves (offsets, reference positions) carry no derivative into the rebuild's
+    # per-member rule, which has no reverse mode: grad w.r.t. a State works, and its x part is the
+    # gradient w.r.t. the positions alone
+    scene = jaxrot.Scene([0.5, 0.5], [1.0, 1.0], dt=DT)
+    state = scene.init([[0.0, 0, 0], [1.05, 0.1, 0]], [[1.0, 0, 0], [-1.0, 0, 0]], params=PARAMS)
+    step = jaxrot.make_step(scene)
+
+    def loss(s):
+        return jnp.sum(jax.lax.scan(lambda c, _: (step(c, PARAMS), None), s, None, length=200)[0].v ** 2)
+
+    whole = jax.grad(loss, allow_int=True)(state)
+    by_x = jax.grad(lambda x: loss(state.replace(x=x)))(state.x)
+    assert float(jnp.max(jnp.abs(by_x))) > 0.05  # the collision makes the loss depend on where it starts (0.19)
+    np.testing.assert_allclose(np.asarray(whole.x), np.asarray(by_x), rtol=1e-12, atol=1e-12)
+
+
+def test_the_batched_rebuild_off_the_cpu_gives_each_members_own_run(monkeypatch):
+    # off the CPU, under vmap the batch rebuilds when a member needs it and keeps the others' lists:
+    # run here by making the rule believe it is not on a CPU
+    from jaxrot import batching
+
+    monkeypatch.setattr(batching, "sequential_on_cpu", lambda: False)
+    rng = np.random.default_rng(6)
+    g = np.stack(np.meshgrid(*[np.arange(3)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    x = 1.4 * (g + 0.5) + rng.uniform(-0.15, 0.15, g.shape)
+    scene = jaxrot.Scene(np.full(27, 0.5), np.ones(27), box=(4.2, 4.2, 4.2), dt=DT)
+    states = [scene.init(x, s * rng.normal(0, 1.0, x.shape), params=PARAMS) for s in (0.3, 2.0)]
+    batch = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *states)
+    step = jaxrot.make_step(scene)
+    final = jax.jit(lambda s: jax.lax.scan(lambda c, _: (step(c, PARAMS), None), s, None, length=200)[0])
+    batched = jax.jit(jax.vmap(final))(batch)
+    for i, state in enumerate(states):
+        alone = final(state)
+        assert int(alone.error) == 0
+        np.testing.assert_array_equal(np.asarray(batched.x[i]), np.asarray(alone.x))
+        # the list was last rebuilt where the member alone rebuilt it (a batch that rebuilt every
+        # member whenever one needed it would have moved the slow member's reference positions)
+        np.testing.assert_array_equal(np.asarray(batched.neighbors.reference_position[i]),
+                                      np.asarray(alone.neighbors.reference_position))

@@ -40,7 +40,8 @@ def test_checkpointing_gives_the_same_gradient_and_less_memory():
     assert grads[0] == pytest.approx(float(fd), rel=1e-6)
     # XLA's own account of the scratch memory of each compiled gradient (bytes): keeping
     # every step's intermediates > one state per step > blocks of 20 > nested blocks, per-step recompute.
-    # A stored state includes its neighbour list (slots and pair offsets): measured 1.6x for the first
+    # A stored state includes its neighbour list (slots and pair offsets, at the bound capacity), so
+    # the first is less far above the second than without them: measured 1.6x, asserted above 1.4x.
     temp = [f.memory_analysis().temp_size_in_bytes for f in compiled]
     assert temp[0] > 1.4 * temp[1] > 0
     assert temp[1] > 2 * temp[3] and temp[2] > temp[3]

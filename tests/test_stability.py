@@ -1,6 +1,7 @@
 """Time-step limits of jaxrot.stability against their closed forms and the simulator; bad inputs."""
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -173,10 +174,19 @@ def test_bad_inputs(call, match):
         call()
 
 
+def test_recommend_dt_warns_beyond_the_tables_damping_ratios():
+    over = jaxrot.ContactParams(k_n=1e4, gamma_n=2 * 0.8 * math.sqrt(1e4 * 0.5))  # zeta = 0.8 for m_eff = 0.5
+    with pytest.warns(RuntimeWarning, match=r"zeta = 0.8 exceeds 0.6, the largest the error table was measured at"):
+        stability.recommend_dt(over, 1.0, 1.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        stability.recommend_dt(jaxrot.ContactParams(k_n=1e4, gamma_n=2 * 0.6 * math.sqrt(1e4 * 0.5)), 1.0, 1.0)
+
+
 @pytest.mark.parametrize("damping_velocity", ["half_step", "predicted"])
 def test_recommended_dt_gives_the_target_error_in_simulated_impacts(damping_velocity):
     # Independent of the table: head-on impacts (zeta 0.1, 0.3, 0.6) simulated at the recommended dt
-    # and below it, at dt / t_c and contact-start phases other than those the table was measured at.
+    # and below it (by other factors than the table's), the contact starting at two points between steps.
     # One ensemble: dt fixed, each member's k_n, gamma_n set so that dt = f t_c / (1 + u).
     from helpers import damped_impact
     from jaxrot import ensemble
@@ -197,5 +207,7 @@ def test_recommended_dt_gives_the_target_error_in_simulated_impacts(damping_velo
     e = np.asarray(final.v[:, 1, 0] - final.v[:, 0, 0]) / v0
     exact = np.array([damped_impact(k, g, m_eff, clamp=False)[0] for k, g in zip(k_n, gamma_n)])
     worst = float(np.max(np.abs(e / exact - 1)))
-    # the target holds, and the recommendation is not needlessly small (within 4x of the target)
+    # the target holds, and the recommendation is not needlessly small (measured: 0.98% with
+    # "half_step" at dt = t_c/694, 1.01% with "predicted" at t_c/340, for a 1% target; the band allows
+    # 4x below and 10% above: the table interpolates between other samples)
     assert target / 4 < worst <= 1.1 * target, (f, worst)
