@@ -24,7 +24,6 @@ the device.
 - `shard(states, params)`: place the batch axis over devices (a 1-D mesh "batch").
 """
 
-import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -36,7 +35,7 @@ from jaxrot import neighbors as nlist
 from jaxrot.errors import SimulationError
 from jaxrot.simulate import (
     Trajectory, _check_count, _check_every, _chunk, _more_head_room, _remap_history,
-    finish_step, keep_if_flagged, kick_drift, over_frames, warn_flags,
+    _guarded_step, over_frames, warn_flags,
 )
 from jaxrot.state import ContactParams, State
 
@@ -86,11 +85,20 @@ def _shared_neighbors(scene, x, extra_capacity=0):
     plus `extra_capacity` slots per sphere and per cell.
     """
     x = np.asarray(x)
-    corners = np.stack([x.min(axis=(0, 1)), x.max(axis=(0, 1))])
-    own = [nlist.capacities(scene, xm, like=corners) for xm in x]
+    own = [nlist.capacities(scene, xm, like=_corners(x)) for xm in x]
     k = max(c[0] for c in own) + extra_capacity
     c = None if own[0][1] is None else max(c[1] for c in own) + extra_capacity
-    template = nlist.allocate(scene, x[0], capacity=k, cell_capacity=c, like=corners)
+    return _lists_at(scene, x, k, c)
+
+
+def _corners(x):
+    """Two corners of the members' positions x (B, N, 3): the free-space grid's domain for them all."""
+    return np.stack([x.min(axis=(0, 1)), x.max(axis=(0, 1))])
+
+
+def _lists_at(scene, x, capacity, cell_capacity):
+    """The members' lists built at x (B, N, 3), with these capacities, on one grid for all members."""
+    template = nlist.allocate(scene, x[0], capacity=capacity, cell_capacity=cell_capacity, like=_corners(x))
     return jax.vmap(lambda xm: nlist.rebuild_now(scene, template, xm))(jnp.asarray(x))
 
 
@@ -182,16 +190,10 @@ def _batched_step(scene, states, params):
     """One step of every member (vmapped); each member's neighbour list is rebuilt when it needs it
     (`jaxrot.neighbors.update` keeps the decision per member under vmap).
 
-    Like `jaxrot.rollout`'s step, a member whose step raises a flag keeps its
-    old state and records the flag.
+    Like `jaxrot.rollout`'s step, a member whose step raises a fatal flag keeps
+    its old state and records the flag: `make_step`'s guarded step, vmapped.
     """
-
-    def one(state, p):
-        half = kick_drift(scene, state)
-        new = finish_step(scene, state, half, nlist.update(scene, state.neighbors, half.x), p)
-        return keep_if_flagged(new, state)
-
-    return jax.vmap(one)(states, params)
+    return jax.vmap(lambda state, p: _guarded_step(scene, state, p))(states, params)
 
 
 def _scan_vmapped(scene, states, params, n_frames, every, record):
@@ -345,10 +347,7 @@ def _grow(states, scene, extra_capacity, cells=True):
     nb = states.neighbors
     k = nb.max_occupancy + extra_capacity
     c = nb.cell_list_capacity if nb.cell_list_capacity is None or not cells else nb.cell_list_capacity + extra_capacity
-    x = _to_host(states.x)
-    corners = np.stack([x.min(axis=(0, 1)), x.max(axis=(0, 1))])
-    template = nlist.allocate(scene, x[0], capacity=k, cell_capacity=c, like=corners)
-    neighbors = jax.vmap(lambda xm: nlist.rebuild_now(scene, template, xm))(jnp.asarray(x))
+    neighbors = _lists_at(scene, _to_host(states.x), k, c)
     sharding = states.x.sharding
     if isinstance(sharding, NamedSharding):  # keep the members on their devices
         neighbors = jax.device_put(neighbors, NamedSharding(sharding.mesh, PartitionSpec(sharding.spec[0])))
