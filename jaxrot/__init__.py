@@ -3,16 +3,17 @@
 Data flow: Scene -> State -> contacts -> law -> forces -> integrate.
 """
 
-from jaxrot import ensemble, quaternion, stability
+from jaxrot import ensemble, laws, quaternion, stability
 from jaxrot.errors import SimulationError
 from jaxrot.laws import SpringDashpotHaffWerner
 from jaxrot.observables import angular_momentum, contacts_per_sphere, energy, momentum
 from jaxrot.scene import Plane, Scene, box_walls
 from jaxrot.simulate import Trajectory, make_step, rollout, run
-from jaxrot.state import ContactParams, State, contact_duration, effective_mass, params_from_restitution
+from jaxrot.laws import ContactParams, contact_duration, effective_mass, params_from_restitution
+from jaxrot.state import State
 
 __all__ = [
     "ContactParams", "Plane", "Scene", "SimulationError", "SpringDashpotHaffWerner", "State", "Trajectory",
     "angular_momentum", "box_walls", "contact_duration", "contacts_per_sphere", "effective_mass", "energy",
-    "ensemble", "make_step", "momentum", "params_from_restitution", "quaternion", "rollout", "run", "stability",
+    "ensemble", "laws", "make_step", "momentum", "params_from_restitution", "quaternion", "rollout", "run", "stability",
 ]

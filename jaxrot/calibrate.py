@@ -51,11 +51,10 @@ from jaxrot import errors
 from jaxrot.contacts import pair_contacts, pair_offsets_now, wall_contacts
 from jaxrot.forces import total_forces
 from jaxrot.neighbors import rebuild_now
+from jaxrot.laws.base import is_params, param_domain, param_names
+from jaxrot.laws.lecture import restitution_params  # noqa: F401  (the lecture's law's; kept importable here)
 from jaxrot.simulate import Trajectory, grow_neighbors, rollout
-from jaxrot.state import ContactParams, State
-from jaxrot.vector import safe_norm
-
-FIELDS = ("k_n", "gamma_n", "gamma_t", "mu")
+from jaxrot.state import State
 
 
 class CalibrationError(RuntimeError):
@@ -96,7 +95,7 @@ def identity():
 
 
 def log(scale=1.0):
-    """value = scale exp(u) > 0: scale-free steps, for k_n, gamma_n, gamma_t, mu (cannot reach 0)."""
+    """value = scale exp(u) > 0: scale-free steps, for parameters >= 0 (cannot reach 0)."""
     return Transform(
         lambda u: scale * jnp.exp(u), lambda v: math.log(float(v) / scale), "> 0", lambda v: np.isfinite(v) and v > 0
     )
@@ -122,21 +121,31 @@ def sigmoid():
     )
 
 
-DEFAULT_TRANSFORMS = {"k_n": log, "gamma_n": log, "gamma_t": log, "mu": log, "restitution": sigmoid}
+# the default transform of a law's parameter, by its domain (jaxrot.laws.param); of other names fitted
+# through a to_params parametrisation
+DOMAIN_TRANSFORMS = {">= 0": log, "> 0": log, "any": identity}
+DEFAULT_TRANSFORMS = {"restitution": sigmoid}
 
 
-def _transforms_for(guess, transforms):
+def _default_transform(name, base):
+    if is_params(base) and name in param_names(base):
+        return DOMAIN_TRANSFORMS[param_domain(base, name)]
+    return DEFAULT_TRANSFORMS.get(name)
+
+
+def _transforms_for(guess, transforms, base=None):
     out = {}
     transforms = dict(transforms or {})
     for name, value in guess.items():
         t = transforms.pop(name, None)
         if t is None:
-            if name not in DEFAULT_TRANSFORMS:
+            default = _default_transform(name, base)
+            if default is None:
                 raise ValueError(
                     f"guess has '{name}', which has no default transform; pass transforms={{'{name}': "
                     "calibrate.identity()}} (or log(), softplus(), sigmoid())."
                 )
-            t = DEFAULT_TRANSFORMS[name]()
+            t = default()
         if not isinstance(t, Transform):
             raise ValueError(f"transforms['{name}'] is a {type(t).__name__}; give e.g. calibrate.log().")
         out[name] = t
@@ -148,35 +157,15 @@ def _transforms_for(guess, transforms):
 # ---- parametrisations ---------------------------------------------------------------
 
 
-def replace_params(values, base: ContactParams) -> ContactParams:
+def replace_params(values, base):
     """`base` with the fields named in `values` replaced (the default parametrisation)."""
     return dataclasses.replace(base, **values)
-
-
-def restitution_params(contact_time, mass_i, mass_j=math.inf):
-    """A parametrisation by restitution e (and gamma_t, mu): values -> ContactParams.
-
-    The traced counterpart of `jaxrot.params_from_restitution`: for a fixed
-    contact duration t_c and effective mass m, k_n = m (omega_d^2 + beta^2),
-    gamma_n = 2 m beta with beta = -ln(e) / t_c, omega_d = pi / t_c. Use it as
-    `fit(..., guess={"restitution": 0.6}, to_params=restitution_params(t_c, m))`.
-    """
-    m = float(mass_i) / (1.0 + float(mass_i) / float(mass_j))
-    omega_d = math.pi / float(contact_time)
-
-    def to_params(values, base):
-        values = dict(values)
-        e = values.pop("restitution")
-        beta = -jnp.log(e) / contact_time
-        return dataclasses.replace(base, k_n=m * (omega_d**2 + beta**2), gamma_n=2 * m * beta, **values)
-
-    return to_params
 
 
 # ---- residuals ----------------------------------------------------------------------
 
 
-def with_forces(scene, state: State, params: ContactParams) -> State:
+def with_forces(scene, state: State, params) -> State:
     """`state` with force and torque re-evaluated for `params` (traceable).
 
     `scene.init(params=...)` evaluates the t = 0 forces for the parameters it
@@ -185,7 +174,7 @@ def with_forces(scene, state: State, params: ContactParams) -> State:
     """
     params = params.astype(state.x.dtype)
     force, torque, history, _ = total_forces(
-        scene, state.x, state.v, state.omega, state.neighbors, state.history, params, state.x_lo
+        scene, state.x, state.v, state.omega, state.neighbors, state.history, params, state.x_lo, dt=0.0
     )
     return state.replace(force=force, torque=torque, history=history)
 
@@ -428,7 +417,7 @@ class FitResult:
 
     Attributes:
       params: dict of the fitted physical values at the best iterate.
-      full_params: the `ContactParams` they give.
+      full_params: the law's parameters they give.
       loss: the loss there.
       history: one dict per iteration: iteration, loss, params (dict), grad
         (dict, d loss / d value), grad_norm (in the optimiser's variables), seconds.
@@ -450,14 +439,18 @@ class FitResult:
 
 
 def _validate_guess(base, guess, transforms, to_params):
-    if not isinstance(base, ContactParams):
-        raise ValueError(f"base is a {type(base).__name__}; give the jaxrot.ContactParams holding the fixed fields.")
+    if not is_params(base):
+        raise ValueError(
+            f"base is a {type(base).__name__}; give the law's parameters (e.g. jaxrot.ContactParams) holding "
+            "the fixed fields."
+        )
+    fields = param_names(base)
     if not isinstance(guess, dict) or not guess:
         raise ValueError("guess must be a non-empty dict of the fitted fields and their starting values, e.g. {'mu': 0.4}.")
     for name, value in guess.items():
-        if to_params is replace_params and name not in FIELDS:
+        if to_params is replace_params and name not in fields:
             raise ValueError(
-                f"guess has '{name}', not a field of ContactParams {FIELDS}; to fit another "
+                f"guess has '{name}', not a field of {type(base).__name__} {fields}; to fit another "
                 "parametrisation (e.g. restitution) pass to_params=calibrate.restitution_params(...)."
             )
         v = np.asarray(value, dtype=float)
@@ -469,11 +462,11 @@ def _validate_guess(base, guess, transforms, to_params):
                 f"guess['{name}'] = {float(v)} is outside its physical range ({name} {t.domain}); "
                 f"start from a value {t.domain}."
             )
-    for name in FIELDS:
+    for name in fields:
         if name in guess:
             continue
         v = np.asarray(getattr(base, name), dtype=float)
-        if not np.all(np.isfinite(v)) or np.any(v < 0):
+        if not np.all(np.isfinite(v)) or (param_domain(base, name) != "any" and np.any(v < 0)):
             raise ValueError(f"base.{name} = {getattr(base, name)} must be finite and >= 0 (a fixed field).")
 
 
@@ -483,7 +476,7 @@ def _named(values):
 
 def fit(
     loss,
-    base: ContactParams,
+    base,
     guess: dict,
     *,
     transforms: Optional[dict] = None,
@@ -500,13 +493,16 @@ def fit(
     """Minimise `loss` over the fields in `guess`, the others fixed at `base`.
 
     Args:
-      loss: loss(params: ContactParams) -> scalar, or (scalar, aux) with
+      loss: loss(params) -> scalar, or (scalar, aux) with
         aux["error"] the rollout's error flags (as `mean_squared` returns).
-      base: `ContactParams` with the values of the fixed fields.
-      guess: dict field -> starting value, e.g. {"mu": 0.4, "gamma_t": 3.0}.
-      transforms: dict field -> `Transform`; default `log()` for k_n, gamma_n,
-        gamma_t and mu (values stay > 0), `sigmoid()` for restitution.
-      to_params: (values dict, base) -> ContactParams; default replaces fields.
+      base: the law's parameters (e.g. `ContactParams`) with the values of the
+        fixed fields.
+      guess: dict field -> starting value, e.g. {"mu": 0.4, "gamma_t": 3.0}:
+        any of the law's parameters by name.
+      transforms: dict field -> `Transform`; default by the parameter's domain
+        (`jaxrot.laws.param`): `log()` for those >= 0 or > 0 (values stay
+        > 0), `identity()` for any real; `sigmoid()` for restitution.
+      to_params: (values dict, base) -> the law's parameters; default replaces fields.
       optimizer: an optax `GradientTransformation`; default `optax.lbfgs()`
         (with its zoom line search: few parameters, a smooth loss). It gets the
         extra arguments value, grad, value_fn that L-BFGS needs.
@@ -527,7 +523,7 @@ def fit(
       ValueError for a guess outside its physical range; CalibrationError when
       the loss or a gradient is not finite, or a rollout raised an error flag.
     """
-    transforms = _transforms_for(guess, transforms)
+    transforms = _transforms_for(guess, transforms, base)
     _validate_guess(base, guess, transforms, to_params)
     if zero_gradient not in ("raise", "warn"):
         raise ValueError(f"zero_gradient = {zero_gradient!r}; choose 'raise' or 'warn'.")
@@ -681,7 +677,7 @@ def _check_zero_gradient(grad, values, mode):
         f"the loss does not depend on {', '.join(zero)} at the guess {values}: the gradient is exactly 0, so "
         f"{', '.join(zero)} cannot be identified from these observations (for mu: no contact slides, see "
         "calibrate.slip_statistics; for a damping: no contact at all). Fix it in `base` instead, change the "
-        "data set, or use a smooth law (jaxrot.smooth)."
+        "data set, or use a smooth law (jaxrot.laws.SmoothSpringDashpotHaffWerner)."
     )
     if mode == "raise":
         raise ValueError(message)
@@ -734,20 +730,16 @@ def gauss_newton_uncertainty(residuals, result: FitResult, noise=None):
 # ---- diagnostics ----------------------------------------------------------------------
 
 
-def _law_normal(scene, c, params):
-    clamp = bool(getattr(scene.law, "clamp_normal", False))
-    f_n = params.k_n * c.overlap - params.gamma_n * c.normal_velocity()
-    return jnp.maximum(f_n, 0.0) if clamp else f_n
-
-
-def slip_statistics(scene, trajectory, params: ContactParams):
+def slip_statistics(scene, trajectory, params):
     """Fraction of contact-steps that slide versus stick in a recorded run.
 
     A contact-step is one contact (sphere-sphere pair, counted once, or
-    sphere-wall) at one recorded frame. It slides when gamma_t |v_s| > mu |F_n|
-    (the Coulomb branch, where the force depends on mu) and sticks otherwise
-    (the viscous branch, where d F / d mu = 0). mu is identifiable only from
-    data with sliding contact-steps; gamma_t only from sticking ones.
+    sphere-wall) at one recorded frame. Which contacts slide the law says
+    (`law.sliding`); for the lecture's law a contact slides when
+    gamma_t |v_s| > mu |F_n| (the Coulomb branch, where the force depends on
+    mu) and sticks otherwise (the viscous branch, where d F / d mu = 0). mu is
+    identifiable only from data with sliding contact-steps; gamma_t only from
+    sticking ones. The contacts are taken as new (the law's initial history).
 
     The law saw the half-step velocities v(t) - dt/2 F(t)/m (and likewise
     omega), reconstructed here from each frame's force and torque (exact for
@@ -774,9 +766,7 @@ def slip_statistics(scene, trajectory, params: ContactParams):
     normals = jnp.asarray(scene.wall_normals, dtype)
 
     def counts(c, upper):
-        slip = safe_norm(c.surface_velocity())
-        f_n = _law_normal(scene, c, p)
-        sliding = c.mask & (p.gamma_t * slip > p.mu * jnp.abs(f_n)) & upper
+        sliding = scene.law.sliding(c, p, scene.law.init_history(c.mask.shape, dtype)) & c.mask & upper
         return jnp.sum(c.mask & upper), jnp.sum(sliding)
 
     @jax.jit
@@ -784,9 +774,9 @@ def slip_statistics(scene, trajectory, params: ContactParams):
         v_seen = v - 0.5 * scene.dt * force / mass
         w_seen = omega - 0.5 * scene.dt * torque / inertia
         d, offset = pair_offsets_now(x, idx, scene.box)
-        pairs = pair_contacts(d, v_seen, w_seen, radius, idx, offset, scene.contact_arm)
+        pairs = pair_contacts(d, v_seen, w_seen, radius, idx, offset, scene.contact_arm, mass[:, 0])
         upper = idx > jnp.arange(n)[:, None]  # each pair once
-        walls = wall_contacts(x, v_seen, w_seen, radius, points, normals, scene.contact_arm)
+        walls = wall_contacts(x, v_seen, w_seen, radius, points, normals, scene.contact_arm, mass=mass[:, 0])
         return counts(pairs, upper) + counts(walls, jnp.ones(walls.mask.shape, bool))
 
     totals = np.zeros(4, dtype=np.int64)

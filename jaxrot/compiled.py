@@ -42,7 +42,7 @@ from jax.extend.core import Primitive
 from jax.interpreters import ad, batching, mlir
 
 from jaxrot import errors
-from jaxrot.state import ContactParams
+from jaxrot.laws.lecture import ContactParams
 
 
 SOURCE = pathlib.Path(__file__).with_name("pair_forces.cc")

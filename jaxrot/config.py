@@ -30,7 +30,8 @@ A complete file (every table but [spheres], [contact] and [time] is optional)::
     point = [0.0, 0.0, 0.0]
     normal = [0.0, -0.3, 1.0]       # pointing to the spheres' side
 
-    [contact]                       # restitution + contact_time (lightest pair) ...
+    [contact]                       # law = "lecture" (default; jaxrot.laws.REGISTRY) and its parameters:
+                                    # restitution + contact_time (lightest pair) ...
     restitution = 0.5
     contact_time = 0.01
     # k_n = 1e5                     # ... or the spring and dashpot themselves
@@ -58,13 +59,15 @@ A complete file (every table but [spheres], [contact] and [time] is optional)::
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 import pathlib
 import tomllib
 from typing import Annotated, Literal, Optional, Union
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, field_validator, model_validator
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 
@@ -133,25 +136,20 @@ class PlaneSpec(_Strict):
         return n
 
 
-class Contact(_Strict):
-    restitution: Optional[float] = Field(None, gt=0, le=1, description="coefficient of restitution in (0, 1]")
-    contact_time: Optional[float] = Field(None, gt=0, description="contact duration of the lightest pair > 0")
-    k_n: Optional[float] = Field(None, gt=0, description="normal spring constant > 0")
-    gamma_n: Optional[float] = Field(None, ge=0, description="normal damping >= 0")
-    gamma_t: float = Field(0.0, ge=0, description="tangential damping >= 0")
-    mu: float = Field(0.0, ge=0, description="friction coefficient >= 0")
+_CONSTRAINTS = {">= 0": dict(ge=0), "> 0": dict(gt=0), "in (0, 1]": dict(gt=0, le=1), "any": {}}
 
-    @model_validator(mode="after")
-    def _one_law(self):
-        by_e = self.restitution is not None or self.contact_time is not None
-        by_k = self.k_n is not None or self.gamma_n is not None
-        if by_e == by_k:
-            raise ValueError("give either restitution and contact_time, or k_n (and gamma_n), not both")
-        if by_e and (self.restitution is None or self.contact_time is None):
-            raise ValueError("restitution and contact_time go together; give both")
-        if by_k and self.k_n is None:
-            raise ValueError("gamma_n needs k_n")
-        return self
+
+@functools.cache
+def contact_model(law_name):
+    """The [contact] table of a scene file for the law registered as `law_name`: `law` and the law's keys
+    (`ContactLaw.table_keys`), each with its range."""
+    from jaxrot import laws
+
+    fields = {"law": (Literal[tuple(laws.REGISTRY)], Field("lecture", description=f"one of {sorted(laws.REGISTRY)}"))}
+    for name, (domain, default, doc) in laws.REGISTRY[law_name].table_keys().items():
+        kind = float if default is not None else Optional[float]
+        fields[name] = (kind, Field(default, description=doc, **_CONSTRAINTS[domain]))
+    return create_model(f"Contact_{law_name}", __base__=_Strict, **fields)
 
 
 class Time(_Strict):
@@ -201,7 +199,10 @@ class SceneConfig(_Strict):
     spheres: Spheres = Field(description="a [spheres] table: count, radius, density, or file")
     box: Optional[Box] = None
     planes: list[PlaneSpec] = []
-    contact: Contact = Field(description="a [contact] table: restitution and contact_time, or k_n")
+    contact: contact_model("lecture") = Field(
+        description="a [contact] table: law (default lecture) and its parameters, for the lecture's law restitution "
+        "and contact_time, or k_n"
+    )
     time: Time = Field(description="a [time] table: dt or dt_fraction, and steps")
     physics: Physics = Physics()
     output: Output = Output()
@@ -236,8 +237,9 @@ class CalibrationConfig(_Strict):
     observed: str = Field(description="path of a trajectory folder written by jaxrot run")
     fields: list[Literal["x", "v", "omega", "q"]] = Field(["x"], min_length=1)
     max_iter: int = Field(50, gt=0, le=10000, description="a whole number from 1 to 10000")
-    guess: dict[Literal["k_n", "gamma_n", "gamma_t", "mu"], Annotated[float, Field(gt=0)]] = Field(
-        description="a [guess] table of k_n, gamma_n, gamma_t or mu, each > 0", min_length=1
+    guess: dict[str, Annotated[float, Field(gt=0)]] = Field(
+        description="a [guess] table of the law's parameters (e.g. k_n, gamma_n, gamma_t or mu), each > 0",
+        min_length=1,
     )
 
 
@@ -351,9 +353,30 @@ def load(path, model=None):
     return validate(raw, path, model)
 
 
+@functools.cache
+def _scene_model(law_name):
+    """SceneConfig with the [contact] table of the law registered as `law_name`."""
+    if law_name == "lecture":
+        return SceneConfig
+    return create_model(
+        "SceneConfig", __base__=SceneConfig, contact=(contact_model(law_name), SceneConfig.model_fields["contact"])
+    )
+
+
 def validate(raw: dict, path="<scene>", model=None):
-    """Validate a parsed TOML dict against `model` (default `SceneConfig`); raises `ConfigError`."""
-    model = model or SceneConfig
+    """Validate a parsed TOML dict against `model` (default `SceneConfig`, with the [contact] table of the law
+    it names); raises `ConfigError`."""
+    from jaxrot import laws
+
+    if model is None:
+        contact = raw.get("contact") if isinstance(raw, dict) else None
+        name = contact.get("law", "lecture") if isinstance(contact, dict) else "lecture"
+        if name not in laws.REGISTRY:
+            raise ConfigError(
+                f"{path}: 'contact.law' = {name!r} is not a registered contact law; choose one of "
+                f"{sorted(laws.REGISTRY)}."
+            )
+        model = _scene_model(name)
     try:
         return model.model_validate(raw)
     except ValidationError as e:
@@ -363,11 +386,20 @@ def validate(raw: dict, path="<scene>", model=None):
 def load_calibration(path) -> CalibrationConfig:
     """Read and validate a calibration file, and the scene file it names."""
     path = pathlib.Path(path)
+    from jaxrot import laws
+
     job = load(path, CalibrationConfig)
     scene = path.parent / job.scene
     if not scene.exists():
         raise ConfigError(f"{path}: 'scene' = {job.scene!r}: {scene} does not exist; give the path of a scene file.")
-    load(scene)
+    config = load(scene)
+    names = laws.param_names(laws.REGISTRY[config.contact.law].Params)
+    for key in job.guess:
+        if key not in names:
+            raise ConfigError(
+                f"{path}: unknown key 'guess.{key}' in [guess]; allowed keys: {', '.join(names)} (the parameters "
+                f"of the scene's law {config.contact.law!r})"
+            )
     return job
 
 
@@ -463,7 +495,7 @@ def build(config: SceneConfig, base_dir=".", path="<scene>"):
 
 def _build(config, base_dir):
     import jaxrot
-    from jaxrot.state import contact_duration
+    import jaxrot.laws
 
     rng = np.random.default_rng(config.seed)
     sp = config.spheres
@@ -494,13 +526,24 @@ def _build(config, base_dir):
         walls += [w for k, w in enumerate(box_walls) if not (config.box.open_top and k == 5)]
     walls += [jaxrot.Plane(p.point, p.normal) for p in config.planes]
 
-    c = config.contact
-    light = np.sort(mass)
-    if c.restitution is not None:
-        mass_j = light[1] if light.size > 1 else math.inf
-        params = jaxrot.params_from_restitution(c.restitution, c.contact_time, light[0], mass_j, c.gamma_t, c.mu)
-    else:
-        params = jaxrot.ContactParams(k_n=c.k_n, gamma_n=c.gamma_n or 0.0, gamma_t=c.gamma_t, mu=c.mu)
+    table = config.contact.model_dump()
+    name = table.pop("law")
+    # the [physics] switches that are the law's options (fields of its dataclass)
+    has = {f.name for f in dataclasses.fields(jaxrot.laws.REGISTRY[name])}
+    options = {}
+    for key, value, default in (("friction", config.physics.friction, True),
+                                ("clamp_normal", config.physics.clamp_normal, False)):
+        if key in has:
+            options[key] = value
+        elif value != default:
+            raise ValueError(f"'physics.{key}' = {str(value).lower()}: the law {name!r} has no such switch; remove it")
+    law = jaxrot.laws.get(name, **options)
+    order = np.argsort(mass, kind="stable")
+    light, light_radius = mass[order], radius[order]
+    try:
+        params = law.params_from_table(table, light[0], light[1] if light.size > 1 else math.inf)
+    except ValueError as e:
+        raise ValueError(f"'contact': {e}") from None
 
     t = config.time
     if t.dt is not None:
@@ -508,17 +551,16 @@ def _build(config, base_dir):
     else:
         durations = []
         if light.size > 1:
-            durations.append(float(contact_duration(params, light[0], light[1])))
+            durations.append(float(law.contact_duration(params, light[0], light[1], light_radius[0], light_radius[1])))
         if walls:
-            durations.append(float(contact_duration(params, light[0])))
+            durations.append(float(law.contact_duration(params, light[0], math.inf, light_radius[0], None)))
         if not durations:
             raise ValueError("'time.dt_fraction': a single sphere without walls has no contact; give time.dt")
         dt = t.dt_fraction * min(durations)
     orientation = None if config.physics.orientation == "none" else config.physics.orientation
     scene = jaxrot.Scene(
         radius, mass, box=config.periodic, walls=walls,
-        gravity=config.gravity, dt=dt,
-        friction=config.physics.friction, clamp_normal=config.physics.clamp_normal, orientation=orientation,
+        gravity=config.gravity, dt=dt, law=law, orientation=orientation,
         damping_velocity=config.physics.damping_velocity, pair_kernel=config.physics.pair_kernel,
     )
     scene.check_params(params)

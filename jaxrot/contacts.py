@@ -55,6 +55,9 @@ class Contacts:
       arm: S, lever arm from the centre of i to where F_t acts (R_i, the lecture's).
       size: S, the smaller radius of the pair, the scale for overlap checks.
       mask: S, bool, True where the candidate is a real contact (overlap > 0).
+      radius_eff: S, R_i R_j / (R_i + R_j) (R_i for a wall), for laws that need it (Hertz).
+      mass_eff: S, m_i m_j / (m_i + m_j) (m_i for a wall), or None where the
+        masses were not given; for laws whose damping scales with it (LAMMPS').
     """
 
     normal: jax.Array
@@ -64,6 +67,8 @@ class Contacts:
     arm: jax.Array
     size: jax.Array
     mask: jax.Array
+    radius_eff: jax.Array = None
+    mass_eff: jax.Array = None
 
     def surface_velocity(self):
         """v_ij - x_hat (x_hat . v_ij) + x_hat x (R_i omega_i + R_j omega_j), a Vec3."""
@@ -98,7 +103,7 @@ def displacements(x, x_lo, reference, box):
     return d if x_lo is None else d + jax.lax.stop_gradient(x_lo)
 
 
-def pair_contacts(d, v, omega, radius, idx, offset, arm="radius") -> Contacts:
+def pair_contacts(d, v, omega, radius, idx, offset, arm="radius", mass=None) -> Contacts:
     """Sphere-sphere candidates from a dense neighbour index (N, K); N marks an empty slot.
 
     Args:
@@ -114,6 +119,7 @@ def pair_contacts(d, v, omega, radius, idx, offset, arm="radius") -> Contacts:
         torque (the lecture); "contact_point" takes R_i - overlap/2 and
         R_j - overlap/2, the distances to a contact point between the centres,
         whose arms add up to |x_ij| so that total angular momentum is conserved.
+      mass: (N,) or None: the masses, for `Contacts.mass_eff`.
     """
     n = d.shape[0]
     valid = idx < n
@@ -128,6 +134,8 @@ def pair_contacts(d, v, omega, radius, idx, offset, arm="radius") -> Contacts:
     r_j = radius[j]
     overlap = r_i + r_j - r
     size = jnp.minimum(r_i, r_j)
+    radius_eff = r_i * r_j / (r_i + r_j)
+    mass_eff = None if mass is None else mass[:, None] * mass[j] / (mass[:, None] + mass[j])
     if arm == "contact_point":
         r_i, r_j = r_i - 0.5 * overlap, r_j - 0.5 * overlap
     return Contacts(
@@ -138,6 +146,8 @@ def pair_contacts(d, v, omega, radius, idx, offset, arm="radius") -> Contacts:
         arm=jnp.broadcast_to(r_i, overlap.shape),
         size=size,
         mask=valid & (overlap > 0),
+        radius_eff=radius_eff,
+        mass_eff=mass_eff,
     )
 
 
@@ -150,7 +160,7 @@ def pair_offsets_now(x, idx, box=None):
     return jnp.zeros_like(x), offset
 
 
-def wall_contacts(x, v, omega, radius, points, normals, arm="radius", x_lo=None) -> Contacts:
+def wall_contacts(x, v, omega, radius, points, normals, arm="radius", x_lo=None, mass=None) -> Contacts:
     """Sphere-plane candidates, (N, W); a wall is infinitely heavy and does not rotate.
 
     Args:
@@ -159,6 +169,7 @@ def wall_contacts(x, v, omega, radius, points, normals, arm="radius", x_lo=None)
       points, normals: (W, 3) a point on each plane and its unit normal.
       arm: "radius" (R_i) or "contact_point" (R_i - overlap, the distance to the plane).
       x_lo: (N, 3) or None, the low part of the positions (`State.x_lo`).
+      mass: (N,) or None: the masses, for `Contacts.mass_eff`.
     """
     # (x - p) . n: the difference first, exact near a plane far from the origin
     distance = sum((x[:, k, None] - points[None, :, k]) * normals[None, :, k] for k in range(3))  # (N, W)
@@ -176,6 +187,8 @@ def wall_contacts(x, v, omega, radius, points, normals, arm="radius", x_lo=None)
         arm=lever,
         size=size,
         mask=overlap > 0,
+        radius_eff=size,
+        mass_eff=None if mass is None else jnp.broadcast_to(mass[:, None], distance.shape),
     )
 
 
@@ -195,6 +208,8 @@ def remap_pair_history(history, old_idx, new_idx):
       The pytree with arrays (N, K_new, ...).
     """
     n = old_idx.shape[0]
+    if old_idx.shape[1] == 0:  # no slots before: every partner is new
+        return jax.tree_util.tree_map(lambda h: jnp.zeros(new_idx.shape + h.shape[2:], h.dtype), history)
     same = (new_idx[:, :, None] == old_idx[:, None, :]) & (new_idx[:, :, None] < n)  # (N, K_new, K_old)
     found = jnp.any(same, axis=-1)
     source = jnp.argmax(same, axis=-1)

@@ -30,16 +30,15 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxrot import errors
+from jaxrot import cache, errors
 from jaxrot import neighbors as nlist
 from jaxrot.errors import SimulationError
 from jaxrot.simulate import (
     Trajectory, _check_count, _check_every, _chunk, _more_head_room, _remap_history,
     _guarded_step, over_frames, warn_flags,
 )
-from jaxrot.state import ContactParams, State
-
-PARAM_NAMES = ("k_n", "gamma_n", "gamma_t", "mu")
+from jaxrot.laws.base import is_params, param_names
+from jaxrot.state import State
 
 
 class EnsembleError(SimulationError):
@@ -102,8 +101,10 @@ def _lists_at(scene, x, capacity, cell_capacity):
     return jax.vmap(lambda xm: nlist.rebuild_now(scene, template, xm))(jnp.asarray(x))
 
 
-def _with_neighbors(states, neighbors):
-    history = jax.vmap(_remap_history)(states.history, states.neighbors.idx, neighbors.idx)
+def _with_neighbors(scene, states, neighbors):
+    history = jax.vmap(lambda h, old, new: _remap_history(scene, h, old, new))(
+        states.history, states.neighbors.idx, neighbors.idx
+    )
     return states.replace(neighbors=neighbors, history=history)
 
 
@@ -129,7 +130,7 @@ def stack_states(scene, states, extra_capacity=0):
     members = [
         s.replace(
             neighbors=None,
-            history=_remap_history(s.history, s.neighbors.idx, neighbors.idx[i]),
+            history=_remap_history(scene, s.history, s.neighbors.idx, neighbors.idx[i]),
         )
         for i, s in enumerate(states)
     ]
@@ -144,14 +145,17 @@ def _batch_size(states, params):
     """B, from the batched sides, after checking that they agree."""
     if not isinstance(states, State):
         raise ValueError(f"states is a {type(states).__name__}; give a State (scene.init) or ensemble.stack_states(...).")
-    if not isinstance(params, ContactParams):
-        raise ValueError(f"params is a {type(params).__name__}; give jaxrot.ContactParams(k_n=..., ...).")
+    if not is_params(params):
+        raise ValueError(
+            f"params is a {type(params).__name__}; give the scene's law's parameters, e.g. "
+            "jaxrot.ContactParams(k_n=...)."
+        )
     sizes = {}
     if states.x.ndim == 3:
         sizes["states"] = states.x.shape[0]
     elif states.x.ndim != 2:
         raise ValueError(f"states.x has shape {states.x.shape}; give (N, 3) for one state or (B, N, 3) for B members.")
-    for name in PARAM_NAMES:
+    for name in param_names(params):
         shape = jnp.shape(getattr(params, name))
         if len(shape) == 1:
             sizes[f"params.{name}"] = shape[0]
@@ -253,12 +257,12 @@ def _scan(scene, states, params, n_frames, every, record, group_size):
     return jax.tree_util.tree_map(lambda a: a.reshape((b,) + a.shape[2:]), (states, frames))
 
 
-def rollout(scene, states: State, params: ContactParams, n_steps: int, record_every=None, group_size=None):
+def rollout(scene, states: State, params, n_steps: int, record_every=None, group_size=None):
     """`n_steps` steps of every member as `lax.scan`s: pure, jit-able, differentiable.
 
     Args:
       states: a batched State (B members, `stack_states`) or one State shared by all.
-      params: ContactParams with (B,) leaves, scalars, or a mix.
+      params with (B,) leaves, scalars, or a mix.
       record_every: if given, also return a `Trajectory` with leaves (B, F, ...),
         every `record_every`-th state of each member.
       group_size: members stepped together (vmapped); groups run one after
@@ -307,9 +311,8 @@ def _batch_mesh(states):
 def _compiled_scan(scene, n_frames, every, group_size, mesh=None):
     """The jitted scan of `run`; with a mesh, each device runs its own members (`shard_map`):
     the members are independent, so the devices never wait for each other within a chunk."""
-    key = ("ensemble_scan", n_frames, every, group_size, mesh)
-    if key not in scene._compiled:
-        scan = lambda s, p: _scan(scene, s, p, n_frames, every, True, group_size)  # noqa: E731
+    def make():
+        scan = cache.bind(_scan, scene, n_frames=n_frames, every=every, record=True, group_size=group_size)
         if mesh is not None:
             batch = PartitionSpec("batch")
             # check_vma=False: loop carries start as constants shared by the devices and
@@ -317,8 +320,9 @@ def _compiled_scan(scene, n_frames, every, group_size, mesh=None):
             scan = jax.shard_map(
                 scan, mesh=mesh, in_specs=(batch, batch), out_specs=(batch, batch), check_vma=False
             )
-        scene._compiled[key] = jax.jit(scan)
-    return scene._compiled[key]
+        return jax.jit(scan)
+
+    return cache.per_scene(scene, ("ensemble_scan", n_frames, every, group_size, mesh), make)
 
 
 def _check_members(scene, states, params):
@@ -351,11 +355,11 @@ def _grow(states, scene, extra_capacity, cells=True):
     sharding = states.x.sharding
     if isinstance(sharding, NamedSharding):  # keep the members on their devices
         neighbors = jax.device_put(neighbors, NamedSharding(sharding.mesh, PartitionSpec(sharding.spec[0])))
-    return _with_neighbors(states, neighbors)
+    return _with_neighbors(scene, states, neighbors)
 
 
 def run(
-    scene, states: State, params: ContactParams, n_steps: int, record_every=None, chunk_steps: int = 1000,
+    scene, states: State, params, n_steps: int, record_every=None, chunk_steps: int = 1000,
     group_size=None,
 ):
     """Advance every member by `n_steps`, safely; the ensemble version of `jaxrot.run`.
@@ -423,7 +427,7 @@ def _concatenate_frames(parts):
 # ---- devices ------------------------------------------------------------------
 
 
-def shard(states: State, params: ContactParams, devices=None):
+def shard(states: State, params, devices=None):
     """(states, params) with the member axis split over `devices` (default: all, on every host).
 
     The devices form a 1-D `Mesh` with axis "batch"; every leaf is placed with

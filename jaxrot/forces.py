@@ -58,7 +58,7 @@ def _block_sums(scene, block, force, f_t):
     return _sum_over_candidates(block.mask, force), torque, overlap_flags(scene, block)
 
 
-def pair_sums(scene, d, v, omega, idx, offset, params, history=(), blocks=True):
+def pair_sums(scene, d, v, omega, idx, offset, params, history=(), blocks=True, dt=None):
     """Force and torque (N, 3) on each sphere from its pairs, the overlap flags, and the pair history.
 
     Pure JAX, the law's `block` on blocks of slot columns (module docstring) of
@@ -66,10 +66,13 @@ def pair_sums(scene, d, v, omega, idx, offset, params, history=(), blocks=True):
     is skipped. d (N, 3), offset (3, N, K): the displacements since the list
     was built and the pair offsets then (`jaxrot.contacts.pair_contacts`).
     history: the law's pair history, leaves (N, K, ...); blocks: False
-    evaluates all K slots at once, without the skipping conds.
+    evaluates all K slots at once, without the skipping conds; dt: the step
+    the history advances by (default scene.dt).
     """
+    dt = scene.dt if dt is None else dt
     n, width = idx.shape
     radius = jnp.asarray(scene.radius, d.dtype)
+    mass = jnp.asarray(scene.mass, d.dtype)
     law = scene.law
     carry = (jnp.zeros_like(d), jnp.zeros_like(d), jnp.int32(0)), history
     if blocks and n >= PAIR_BLOCKS_FROM:
@@ -80,8 +83,11 @@ def pair_sums(scene, d, v, omega, idx, offset, params, history=(), blocks=True):
 
         def add(carry, k0=k0, k1=k1):
             (force, torque, flags), hist = carry
-            block = contacts.pair_contacts(d, v, omega, radius, idx[:, k0:k1], offset[:, :, k0:k1], scene.contact_arm)
-            f, f_t, h = law.block(block, params, jax.tree_util.tree_map(lambda a: a[:, k0:k1], hist))
+            block = contacts.pair_contacts(
+                d, v, omega, radius, idx[:, k0:k1], offset[:, :, k0:k1], scene.contact_arm, mass
+            )
+            f, f_t, h = law.block(block, params, jax.tree_util.tree_map(lambda a: a[:, k0:k1], hist), dt)
+            h = law.forget(h, block.mask)
             f, t, block_flags = _block_sums(scene, block, f, f_t)
             hist = jax.tree_util.tree_map(lambda a, b: a.at[:, k0:k1].set(b), hist, h)
             return (force + f, torque if t is None else torque + t, flags | block_flags), hist
@@ -106,7 +112,7 @@ def lecture_pair_sums(scene, d, v, omega, idx, offset, params):
     return pair_sums(scene, d, v, omega, idx, offset, params, blocks=False)[:3]
 
 
-def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None):
+def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None, dt=None):
     """Force and torque on every sphere at positions x, with the velocities the damping sees.
 
     Args:
@@ -114,8 +120,10 @@ def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None):
       x, v, omega: (N, 3).
       neighbors: jax-md dense neighbour list valid for x.
       history: the law's per-contact state, (pair history, wall history).
-      params: `ContactParams` in the dtype of x, or None for gravity alone.
+      params: the law's parameters (`scene.law.Params`) in the dtype of x, or None for gravity alone.
       x_lo: the positions' low parts (`State.x_lo`), or None.
+      dt: the step the law's history advances by: scene.dt (None), or 0 for
+        the forces of a state at its start (`Scene.init`), as LAMMPS' setup.
     Returns:
       force (N, 3), torque (N, 3), the law's new history, and the overlap
       guard's bits (`overlap_flags`).
@@ -133,15 +141,16 @@ def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None):
     radius = jnp.asarray(scene.radius, dtype)
     walls = contacts.wall_contacts(
         x, v, omega, radius,
-        jnp.asarray(scene.wall_points, dtype), jnp.asarray(scene.wall_normals, dtype), scene.contact_arm, x_lo,
+        jnp.asarray(scene.wall_points, dtype), jnp.asarray(scene.wall_normals, dtype), scene.contact_arm, x_lo, mass,
     )
-    wall_force, wall_f_t, wall_history = scene.law.block(walls, params, wall_history)
+    wall_force, wall_f_t, wall_history = scene.law.block(walls, params, wall_history, scene.dt if dt is None else dt)
+    wall_history = scene.law.forget(wall_history, walls.mask)
     wall = _block_sums(scene, walls, wall_force, wall_f_t)
     d = contacts.displacements(x, x_lo, neighbors.reference_position, scene.box)
     if scene.pair_kernel == "cpu":  # the pairs by the compiled kernel (the lecture's law, history-free)
         pair = compiled.pair_sums(lecture_pair_sums, scene, d, v, omega, neighbors.idx, neighbors.offset, params)
     else:
-        *pair, pair_history = pair_sums(scene, d, v, omega, neighbors.idx, neighbors.offset, params, pair_history)
+        *pair, pair_history = pair_sums(scene, d, v, omega, neighbors.idx, neighbors.offset, params, pair_history, dt=dt)
 
     force = force + pair[0] + wall[0]
     for block_torque in (pair[1], wall[1]):

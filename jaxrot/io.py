@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrot import neighbors as nlist
+from jaxrot.laws.base import param_names
 
 CHECKPOINT_VERSION = 2
 _UMASK = os.umask(0o022)
@@ -278,7 +279,8 @@ def scene_fingerprint(scene, dtype) -> str:
 
 
 def _params_array(params):
-    return np.array([np.asarray(getattr(params, k), float) for k in ("k_n", "gamma_n", "gamma_t", "mu")])
+    """The law's parameters as one float array, in the order of their names (`jaxrot.laws.param_names`)."""
+    return np.concatenate([np.ravel(np.asarray(getattr(params, k), float)) for k in param_names(params)])
 
 
 def _cells_per_side(neighbors):
@@ -320,6 +322,7 @@ def save_checkpoint(path, scene, state, params=None, **metadata):
         arrays[f"history_{k}"] = leaf
     if params is not None:
         arrays["params"] = _params_array(params)
+        arrays["param_names"] = np.array(param_names(params))
     for key, value in metadata.items():
         arrays[f"meta_{key}"] = np.asarray(value)
     arrays = {k: np.asarray(v) for k, v in arrays.items()}
@@ -399,8 +402,9 @@ def _restore(path, scene, params, z):
             "written for, or start afresh without --resume."
         )
     if params is not None and "params" in z and not np.array_equal(z["params"], _params_array(params)):
+        names = tuple(z["param_names"].tolist()) if "param_names" in z else param_names(params)
         raise CheckpointError(
-            f"{path} was written with contact parameters (k_n, gamma_n, gamma_t, mu) = {z['params'].tolist()}, "
+            f"{path} was written with contact parameters {names} = {z['params'].tolist()}, "
             f"the scene now gives {_params_array(params).tolist()}; resume with the parameters it was written with."
         )
 
@@ -427,7 +431,7 @@ def _restore(path, scene, params, z):
             f"for this scene (got {list(nb.idx.shape)}, {_cells_per_side(nb).tolist()})."
         )
 
-    from jaxrot.scene import initial_history
+    from jaxrot.initial import initial_history
 
     template = initial_history(scene, nb.idx.shape, x.dtype)
     leaves, treedef = jax.tree_util.tree_flatten(template)

@@ -32,9 +32,9 @@ stays a decision per member under `jax.vmap` (`jaxrot.batching.per_member`).
 """
 
 import dataclasses
+import functools
 import math
 import warnings
-import weakref
 
 import jax
 import jax.numpy as jnp
@@ -42,7 +42,7 @@ import numpy as np
 from jax_md import dataclasses as jax_md_dataclasses
 from jax_md import partition
 
-from jaxrot import batching
+from jaxrot import batching, cache
 from jaxrot.contacts import minimum_image, pair_offsets_now
 
 # the rebuild gathers the cells' slots CELL_BLOCK layers at a time (layer k: every cell's k-th
@@ -203,7 +203,6 @@ class CellGrid:
         return c[..., 0] + per_side[0] * (c[..., 1] + per_side[1] * c[..., 2])
 
 
-_STATIC = weakref.WeakKeyDictionary()  # scene -> {domain key: (CellGrid or None, update_fn)}
 
 
 def domain(scene, x):
@@ -221,20 +220,19 @@ def _static(scene, x):
     that the lists of one scene share them (and their compiled code). A domain under three
     cells across on some axis has no grid: every sphere is a candidate."""
     dom = domain(scene, x)
-    key = tuple(np.round(dom, 12))
-    table = _STATIC.setdefault(scene, {})
-    if key not in table:
+    key = ("neighbors_static", tuple(np.round(dom, 12)))
+
+    def make():
         reach = scene.cutoff + scene.skin
         per_side = np.floor(dom / reach).astype(int)
         grid = CellGrid(tuple(int(p) for p in per_side), tuple(float(d) for d in dom / per_side))
         if np.any(per_side < 3):
             grid = None
+        # jax-md's NeighborList.update, with this policy (the scene held weakly: this lives in its cache)
+        update_fn = cache.bind(lambda s, position, neighbors, **unused: update(s, neighbors, position), scene)
+        return grid, update_fn
 
-        def update_fn(position, neighbors, **unused):  # jax-md's NeighborList.update, with this policy
-            return update(scene, neighbors, position)
-
-        table[key] = (grid, update_fn)
-    return table[key]
+    return cache.per_scene(scene, key, make)
 
 
 # ---- allocation ------------------------------------------------------------------
@@ -408,28 +406,35 @@ def cells_overflowed(neighbors):
 
 def needs_rebuild(scene, neighbors, x):
     """True (a bool scalar) when a sphere has moved more than skin/2 since the list was built."""
-    d = minimum_image(x - neighbors.reference_position, scene.box)
-    return jnp.max(jnp.sum(d * d, axis=-1)) > (0.5 * scene.skin) ** 2
+    return _moved_too_far(scene.box, scene.skin, neighbors, x)
+
+
+def _moved_too_far(box, skin, neighbors, x):
+    d = minimum_image(x - neighbors.reference_position, box)
+    return jnp.max(jnp.sum(d * d, axis=-1)) > (0.5 * skin) ** 2
 
 
 def _updater(scene):
-    """update(neighbors, x) for `scene`: rebuild if needed, one decision per member under vmap."""
-    reach = scene.cutoff + scene.skin
+    """update(neighbors, x) for `scene`: rebuild if needed, one decision per member under vmap.
+
+    It keeps only the scene's geometry (not the scene: it lives in the scene's cache)."""
+    box, skin, reach = scene.box, scene.skin, scene.cutoff + scene.skin
+    needs_rebuild = functools.partial(_moved_too_far, box, skin)
 
     def rebuilt(neighbors, x):
         """The list rebuilt at x; if it no longer fits, the list as it was with the overflow flagged:
         the step that needed it is then flagged fatal, and the state it freezes at keeps a list
         that is complete for its positions."""
-        new = rebuild(neighbors, x, scene.box, reach)
+        new = rebuild(neighbors, x, box, reach)
         fits = ~new.did_buffer_overflow
         keep = jax.tree_util.tree_map(lambda a, b: jnp.where(fits, a, b), new, neighbors)
         return dataclasses.replace(keep, error=new.error)
 
     def one(neighbors, x):
-        return jax.lax.cond(needs_rebuild(scene, neighbors, x), lambda: rebuilt(neighbors, x), lambda: neighbors)
+        return jax.lax.cond(needs_rebuild(neighbors, x), lambda: rebuilt(neighbors, x), lambda: neighbors)
 
     def batched(neighbors, x):  # off the CPU: rebuild all members when any needs it, keep the others' lists
-        need = jax.vmap(lambda nb, xm: needs_rebuild(scene, nb, xm))(neighbors, x)
+        need = jax.vmap(needs_rebuild)(neighbors, x)
 
         def rebuild_needy():
             new = jax.vmap(rebuilt)(neighbors, x)
@@ -438,11 +443,7 @@ def _updater(scene):
 
         return jax.lax.cond(jnp.any(need), rebuild_needy, lambda: neighbors)
 
-    return batching.per_member(one, batched, needed=lambda nb, x: needs_rebuild(scene, nb, x),
-                               unchanged=lambda nb, x: nb)
-
-
-_UPDATERS = weakref.WeakKeyDictionary()
+    return batching.per_member(one, batched, needed=needs_rebuild, unchanged=lambda nb, x: nb)
 
 
 def update(scene, neighbors, x):
@@ -456,9 +457,8 @@ def update(scene, neighbors, x):
     nothing that reaches it may carry one, also when a user differentiates
     with respect to a whole `State`.
     """
-    if scene not in _UPDATERS:
-        _UPDATERS[scene] = _updater(scene)
-    return _UPDATERS[scene](jax.tree_util.tree_map(jax.lax.stop_gradient, neighbors), jax.lax.stop_gradient(x))
+    updater = cache.per_scene(scene, "neighbors_update", lambda: _updater(scene))
+    return updater(jax.tree_util.tree_map(jax.lax.stop_gradient, neighbors), jax.lax.stop_gradient(x))
 
 
 def rebuild_now(scene, neighbors, x):

@@ -3,14 +3,15 @@
 import jax.numpy as jnp
 
 from jaxrot import contacts
-from jaxrot.state import ContactParams, State
+from jaxrot.state import State
 
 
-def energy(scene, state: State, params: ContactParams = None):
+def energy(scene, state: State, params=None):
     """Energy budget of a state, a dict of scalars.
 
     kinetic: sum 1/2 m v^2; rotational: sum 1/2 I omega^2; gravitational:
-    -sum m g . x (zero without gravity); elastic: 1/2 k_n overlap^2 summed over
+    -sum m g . x (zero without gravity); elastic: the law's stored energy
+    (`law.elastic_energy`, 1/2 k_n overlap^2 for the lecture's) summed over
     sphere-sphere contacts (each once) and sphere-wall contacts (needs params);
     total: their sum. Damping and friction only remove energy, so in a closed
     scene the total falls by what they dissipated.
@@ -30,12 +31,14 @@ def energy(scene, state: State, params: ContactParams = None):
         pairs = _pairs(scene, state)
         walls = contacts.wall_contacts(
             state.x, state.v, state.omega, radius,
-            jnp.asarray(scene.wall_points, dtype), jnp.asarray(scene.wall_normals, dtype), x_lo=state.x_lo,
+            jnp.asarray(scene.wall_points, dtype), jnp.asarray(scene.wall_normals, dtype), scene.contact_arm,
+            x_lo=state.x_lo, mass=mass,
         )
-        k_n = jnp.asarray(params.k_n, dtype)
-        spring = lambda c: jnp.sum(jnp.where(c.mask, 0.5 * k_n * c.overlap**2, 0.0))
+        p = params.astype(dtype)
+        pair_history, wall_history = state.history
+        stored = lambda c, h: jnp.sum(jnp.where(c.mask, scene.law.elastic_energy(c, p, h), 0.0))  # noqa: E731
         # every pair sits in both of its spheres' rows
-        out["elastic"] = 0.5 * spring(pairs) + spring(walls)
+        out["elastic"] = 0.5 * stored(pairs, pair_history) + stored(walls, wall_history)
     out["total"] = sum(out.values())
     return out
 
@@ -63,4 +66,5 @@ def _pairs(scene, state):
     nb = state.neighbors
     d = contacts.displacements(state.x, state.x_lo, nb.reference_position, scene.box)
     radius = jnp.asarray(scene.radius, state.x.dtype)
-    return contacts.pair_contacts(d, state.v, state.omega, radius, nb.idx, nb.offset, scene.contact_arm)
+    mass = jnp.asarray(scene.mass, state.x.dtype)
+    return contacts.pair_contacts(d, state.v, state.omega, radius, nb.idx, nb.offset, scene.contact_arm, mass)

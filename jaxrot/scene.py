@@ -7,26 +7,22 @@ host, with messages that say what to change; nothing in it is traced.
 """
 
 import dataclasses
-import functools
 import math
 import warnings
 from typing import Optional, Sequence
 
-import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxrot import compiled, contacts, quaternion, stability
-from jaxrot import neighbors as nlist
-from jaxrot.forces import total_forces
-from jaxrot.laws import SpringDashpotHaffWerner
-from jaxrot.stability import DAMPING_VELOCITY_CHOICES
-from jaxrot.state import ContactParams, State, check_params, contact_duration, is_concrete
+from jaxrot import compiled, contacts, laws
+from jaxrot.laws.base import is_concrete
+from jaxrot.state import State
 
-# dt may be at most this fraction of the shortest contact duration; finer
-# choices for a target accuracy are documented in the README.
+# dt may be at most this fraction of the shortest contact duration (refused by check_params);
+# finer choices for a target accuracy are documented in the README.
 MAX_DT_FRACTION = 0.1
 
 ORIENTATION_CHOICES = ("lecture", "exponential", None)
+DAMPING_VELOCITY_CHOICES = ("half_step", "predicted")
 PAIR_KERNEL_CHOICES = ("jax", "cpu")
 
 
@@ -89,12 +85,6 @@ def box_walls(lower, upper):
         e = np.eye(3)[axis]
         walls += [Plane(lower, e), Plane(upper, -e)]
     return tuple(walls)
-
-
-def initial_history(scene, pair_shape, dtype):
-    """The law's per-contact state at the start: (pair history (N, K, ...), wall history (N, W, ...))."""
-    n = pair_shape[0]
-    return scene.law.init_history(tuple(pair_shape), dtype), scene.law.init_history((n, len(scene.walls)), dtype)
 
 
 def _positive_per_sphere(value, name, n=None):
@@ -161,9 +151,10 @@ class Scene:
         the pair, that the scene is sized for (the neighbour capacity) and
         that counts as normal; beyond it the step flags the overlap
         (`jaxrot.errors`).
-      law: a contact law object (see `jaxrot.laws`) to use instead of the
-        lecture's `SpringDashpotHaffWerner(clamp_normal, friction)`; it must
-        have `block`, `init_history` and a boolean `friction` attribute.
+      law: a contact law (a `jaxrot.laws.ContactLaw`, e.g. one of
+        `jaxrot.laws.REGISTRY`) to use instead of the lecture's
+        `SpringDashpotHaffWerner(clamp_normal, friction)`; `params` are then
+        the law's `Params`.
       contact_arm: "radius", the lecture's arms R_i, R_j in the surface velocity
         and the torques; or "contact_point", the distances from the centres to
         the contact point (R_i - overlap/2 for a pair, the distance to the plane
@@ -271,27 +262,25 @@ class Scene:
         self.capacity_multiplier = None if capacity_multiplier is None else float(capacity_multiplier)
         self.max_overlap = float(max_overlap)
         if law is None:
-            law = SpringDashpotHaffWerner(clamp_normal=bool(clamp_normal), friction=bool(friction))
-        elif not (callable(getattr(law, "block", None)) and callable(getattr(law, "init_history", None))
-                  and isinstance(getattr(law, "friction", None), bool)):
+            law = laws.SpringDashpotHaffWerner(clamp_normal=bool(clamp_normal), friction=bool(friction))
+        elif clamp_normal or not friction:
             raise ValueError(
-                f"law = {law!r} is not a contact law: it needs the methods block and init_history and a bool "
-                "attribute friction (see jaxrot.laws)."
+                f"clamp_normal and friction switch the lecture's default law; with law = {law!r} give the law's "
+                "own switches (e.g. SpringDashpotHaffWerner(friction=False))."
             )
-        self.law = law
+        self.law = laws.check_law(law)
         if pair_kernel not in PAIR_KERNEL_CHOICES:
             raise ValueError(f"pair_kernel = {pair_kernel!r}; choose one of {PAIR_KERNEL_CHOICES}.")
         if pair_kernel == "cpu":
-            if type(law) is not SpringDashpotHaffWerner:
+            if type(law) is not laws.SpringDashpotHaffWerner:
                 raise ValueError(
                     f"pair_kernel='cpu' implements the lecture's law (SpringDashpotHaffWerner) only, not "
                     f"{law!r}; use pair_kernel='jax' for other laws."
                 )
             compiled.check_available()
         self.pair_kernel = pair_kernel
-        self._compiled = {}
 
-    # Scenes are immutable and compared by identity, so they can key jit caches.
+    # Scenes are immutable and compared by identity, so they can key jit caches (jaxrot.cache).
     __hash__ = object.__hash__
 
     def __eq__(self, other):
@@ -314,25 +303,24 @@ class Scene:
 
     # ---- host-side checks -------------------------------------------------
 
-    def shortest_contact_duration(self, params: ContactParams) -> float:
-        """The shortest spring-dashpot contact duration among the scene's kinds of contact.
+    def shortest_contact_duration(self, params) -> float:
+        """The shortest contact duration (the law's) among the scene's kinds of contact.
 
         The lightest effective mass gives the shortest duration: the two lightest
         spheres for sphere-sphere contacts, the lightest sphere for walls.
         """
-        masses = np.sort(self.mass)
+        order = np.argsort(self.mass, kind="stable")
+        m, r = self.mass[order], self.radius[order]
         durations = []
         if self.n >= 2:
-            durations.append(contact_duration(params, masses[0], masses[1]))
+            durations.append(self.law.contact_duration(params, m[0], m[1], r[0], r[1]))
         if self.walls:
-            durations.append(contact_duration(params, masses[0]))
+            durations.append(self.law.contact_duration(params, m[0], math.inf, r[0], None))
         return float(min(durations)) if durations else math.inf
 
-    def check_params(self, params: ContactParams) -> None:
-        """Validate concrete parameters and refuse a dt above a tenth of the contact duration."""
-        if not isinstance(params, ContactParams):
-            raise ValueError(f"params is a {type(params).__name__}; give jaxrot.ContactParams(k_n=..., ...).")
-        check_params(params)
+    def check_params(self, params) -> None:
+        """Validate concrete parameters (the law's checks) and refuse a dt above a tenth of the contact duration."""
+        self.law.check_params(params)
         if not is_concrete(params):
             return
         t_c = self.shortest_contact_duration(params)
@@ -340,11 +328,12 @@ class Scene:
             raise ValueError(
                 f"dt = {self.dt:g} exceeds {MAX_DT_FRACTION:g} of the shortest contact duration "
                 f"t_c = {t_c:.6g} (lightest pair); the collision would be resolved in fewer than "
-                f"{1 / MAX_DT_FRACTION:g} steps. Use dt <= {MAX_DT_FRACTION * t_c:.4g}, or soften k_n "
+                f"{1 / MAX_DT_FRACTION:g} steps. Use dt <= {MAX_DT_FRACTION * t_c:.4g}, or soften the contact "
                 "(jaxrot.stability.recommend_dt gives the dt for a target error of the restitution)."
             )
-        # within the refusal limit, explicit friction can still chatter: warn, naming the limit
-        for message in stability.time_step_warnings(self, params):
+        # within the refusal limit, the law can still be unstable or inaccurate (explicit friction
+        # chatters): warn, naming the limit
+        for message in self.law.time_step_warnings(self, params):
             warnings.warn(message, RuntimeWarning, stacklevel=3)
 
     def _per_sphere(self, value, name, width, dtype, default):
@@ -374,15 +363,22 @@ class Scene:
 
     # ---- the initial state -------------------------------------------------
 
-    def init(self, x, v=None, omega=None, q=None, params: Optional[ContactParams] = None) -> State:
+    def init(self, x, v=None, omega=None, q=None, params=None) -> State:
         """The initial `State`; the simulation runs in the dtype of `x`.
 
         Missing velocities and angular velocities are zero, missing orientations
-        the identity. With `params`, the forces and torques at t = 0 (contacts
-        and gravity) are evaluated, so the first step is a true velocity-Verlet
-        step; without, the initial force is gravity alone and contacts act from
-        the first step on.
+        the identity. With `params` (the law's), the forces and torques at t = 0
+        (contacts and gravity) are evaluated, so the first step is a true
+        velocity-Verlet step; without, the initial force is gravity alone and
+        contacts act from the first step on. (`jaxrot.initial.init`.)
         """
+        from jaxrot import initial  # the state is built downstream of the scene
+
+        return initial.init(self, x, v, omega, q, params)
+
+    def validated_start(self, x, v=None, omega=None, q=None):
+        """(x, v, omega, q) as arrays in the dtype of x, checked against the scene; x wrapped into a periodic box."""
+        from jaxrot import quaternion
 
         x_np = np.asarray(x)
         if x_np.shape != (self.n, 3):
@@ -400,22 +396,4 @@ class Scene:
         if self.box is not None:
             x = jnp.mod(x, jnp.asarray(self.box, dtype))
         self._check_walls(np.asarray(x))
-
-        neighbors = nlist.allocate(self, x)
-        history = initial_history(self, neighbors.idx.shape, dtype)
-        # float32 positions get a low part (State.x_lo): a step's drift far from the origin
-        # falls below float32's spacing there
-        x_lo = jnp.zeros_like(x) if dtype == jnp.float32 else None
-        state = State(
-            x=x, v=v, q=q, omega=omega,
-            force=jnp.zeros_like(x), torque=jnp.zeros_like(x),
-            neighbors=neighbors, history=history,
-            step=jnp.zeros((), jnp.int32), error=jnp.zeros((), jnp.int32), x_lo=x_lo,
-        )
-        if params is not None:
-            self.check_params(params)
-            params = params.astype(dtype)
-        if "init_forces" not in self._compiled:
-            self._compiled["init_forces"] = jax.jit(functools.partial(total_forces, self))
-        force, torque, history, _ = self._compiled["init_forces"](x, v, omega, neighbors, history, params, x_lo)
-        return state.replace(force=force, torque=torque, history=history)
+        return x, v, omega, q

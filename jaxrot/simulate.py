@@ -14,26 +14,35 @@
 import dataclasses
 import functools
 import warnings
+import weakref
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrot import errors
+from jaxrot import batching, cache, errors
 from jaxrot import neighbors as nlist
-from jaxrot.contacts import remap_pair_history
 from jaxrot.errors import SimulationError
 from jaxrot.forces import total_forces
 from jaxrot.integrate import drift, half_kick
-from jaxrot.state import ContactParams, State
+from jaxrot.state import State
 
 
-def _remap_history(history, old_idx, new_idx):
-    """Histories are (pair_history, wall_history); only pair slots move."""
+def _remap_history(scene, history, old_idx, new_idx):
+    """Histories are (pair_history, wall_history); only pair slots move (as the law carries them).
+
+    The remap (O(N K^2)) runs only on steps whose list changed: it maps an
+    unchanged list's history onto itself, so under `vmap` it may run for all
+    members when any member's list changed (`batching.any_member`).
+    """
     pair_history, wall_history = history
     if not jax.tree_util.tree_leaves(pair_history):
         return history
-    return remap_pair_history(pair_history, old_idx, new_idx), wall_history
+    if old_idx.shape != new_idx.shape:  # a list reallocated to another capacity (on the host)
+        return scene.law.remap_history(pair_history, old_idx, new_idx), wall_history
+    changed = batching.any_member(jnp.any(old_idx != new_idx))
+    remap = lambda h: scene.law.remap_history(h, old_idx, new_idx)  # noqa: E731
+    return jax.lax.cond(changed, remap, lambda h: h, pair_history), wall_history
 
 
 def kick_drift(scene, state: State) -> State:
@@ -57,7 +66,7 @@ def kick_drift(scene, state: State) -> State:
     return state.replace(x=x, q=q, v=v, omega=omega, x_lo=x_lo)
 
 
-def finish_step(scene, old: State, half: State, neighbors, params: ContactParams) -> State:
+def finish_step(scene, old: State, half: State, neighbors, params) -> State:
     """Second half of a step: forces at the new x, then the closing half kick.
 
     Args:
@@ -72,7 +81,7 @@ def finish_step(scene, old: State, half: State, neighbors, params: ContactParams
     mass = jnp.asarray(scene.mass, dtype)
     inertia = jnp.asarray(scene.inertia, dtype)
     x, v, omega = half.x, half.v, half.omega
-    history = _remap_history(old.history, old.neighbors.idx, neighbors.idx)
+    history = _remap_history(scene, old.history, old.neighbors.idx, neighbors.idx)
 
     # The dashpot and the friction see the half-step velocities (as LAMMPS'
     # velocity Verlet does), or an explicit estimate of the full-step ones.
@@ -99,13 +108,13 @@ def finish_step(scene, old: State, half: State, neighbors, params: ContactParams
     )
 
 
-def _step(scene, state: State, params: ContactParams) -> State:
+def _step(scene, state: State, params) -> State:
     half = kick_drift(scene, state)
     return finish_step(scene, state, half, nlist.update(scene, state.neighbors, half.x), params)
 
 
-def _guarded_step(scene, state: State, params: ContactParams) -> State:
-    return keep_if_flagged(_step(scene, state, params), state)
+def _guarded_step(scene, state: State, params) -> State:
+    return keep_if_flagged(scene, _step(scene, state, params), state)
 
 
 class _ParamsChecked:
@@ -113,7 +122,7 @@ class _ParamsChecked:
     traced parameters (inside jit, scan, vmap, grad) are checked where they came in."""
 
     def __init__(self, scene):
-        self.scene, self.seen = scene, {}
+        self.scene, self.seen = weakref.ref(scene), {}  # weakly: this lives in the scene's cache
 
     def __call__(self, params):
         leaves = jax.tree_util.tree_leaves(params)
@@ -124,7 +133,7 @@ class _ParamsChecked:
         )
         if key in self.seen:
             return
-        self.scene.check_params(params)
+        self.scene().check_params(params)
         if len(self.seen) > 32:
             self.seen.pop(next(iter(self.seen)))
         self.seen[key] = params  # held, so that an id is not reused while it is a key
@@ -145,23 +154,25 @@ def make_step(scene):
     was given with the flag in `state.error`, so a scan stops changing there;
     `jaxrot.errors.check(state)` turns it into an exception.
     """
-    if "step" not in scene._compiled:
-        jitted = jax.jit(functools.partial(_guarded_step, scene))
-        checked = _ParamsChecked(scene)
-
-        @functools.wraps(jitted)
-        def step(state, params):
-            checked(params)
-            return jitted(state, params)
-
-        step.jitted = jitted
-        for name in ("lower", "trace", "eval_shape", "_cache_size", "clear_cache"):  # as jax.jit's functions have
-            setattr(step, name, getattr(jitted, name))
-        scene._compiled["step"] = step
-    return scene._compiled["step"]
+    return cache.per_scene(scene, "step", lambda: _make_step(scene))
 
 
-def keep_if_flagged(new: State, old: State) -> State:
+def _make_step(scene):
+    jitted = jax.jit(cache.bind(_guarded_step, scene))
+    checked = _ParamsChecked(scene)
+
+    @functools.wraps(jitted)
+    def step(state, params):
+        checked(params)
+        return jitted(state, params)
+
+    step.jitted = jitted
+    for name in ("lower", "trace", "eval_shape", "_cache_size", "clear_cache"):  # as jax.jit's functions have
+        setattr(step, name, getattr(jitted, name))
+    return step
+
+
+def keep_if_flagged(scene, new: State, old: State) -> State:
     """`new`, or `old` with new's error flags if a fatal flag is set: a run stops changing at the
     first fatal flag (`jaxrot.errors.FATAL`); warnings only accumulate.
 
@@ -176,7 +187,7 @@ def keep_if_flagged(new: State, old: State) -> State:
     pick = lambda a, b: jnp.where(good, a, b)  # noqa: E731
     history = old.history
     if jax.tree_util.tree_leaves(history):  # laid out for old's slots: move it to new's
-        history = _remap_history(history, old.neighbors.idx, new.neighbors.idx)
+        history = _remap_history(scene, history, old.neighbors.idx, new.neighbors.idx)
     return new.replace(
         x=pick(new.x, old.x), v=pick(new.v, old.v), q=pick(new.q, old.q), omega=pick(new.omega, old.omega),
         force=pick(new.force, old.force), torque=pick(new.torque, old.torque), step=pick(new.step, old.step),
@@ -239,7 +250,7 @@ def _differentiable_step(scene, params, remat):
 
     def step(state, _):
         half = kick_drift(scene, state)
-        return keep_if_flagged(physics(state, half, nlist.update(scene, state.neighbors, half.x)), state), None
+        return keep_if_flagged(scene, physics(state, half, nlist.update(scene, state.neighbors, half.x)), state), None
 
     return step
 
@@ -302,7 +313,7 @@ def over_frames(outer, state, n_frames):
     return jax.lax.scan(outer, state, None, length=n_frames)
 
 
-def rollout(scene, state: State, params: ContactParams, n_steps: int, record_every=None, checkpoint=None):
+def rollout(scene, state: State, params, n_steps: int, record_every=None, checkpoint=None):
     """`n_steps` steps as one `lax.scan`: pure, jit-able and differentiable.
 
     Unlike `run`, it stays inside the traced world: no host checks between
@@ -397,12 +408,9 @@ def _check_every(n_steps, record_every):
 
 
 def _compiled_scan(scene, n_frames, every):
-    key = ("run_scan", n_frames, every)
-    if key not in scene._compiled:
-        scene._compiled[key] = jax.jit(
-            functools.partial(_scan, scene, n_frames=n_frames, every=every, record=True, checkpoint=None)
-        )
-    return scene._compiled[key]
+    return cache.per_scene(scene, ("run_scan", n_frames, every), lambda: jax.jit(
+        cache.bind(_scan, scene, n_frames=n_frames, every=every, record=True, checkpoint=None)
+    ))
 
 
 def _check_state(scene, state):
@@ -432,7 +440,7 @@ def grow_neighbors(scene, state: State, extra_capacity: int, cells=True) -> Stat
     extra = int(extra_capacity)
     cells = nb.cell_list_capacity if nb.cell_list_capacity is None or not cells else nb.cell_list_capacity + extra
     new = nlist.allocate(scene, state.x, capacity=nb.max_occupancy + extra, cell_capacity=cells)
-    return state.replace(neighbors=new, history=_remap_history(state.history, nb.idx, new.idx))
+    return state.replace(neighbors=new, history=_remap_history(scene, state.history, nb.idx, new.idx))
 
 
 def _chunk(n_steps, done, chunk_steps, every):
@@ -451,7 +459,7 @@ def _more_head_room(extra, capacity):
 def run(
     scene,
     state: State,
-    params: ContactParams,
+    params,
     n_steps: int,
     record_every=None,
     chunk_steps: int = 1000,

@@ -1,8 +1,10 @@
-"""Time-step limits of the explicit contact forces, and a recommended dt.
+"""Time-step limits of the lecture's law's explicit contact forces, and a recommended dt.
 
-Three time scales decide dt for the lecture's law:
+This is the lecture's law's stability analysis (`jaxrot.laws.lecture`, whose
+`time_step_warnings` it gives); another law gives its own. Three time scales
+decide dt for the lecture's law:
 
-- the contact duration t_c = pi / omega_d (`jaxrot.state.contact_duration`),
+- the contact duration t_c = pi / omega_d (`jaxrot.laws.contact_duration`),
   which dt must resolve for accuracy;
 - the stability limit of the explicit normal spring-dashpot: velocity Verlet
   on m d'' = -k_n d - gamma_n d';
@@ -46,9 +48,8 @@ import warnings
 
 import numpy as np
 
-from jaxrot.state import ContactParams, contact_duration, effective_mass
-
-DAMPING_VELOCITY_CHOICES = ("half_step", "predicted")
+from jaxrot.laws.lecture import ContactParams, contact_duration, effective_mass
+from jaxrot.scene import DAMPING_VELOCITY_CHOICES, MAX_DT_FRACTION
 CRITERIA = ("monotone", "bounded")
 
 # Measured by benchmarks/restitution_table.py (benchmarks/results/restitution_table.md): the
@@ -65,8 +66,6 @@ RESTITUTION_ERROR_TABLE = {
 }
 # the largest damping ratio of the table's impacts
 TABLE_MAX_ZETA = 0.6
-# dt above this fraction of t_c is refused by Scene.check_params.
-MAX_DT_FRACTION = 0.1
 
 
 def _choice(value, name, choices):

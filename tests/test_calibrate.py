@@ -47,7 +47,7 @@ T_C1 = math.pi * math.sqrt(M / K1)
 # with jumps ~ gamma_n dt / m. They leave spurious minima near the truth: measured, with
 # k_n = 1e4, a minimum 1.9% off at dt = t_c/50 and none within 1e-9 at t_c/200; with
 # k_n = 1e3 and t_c/200 (4x fewer steps, used here) one 0.3% off. Hence rel=1e-2 below,
-# the criterion; jaxrot.smooth's smooth_onset removes the jumps.
+# the criterion; the smooth law's smooth_onset removes the jumps.
 DT1 = T_C1 / 200
 N_BOUNCES, EVERY1 = 5, 10
 N1 = 5600  # 2.8 s: five bounces and part of the sixth flight even at 30% less damping

@@ -227,7 +227,7 @@ def test_calibrate_validates_its_file(tmp_path, capsys):
     cal = tmp_path / "cal.toml"
     cal.write_text('scene = "scene.toml"\nobserved = "run/trajectory"\n[guess]\nfriction = 0.3\n')
     rc, _, err = run_cli(capsys, "calibrate", str(cal))
-    assert rc == 2 and f"{cal}: 'guess.friction'" in err and "'k_n', 'gamma_n', 'gamma_t' or 'mu'" in err, err
+    assert rc == 2 and f"{cal}: unknown key 'guess.friction'" in err and "k_n, gamma_n, gamma_t, mu" in err, err
     cal.write_text('scene = "other.toml"\nobserved = "run/trajectory"\n[guess]\nmu = 0.3\n')
     rc, _, err = run_cli(capsys, "calibrate", str(cal))
     assert rc == 2 and "'scene' = 'other.toml'" in err and "does not exist" in err

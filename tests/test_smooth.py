@@ -1,4 +1,4 @@
-"""The smooth law of jaxrot.smooth: converges to the exact law, and has a gradient in mu where it sticks."""
+"""The smooth law of jaxrot.laws.smooth: converges to the exact law, and has a gradient in mu where it sticks."""
 
 import math
 
@@ -9,7 +9,7 @@ import pytest
 
 import jaxrot
 from jaxrot.laws import haff_werner_tangential
-from jaxrot.smooth import SmoothSpringDashpotHaffWerner, smooth_haff_werner_tangential
+from jaxrot.laws.smooth import SmoothSpringDashpotHaffWerner, smooth_haff_werner_tangential
 
 R, M, G, K = 0.5, 1.0, 9.81, 1e4
 T_C = math.pi * math.sqrt(M / K)

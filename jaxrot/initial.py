@@ -1,0 +1,39 @@
+"""The initial `State` of a scene: validated inputs, a neighbour list, the law's history and the t = 0 forces."""
+
+import jax
+import jax.numpy as jnp
+
+from jaxrot import cache
+from jaxrot import neighbors as nlist
+from jaxrot.forces import total_forces
+from jaxrot.state import State
+
+
+def initial_history(scene, pair_shape, dtype):
+    """The law's per-contact state at the start: (pair history (N, K, ...), wall history (N, W, ...))."""
+    n = pair_shape[0]
+    return scene.law.init_history(tuple(pair_shape), dtype), scene.law.init_history((n, len(scene.walls)), dtype)
+
+
+def init(scene, x, v=None, omega=None, q=None, params=None) -> State:
+    """`Scene.init`: the state at t = 0, with the forces of `params` (gravity alone without)."""
+    x, v, omega, q = scene.validated_start(x, v, omega, q)
+    dtype = x.dtype
+    neighbors = nlist.allocate(scene, x)
+    history = initial_history(scene, neighbors.idx.shape, dtype)
+    # float32 positions get a low part (State.x_lo): a step's drift far from the origin
+    # falls below float32's spacing there
+    x_lo = jnp.zeros_like(x) if dtype == jnp.float32 else None
+    state = State(
+        x=x, v=v, q=q, omega=omega,
+        force=jnp.zeros_like(x), torque=jnp.zeros_like(x),
+        neighbors=neighbors, history=history,
+        step=jnp.zeros((), jnp.int32), error=jnp.zeros((), jnp.int32), x_lo=x_lo,
+    )
+    if params is not None:
+        scene.check_params(params)
+        params = params.astype(dtype)
+    forces = cache.per_scene(scene, "init_forces", lambda: jax.jit(cache.bind(total_forces, scene, dt=0.0)))
+    # dt = 0: at t = 0 no time has passed, so the law's history (a shear displacement) does not advance
+    force, torque, history, _ = forces(x, v, omega, neighbors, history, params, x_lo)
+    return state.replace(force=force, torque=torque, history=history)
