@@ -64,7 +64,7 @@ import numpy as np
 
 def run_lammps(x, v, omega, radius, mass, box, k_n, gamma_n, gamma_t, mu, dt, skin, n_steps,
                threads=1, gravity=None, walls=(), dimension=3, seed=0, warmup_steps=0,
-               limit_damping=False, python=None):
+               limit_damping=False, python=None, pair_style=None):
     """Run the scene in LAMMPS gran/hooke and return timings and observables.
 
     Parameters follow jaxrot's conventions (see module docstring): ``gamma_n``,
@@ -76,6 +76,10 @@ def run_lammps(x, v, omega, radius, mass, box, k_n, gamma_n, gamma_t, mu, dt, sk
     ``limit_damping=True`` adds LAMMPS's keyword that zeroes attractive normal
     forces (match it to jaxrot's choice; the default False is LAMMPS's default).
     ``python``: interpreter with lammps installed for the child process.
+    ``pair_style``: a LAMMPS pair_style line to run instead of gran/hooke with
+    the converted coefficients (e.g. ``"gran/hooke/history 2e5 NULL 50 NULL 0.5 1"``,
+    LAMMPS' own meaning of every number); ``k_n``, ``gamma_n``, ``gamma_t``,
+    ``mu`` and ``limit_damping`` are then ignored.
 
     Returns a dict: ``wall_s`` (the timed ``n_steps`` only, after setup and
     ``warmup_steps``), ``cpu_s`` (process CPU time of the same span, all
@@ -104,6 +108,8 @@ def run_lammps(x, v, omega, radius, mass, box, k_n, gamma_n, gamma_t, mu, dt, sk
         raise ValueError("LAMMPS accepts xmu in [0, 1e4]")
 
     # Exact damping conversion needs a single m_eff, i.e. one particle mass.
+    if pair_style is not None:
+        k_n = gamma_n = gamma_t = mu = 0.0
     if (gamma_n != 0 or gamma_t != 0) and np.ptp(mass) > 1e-12 * mass.max():
         raise ValueError("gran/hooke scales gamma by the pair's m_eff; jaxrot's per-velocity "
                          "damping converts exactly only for monodisperse mass "
@@ -118,7 +124,7 @@ def run_lammps(x, v, omega, radius, mass, box, k_n, gamma_n, gamma_t, mu, dt, sk
         gravity=np.zeros(3) if gravity is None else np.asarray(gravity, dtype=float).reshape(3),
         dt=float(dt), skin=float(skin), n_steps=int(n_steps), warmup_steps=int(warmup_steps),
         threads=int(threads), dimension=int(dimension), limit_damping=bool(limit_damping),
-        **params,
+        pair_style="" if pair_style is None else str(pair_style), **params,
     )
 
     python = python or os.environ.get("LAMMPS_PEER_PYTHON") or sys.executable
@@ -201,9 +207,12 @@ def _run_here(job):
     lmp.numpy.extract_atom("omega")[:n] = job["omega"][order]
 
     limit = " limit_damping" if job["limit_damping"] else ""
+    style = str(job["pair_style"]) or (
+        f"gran/hooke {_num(job['kn'])} {_num(job['kt'])} {_num(job['gamman'])} "
+        f"{_num(job['gammat'])} {_num(job['xmu'])} {int(job['dampflag'])}{limit}"
+    )
     lmp.commands_list([
-        f"pair_style gran/hooke {_num(job['kn'])} {_num(job['kt'])} {_num(job['gamman'])} "
-        f"{_num(job['gammat'])} {_num(job['xmu'])} {int(job['dampflag'])}{limit}",
+        f"pair_style {style}",
         "pair_coeff * *",
         f"neighbor {_num(job['skin'])} bin",
         "neigh_modify delay 0 every 1 check yes",

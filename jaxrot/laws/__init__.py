@@ -13,6 +13,7 @@ law").
 """
 
 from jaxrot.laws.base import ContactLaw, effective_mass, is_params, param, param_domain, param_names, params_dataclass
+from jaxrot.laws.gran import GranHistory, GranParams
 from jaxrot.laws.lecture import (
     ContactParams, SpringDashpotHaffWerner, contact_duration, haff_werner_tangential, params_from_restitution,
     restitution_params, spring_dashpot_normal,
@@ -23,7 +24,16 @@ from jaxrot.laws.smooth import SmoothSpringDashpotHaffWerner
 REGISTRY = {
     "lecture": SpringDashpotHaffWerner,
     "lecture_smooth": SmoothSpringDashpotHaffWerner,
+    "gran_history": GranHistory,
 }
+
+
+def from_lammps(text):
+    """(law, params) from the text of a LAMMPS pair_style line (today gran/hooke/history and
+    gran/hertz/history, `jaxrot.laws.gran.from_lammps`), with LAMMPS' meaning of every coefficient."""
+    from jaxrot.laws import gran
+
+    return gran.from_lammps(text)
 
 
 def get(name, **options):
@@ -47,8 +57,8 @@ def check_law(law):
 
 
 __all__ = [
-    "REGISTRY", "ContactLaw", "ContactParams", "SmoothSpringDashpotHaffWerner",
-    "SpringDashpotHaffWerner", "check_law", "contact_duration", "effective_mass", "get", "haff_werner_tangential", "is_params", "param",
+    "REGISTRY", "ContactLaw", "ContactParams", "GranHistory", "GranParams", "SmoothSpringDashpotHaffWerner",
+    "SpringDashpotHaffWerner", "check_law", "from_lammps", "contact_duration", "effective_mass", "get", "haff_werner_tangential", "is_params", "param",
     "param_domain", "param_names", "params_dataclass", "params_from_restitution", "restitution_params",
     "spring_dashpot_normal",
 ]
