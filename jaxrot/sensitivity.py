@@ -1,0 +1,809 @@
+"""Sensitivities of ensemble means in chaotic scenes: how far a gradient can be trusted, and estimators past that.
+
+A granular flow is chaotic: a perturbation of one sphere's velocity grows
+exponentially, collision after collision. The reverse-mode gradient of an
+observable of one trajectory's final state is exact for that trajectory, but
+it grows like exp(Lyapunov exponent x time) and changes sign from member to
+member; past a few collisions per sphere (about 800 steps, some 4 collisions per
+sphere, in the 216-sphere cooling gas of benchmarks/results/sensitivity.md) the
+per-member gradients are noise around the quantity one wants, the derivative of the *ensemble mean*
+<O(s_n)> with respect to the contact parameters. This module measures where
+that happens and estimates the ensemble mean's gradient beyond it.
+
+Inputs everywhere:
+
+- `states`: a batched `State` of B >= 2 members (`jaxrot.ensemble.stack_states`):
+  draws of the initial conditions. They are held fixed when params change,
+  with the forces `scene.init` stored in them (the first half kick of the
+  run uses those forces; their own dependence on params, one half step, is
+  not differentiated, as in `jaxrot.rollout`).
+- `params`: one `jaxrot.ContactParams` with scalar leaves, shared by all members.
+- `observable(state) -> scalar`: a function of one member's state, e.g.
+  `lambda s: jaxrot.energy(scene, s)["kinetic"] / scene.n`. Pass the same
+  function object again to reuse the compiled code.
+- `window`: W steps. Every computation runs the members W steps at a time
+  (one compiled program of W steps, whatever the horizon); `n_steps` must be
+  a multiple of W.
+
+Functions:
+
+- `sensitivity(scene, states, params, n_steps, observable, method=...)`: the
+  ensemble mean <O(s_n)>, its standard error, and an estimate of
+  d<O(s_n)>/dparams with a standard error (`SensitivityResult`). Methods:
+
+  "ad": the per-member reverse-mode gradients (through all n steps, chained
+    window by window, storing one state per window), averaged. Unbiased for
+    the derivative of the ensemble mean of the finite ensemble; its standard
+    error is the members' spread / sqrt(B), which grows exponentially with
+    n. Use it below the gradient horizon (`gradient_horizon`).
+  "windowed": the run is split into links of L windows (`links`, default
+    one window, W steps); each link is differentiated from its own start
+    state (exact reverse mode within the link), and the links are chained
+    through a few slow variables Y
+    (by default the translational and rotational kinetic energy per sphere,
+    `energy_slow_variables`): the part of a state perturbation that outlives
+    a link is taken to be the one along the slow variables, i.e. a
+    perturbation at a link's start is replaced by the rescaling of the
+    velocities (and of the spins) that changes the ensemble means of Y as
+    much. With ensemble means over members (bars),
+        S_0 = 0,  D_{k+1} = dF_k/dp + dF_k/dlam L_k^{-1} S_k,  S_{k+1} = D_{k+1}[Y],
+    where F_k = <(Y, O)(s_{k+1})> as a function of the parameters p and of
+    the lift lam of the link's start states s_k, L_k = d<Y(lift(s_k, lam))>/dlam;
+    the estimate is D_n[O]. The products are of ensemble-mean Jacobians of
+    short links, so the variance stays that of a link's gradient however
+    long the run. Bias: (1) whatever part of a perturbation is not captured
+    by Y at a link boundary but would still change <O> later is dropped
+    (small when a link is longer than the time the fast degrees of freedom
+    take to forget, a few collisions per sphere); (2) the mean-field
+    closure (one lift for all members); (3) each link's start forces are
+    taken as given (the first half kick of each link does not see params:
+    a relative bias of about 1/(2 L W) in the per-link direct term).
+    Longer links: less bias, more variance (the variance of an L W-step
+    gradient); one link of n steps is "ad".
+    Standard error: jackknife over members (the estimate is a smooth
+    function of member means). Use it past the gradient horizon; check it
+    against "ad" below the horizon and against "fd" at the horizon you need.
+  "fd": the central finite difference of the ensemble mean with common random
+    numbers (the same members at p +- h for each leaf in `wrt`). Bias
+    O(h^2) (curvature of <O>); variance Var(O(p+h) - O(p-h)) / (4 h^2 B):
+    below the gradient horizon the pairs stay correlated and it is that of
+    the per-member derivative; past it they decorrelate,
+    Var(O(p+h) - O(p-h)) -> 2 Var(O), and the standard error approaches
+    std(O) / (h sqrt(2 B)): a larger h trades variance for bias. Cost: 2
+    forward runs per leaf. The gradient-free baseline, and the reference.
+
+- `gradient_horizon(scene, states, params, n_steps, observable, ...)`: the
+  diagnostic: at horizons of window, 2 window, 4 window, ... steps (or those
+  given), the per-member reverse-mode gradients' mean, spread and standard
+  error against the central finite difference of the ensemble mean, and the
+  longest horizon at which the averaged gradient is still usable
+  (`GradientHorizon`).
+
+Everything differentiates with respect to all four `ContactParams` leaves in
+reverse mode (their cotangents cost nothing more); "fd" computes the leaves
+named in `wrt`.
+"""
+
+import dataclasses
+import math
+import time
+from typing import Any, Callable, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxrot
+from jaxrot import ensemble
+
+PARAM_NAMES = ("k_n", "gamma_n", "gamma_t", "mu")
+METHODS = ("ad", "windowed", "fd")
+
+
+# ---- slow variables --------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class SlowVariables:
+    """Low-dimensional variables that carry a perturbation across windows (the "windowed" method).
+
+    Attributes:
+      names: one name per variable, m of them.
+      measure: measure(state) -> (m,) array, the variables of one member's state.
+      lift: lift(state, lam) -> state, a state changed along the variables by
+        lam (m,); lift(state, 0) must be state. It should stay a typical
+        state of the flow (e.g. rescaled velocities of a homogeneous gas).
+    """
+
+    names: tuple
+    measure: Callable
+    lift: Callable
+
+
+def energy_slow_variables(scene):
+    """The default slow variables of a gas: translational and rotational kinetic energy per sphere.
+
+    Y = (sum m v^2 / 2N, sum I omega^2 / 2N) [energy]; the lift rescales every
+    velocity by (1 + lam_0) and every angular velocity by (1 + lam_1), so
+    dY/dlam = diag(2 Y) at lam = 0. A homogeneous cooling gas keeps the shape
+    of its velocity distribution while it cools, so a rescaled state is a
+    typical state of a slightly hotter or colder gas.
+    """
+    mass = np.asarray(scene.mass, float)[:, None]
+    inertia = np.asarray(scene.inertia, float)[:, None]
+    n = scene.n
+
+    def measure(state):
+        dtype = state.v.dtype
+        trans = 0.5 * jnp.sum(jnp.asarray(mass, dtype) * state.v**2) / n
+        rot = 0.5 * jnp.sum(jnp.asarray(inertia, dtype) * state.omega**2) / n
+        return jnp.stack([trans, rot])
+
+    def lift(state, lam):
+        return state.replace(v=state.v * (1 + lam[0]), omega=state.omega * (1 + lam[1]))
+
+    return SlowVariables(("translational", "rotational"), measure, lift)
+
+
+# ---- results -----------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class SensitivityResult:
+    """What `sensitivity` returns.
+
+    Attributes:
+      method: "ad", "windowed" or "fd".
+      n_steps, window, members: the horizon [steps], the window W [steps], B.
+      value: the ensemble mean <O(s_n)> of the B members; value_se its standard error.
+      gradient: ContactParams of floats, the estimate of d<O(s_n)>/dparams (for
+        "fd", NaN for leaves not in `wrt`).
+      gradient_se: ContactParams, its standard error (the members' spread / sqrt(B)
+        for "ad" and "fd", the jackknife over members for "windowed").
+      per_member: for "ad" and "fd", ContactParams of (B,) arrays, each member's
+        gradient (for "fd", its paired difference quotient); None for "windowed".
+      steps: (K,) the window boundaries W, 2W, ..., n [steps] (for "windowed",
+        the links' ends).
+      gradient_at_steps, gradient_se_at_steps: dict leaf name -> (K,), the
+        estimate at every one of `steps` ("windowed" and "fd" get them from
+        the same run; "ad" only at n, so NaN before).
+      seconds: wall time of the call [s] (compilation included on first use).
+    """
+
+    method: str
+    n_steps: int
+    window: int
+    members: int
+    value: float
+    value_se: float
+    gradient: Any
+    gradient_se: Any
+    per_member: Any
+    steps: np.ndarray
+    gradient_at_steps: dict
+    gradient_se_at_steps: dict
+    seconds: float = float("nan")
+
+    def __str__(self):
+        leaves = ", ".join(
+            f"{k} {getattr(self.gradient, k):.5g} +- {getattr(self.gradient_se, k):.2g}"
+            for k in PARAM_NAMES if np.isfinite(getattr(self.gradient, k))
+        )
+        return (f"{self.method}: <O> = {self.value:.6g} +- {self.value_se:.2g} after {self.n_steps} steps "
+                f"({self.members} members, window {self.window}); d<O>/d: {leaves}")
+
+
+@dataclasses.dataclass(frozen=True)
+class GradientHorizon:
+    """What `gradient_horizon` returns: per horizon (rows), for the leaf `wrt`.
+
+    Attributes:
+      wrt: the parameter leaf; members: B; fd_step: the finite difference's
+        step h [units of the leaf].
+      steps: (H,) horizons [steps].
+      ad_mean, ad_std, ad_se: (H,) the mean of the members' reverse-mode
+        gradients, their spread (sample standard deviation) and the mean's
+        standard error ad_std / sqrt(B).
+      fd, fd_se: (H,) the central finite difference of the ensemble mean
+        (common random numbers) and its standard error.
+      value: (H,) the ensemble mean <O> at each horizon.
+      horizon: the longest horizon [steps] up to which, at every horizon, the
+        averaged gradient is usable: its standard error at most
+        `spread_factor` times the finite difference's (the same members, so
+        the members' natural spread is in both; what AD adds is the chaos),
+        and it agrees with fd within 2 combined standard errors. 0 if none is.
+    """
+
+    wrt: str
+    members: int
+    fd_step: float
+    steps: np.ndarray
+    ad_mean: np.ndarray
+    ad_std: np.ndarray
+    ad_se: np.ndarray
+    fd: np.ndarray
+    fd_se: np.ndarray
+    value: np.ndarray
+    horizon: int
+    spread_factor: float
+
+    def table(self):
+        """The rows as a markdown table."""
+        lines = [f"| steps | <O> | mean AD d<O>/d{self.wrt} | member spread | SE of mean | FD of <O> | FD SE | spread/abs(FD) |",
+                 "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        for i, n in enumerate(self.steps):
+            lines.append(
+                f"| {n} | {self.value[i]:.5g} | {self.ad_mean[i]:.4g} | {self.ad_std[i]:.3g} | {self.ad_se[i]:.3g} | "
+                f"{self.fd[i]:.4g} | {self.fd_se[i]:.2g} | {self.ad_std[i] / abs(self.fd[i]):.3g} |"
+            )
+        return "\n".join(lines)
+
+    def __str__(self):
+        return (f"gradient horizon for d<O>/d{self.wrt} with {self.members} members: {self.horizon} steps\n"
+                + self.table())
+
+
+# ---- host-side checks --------------------------------------------------------------------------
+
+
+def _whole(n, name, minimum):
+    if isinstance(n, (bool, np.bool_)) or not isinstance(n, (int, np.integer)) or n < minimum:
+        raise ValueError(f"{name} = {n!r}; give a whole number >= {minimum}.")
+    return int(n)
+
+
+def _check_inputs(scene, states, params, n_steps, window, observable):
+    if not isinstance(states, jaxrot.State):
+        raise ValueError(
+            f"states is a {type(states).__name__}; give a batched State, "
+            "jaxrot.ensemble.stack_states(scene, [scene.init(...), ...])."
+        )
+    if states.x.ndim != 3 or states.x.shape[1:] != (scene.n, 3):
+        raise ValueError(
+            f"states.x has shape {states.x.shape}; this scene of {scene.n} spheres needs a batch of members, "
+            f"(B, {scene.n}, 3): stack member states with jaxrot.ensemble.stack_states(scene, [...])."
+        )
+    b = states.x.shape[0]
+    if b < 2:
+        raise ValueError(f"states hold {b} member; give at least 2 (the standard errors come from the spread).")
+    flags = np.asarray(states.error) & jaxrot.errors.FATAL
+    if np.any(flags):
+        i = int(np.flatnonzero(flags)[0])
+        raise ValueError(f"member {i} carries error flags ({jaxrot.errors.describe(int(flags[i]))}); "
+                         "start from good states.")
+    if not isinstance(params, jaxrot.ContactParams):
+        raise ValueError(f"params is a {type(params).__name__}; give jaxrot.ContactParams(k_n=..., ...).")
+    for name in PARAM_NAMES:
+        shape = np.shape(getattr(params, name))
+        if shape:
+            raise ValueError(
+                f"params.{name} has shape {shape}; give scalars: the sensitivity is that of the ensemble "
+                "mean to parameters shared by all members."
+            )
+    scene.check_params(params)
+    window = _whole(window, "window", 1)
+    n_steps = _whole(n_steps, "n_steps", 1)
+    if n_steps % window:
+        raise ValueError(
+            f"n_steps = {n_steps} is not a multiple of window = {window}; use e.g. n_steps = "
+            f"{max(window, n_steps - n_steps % window)} or a window that divides {n_steps}."
+        )
+    if not callable(observable):
+        raise ValueError(f"observable is a {type(observable).__name__}; give a function state -> scalar.")
+    out = jax.eval_shape(observable, ensemble.member(states, 0))
+    if not hasattr(out, "shape") or out.shape != ():
+        raise ValueError(
+            f"observable returned {getattr(out, 'shape', type(out).__name__)} for one member's state; it must "
+            "return a scalar (e.g. jaxrot.energy(scene, state)['kinetic'] / scene.n)."
+        )
+    return b, n_steps, window
+
+
+def _check_wrt(wrt):
+    if wrt is None:
+        return PARAM_NAMES
+    names = (wrt,) if isinstance(wrt, str) else tuple(wrt)
+    for name in names:
+        if name not in PARAM_NAMES:
+            raise ValueError(f"wrt names {name!r}; choose among {PARAM_NAMES}.")
+    if not names:
+        raise ValueError(f"wrt is empty; name at least one of {PARAM_NAMES}.")
+    return names
+
+
+def _check_fd_step(fd_step):
+    if isinstance(fd_step, bool) or not isinstance(fd_step, (int, float, np.floating)) or not (
+        0 < fd_step < 1 and math.isfinite(fd_step)
+    ):
+        raise ValueError(
+            f"fd_step = {fd_step!r}; give the relative finite-difference step h / |p| in (0, 1), "
+            "e.g. 1e-5 for a short, smooth horizon, 0.05 across many collisions."
+        )
+    return float(fd_step)
+
+
+def _check_links(links, n_steps, window):
+    """The chain's boundaries in windows, [0, ..., n_steps / window], from an int or a sequence of steps."""
+    n_windows = n_steps // window
+    if isinstance(links, (int, np.integer)) and not isinstance(links, (bool, np.bool_)):
+        if links < 1 or n_windows % links:
+            raise ValueError(
+                f"links = {links!r}: give a whole number of windows per link that divides the "
+                f"{n_windows} windows of {window} steps, or the links' end steps as a sequence."
+            )
+        return list(range(0, n_windows + 1, int(links)))
+    try:
+        ends = [int(e) for e in links]
+    except (TypeError, ValueError):
+        raise ValueError(f"links = {links!r}; give an int (windows per link) or a sequence of end steps.") from None
+    if (not ends or ends[-1] != n_steps or any(e % window for e in ends)
+            or any(b <= a for a, b in zip([0] + ends, ends))):
+        raise ValueError(
+            f"links = {links!r}: the end steps must increase, be multiples of window = {window} and end at "
+            f"n_steps = {n_steps}, e.g. {[window * k for k in (1, 3, n_windows)] if n_windows > 3 else [n_steps]}."
+        )
+    return [0] + [e // window for e in ends]
+
+
+def _fd_steps(params, names, fd_step):
+    """Absolute steps h per leaf: fd_step * |p| (fd_step itself for a leaf at zero)."""
+    return {k: fd_step * (abs(float(getattr(params, k))) or 1.0) for k in names}
+
+
+def _raise_on_flags(states, steps):
+    flags = np.asarray(states.error) & jaxrot.errors.FATAL
+    if np.any(flags):
+        i = int(np.flatnonzero(flags)[0])
+        raise jaxrot.SimulationError(
+            f"ensemble member {i} raised a flag within the first {steps} steps: "
+            f"{jaxrot.errors.describe(int(flags[i]))}. Its state stopped changing, so its gradient is wrong; "
+            "give the members more neighbour-list head-room (stack_states(..., extra_capacity=...)) or a smaller dt."
+        )
+
+
+# ---- compiled pieces ---------------------------------------------------------------------------
+
+_CACHE = {}
+_CACHE_SIZE = 16
+
+
+def _cached(key, build):
+    """A compiled function per key; keys hold the objects they name (a scene, a function), so ids stay unique."""
+    if key not in _CACHE:
+        if len(_CACHE) >= _CACHE_SIZE:
+            _CACHE.pop(next(iter(_CACHE)))
+        _CACHE[key] = build()
+    return _CACHE[key][1]
+
+
+def _is_float(a):
+    return jnp.issubdtype(jnp.result_type(a), jnp.inexact)
+
+
+def _split(tree):
+    """(float leaves, other leaves, treedef) of a pytree: derivatives flow through the float leaves only."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    floats = [a for a in leaves if _is_float(a)]
+    others = [a for a in leaves if not _is_float(a)]
+    return floats, others, treedef
+
+
+def _join(floats, others, treedef, template_mask):
+    floats, others = iter(floats), iter(others)
+    return jax.tree_util.tree_unflatten(treedef, [next(floats) if f else next(others) for f in template_mask])
+
+
+def _mask(tree):
+    return [_is_float(a) for a in jax.tree_util.tree_leaves(tree)]
+
+
+def _params_array(params, dtype):
+    return jnp.stack([jnp.asarray(getattr(params, k), dtype) for k in PARAM_NAMES])
+
+
+def _params_of(array):
+    return jaxrot.ContactParams(**{k: array[i] for i, k in enumerate(PARAM_NAMES)})
+
+
+def _group(b, group_size):
+    return ensemble.default_group_size(b) if group_size is None else _whole(group_size, "group_size", 1)
+
+
+def _map(f, xs, group):
+    """f over the `group` members of xs: the one member alone (group 1, the CPU default), else vmapped."""
+    if group == 1:
+        out = f(jax.tree_util.tree_map(lambda a: a[0], xs))
+        return jax.tree_util.tree_map(lambda a: a[None], out)
+    return jax.vmap(f)(xs)
+
+
+def _advance_fn(scene, window, group):
+    """advance(states, p (G, 4)) -> the G members' states after W steps (p: each member's parameters)."""
+
+    def build():
+        def one(args):
+            state, p = args
+            return jaxrot.rollout(scene, state, _params_of(p), window)
+
+        return (scene, jax.jit(lambda states, p: _map(one, (states, p), group)))
+
+    return _cached(("advance", id(scene), window, group), build)
+
+
+def _pullback_fn(scene, window, group, checkpoint):
+    """pullback(states, p (G, 4), cts) -> (cotangents at the start states, cotangents of p), for a group of G.
+
+    cts: the float leaves of a batched state with an extra axis C after the
+    member axis, (G, C, ...): C cotangents at the end of the window per member.
+    Returns them pulled back through the W steps (recomputed forward, then
+    reverse mode): the start states' float leaves (G, C, ...) and the
+    parameters (G, C, 4).
+    """
+
+    def build():
+        def one(args):
+            state, p, cts = args
+            floats, others, treedef = _split(state)
+            mask = _mask(state)
+
+            def run(fl, p):
+                out = jaxrot.rollout(scene, _join(fl, others, treedef, mask), _params_of(p), window,
+                                     checkpoint=checkpoint)
+                out_floats, out_others, _ = _split(out)
+                return out_floats, out_others
+
+            _, vjp, _ = jax.vjp(run, floats, p, has_aux=True)
+            ct_floats, ct_p = jax.vmap(vjp)(cts)
+            return ct_floats, ct_p
+
+        def pullback(states, p, cts):
+            return _map(one, (states, p, cts), group)
+
+        return (scene, jax.jit(pullback))
+
+    return _cached(("pullback", id(scene), window, group, checkpoint), build)
+
+
+def _measure_fn(scene, observable, slow):
+    """measure(states) -> (f (G, C), cts (G, C, ...), L (G, m, m)) for a group of G members: f = (Y_1..Y_m, O),
+    its gradients with respect to the state's float leaves, and L = dY(lift(s, lam))/dlam at lam = 0."""
+
+    def build():
+        def f(state):
+            return jnp.concatenate([slow.measure(state), jnp.reshape(observable(state), (1,))])
+
+        def one(state):
+            floats, others, treedef = _split(state)
+            mask = _mask(state)
+            g = lambda fl: f(_join(fl, others, treedef, mask))  # noqa: E731
+            value, vjp = jax.vjp(g, floats)
+            (cts,) = jax.vmap(vjp)(jnp.eye(value.shape[0], dtype=value.dtype))
+            m = len(slow.names)
+            lam0 = jnp.zeros(m, state.v.dtype)
+            lift_jac = jax.jacfwd(lambda lam: slow.measure(slow.lift(state, lam)))(lam0)
+            return value, cts, lift_jac
+
+        return ((scene, observable, slow), jax.jit(jax.vmap(one)))
+
+    return _cached(("measure", id(scene), id(observable), id(slow)), build)
+
+
+def _lift_fn(scene, slow):
+    """lift_pull(states, ct floats (G, C, ...)) -> (G, C, m): the cotangents at the start states pulled
+    back through lift(s, lam) at lam = 0: d f_end / d lam."""
+
+    def build():
+        def one(state, cts):
+            floats, others, treedef = _split(state)
+            mask = _mask(state)
+            m = len(slow.names)
+
+            def lifted(lam):
+                return _split(slow.lift(_join(floats, others, treedef, mask), lam))[0]
+
+            _, vjp = jax.vjp(lifted, jnp.zeros(m, state.v.dtype))
+            return jax.vmap(lambda ct: vjp(ct)[0])(cts)
+
+        return ((scene, slow), jax.jit(jax.vmap(one)))
+
+    return _cached(("lift", id(scene), id(slow)), build)
+
+
+# ---- the sweeps --------------------------------------------------------------------------------
+
+
+class _Runner:
+    """The members of one ensemble advanced and differentiated window by window.
+
+    The members run in groups of `group` (a host loop over groups; within a
+    group vmapped, or one member at a time for a group of 1), so the compiled
+    programs have the group's shape: any number of members reuses them.
+    """
+
+    def __init__(self, scene, states, params, window, observable, slow, group_size, checkpoint):
+        self.scene, self.window = scene, window
+        self.b = states.x.shape[0]
+        self.dtype = states.x.dtype
+        self.group = _group(self.b, group_size)
+        if self.b % self.group:
+            raise ValueError(
+                f"group_size = {self.group} does not divide the {self.b} members; use a divisor of {self.b} "
+                "or None for the default."
+            )
+        if slow is None:
+            slow = _cached(("slow", id(scene)), lambda: (scene, energy_slow_variables(scene)))
+        if not isinstance(slow, SlowVariables):
+            raise ValueError(f"slow is a {type(slow).__name__}; give a SlowVariables (or None for the energies).")
+        self.slow, self.m = slow, len(slow.names)
+        g = self.group
+        self.states = [jax.tree_util.tree_map(lambda a: a[i:i + g], states) for i in range(0, self.b, g)]
+        self.p = _params_array(params, self.dtype)
+        self._advance = _advance_fn(scene, window, g)
+        self._pullback = _pullback_fn(scene, window, g, checkpoint)
+        self._measure = _measure_fn(scene, observable, slow)
+        self._lift = _lift_fn(scene, slow)
+
+    def group_params(self, p):
+        return jnp.broadcast_to(jnp.asarray(p, self.dtype), (self.group, len(PARAM_NAMES)))
+
+    def measure(self, groups, which=0):
+        """f (B, C), its state gradients (per group) or the lift Jacobians (B, m, m) of the members."""
+        out = [self._measure(s)[which] for s in groups]
+        return out if which == 1 else np.concatenate([np.asarray(o) for o in out])
+
+    def trajectory(self, n_windows, p=None, keep_states=True):
+        """Forward: the states at every window boundary (if keep_states) and f at each, (K+1, B, C)."""
+        p = self.group_params(self.p if p is None else p)
+        s = self.states
+        kept, values = [s], [self.measure(s)]
+        for _ in range(n_windows):
+            s = [self._advance(group, p) for group in s]
+            if keep_states:
+                kept.append(s)
+            values.append(self.measure(s))
+        for group in s:
+            _raise_on_flags(group, n_windows * self.window)
+        return kept, np.stack(values)
+
+    def ad(self, kept, n_windows):
+        """Per-member reverse-mode gradients of f(s_n), n = n_windows W, w.r.t. p: (B, C, 4)."""
+        p = self.group_params(self.p)
+        grads = []
+        for i in range(len(self.states)):
+            (cts,) = self.measure([kept[n_windows][i]], which=1)
+            grad = 0.0
+            for k in range(n_windows - 1, -1, -1):
+                cts, ct_p = self._pullback(kept[k][i], p, cts)
+                grad = grad + np.asarray(ct_p)
+            grads.append(grad)
+        return np.concatenate(grads)
+
+    def link_jacobians(self, kept, boundaries):
+        """Per link j (from window boundary a = boundaries[j] to b = boundaries[j + 1]) and member:
+        G = df(s_b)/dp (B, C, 4), by reverse mode through the link's windows from s_a; H = df(s_b)/dlam
+        (B, C, m), lam lifting s_a; and L = dY(lift(s_a))/dlam (B, m, m); stacked over links (leading axis)."""
+        p = self.group_params(self.p)
+        gs, hs, ls = [], [], []
+        for a, b in zip(boundaries[:-1], boundaries[1:]):
+            g_j, h_j = [], []
+            for i, cts in enumerate(self.measure(kept[b], which=1)):
+                grad = 0.0
+                for k in range(b - 1, a - 1, -1):
+                    cts, ct_p = self._pullback(kept[k][i], p, cts)
+                    grad = grad + np.asarray(ct_p)
+                g_j.append(grad)
+                h_j.append(np.asarray(self._lift(kept[a][i], cts)))
+            gs.append(np.concatenate(g_j))
+            hs.append(np.concatenate(h_j))
+            ls.append(self.measure(kept[a], which=2))
+        return np.stack(gs), np.stack(hs), np.stack(ls)
+
+
+def chain_windows(g, h, lift_jac, m):
+    """The windowed estimate from ensemble-mean Jacobians of K links (a link: one or more windows).
+
+    Args:
+      g: (K, C, P) d f(s_{k+1}) / dp, f = (Y_1..Y_m, O), averaged over members
+        (s_k: the states at the start of link k; the first starts at the initial states).
+      h: (K, C, m) d f(s_{k+1}) / dlam (lift of the start state s_k).
+      lift_jac: (K, m, m) dY(lift(s_k, lam)) / dlam at lam = 0.
+      m: the number of slow variables (the first m rows of f).
+    Returns:
+      (K, C, P): the estimate of d<f(s_{k+1})>/dp at the end of every link.
+    """
+    k_windows, c, p = g.shape
+    s = np.zeros((m, p))
+    out = np.empty((k_windows, c, p))
+    for k in range(k_windows):
+        d = g[k].copy()
+        if k > 0:  # s_0 does not depend on p; later, carry S_k along the lift
+            lam = np.linalg.lstsq(lift_jac[k], s, rcond=None)[0]
+            d = d + h[k] @ lam
+        out[k] = d
+        s = d[:m]
+    return out
+
+
+def _jackknife(estimate_of, b):
+    """(full-sample estimate, jackknife standard error) of estimate_of(weights), weights (B,) summing to 1."""
+    full = estimate_of(np.full(b, 1.0 / b))
+    loo = []
+    for i in range(b):
+        w = np.full(b, 1.0 / (b - 1))
+        w[i] = 0.0
+        loo.append(estimate_of(w))
+    loo = np.stack(loo)
+    se = np.sqrt((b - 1) / b * np.sum((loo - loo.mean(axis=0)) ** 2, axis=0))
+    return full, se
+
+
+def _mean_se(a, axis=0):
+    a = np.asarray(a)
+    return a.mean(axis=axis), a.std(axis=axis, ddof=1) / math.sqrt(a.shape[axis])
+
+
+def _as_params(values):
+    return jaxrot.ContactParams(**{k: float(values[i]) for i, k in enumerate(PARAM_NAMES)})
+
+
+def sensitivity(
+    scene, states, params, n_steps: int, observable, method: str = "windowed", window: int = 100,
+    wrt=None, fd_step: float = 0.05, slow: Optional[SlowVariables] = None, links=1, group_size=None,
+    checkpoint=None,
+):
+    """The ensemble mean <O(s_n)> and an estimate of its gradient with respect to params.
+
+    Args:
+      scene: the `jaxrot.Scene`.
+      states: a batched State of B >= 2 members (`jaxrot.ensemble.stack_states`).
+      params: `jaxrot.ContactParams` with scalar leaves, shared by the members.
+      n_steps: the horizon n [steps], a multiple of `window`.
+      observable: observable(state) -> scalar, of one member's state.
+      method: "windowed" (default), "ad" or "fd"; see the module docstring for
+        each one's bias and variance.
+      window: W [steps]: the window of "windowed", and the unit in which every
+        method runs the members (one compiled program of W steps).
+      wrt: for "fd", the leaf name(s) to difference (default all four).
+      fd_step: for "fd", the relative step h / |p| (h = fd_step where p = 0).
+      slow: for "windowed", the `SlowVariables` (default `energy_slow_variables(scene)`).
+      links: for "windowed", where the chain projects onto the slow variables:
+        an int L, every L windows (links of L W steps; within a link, exact
+        reverse mode through its windows, so `window=100, links=4` equals
+        `window=400` without compiling another window), or the increasing
+        boundaries [steps], multiples of `window` ending at n_steps, e.g.
+        links that lengthen as a cooling gas's collisions slow down.
+      group_size: members stepped together (vmapped); default 1 on a CPU, all elsewhere.
+      checkpoint: passed to `jaxrot.rollout` inside each window's reverse pass
+        (None stores every step of one window of one member; "step" recomputes them).
+    Returns:
+      A `SensitivityResult`.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method = {method!r}; choose one of {METHODS}.")
+    b, n_steps, window = _check_inputs(scene, states, params, n_steps, window, observable)
+    names = _check_wrt(wrt)
+    boundaries = _check_links(links, n_steps, window) if method == "windowed" else None
+    if method == "fd":
+        fd_step = _check_fd_step(fd_step)
+    runner = _Runner(scene, states, params, window, observable, slow, group_size, checkpoint)
+    n_windows = n_steps // window
+    steps = window * np.arange(1, n_windows + 1)
+    c = runner.m + 1  # the observable's row in f
+    t0 = time.perf_counter()
+
+    if method == "fd":
+        h = _fd_steps(params, names, fd_step)
+        _, values = runner.trajectory(n_windows, keep_states=False)
+        grad = np.full(len(PARAM_NAMES), np.nan)
+        grad_se = np.full(len(PARAM_NAMES), np.nan)
+        per_member = np.full((len(PARAM_NAMES), b), np.nan)
+        at_steps, se_at_steps = {}, {}
+        for name in names:
+            j = PARAM_NAMES.index(name)
+            e = np.zeros(len(PARAM_NAMES))
+            e[j] = h[name]
+            _, up = runner.trajectory(n_windows, runner.p + e, keep_states=False)
+            _, down = runner.trajectory(n_windows, runner.p - e, keep_states=False)
+            quotient = (up[1:, :, c - 1] - down[1:, :, c - 1]) / (2 * h[name])  # (K, B)
+            mean, se = _mean_se(quotient, axis=1)
+            at_steps[name], se_at_steps[name] = mean, se
+            grad[j], grad_se[j], per_member[j] = mean[-1], se[-1], quotient[-1]
+        per_member = jaxrot.ContactParams(**{k: per_member[i] for i, k in enumerate(PARAM_NAMES)})
+    elif method == "ad":
+        kept, values = runner.trajectory(n_windows)
+        g = runner.ad(kept, n_windows)[:, c - 1, :]  # (B, 4)
+        grad, grad_se = _mean_se(g)
+        per_member = jaxrot.ContactParams(**{k: g[:, i] for i, k in enumerate(PARAM_NAMES)})
+        at_steps = {k: np.where(steps == n_steps, grad[i], np.nan) for i, k in enumerate(PARAM_NAMES)}
+        se_at_steps = {k: np.where(steps == n_steps, grad_se[i], np.nan) for i, k in enumerate(PARAM_NAMES)}
+    else:
+        kept, values = runner.trajectory(n_windows)
+        gs, hs, ls = runner.link_jacobians(kept, boundaries)  # (K links, B, ...)
+        del kept
+        steps = window * np.asarray(boundaries[1:])
+
+        def estimate(w):
+            mean = lambda a: np.einsum("b,kb...->k...", w, a)  # noqa: E731
+            return chain_windows(mean(gs), mean(hs), mean(ls), runner.m)[:, c - 1, :]  # (K, 4)
+
+        full, se = _jackknife(estimate, b)
+        grad, grad_se = full[-1], se[-1]
+        per_member = None
+        at_steps = {k: full[:, i] for i, k in enumerate(PARAM_NAMES)}
+        se_at_steps = {k: se[:, i] for i, k in enumerate(PARAM_NAMES)}
+
+    value, value_se = _mean_se(values[-1, :, c - 1])
+    return SensitivityResult(
+        method=method, n_steps=n_steps, window=window, members=b, value=float(value), value_se=float(value_se),
+        gradient=_as_params(grad), gradient_se=_as_params(grad_se), per_member=per_member, steps=steps,
+        gradient_at_steps=at_steps, gradient_se_at_steps=se_at_steps, seconds=time.perf_counter() - t0,
+    )
+
+
+def gradient_horizon(
+    scene, states, params, n_steps: int, observable, wrt: str = "mu", window: int = 100, horizons=None,
+    fd_step: float = 0.05, spread_factor: float = 2.0, group_size=None, checkpoint=None,
+):
+    """The diagnostic: how the per-member reverse-mode gradient's spread grows with the horizon.
+
+    At each horizon n (default window, 2 window, 4 window, ... up to n_steps,
+    and n_steps), the B members' reverse-mode gradients d O(s_n)/d wrt
+    (exact per trajectory), their mean, spread and standard error, against
+    the central finite difference of the ensemble mean with common random
+    numbers (step fd_step |p|), from the same members.
+
+    Args:
+      wrt: the ContactParams leaf, e.g. "mu".
+      horizons: horizons [steps], multiples of `window`, at most n_steps.
+      spread_factor: the averaged gradient is usable while
+        ad_se <= spread_factor fd_se and |ad_mean - fd| <= 2 sqrt(ad_se^2 + fd_se^2).
+      others: as for `sensitivity`.
+    Returns:
+      A `GradientHorizon` (its `table()` is markdown).
+
+    Cost: one forward run, two more for the finite difference, and one
+    reverse sweep per horizon (the sum of the horizons).
+    """
+    b, n_steps, window = _check_inputs(scene, states, params, n_steps, window, observable)
+    if not isinstance(wrt, str):
+        raise ValueError(f"wrt = {wrt!r}; name one leaf among {PARAM_NAMES}, e.g. 'mu'.")
+    (name,) = _check_wrt(wrt)
+    fd_step = _check_fd_step(fd_step)
+    if isinstance(spread_factor, bool) or not isinstance(spread_factor, (int, float)) or not spread_factor >= 1:
+        raise ValueError(f"spread_factor = {spread_factor!r}; give a number >= 1 (e.g. 2).")
+    if horizons is None:
+        horizons, n = [], window
+        while n < n_steps:
+            horizons.append(n)
+            n *= 2
+        horizons.append(n_steps)
+    horizons = sorted({_whole(int(n) if isinstance(n, np.integer) else n, "horizon", 1) for n in horizons})
+    for n in horizons:
+        if n % window or n > n_steps:
+            raise ValueError(f"horizon {n} must be a multiple of window = {window} and at most n_steps = {n_steps}.")
+    runner = _Runner(scene, states, params, window, observable, None, group_size, checkpoint)
+    c = runner.m + 1
+    j = PARAM_NAMES.index(name)
+    n_windows = n_steps // window
+    kept, values = runner.trajectory(n_windows)
+    h = _fd_steps(params, (name,), fd_step)[name]
+    e = np.zeros(len(PARAM_NAMES))
+    e[j] = h
+    _, up = runner.trajectory(n_windows, runner.p + e, keep_states=False)
+    _, down = runner.trajectory(n_windows, runner.p - e, keep_states=False)
+    rows = []
+    for n in horizons:
+        k = n // window
+        g = runner.ad(kept, k)[:, c - 1, j]
+        fd_mean, fd_se = _mean_se((up[k, :, c - 1] - down[k, :, c - 1]) / (2 * h))
+        rows.append((g.mean(), g.std(ddof=1), g.std(ddof=1) / math.sqrt(b), fd_mean, fd_se, values[k, :, c - 1].mean()))
+    rows = np.array(rows)
+    ad_mean, ad_std, ad_se, fd, fd_se, value = rows.T
+    usable = (ad_se <= spread_factor * fd_se) & (np.abs(ad_mean - fd) <= 2 * np.hypot(ad_se, fd_se))
+    first_bad = np.flatnonzero(~usable)
+    last = len(horizons) if not first_bad.size else first_bad[0]
+    horizon = int(horizons[last - 1]) if last else 0
+    return GradientHorizon(
+        wrt=name, members=b, fd_step=h, steps=np.array(horizons), ad_mean=ad_mean, ad_std=ad_std, ad_se=ad_se,
+        fd=fd, fd_se=fd_se, value=value, horizon=horizon, spread_factor=spread_factor,
+    )

@@ -1,0 +1,184 @@
+"""Sensitivities of ensemble means (`jaxrot.sensitivity`), against central finite differences of the mean.
+
+One small cooling gas serves every test: 27 spheres (R = 0.5, m = 1) on a
+3^3 lattice at packing fraction 0.3 in a periodic box, each displaced by
+U(-0.05, 0.05), v ~ N(0, 1) (seed = member), omega = 0; k_n = 2e3, e = 0.8,
+gamma_t = 20, mu = 0.3, dt = t_c / 50; the compiled pair kernel. 100 steps
+are about half a collision per sphere. Everything runs in windows of 100
+steps, so the whole file compiles one forward window and one reverse window
+(the programs have a group's shape, one member on a CPU, whatever the
+number of members).
+"""
+
+import math
+
+import jax
+import numpy as np
+import pytest
+
+import jaxrot
+from jaxrot import ensemble, sensitivity
+
+SIDE, R, M, K_N = 3, 0.5, 1.0, 2e3
+N = SIDE**3
+T_C = math.pi * math.sqrt(0.5 * M / K_N)
+PARAMS = jaxrot.params_from_restitution(0.8, T_C, M, M, gamma_t=20.0, mu=0.3)
+SPACING = (math.pi / 6 / 0.3) ** (1 / 3)
+SCENE = jaxrot.Scene(np.full(N, R), np.full(N, M), box=SIDE * SPACING, dt=T_C / 50, pair_kernel="cpu")
+W = 100
+
+
+def member(seed):
+    grid = np.stack(np.meshgrid(*[np.arange(SIDE)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    rng = np.random.default_rng(seed)
+    v = rng.standard_normal((N, 3))
+    v -= v.mean(axis=0)
+    x = (grid + 0.5) * SPACING + rng.uniform(-0.05, 0.05, (N, 3))
+    return SCENE.init(x, v, params=PARAMS)
+
+
+MEMBERS = [member(seed) for seed in range(16)]
+STATES = ensemble.stack_states(SCENE, MEMBERS)
+FIRST = {b: jax.tree_util.tree_map(lambda a: a[:b], STATES) for b in (1, 4, 8)}  # the members share one capacity
+
+
+def kinetic_per_sphere(state):
+    """O = translational kinetic energy per sphere [energy]."""
+    return jaxrot.energy(SCENE, state)["kinetic"] / N
+
+
+def estimate(states, n_steps, method, **kw):
+    return sensitivity.sensitivity(SCENE, states, PARAMS, n_steps, kinetic_per_sphere, method=method, window=W, **kw)
+
+
+@pytest.fixture(scope="module")
+def short_horizon():
+    """AD and converged central differences of 8 members' mean after 200 steps (two windows)."""
+    ad = estimate(FIRST[8], 200, "ad")
+    fd = {h: estimate(FIRST[8], 200, "fd", wrt=("gamma_n", "gamma_t", "mu"), fd_step=h) for h in (1e-5, 1e-6)}
+    return ad, fd
+
+
+def test_ad_equals_the_ensemble_means_finite_difference_at_a_short_horizon(short_horizon):
+    ad, fd = short_horizon
+    for name in ("gamma_n", "gamma_t", "mu"):
+        coarse, fine = getattr(fd[1e-5].gradient, name), getattr(fd[1e-6].gradient, name)
+        assert abs(coarse - fine) < 1e-5 * abs(fine), (name, coarse, fine)  # converged in h, no event crossed
+        np.testing.assert_allclose(getattr(ad.gradient, name), fine, rtol=1e-5, err_msg=name)
+        # member by member too: the per-member gradient is each member's difference quotient
+        np.testing.assert_allclose(getattr(ad.per_member, name), getattr(fd[1e-6].per_member, name),
+                                   rtol=1e-4, atol=1e-6 * abs(fine), err_msg=name)
+        per = np.asarray(getattr(ad.per_member, name))
+        assert getattr(ad.gradient_se, name) == pytest.approx(per.std(ddof=1) / math.sqrt(8), rel=1e-12)
+    assert ad.gradient.mu < 0 and abs(ad.gradient.mu) > 3 * ad.gradient_se.mu  # friction cools the gas
+    assert np.isnan(fd[1e-6].gradient.k_n)  # not differenced: wrt named three leaves
+    assert ad.value == pytest.approx(fd[1e-6].value, rel=1e-14) and ad.value < 1.5
+
+
+def test_windowed_with_one_link_is_reverse_mode_and_its_jackknife_the_standard_error(short_horizon):
+    ad = short_horizon[0]  # 200 steps
+    windowed = estimate(FIRST[8], 200, "windowed", links=[200])  # one link of both windows: exact reverse mode
+    assert list(windowed.steps) == [200]
+    for name in sensitivity.PARAM_NAMES:
+        assert getattr(windowed.gradient, name) == pytest.approx(getattr(ad.gradient, name), rel=1e-12, abs=1e-300)
+        # the jackknife of a mean is its standard error
+        assert getattr(windowed.gradient_se, name) == pytest.approx(getattr(ad.gradient_se, name), rel=1e-10)
+    # two links of one window: the chain through the slow variables, close to it but not equal
+    chained = estimate(FIRST[8], 200, "windowed")
+    assert list(chained.steps) == [100, 200] and chained.gradient.mu != ad.gradient.mu
+    assert abs(chained.gradient.mu - ad.gradient.mu) < 0.2 * abs(ad.gradient.mu)
+
+
+@pytest.fixture(scope="module")
+def long_horizon():
+    """16 members, 800 steps (a few collisions per sphere)."""
+    return estimate(STATES, 800, "windowed"), estimate(STATES, 800, "fd", wrt="mu", fd_step=0.05)
+
+
+def test_windowed_agrees_with_the_finite_difference_along_the_run(long_horizon):
+    windowed, fd = long_horizon
+    assert list(windowed.steps) == list(range(100, 801, 100)) == list(fd.steps)
+    for i in (1, 3, 7):  # 200, 400, 800 steps
+        w, w_se = windowed.gradient_at_steps["mu"][i], windowed.gradient_se_at_steps["mu"][i]
+        f, f_se = fd.gradient_at_steps["mu"][i], fd.gradient_se_at_steps["mu"][i]
+        assert abs(w - f) < 2 * math.hypot(w_se, f_se), (windowed.steps[i], w, w_se, f, f_se)
+        assert w < 0 and abs(w) > 4 * w_se
+    assert windowed.gradient.mu == windowed.gradient_at_steps["mu"][-1]
+    assert windowed.value == pytest.approx(fd.value, rel=1e-14)
+
+
+def test_the_gradient_horizon_of_a_small_gas():
+    hz = sensitivity.gradient_horizon(SCENE, FIRST[8], PARAMS, 1600, kinetic_per_sphere, wrt="mu", window=W,
+                                      horizons=(100, 1600), fd_step=0.05)
+    assert list(hz.steps) == [100, 1600]
+    # 100 steps: AD is each member's difference quotient (nearly linear at h = 0.05 mu): the same spread
+    assert abs(hz.ad_se[0] / hz.fd_se[0] - 1) < 0.2
+    # 1600 steps (several collisions per sphere): AD is noise around the mean's derivative, FD is not
+    relative_spread = hz.ad_std / np.abs(hz.fd)
+    assert relative_spread[1] > 5 * relative_spread[0] and relative_spread[1] > 5, relative_spread
+    assert hz.ad_se[1] > 2 * hz.fd_se[1]
+    assert 100 <= hz.horizon < 1600
+    assert "| 1600 |" in hz.table() and f"{hz.horizon} steps" in str(hz)
+
+
+def test_standard_errors_shrink_with_the_members(long_horizon):
+    few, many = estimate(FIRST[4], W, "ad"), estimate(STATES, W, "ad")
+    ratio = many.gradient_se.mu / few.gradient_se.mu  # 1/sqrt(4) = 0.5 expected
+    assert 0.25 < ratio < 0.8, ratio
+    assert abs(many.gradient.mu - few.gradient.mu) < 3 * few.gradient_se.mu
+    # the windowed chain up to 400 steps does not depend on the windows after it: 16 members from the fixture
+    few = estimate(FIRST[4], 400, "windowed")
+    many_se = long_horizon[0].gradient_se_at_steps["mu"][3]
+    assert 0.25 < many_se / few.gradient_se.mu < 0.8, (many_se, few.gradient_se.mu)
+    assert abs(long_horizon[0].gradient_at_steps["mu"][3] - few.gradient.mu) < 3 * few.gradient_se.mu
+
+
+def test_chain_windows_reproduces_a_linear_slow_map():
+    """Y_{k+1} = a Y_k + b p per member, observable O = c Y: d<O_n>/dp = c b (1 + a + ... + a^(n-1))."""
+    a, b, c, k = 0.7, 2.0, 3.0, 5
+    lift_jac = np.full((k, 1, 1), 0.4)  # dY/dlam of the lift: the chain divides it out
+    g = np.tile(np.array([[[b], [c * b]]]), (k, 1, 1))  # (K, C = 2, P = 1): d(Y, O)/dp over one window
+    h = np.tile(np.array([[[a * 0.4], [c * a * 0.4]]]), (k, 1, 1))  # d(Y, O)/dlam = dY_end/dY_start * dY/dlam
+    out = sensitivity.chain_windows(g, h, lift_jac, m=1)
+    want = [c * b * sum(a**j for j in range(n)) for n in range(1, k + 1)]
+    np.testing.assert_allclose(out[:, 1, 0], want, rtol=1e-13)
+
+
+BAD = [
+    (dict(method="lss"), r"method = 'lss'; choose one of \('ad', 'windowed', 'fd'\)"),
+    (dict(n_steps=250), r"n_steps = 250 is not a multiple of window = 100; use e.g. n_steps = 200"),
+    (dict(n_steps=0), r"n_steps = 0; give a whole number >= 1"),
+    (dict(window=0), r"window = 0; give a whole number >= 1"),
+    (dict(states=MEMBERS[0]), r"states.x has shape \(27, 3\); this scene of 27 spheres needs a batch of members"),
+    (dict(states=FIRST[1]), "states hold 1 member; give at least 2"),
+    (dict(states=np.zeros((4, N, 3))), "states is a ndarray; give a batched State"),
+    (dict(states=FIRST[4].replace(error=np.array([0, 0, jaxrot.errors.NEIGHBOR_OVERFLOW, 0], np.int32))),
+     r"member 2 carries error flags \(.*neighbour"),
+    (dict(params=jaxrot.ContactParams(k_n=K_N, mu=np.full(4, 0.3))),
+     r"params.mu has shape \(4,\); give scalars"),
+    (dict(observable=lambda s: s.v), r"observable returned \(27, 3\) for one member's state; it must return a scalar"),
+    (dict(method="fd", wrt="friction"), r"wrt names 'friction'; choose among \('k_n', 'gamma_n', 'gamma_t', 'mu'\)"),
+    (dict(method="fd", fd_step=0.0), r"fd_step = 0.0; give the relative finite-difference step"),
+    (dict(group_size=3), "group_size = 3 does not divide the 4 members"),
+    (dict(links=3), "links = 3: give a whole number of windows per link that divides the 2 windows of 100 steps"),
+    (dict(links=[100, 150]), r"links = \[100, 150\]: the end steps must increase, be multiples of window = 100"),
+    (dict(slow=(lambda s: s.v, None)), "slow is a tuple; give a SlowVariables"),
+]
+
+
+@pytest.mark.parametrize("change, match", BAD, ids=[m[:30] for _, m in BAD])
+def test_bad_inputs_are_refused_with_advice(change, match):
+    kw = dict(scene=SCENE, states=FIRST[4], params=PARAMS, n_steps=200, observable=kinetic_per_sphere,
+              method="windowed", window=W)
+    kw.update(change)
+    with pytest.raises(ValueError, match=match):
+        sensitivity.sensitivity(**kw)
+
+
+def test_gradient_horizon_refuses_bad_horizons():
+    with pytest.raises(ValueError, match="horizon 150 must be a multiple of window = 100 and at most n_steps = 200"):
+        sensitivity.gradient_horizon(SCENE, FIRST[4], PARAMS, 200, kinetic_per_sphere, window=W, horizons=(100, 150))
+    with pytest.raises(ValueError, match=r"wrt = \('mu', 'k_n'\); name one leaf"):
+        sensitivity.gradient_horizon(SCENE, FIRST[4], PARAMS, 200, kinetic_per_sphere, wrt=("mu", "k_n"), window=W)
+    with pytest.raises(ValueError, match="spread_factor = 0.5; give a number >= 1"):
+        sensitivity.gradient_horizon(SCENE, FIRST[4], PARAMS, 200, kinetic_per_sphere, window=W, spread_factor=0.5)
