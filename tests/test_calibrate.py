@@ -308,6 +308,7 @@ def test_mu_and_gamma_n_from_a_cooling_gas_of_216_spheres():
     assert_recovers(result, {"mu": 0.3, "gamma_n": float(TRUE4.gamma_n)}, rel=1e-6)
 
 
+@pytest.mark.slow  # outside CI's budget: the noise-free gas fit above and the noisy bounce and incline fits stay in CI
 def test_cooling_gas_with_noise_within_three_sigma():
     _, energies = gas_data()
     observed = noisy(energies, 0.02, seed=5)
