@@ -266,7 +266,6 @@ def write_md(res, path):
             lines.append(f"| {s} | {hz['value'][i]:.4g} | {hz['ad_mean'][i]:.4g} | {hz['ad_std'][i]:.3g} | {hz['ad_se'][i]:.3g} | "
                          f"{hz['fd'][i]:.4g} | {hz['fd_se'][i]:.2g} | {rf:.4g} +- {rse:.2g} | {hz['ad_std'][i] / abs(rf):.3g} |")
     if res.get("methods"):
-        ref = refs[0]
         lines += ["", f"## Estimators at {a['steps']} steps ({a['members']} members) against each reference", "",
                   "Bias = estimate - reference; 'pass' = within 10% of abs(reference) plus 2 combined standard errors "
                   "(the issue's acceptance test).", "",
