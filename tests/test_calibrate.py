@@ -142,6 +142,7 @@ def rebound(final):
     return jnp.stack([final.v[:, 0], final.v[:, 2], final.omega[:, 1]], axis=1)
 
 
+@pytest.mark.slow  # outside CI's budget: mu is fitted in CI by the incline fits and `jaxrot calibrate` (test_cli)
 def test_mu_from_oblique_wall_impacts():
     state = impacts_state(TRUE2)
     final, traj = jaxrot.run(WALL_SCENE, state, TRUE2, N2, record_every=1)
