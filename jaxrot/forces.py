@@ -129,6 +129,7 @@ def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None, dt=N
       guard's bits (`overlap_flags`).
     """
     dtype = x.dtype
+    dt = scene.dt if dt is None else dt
     mass = jnp.asarray(scene.mass, dtype)
     force = jnp.zeros_like(x)
     if scene.gravity is not None:
@@ -143,7 +144,7 @@ def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None, dt=N
         x, v, omega, radius,
         jnp.asarray(scene.wall_points, dtype), jnp.asarray(scene.wall_normals, dtype), scene.contact_arm, x_lo, mass,
     )
-    wall_force, wall_f_t, wall_history = scene.law.block(walls, params, wall_history, scene.dt if dt is None else dt)
+    wall_force, wall_f_t, wall_history = scene.law.block(walls, params, wall_history, dt)
     wall_history = scene.law.forget(wall_history, walls.mask)
     wall = _block_sums(scene, walls, wall_force, wall_f_t)
     d = contacts.displacements(x, x_lo, neighbors.reference_position, scene.box)

@@ -63,7 +63,6 @@ class GranHistory(ContactLaw):
     normal: str = "hooke"
     limit_damping: bool = False
     dt_overlap: float = 0.05
-    friction = True
 
     Params = GranParams
 
