@@ -58,6 +58,10 @@ class Contacts:
       radius_eff: S, R_i R_j / (R_i + R_j) (R_i for a wall), for laws that need it (Hertz).
       mass_eff: S, m_i m_j / (m_i + m_j) (m_i for a wall), or None where the
         masses were not given; for laws whose damping scales with it (LAMMPS').
+      omega_ij: Vec3, omega_i - omega_j (omega_i for a wall), the relative
+        spin that rolling and twisting resistances act against.
+      radius_i: S, R_i, for laws that put their own lever arm on F_t (LAMMPS' R_i - delta/2).
+      wall: static bool, True for a block of sphere-wall candidates.
     """
 
     normal: jax.Array
@@ -69,6 +73,9 @@ class Contacts:
     mask: jax.Array
     radius_eff: jax.Array = None
     mass_eff: jax.Array = None
+    omega_ij: jax.Array = None
+    radius_i: jax.Array = None
+    wall: bool = dataclasses.field(default=False, metadata=dict(static=True))
 
     def surface_velocity(self):
         """v_ij - x_hat (x_hat . v_ij) + x_hat x (R_i omega_i + R_j omega_j), a Vec3."""
@@ -132,6 +139,7 @@ def pair_contacts(d, v, omega, radius, idx, offset, arm="radius", mass=None) -> 
     normal, r = _unit(x_ij)
     r_i = radius[:, None]
     r_j = radius[j]
+    radius_i = jnp.broadcast_to(r_i, r.shape)
     overlap = r_i + r_j - r
     size = jnp.minimum(r_i, r_j)
     radius_eff = r_i * r_j / (r_i + r_j)
@@ -148,6 +156,8 @@ def pair_contacts(d, v, omega, radius, idx, offset, arm="radius", mass=None) -> 
         mask=valid & (overlap > 0),
         radius_eff=radius_eff,
         mass_eff=mass_eff,
+        omega_ij=ws.map(own) - ws.map(partner),
+        radius_i=radius_i,
     )
 
 
@@ -189,6 +199,9 @@ def wall_contacts(x, v, omega, radius, points, normals, arm="radius", x_lo=None,
         mask=overlap > 0,
         radius_eff=size,
         mass_eff=None if mass is None else jnp.broadcast_to(mass[:, None], distance.shape),
+        omega_ij=Vec3.of(omega).map(column),
+        radius_i=size,
+        wall=True,
     )
 
 

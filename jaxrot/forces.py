@@ -46,15 +46,27 @@ def overlap_flags(scene, block):
     return errors.flag(deep, errors.LARGE_OVERLAP) | errors.flag(fast, errors.UNRESOLVED_CONTACT)
 
 
-def _block_sums(scene, block, force, f_t):
+def law_block(law, block, params, history, dt):
+    """(force, f_t, history, torque) of `law.block`; torque (the law's own torque on i beyond
+    -arm x_hat x F_t: rolling, twisting) is None for a law whose block returns three values."""
+    out = law.block(block, params, history, dt)
+    return tuple(out) if len(out) == 4 else (*out, None)
+
+
+def _block_sums(scene, block, force, f_t, extra=None):
     """Sums over one block's candidates: force (N, 3); torque (N, 3), None without friction; overlap flags.
 
     Args:
-      block: `contacts.Contacts`; force, f_t: the law's force and tangential force per candidate.
+      block: `contacts.Contacts`; force, f_t: the law's force and tangential force per candidate;
+      extra: the law's own torque on i per candidate (a Vec3), or None.
     """
     torque = None
     if f_t is not None:  # torque on i from F_t acting at -arm x_hat from its centre
-        torque = _sum_over_candidates(block.mask, cross(block.normal, f_t) * -block.arm)
+        torque = cross(block.normal, f_t) * -block.arm
+    if extra is not None:
+        torque = extra if torque is None else torque + extra
+    if torque is not None:
+        torque = _sum_over_candidates(block.mask, torque)
     return _sum_over_candidates(block.mask, force), torque, overlap_flags(scene, block)
 
 
@@ -86,9 +98,9 @@ def pair_sums(scene, d, v, omega, idx, offset, params, history=(), blocks=True, 
             block = contacts.pair_contacts(
                 d, v, omega, radius, idx[:, k0:k1], offset[:, :, k0:k1], scene.contact_arm, mass
             )
-            f, f_t, h = law.block(block, params, jax.tree_util.tree_map(lambda a: a[:, k0:k1], hist), dt)
+            f, f_t, h, extra = law_block(law, block, params, jax.tree_util.tree_map(lambda a: a[:, k0:k1], hist), dt)
             h = law.forget(h, block.mask)
-            f, t, block_flags = _block_sums(scene, block, f, f_t)
+            f, t, block_flags = _block_sums(scene, block, f, f_t, extra)
             hist = jax.tree_util.tree_map(lambda a, b: a.at[:, k0:k1].set(b), hist, h)
             return (force + f, torque if t is None else torque + t, flags | block_flags), hist
 
@@ -144,9 +156,9 @@ def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None, dt=N
         x, v, omega, radius,
         jnp.asarray(scene.wall_points, dtype), jnp.asarray(scene.wall_normals, dtype), scene.contact_arm, x_lo, mass,
     )
-    wall_force, wall_f_t, wall_history = scene.law.block(walls, params, wall_history, dt)
+    wall_force, wall_f_t, wall_history, wall_extra = law_block(scene.law, walls, params, wall_history, dt)
     wall_history = scene.law.forget(wall_history, walls.mask)
-    wall = _block_sums(scene, walls, wall_force, wall_f_t)
+    wall = _block_sums(scene, walls, wall_force, wall_f_t, wall_extra)
     d = contacts.displacements(x, x_lo, neighbors.reference_position, scene.box)
     if scene.pair_kernel == "cpu":  # the pairs by the compiled kernel (the lecture's law, history-free)
         pair = compiled.pair_sums(lecture_pair_sums, scene, d, v, omega, neighbors.idx, neighbors.offset, params)

@@ -12,7 +12,9 @@ specific to it, so that nothing else in the package names its parameters:
   physics of one block of candidate contacts (`jaxrot.contacts.Contacts`,
   shape S) over a step dt: the force on sphere i (a `jaxrot.vector.Vec3` of S
   arrays), its tangential part F_t (the torque is -arm x_hat x F_t; None
-  without friction) and the new history. Non-contacts (`contacts.mask` False) may hold anything: the
+  without friction) and the new history. A law with torques of its own
+  (rolling, twisting resistance) returns `(force, f_t, history, torque)`,
+  torque a Vec3 added to that of F_t on sphere i. Non-contacts (`contacts.mask` False) may hold anything: the
   force module zeroes them, and resets their history (`forget`).
 - `contact_duration(params, mass_i, mass_j, radius_i, radius_j)`: the
   duration of a collision of that pair (a wall: mass_j = inf, radius_j None),
