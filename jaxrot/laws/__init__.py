@@ -14,6 +14,7 @@ law").
 
 from jaxrot.laws.base import ContactLaw, effective_mass, is_params, param, param_domain, param_names, params_dataclass
 from jaxrot.laws.gran import GranHistory, GranParams
+from jaxrot.laws.granular import Granular, GranularParams
 from jaxrot.laws.lecture import (
     ContactParams, SpringDashpotHaffWerner, contact_duration, haff_werner_tangential, params_from_restitution,
     restitution_params, spring_dashpot_normal,
@@ -25,15 +26,20 @@ REGISTRY = {
     "lecture": SpringDashpotHaffWerner,
     "lecture_smooth": SmoothSpringDashpotHaffWerner,
     "gran_history": GranHistory,
+    "granular": Granular,
 }
 
 
 def from_lammps(text):
-    """(law, params) from the text of a LAMMPS pair_style line (today gran/hooke/history and
-    gran/hertz/history, `jaxrot.laws.gran.from_lammps`), with LAMMPS' meaning of every coefficient."""
-    from jaxrot.laws import gran
+    """(law, params) from LAMMPS text, with LAMMPS' meaning of every coefficient: a classic pair_style
+    line ("gran/hooke/history kn kt gamman gammat xmu dampflag", `jaxrot.laws.gran.from_lammps`) or a
+    `pair_style granular` pair_coeff after the type numbers ("hertz/material E damp nu tangential mindlin
+    NULL xt mu ...", `jaxrot.laws.granular.from_lammps`)."""
+    from jaxrot.laws import gran, granular
 
-    return gran.from_lammps(text)
+    if text.split()[:1] and text.split()[0].startswith("gran/"):
+        return gran.from_lammps(text)
+    return granular.from_lammps(text)
 
 
 def get(name, **options):
@@ -57,7 +63,8 @@ def check_law(law):
 
 
 __all__ = [
-    "REGISTRY", "ContactLaw", "ContactParams", "GranHistory", "GranParams", "SmoothSpringDashpotHaffWerner",
+    "REGISTRY", "ContactLaw", "ContactParams", "GranHistory", "GranParams", "Granular", "GranularParams",
+    "SmoothSpringDashpotHaffWerner",
     "SpringDashpotHaffWerner", "check_law", "from_lammps", "contact_duration", "effective_mass", "get", "haff_werner_tangential", "is_params", "param",
     "param_domain", "param_names", "params_dataclass", "params_from_restitution", "restitution_params",
     "spring_dashpot_normal",

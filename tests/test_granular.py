@@ -1,0 +1,172 @@
+"""LAMMPS' pair granular (`jaxrot.laws.granular`) against closed forms: Hertz, rolling resistance, gradients.
+
+(Against LAMMPS itself, every sub-model: benchmarks/peer/compare_laws.py, benchmarks/results/lammps_laws.md.)
+"""
+
+import dataclasses
+import math
+
+import jax
+import numpy as np
+import pytest
+
+import jaxrot
+from jaxrot import laws
+
+
+def test_from_lammps_reads_a_pair_granular_coefficient_text():
+    law, p = laws.from_lammps("hertz/material 1e5 0.3 0.3 tangential mindlin NULL 1.0 0.5 damping tsuji "
+                              "rolling sds 500 20 0.1 twisting marshall")
+    assert law == laws.Granular("hertz/material", "tsuji", "mindlin", kt_from_material=True, rolling="sds",
+                                twisting="marshall")
+    assert (p.E, p.damp, p.nu, p.xt, p.mu, p.k_roll, p.gamma_roll, p.mu_roll) == (1e5, 0.3, 0.3, 1, 0.5, 500, 20, 0.1)
+    # NULL kt is LAMMPS' 8 G*, G* = E / (4 (2 - nu) (1 + nu)); damping defaults to viscoelastic
+    assert float(law.tangential_stiffness(p)) == pytest.approx(8 * 1e5 / (4 * 1.7 * 1.3), rel=1e-15)
+    law, p = laws.from_lammps("hooke 1e4 5 tangential linear_history 2e3 0.5 0.4 limit_damping")
+    assert (law.damping, law.limit_damping, p.kn, p.kt) == ("viscoelastic", True, 1e4, 2e3)
+    for text, message in [
+        ("hooke 1e4 5", "needs a tangential model"),
+        ("jkr 1e5 0.3 0.3 1 tangential mindlin NULL 1 0.5", "jkr and mdr are not implemented"),
+        ("hooke 1e4 5 tangential linear_history 2e3 0.5", "takes 3 coefficients"),
+        ("hooke 1e4 x tangential linear_nohistory 0.5 0.5", "coefficient 2 of hooke = 'x'"),
+        ("hooke 1e4 5 tangential linear_history NULL 0.5 0.5", "coefficient 1 of linear_history = 'NULL'"),
+        ("hooke 1e4 5 tangential linear_nohistory 0.5 0.5 damping foo", "damping 'foo'"),
+        ("hooke 1e4 5 tangential linear_nohistory 0.5 0.5 heat area 1", "'heat' is not a pair granular keyword"),
+        ("hooke 1e4 5 tangential mindlin NULL 0.5 0.5", "kt_from_material needs"),
+        ("hertz/material 1e5 2 0.3 tangential mindlin NULL 1 0.5 damping tsuji", "the coefficient of restitution"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            laws.from_lammps(text)
+    # a coefficient the options do not use is refused, not silently dropped
+    with pytest.raises(ValueError, match=r"sets \['k_roll'\], which the law"):
+        law.check_params(dataclasses.replace(p, k_roll=5.0))
+
+
+def _hertz_impact(steps):
+    """Two equal spheres of hertz/material meet head-on at relative speed v, undamped: duration
+    2.87 (m*^2 / (R* E*^2 v))^(1/5) (exactly 2 sqrt(pi) G(7/5) / G(9/10) d / v) and largest overlap
+    d = (15 m* v^2 / (16 E* sqrt(R*)))^(2/5), E* = E / (2 (1 - nu^2)) (Hertz; Johnson 1985)."""
+    law, params = laws.from_lammps("hertz/material 1e6 0 0.3 tangential mindlin NULL 0 0.5")
+    radius, m, v = 0.5, 1.0, 1.0
+    m_eff, r_eff, e_star = m / 2, radius / 2, 1e6 / (2 * (1 - 0.3**2))
+    overlap = (15 * m_eff * v**2 / (16 * e_star * math.sqrt(r_eff))) ** 0.4
+    t_c = 2 * math.sqrt(math.pi) * math.gamma(1.4) / math.gamma(0.9) * overlap / v
+    assert t_c == pytest.approx(2.87 * (m_eff**2 / (r_eff * e_star**2 * v)) ** 0.2, rel=1e-3)
+    scene = jaxrot.Scene([radius] * 2, [m] * 2, dt=t_c / steps, law=law, damping_velocity="half_step",
+                         orientation=None)
+    state = scene.init(np.array([[0.0, 0, 0], [2 * radius, 0, 0]]), np.array([[v / 2, 0, 0], [-v / 2, 0, 0]]),
+                       params=params)
+    _, frames = jaxrot.rollout(scene, state, params, int(1.5 * steps), record_every=1)
+    depth = 2 * radius - (np.asarray(frames.x)[:, 1, 0] - np.asarray(frames.x)[:, 0, 0])
+    k = np.flatnonzero(depth > 0)[-1]  # the contact ends between frames k and k + 1: interpolate
+    end = (k + 1 + depth[k] / (depth[k] - depth[k + 1])) * scene.dt
+    return abs(end / t_c - 1), abs(depth.max() / overlap - 1)
+
+
+def test_hertz_material_impact_duration_and_overlap():
+    (t_coarse, d_coarse), (t_fine, d_fine) = _hertz_impact(50), _hertz_impact(200)
+    # measured: duration 2.1e-4 and 1.3e-5, overlap 2.0e-4 and 1.2e-5 at t_c/50 and t_c/200 (second
+    # order in dt); the criterion of the literature is 0.5 %
+    assert max(t_coarse, d_coarse) < 5e-3, (t_coarse, d_coarse)
+    assert t_fine < t_coarse / 10 and d_fine < d_coarse / 10, (t_coarse, t_fine, d_coarse, d_fine)
+
+
+# A sphere on a floor under gravity tilted by theta, with sticking Mindlin friction (mu = 0.8) and
+# rolling resistance (sds, mu_roll = 0.1): at rest the rolling torque R |F_r| must balance the
+# friction's m g sin(theta) R, so the sphere holds while tan(theta) <= mu_roll and rolls above it,
+# at a = 5/7 g (sin(theta) - mu_roll cos(theta)) once the rolling spring is at its cap.
+MU_ROLL, G, R, M = 0.1, 10.0, 0.5, 1.0
+INCLINE = ("hertz/material 1e5 0.5 0.3 tangential mindlin NULL 1.0 0.8 damping tsuji "
+           f"rolling sds 1e3 40 {MU_ROLL}")
+INCLINE_DT, SETTLE, MEASURE = 1e-3, 1500, 1000
+
+
+def _incline(theta):
+    law, params = laws.from_lammps(INCLINE)
+    scene = jaxrot.Scene([R], [M], walls=[jaxrot.Plane((0, 0, 0), (0, 0, 1))],
+                         gravity=(G * math.sin(theta), 0, -G * math.cos(theta)), dt=INCLINE_DT, law=law,
+                         orientation=None)
+    # start at the overlap that carries the weight: F = (4/3) E* sqrt(R d) d
+    k = float(law.stiffness(params))
+    rest = (M * G * math.cos(theta) / (k * math.sqrt(R))) ** (2 / 3)
+    state = scene.init(np.array([[0.0, 0.0, R - rest]]), np.zeros((1, 3)), params=params)
+    return scene, state, params
+
+
+@pytest.fixture(scope="module")
+def holding():
+    scene, state, params = _incline(0.7 * math.atan(MU_ROLL))
+    settled = jaxrot.run(scene, state, params, n_steps=SETTLE)
+    final = jaxrot.run(scene, settled, params, n_steps=MEASURE)
+    return scene, state, params, settled, final
+
+
+def test_rolling_resistance_holds_a_sphere_below_its_angle(holding):
+    _, _, _, settled, final = holding
+    drift = np.abs(np.asarray(final.x - settled.x)).max() / R
+    # measured: 2.2e-11 R over the last 1000 steps, speed 5.5e-15 (after a give of 1.8e-3 R while the
+    # springs load); margins ~50x and ~200x
+    assert drift < 1e-9 and np.abs(np.asarray(final.v)).max() < 1e-12, (drift, np.asarray(final.v))
+
+
+def test_rolling_resistance_lets_a_sphere_roll_above_its_angle():
+    theta = 1.3 * math.atan(MU_ROLL)
+    scene, state, params = _incline(theta)
+    start = jaxrot.run(scene, state, params, n_steps=SETTLE)
+    end = jaxrot.run(scene, start, params, n_steps=MEASURE)
+    a = float(end.v[0, 0] - start.v[0, 0]) / (MEASURE * INCLINE_DT)
+    exact = 5 / 7 * G * (math.sin(theta) - MU_ROLL * math.cos(theta))
+    # measured: 2.3e-13 relative (the rolling force sits at its cap: no error from dt)
+    assert abs(a / exact - 1) < 1e-10, (a, exact)
+    # it rolls (surface speed ~ 0), not slides
+    slip = float(end.v[0, 0] - R * end.omega[0, 1])
+    assert abs(slip) < 1e-3 * float(end.v[0, 0]), slip
+
+
+def test_gradients_at_rest_are_finite_and_equal_finite_differences(holding):
+    """At rest from the start (zero slip, zero spin), d x / d params is NaN-free, and d x / d k_roll (the
+    rolling spring's static give, smooth while it holds) equals a central finite difference."""
+    scene, state, params, _, _ = holding
+
+    def x_final(p):
+        return jaxrot.rollout(scene, state, p, 300).x[0, 0]
+
+    g = jax.grad(x_final)(params)
+    for name in laws.param_names(params):
+        assert np.isfinite(float(getattr(g, name))), name
+    h = 1e-3 * params.k_roll
+    fd = (x_final(dataclasses.replace(params, k_roll=params.k_roll + h))
+          - x_final(dataclasses.replace(params, k_roll=params.k_roll - h))) / (2 * h)
+    assert abs(float(fd)) > 0 and abs(float(g.k_roll - fd)) < 1e-5 * abs(float(fd)), (g.k_roll, fd)
+
+
+def test_a_scene_file_gives_the_law_as_lammps_text(tmp_path):
+    from jaxrot import config
+
+    text = """
+[spheres]
+count = 8
+radius = 0.5
+[contact]
+lammps = "hertz/material 1e6 0.5 0.3 tangential mindlin NULL 1.0 0.5 damping tsuji rolling sds 500 20 0.1"
+[time]
+dt = 1e-4
+steps = 100
+[output]
+every = 100
+checkpoint_every = 100
+"""
+    path = tmp_path / "scene.toml"
+    path.write_text(text)
+    scene, _, _, params = config.build(config.load(path), tmp_path, path)
+    assert scene.law == laws.Granular("hertz/material", "tsuji", "mindlin", kt_from_material=True, rolling="sds")
+    assert (params.E, params.mu_roll) == (1e6, 0.1)
+    path.write_text(text.replace("damping tsuji", "damping soft"))
+    with pytest.raises(ValueError, match=r"'contact.lammps': .* damping 'soft'; choose one of"):
+        config.build(config.load(path), tmp_path, path)
+    path.write_text(text.replace("[contact]", '[contact]\nlaw = "granular"'))
+    with pytest.raises(config.ConfigError, match="gives both 'law' and 'lammps'"):
+        config.load(path)
+    path.write_text(text.replace("[contact]", "[contact]\nmu = 0.5"))
+    with pytest.raises(config.ConfigError, match=r"unknown key 'contact.mu' in \[contact\]; allowed keys: lammps"):
+        config.load(path)
