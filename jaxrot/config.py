@@ -30,7 +30,8 @@ A complete file (every table but [spheres], [contact] and [time] is optional)::
     point = [0.0, 0.0, 0.0]
     normal = [0.0, -0.3, 1.0]       # pointing to the spheres' side
 
-    [contact]                       # law = "lecture" (default; jaxrot.laws.REGISTRY) and its parameters:
+    [contact]                       # law = "lecture" (default; jaxrot.laws.REGISTRY) and its parameters,
+                                    # or lammps = "<LAMMPS text>" alone (jaxrot.laws.from_lammps):
                                     # restitution + contact_time (lightest pair) ...
     restitution = 0.5
     contact_time = 0.01
@@ -150,6 +151,15 @@ def contact_model(law_name):
         kind = float if default is not None else Optional[float]
         fields[name] = (kind, Field(default, description=doc, **_CONSTRAINTS[domain]))
     return create_model(f"Contact_{law_name}", __base__=_Strict, **fields)
+
+
+class LammpsContact(_Strict):
+    """A [contact] table that gives the law as LAMMPS text (`jaxrot.laws.from_lammps`)."""
+
+    lammps: str = Field(
+        description="a classic pair_style line (\"gran/hooke/history kn kt gamman gammat xmu dampflag\") or a pair "
+        "granular pair_coeff after the type numbers (\"hertz/material E damp nu tangential mindlin NULL xt mu ...\")"
+    )
 
 
 class Time(_Strict):
@@ -358,9 +368,8 @@ def _scene_model(law_name):
     """SceneConfig with the [contact] table of the law registered as `law_name`."""
     if law_name == "lecture":
         return SceneConfig
-    return create_model(
-        "SceneConfig", __base__=SceneConfig, contact=(contact_model(law_name), SceneConfig.model_fields["contact"])
-    )
+    table = LammpsContact if law_name is None else contact_model(law_name)
+    return create_model("SceneConfig", __base__=SceneConfig, contact=(table, SceneConfig.model_fields["contact"]))
 
 
 def validate(raw: dict, path="<scene>", model=None):
@@ -371,7 +380,12 @@ def validate(raw: dict, path="<scene>", model=None):
     if model is None:
         contact = raw.get("contact") if isinstance(raw, dict) else None
         name = contact.get("law", "lecture") if isinstance(contact, dict) else "lecture"
-        if name not in laws.REGISTRY:
+        if isinstance(contact, dict) and "lammps" in contact:
+            if "law" in contact:
+                raise ConfigError(f"{path}: [contact] gives both 'law' and 'lammps'; keep one (the LAMMPS text "
+                                  "names its law).")
+            name = None
+        elif name not in laws.REGISTRY:
             raise ConfigError(
                 f"{path}: 'contact.law' = {name!r} is not a registered contact law; choose one of "
                 f"{sorted(laws.REGISTRY)}."
@@ -393,17 +407,57 @@ def load_calibration(path) -> CalibrationConfig:
     if not scene.exists():
         raise ConfigError(f"{path}: 'scene' = {job.scene!r}: {scene} does not exist; give the path of a scene file.")
     config = load(scene)
-    names = laws.param_names(laws.REGISTRY[config.contact.law].Params)
+    if isinstance(config.contact, LammpsContact):
+        try:
+            law = laws.from_lammps(config.contact.lammps)[0]
+        except ValueError as e:
+            raise ConfigError(f"{scene}: 'contact.lammps': {e}") from None
+    else:
+        law = laws.REGISTRY[config.contact.law]
+    names = laws.param_names(law.Params)
     for key in job.guess:
         if key not in names:
             raise ConfigError(
                 f"{path}: unknown key 'guess.{key}' in [guess]; allowed keys: {', '.join(names)} (the parameters "
-                f"of the scene's law {config.contact.law!r})"
+                f"of the scene's law {law.__name__ if isinstance(law, type) else type(law).__name__})"
             )
     return job
 
 
 # ---- building the scene -------------------------------------------------------
+
+def _law_and_params(config, light):
+    """(law, params) of the [contact] table: LAMMPS text, or a registered law and its keys (light: the masses,
+    lightest first, for a law whose table gives a restitution)."""
+    import jaxrot.laws
+
+    lammps = isinstance(config.contact, LammpsContact)
+    if lammps:
+        try:
+            law, params = jaxrot.laws.from_lammps(config.contact.lammps)
+        except ValueError as e:
+            raise ValueError(f"'contact.lammps': {e}") from None
+        label, has = "given by 'contact.lammps'", set()
+    else:
+        table = config.contact.model_dump()
+        name = table.pop("law")
+        label, has = repr(name), {f.name for f in dataclasses.fields(jaxrot.laws.REGISTRY[name])}
+    # the [physics] switches that are the law's options (fields of its dataclass)
+    options = {}
+    for key, value, default in (("friction", config.physics.friction, True),
+                                ("clamp_normal", config.physics.clamp_normal, False)):
+        if key in has:
+            options[key] = value
+        elif value != default:
+            raise ValueError(f"'physics.{key}' = {str(value).lower()}: the law {label} has no such switch; remove it")
+    if lammps:
+        return law, params
+    law = jaxrot.laws.get(name, **options)
+    try:
+        return law, law.params_from_table(table, light[0], light[1] if light.size > 1 else math.inf)
+    except ValueError as e:
+        raise ValueError(f"'contact': {e}") from None
+
 
 def _read_sphere_file(file, base):
     """(x, radius, v) from a .npy (N, 4 or 7) or a .csv with header x,y,z,radius[,vx,vy,vz]."""
@@ -526,24 +580,9 @@ def _build(config, base_dir):
         walls += [w for k, w in enumerate(box_walls) if not (config.box.open_top and k == 5)]
     walls += [jaxrot.Plane(p.point, p.normal) for p in config.planes]
 
-    table = config.contact.model_dump()
-    name = table.pop("law")
-    # the [physics] switches that are the law's options (fields of its dataclass)
-    has = {f.name for f in dataclasses.fields(jaxrot.laws.REGISTRY[name])}
-    options = {}
-    for key, value, default in (("friction", config.physics.friction, True),
-                                ("clamp_normal", config.physics.clamp_normal, False)):
-        if key in has:
-            options[key] = value
-        elif value != default:
-            raise ValueError(f"'physics.{key}' = {str(value).lower()}: the law {name!r} has no such switch; remove it")
-    law = jaxrot.laws.get(name, **options)
     order = np.argsort(mass, kind="stable")
     light, light_radius = mass[order], radius[order]
-    try:
-        params = law.params_from_table(table, light[0], light[1] if light.size > 1 else math.inf)
-    except ValueError as e:
-        raise ValueError(f"'contact': {e}") from None
+    law, params = _law_and_params(config, light)
 
     t = config.time
     if t.dt is not None:
