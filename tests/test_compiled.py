@@ -173,6 +173,7 @@ def test_reverse_mode_through_the_kernel_never_evaluates_the_reference():
 
 
 @needs_compiler
+@pytest.mark.slow  # CI's budget: first derivatives through the kernel stay in CI
 def test_second_derivatives_vmap_and_eager_gradients_through_the_kernel_are_the_reference_ones():
     scenes, states = _both()
     scene, s = scenes["cpu"], states["cpu"]

@@ -170,3 +170,87 @@ checkpoint_every = 100
     path.write_text(text.replace("[contact]", "[contact]\nmu = 0.5"))
     with pytest.raises(config.ConfigError, match=r"unknown key 'contact.mu' in \[contact\]; allowed keys: lammps"):
         config.load(path)
+
+
+# Three spheres in a vertical plane: two on a floor with a gap of R/20, one on top. Sticking friction holds
+# them while mu >= tan(alpha/2) at every contact, alpha the angle of the upper contacts from the vertical
+# (sin(alpha) = (R + gap/2) / 2R: tan(alpha/2) = 0.2757, about 2 - sqrt(3)); below it the bottom ones roll
+# and slide apart.
+STACK = "hertz/material 1e6 0.5 0.3 tangential mindlin NULL 1.0 {mu} damping tsuji"
+
+
+def _stack(law, params, weight_overlap):
+    xb = R + 0.025 * R
+    low = R - weight_overlap
+    x = np.array([[-xb, 0, low], [xb, 0, low], [0, 0, low + math.sqrt((2 * R) ** 2 - xb**2)]])
+    t_c = law.contact_duration(params, M, M, R, R)
+    scene = jaxrot.Scene([R] * 3, [M] * 3, walls=[jaxrot.Plane((0, 0, 0), (0, 0, 1))], gravity=(0, 0, -G),
+                         dt=t_c / 50, law=law, orientation=None)
+    return scene, scene.init(x, params=params), t_c
+
+
+def _hertz_stack(mu):
+    law, params = laws.from_lammps(STACK.format(mu=mu))
+    # each bottom sphere carries 1.5 weights: (4/3) E* sqrt(R d) d = 1.5 m g
+    return (*_stack(law, params, (1.5 * M * G / (float(law.stiffness(params)) * math.sqrt(R))) ** (2 / 3)), params)
+
+
+def _spread(scene, state, params, settle, measure):
+    settled = jaxrot.run(scene, state, params, n_steps=settle)
+    final = jaxrot.run(scene, settled, params, n_steps=measure)
+    return np.abs(np.asarray(final.x - settled.x)).max() / R
+
+
+@pytest.mark.parametrize("durations", [1000, pytest.param(10000, marks=pytest.mark.slow)])
+def test_static_friction_holds_three_spheres_above_the_critical_mu_and_not_below(durations):
+    angle = math.asin((R + 0.025 * R) / (2 * R))
+    assert math.tan(angle / 2) == pytest.approx(0.2757, abs=1e-4)
+    scene, state, t_c, params = _hertz_stack(0.5)
+    for mu, holds in ((0.5, True), (0.3, True), (0.25, False)):  # the same compiled scene: mu is a parameter
+        p = dataclasses.replace(params, mu=mu)
+        drift = _spread(scene, scene.init(np.asarray(state.x), params=p), p, 400 * 50, durations * 50)
+        # measured: 0 (positions unchanged to the last bit) at mu = 0.5 and 0.3 over 1000 t_c; 17 R at 0.25
+        assert (drift < 1e-6) if holds else (drift > 0.1), (mu, drift)
+
+
+def test_the_lecture_s_viscous_friction_lets_the_stack_creep():
+    """The lecture's Haff-Werner friction has no spring: below the Coulomb cap the tangential force is
+    gamma_t v_s, which vanishes at rest, so the stack that a history law holds creeps apart."""
+    params = jaxrot.params_from_restitution(0.5, 0.01, M, M, gamma_t=5.0, mu=0.5)
+    scene, state, t_c = _stack(jaxrot.SpringDashpotHaffWerner(), params, 1.5 * M * G / params.k_n)
+    drift = _spread(scene, state, params, 400 * 50, 1000 * 50)
+    # measured: the bottom spheres move 7.3 R apart over 1000 contact durations (gamma_t = 5, mu = 0.5)
+    assert drift > 1.0, drift
+
+
+def test_gradients_while_sliding_and_while_rolling_equal_the_closed_forms():
+    """Sliding: a sphere pushed along a floor without spin slides at dv/dt = -mu g until it rolls, so
+    d v / d mu = -g t once the tangential spring has loaded to its cap. Rolling against rolling
+    resistance down an incline: d v / d mu_roll = -5/7 g cos(theta) t. AD against both, and a finite
+    difference."""
+    law, params = laws.from_lammps("hertz/material 1e5 0.5 0.3 tangential mindlin NULL 1.0 0.3 damping tsuji")
+    rest = (M * G / (float(law.stiffness(params)) * math.sqrt(R))) ** (2 / 3)
+    dt, steps = 2e-4, 250  # 0.05, half the time to rolling, 2 v0 / (7 mu g) = 0.095
+    floor = jaxrot.Scene([R], [M], walls=[jaxrot.Plane((0, 0, 0), (0, 0, 1))], gravity=(0, 0, -G), dt=dt, law=law,
+                         orientation=None)
+    start = floor.init(np.array([[0.0, 0.0, R - rest]]), np.array([[1.0, 0.0, 0.0]]), params=params)
+
+    def speed(mu):
+        return jaxrot.rollout(floor, start, dataclasses.replace(params, mu=mu), steps).v[0, 0]
+
+    g = float(jax.grad(speed)(params.mu))
+    h = 1e-4
+    fd = float(speed(params.mu + h) - speed(params.mu - h)) / (2 * h)
+    # measured: AD = FD to 2.9e-11; the closed form within 2.0e-3, one step's worth of the 250 (the first
+    # half-kick uses the state's stored force, and the first step's spring is loading)
+    assert abs(g - fd) < 1e-8 * abs(fd) and g == pytest.approx(-G * steps * dt, rel=5e-3), (g, fd)
+
+    theta = 1.3 * math.atan(MU_ROLL)
+    scene, state, rolling = _incline(theta)
+    settled = jaxrot.run(scene, state, rolling, n_steps=SETTLE)
+    n = 500
+    grad = jax.grad(lambda p: jaxrot.rollout(scene, settled, p, n).v[0, 0])(rolling)
+    # n - 1/2 kicks: the first half-kick uses the state's stored force, computed before (no derivative)
+    exact = -5 / 7 * G * math.cos(theta) * (n - 0.5) * INCLINE_DT
+    # measured: within 1.3e-10 (the rolling force stays at its cap)
+    assert float(grad.mu_roll) == pytest.approx(exact, rel=1e-8), (float(grad.mu_roll), exact)

@@ -347,6 +347,7 @@ def test_pair_in_contact_drifting_across_the_periodic_edge():
 # ---- repeated neighbour-list overflow -------------------------------------------------------
 
 
+@pytest.mark.slow  # CI's budget: growth on overflow is also checked by test_neighbors, losing no contact by test_pure_path
 def test_clustering_overflows_the_list_several_times_and_loses_no_contact(monkeypatch):
     rng = np.random.default_rng(2)
     g = np.stack(np.meshgrid(*[np.arange(4)] * 3, indexing="ij"), -1).reshape(-1, 3)
