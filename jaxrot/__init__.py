@@ -3,7 +3,7 @@
 Data flow: Scene -> State -> contacts -> law -> forces -> integrate.
 """
 
-from jaxrot import ensemble, laws, quaternion, stability
+from jaxrot import ensemble, laws, materials, quaternion, stability
 from jaxrot.errors import SimulationError
 from jaxrot.laws import SpringDashpotHaffWerner
 from jaxrot.observables import angular_momentum, contacts_per_sphere, energy, momentum

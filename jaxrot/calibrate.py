@@ -47,7 +47,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxrot import errors
+from jaxrot import errors, materials
+from jaxrot.forces import species_arrays
 from jaxrot.contacts import pair_contacts, pair_offsets_now, wall_contacts
 from jaxrot.forces import total_forces
 from jaxrot.neighbors import rebuild_now
@@ -766,7 +767,8 @@ def slip_statistics(scene, trajectory, params):
     normals = jnp.asarray(scene.wall_normals, dtype)
 
     def counts(c, upper):
-        sliding = scene.law.sliding(c, p, scene.law.init_history(c.mask.shape, dtype)) & c.mask & upper
+        history = scene.law.init_history(c.mask.shape, dtype)
+        sliding = scene.law.sliding(c, materials.per_contact(p, c), history) & c.mask & upper
         return jnp.sum(c.mask & upper), jnp.sum(sliding)
 
     @jax.jit
@@ -774,9 +776,11 @@ def slip_statistics(scene, trajectory, params):
         v_seen = v - 0.5 * scene.dt * force / mass
         w_seen = omega - 0.5 * scene.dt * torque / inertia
         d, offset = pair_offsets_now(x, idx, scene.box)
-        pairs = pair_contacts(d, v_seen, w_seen, radius, idx, offset, scene.contact_arm, mass[:, 0])
+        species, wall_species = species_arrays(scene)
+        pairs = pair_contacts(d, v_seen, w_seen, radius, idx, offset, scene.contact_arm, mass[:, 0], species)
         upper = idx > jnp.arange(n)[:, None]  # each pair once
-        walls = wall_contacts(x, v_seen, w_seen, radius, points, normals, scene.contact_arm, mass=mass[:, 0])
+        walls = wall_contacts(x, v_seen, w_seen, radius, points, normals, scene.contact_arm, mass=mass[:, 0],
+                              species=species, wall_species=wall_species)
         return counts(pairs, upper) + counts(walls, jnp.ones(walls.mask.shape, bool))
 
     totals = np.zeros(4, dtype=np.int64)

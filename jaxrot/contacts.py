@@ -61,6 +61,8 @@ class Contacts:
       omega_ij: Vec3, omega_i - omega_j (omega_i for a wall), the relative
         spin that rolling and twisting resistances act against.
       radius_i: S, R_i, for laws that put their own lever arm on F_t (LAMMPS' R_i - delta/2).
+      species_i, species_j: S int, the species of i and of its partner (a
+        wall's own), or None in a scene without species (`jaxrot.materials`).
       wall: static bool, True for a block of sphere-wall candidates.
     """
 
@@ -75,6 +77,8 @@ class Contacts:
     mass_eff: jax.Array = None
     omega_ij: jax.Array = None
     radius_i: jax.Array = None
+    species_i: jax.Array = None
+    species_j: jax.Array = None
     wall: bool = dataclasses.field(default=False, metadata=dict(static=True))
 
     def surface_velocity(self):
@@ -110,7 +114,7 @@ def displacements(x, x_lo, reference, box):
     return d if x_lo is None else d + jax.lax.stop_gradient(x_lo)
 
 
-def pair_contacts(d, v, omega, radius, idx, offset, arm="radius", mass=None) -> Contacts:
+def pair_contacts(d, v, omega, radius, idx, offset, arm="radius", mass=None, species=None) -> Contacts:
     """Sphere-sphere candidates from a dense neighbour index (N, K); N marks an empty slot.
 
     Args:
@@ -127,6 +131,7 @@ def pair_contacts(d, v, omega, radius, idx, offset, arm="radius", mass=None) -> 
         R_j - overlap/2, the distances to a contact point between the centres,
         whose arms add up to |x_ij| so that total angular momentum is conserved.
       mass: (N,) or None: the masses, for `Contacts.mass_eff`.
+      species: (N,) int or None: the spheres' species, for `Contacts.species_i`, `species_j`.
     """
     n = d.shape[0]
     valid = idx < n
@@ -158,6 +163,8 @@ def pair_contacts(d, v, omega, radius, idx, offset, arm="radius", mass=None) -> 
         mass_eff=mass_eff,
         omega_ij=ws.map(own) - ws.map(partner),
         radius_i=radius_i,
+        species_i=None if species is None else jnp.broadcast_to(species[:, None], r.shape),
+        species_j=None if species is None else species[j],
     )
 
 
@@ -170,7 +177,8 @@ def pair_offsets_now(x, idx, box=None):
     return jnp.zeros_like(x), offset
 
 
-def wall_contacts(x, v, omega, radius, points, normals, arm="radius", x_lo=None, mass=None) -> Contacts:
+def wall_contacts(x, v, omega, radius, points, normals, arm="radius", x_lo=None, mass=None, species=None,
+                  wall_species=None) -> Contacts:
     """Sphere-plane candidates, (N, W); a wall is infinitely heavy and does not rotate.
 
     Args:
@@ -180,6 +188,7 @@ def wall_contacts(x, v, omega, radius, points, normals, arm="radius", x_lo=None,
       arm: "radius" (R_i) or "contact_point" (R_i - overlap, the distance to the plane).
       x_lo: (N, 3) or None, the low part of the positions (`State.x_lo`).
       mass: (N,) or None: the masses, for `Contacts.mass_eff`.
+      species, wall_species: (N,) and (W,) int, or None: the species of the spheres and the walls.
     """
     # (x - p) . n: the difference first, exact near a plane far from the origin
     distance = sum((x[:, k, None] - points[None, :, k]) * normals[None, :, k] for k in range(3))  # (N, W)
@@ -201,6 +210,8 @@ def wall_contacts(x, v, omega, radius, points, normals, arm="radius", x_lo=None,
         mass_eff=None if mass is None else jnp.broadcast_to(mass[:, None], distance.shape),
         omega_ij=Vec3.of(omega).map(column),
         radius_i=size,
+        species_i=None if species is None else jnp.broadcast_to(species[:, None], distance.shape),
+        species_j=None if species is None else jnp.broadcast_to(wall_species[None, :], distance.shape),
         wall=True,
     )
 

@@ -141,8 +141,9 @@ def stack_states(scene, states, extra_capacity=0):
 # ---- batch axes ---------------------------------------------------------------
 
 
-def _batch_size(states, params):
-    """B, from the batched sides, after checking that they agree."""
+def _batch_size(states, params, scene=None):
+    """B, from the batched sides, after checking that they agree (a leaf of rank 2 is one species table
+    (S, S) in a scene with species, of rank 3 a batch of them)."""
     if not isinstance(states, State):
         raise ValueError(f"states is a {type(states).__name__}; give a State (scene.init) or ensemble.stack_states(...).")
     if not is_params(params):
@@ -155,13 +156,15 @@ def _batch_size(states, params):
         sizes["states"] = states.x.shape[0]
     elif states.x.ndim != 2:
         raise ValueError(f"states.x has shape {states.x.shape}; give (N, 3) for one state or (B, N, 3) for B members.")
+    tables = scene is not None and scene.species is not None
     for name in param_names(params):
         shape = jnp.shape(getattr(params, name))
-        if len(shape) == 1:
+        if len(shape) in ((1, 3) if tables else (1,)):
             sizes[f"params.{name}"] = shape[0]
-        elif shape:
+        elif shape and not (tables and len(shape) == 2):
             raise ValueError(
-                f"params.{name} has shape {shape}; give a scalar (shared by all members) or a (B,) array."
+                f"params.{name} has shape {shape}; give a scalar (shared by all members) or a (B,) array"
+                + (", or an (S, S) table (shared) or (B, S, S) tables." if tables else ".")
             )
     if not sizes:
         raise ValueError(
@@ -177,14 +180,19 @@ def _batch_size(states, params):
     return next(iter(sizes.values()))
 
 
-def _broadcast(states, params):
+def _broadcast(states, params, scene=None):
     """(states, params) with every leaf batched to B members; params in the states' dtype."""
-    b = _batch_size(states, params)
+    b = _batch_size(states, params, scene)
     if states.x.ndim == 2:
         states = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (b,) + jnp.shape(a)), states)
     dtype = states.x.dtype
-    params = jax.tree_util.tree_map(lambda p: jnp.broadcast_to(jnp.asarray(p, dtype), (b,)), params)
-    return states, params, b
+
+    def batch(p):
+        p = jnp.asarray(p, dtype)
+        shared = p.ndim == 0 or (p.ndim == 2 and scene is not None and scene.species is not None)
+        return jnp.broadcast_to(p, (b,) + p.shape) if shared else p
+
+    return states, jax.tree_util.tree_map(batch, params), b
 
 
 # ---- the batched step and scan ------------------------------------------------
@@ -277,7 +285,7 @@ def rollout(scene, states: State, params, n_steps: int, record_every=None, group
     has leaves (B,), member i's gradient in entry i.
     """
     n_steps = _check_count(n_steps, "n_steps")
-    states, params, b = _broadcast(states, params)
+    states, params, b = _broadcast(states, params, scene)
     group_size = _check_group_size(group_size, b)
     record = record_every is not None
     every = _check_every(n_steps, record_every) if record else n_steps
@@ -380,7 +388,7 @@ def run(
     Returns:
       The batched final state, or (state, trajectory) with `record_every`.
     """
-    states, params, _ = _broadcast(states, params)
+    states, params, _ = _broadcast(states, params, scene)
     _check_members(scene, states, params)
     n_steps = _check_count(n_steps, "n_steps")
     chunk_steps = _check_count(chunk_steps, "chunk_steps")

@@ -12,7 +12,7 @@ exceed (`jaxrot.neighbors`); this keeps the work that of the slots in use.
 import jax
 import jax.numpy as jnp
 
-from jaxrot import batching, compiled, contacts, errors
+from jaxrot import batching, compiled, contacts, errors, materials
 from jaxrot.vector import cross
 
 # pair slots are evaluated PAIR_BLOCK columns at a time; a block runs only if some row has a neighbour
@@ -47,9 +47,10 @@ def overlap_flags(scene, block):
 
 
 def law_block(law, block, params, history, dt):
-    """(force, f_t, history, torque) of `law.block`; torque (the law's own torque on i beyond
-    -arm x_hat x F_t: rolling, twisting) is None for a law whose block returns three values."""
-    out = law.block(block, params, history, dt)
+    """(force, f_t, history, torque) of `law.block`, with species tables gathered to the block's contacts
+    (`jaxrot.materials`); torque (the law's own torque on i beyond -arm x_hat x F_t: rolling,
+    twisting) is None for a law whose block returns three values."""
+    out = law.block(block, materials.per_contact(params, block), history, dt)
     return tuple(out) if len(out) == 4 else (*out, None)
 
 
@@ -85,6 +86,7 @@ def pair_sums(scene, d, v, omega, idx, offset, params, history=(), blocks=True, 
     n, width = idx.shape
     radius = jnp.asarray(scene.radius, d.dtype)
     mass = jnp.asarray(scene.mass, d.dtype)
+    species = None if scene.species is None else jnp.asarray(scene.species)
     law = scene.law
     carry = (jnp.zeros_like(d), jnp.zeros_like(d), jnp.int32(0)), history
     if blocks and n >= PAIR_BLOCKS_FROM:
@@ -96,7 +98,7 @@ def pair_sums(scene, d, v, omega, idx, offset, params, history=(), blocks=True, 
         def add(carry, k0=k0, k1=k1):
             (force, torque, flags), hist = carry
             block = contacts.pair_contacts(
-                d, v, omega, radius, idx[:, k0:k1], offset[:, :, k0:k1], scene.contact_arm, mass
+                d, v, omega, radius, idx[:, k0:k1], offset[:, :, k0:k1], scene.contact_arm, mass, species
             )
             f, f_t, h, extra = law_block(law, block, params, jax.tree_util.tree_map(lambda a: a[:, k0:k1], hist), dt)
             h = law.forget(h, block.mask)
@@ -122,6 +124,13 @@ def lecture_pair_sums(scene, d, v, omega, idx, offset, params):
     values, and a simpler program to differentiate twice).
     """
     return pair_sums(scene, d, v, omega, idx, offset, params, blocks=False)[:3]
+
+
+def species_arrays(scene):
+    """(species (N,), wall species (W,)) as arrays, or (None, None) in a scene without species."""
+    if scene.species is None:
+        return None, None
+    return jnp.asarray(scene.species), jnp.asarray(scene.wall_species)
 
 
 def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None, dt=None):
@@ -155,6 +164,7 @@ def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None, dt=N
     walls = contacts.wall_contacts(
         x, v, omega, radius,
         jnp.asarray(scene.wall_points, dtype), jnp.asarray(scene.wall_normals, dtype), scene.contact_arm, x_lo, mass,
+        *species_arrays(scene),
     )
     wall_force, wall_f_t, wall_history, wall_extra = law_block(scene.law, walls, params, wall_history, dt)
     wall_history = scene.law.forget(wall_history, walls.mask)

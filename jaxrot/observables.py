@@ -2,7 +2,7 @@
 
 import jax.numpy as jnp
 
-from jaxrot import contacts
+from jaxrot import contacts, forces, materials
 from jaxrot.state import State
 
 
@@ -28,15 +28,17 @@ def energy(scene, state: State, params=None):
     }
     if params is not None:
         radius = jnp.asarray(scene.radius, dtype)
+        species, wall_species = forces.species_arrays(scene)
         pairs = _pairs(scene, state)
         walls = contacts.wall_contacts(
             state.x, state.v, state.omega, radius,
             jnp.asarray(scene.wall_points, dtype), jnp.asarray(scene.wall_normals, dtype), scene.contact_arm,
-            x_lo=state.x_lo, mass=mass,
+            x_lo=state.x_lo, mass=mass, species=species, wall_species=wall_species,
         )
         p = params.astype(dtype)
         pair_history, wall_history = state.history
-        stored = lambda c, h: jnp.sum(jnp.where(c.mask, scene.law.elastic_energy(c, p, h), 0.0))  # noqa: E731
+        stored = lambda c, h: jnp.sum(jnp.where(  # noqa: E731
+            c.mask, scene.law.elastic_energy(c, materials.per_contact(p, c), h), 0.0))
         # every pair sits in both of its spheres' rows
         out["elastic"] = 0.5 * stored(pairs, pair_history) + stored(walls, wall_history)
     out["total"] = sum(out.values())
@@ -67,4 +69,5 @@ def _pairs(scene, state):
     d = contacts.displacements(state.x, state.x_lo, nb.reference_position, scene.box)
     radius = jnp.asarray(scene.radius, state.x.dtype)
     mass = jnp.asarray(scene.mass, state.x.dtype)
-    return contacts.pair_contacts(d, state.v, state.omega, radius, nb.idx, nb.offset, scene.contact_arm, mass)
+    species = forces.species_arrays(scene)[0]
+    return contacts.pair_contacts(d, state.v, state.omega, radius, nb.idx, nb.offset, scene.contact_arm, mass, species)

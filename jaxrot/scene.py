@@ -43,12 +43,20 @@ class Plane:
       point: (3,) any point on the plane.
       normal: (3,) normal pointing into the half-space where spheres live
         (normalised here).
+      species: the wall's material, an index into the scene's species tables
+        (`Scene(species=...)`, `jaxrot.materials`); 0 by default.
     """
 
     point: np.ndarray
     normal: np.ndarray
+    species: int = 0
 
     def __post_init__(self):
+        if isinstance(self.species, (bool, np.bool_)) or not isinstance(self.species, (int, np.integer)) \
+                or self.species < 0:
+            raise ValueError(f"Plane species = {self.species!r} must be a whole number >= 0 (an index into the "
+                             "scene's species tables).")
+        object.__setattr__(self, "species", int(self.species))
         point = _vector3(self.point, "Plane point")
         normal = _vector3(self.normal, "Plane normal")
         length = np.linalg.norm(normal)
@@ -60,6 +68,22 @@ class Plane:
     def distance(self, x):
         """Signed distance of points (..., 3) from the plane, positive on the spheres' side."""
         return (np.asarray(x) - self.point) @ self.normal
+
+
+def _species(species, n, walls):
+    """(species (N,) int32 read-only or None, the number of species S) of the scene's spheres and walls."""
+    if species is None:
+        if any(w.species for w in walls):
+            raise ValueError("a wall has species > 0 but the spheres have none; give Scene(species=...), one index per "
+                             "sphere, and the law's parameters as (S, S) tables (jaxrot.materials).")
+        return None, 1
+    a = np.asarray(species)
+    if a.shape != (n,) or a.dtype.kind not in "iu" or np.any(a < 0):
+        raise ValueError(f"species must be {n} whole numbers >= 0, one per sphere (the indices of their materials); "
+                         f"got shape {a.shape}, dtype {a.dtype}.")
+    a = a.astype(np.int32)
+    a.setflags(write=False)
+    return a, int(max([a.max(initial=0)] + [w.species for w in walls])) + 1
 
 
 def _check_distinct(walls):
@@ -160,6 +184,11 @@ class Scene:
         the contact point (R_i - overlap/2 for a pair, the distance to the plane
         for a wall), which conserve total angular momentum (orbital plus spin)
         to roundoff in sphere-sphere contacts.
+      species: None (one material), or an int array (N,) of each sphere's
+        species 0..S-1: the law's parameters may then be (S, S) tables, entry
+        [a, b] for a contact of species a and b (walls have their own
+        species, `Plane(species=...)`); `jaxrot.materials` builds tables from
+        per-species parameters with the law's mixing rule.
       pair_kernel: who computes the sphere-sphere forces: "jax" (default),
         pure JAX, every backend, any law; or "cpu", a compiled C++ loop
         called through XLA's FFI (`jaxrot.compiled`), for the lecture's law on
@@ -190,6 +219,7 @@ class Scene:
         contact_arm: str = "radius",
         law=None,
         pair_kernel: str = "jax",
+        species=None,
     ):
         self.radius = _positive_per_sphere(radius, "radius")
         self.n = n = self.radius.shape[0]
@@ -232,6 +262,7 @@ class Scene:
                 raise ValueError(f"walls[{k}] is a {type(w).__name__}; give jaxrot.Plane(point, normal) objects.")
         _check_distinct(walls)
         self.walls = walls
+        self.species, self.n_species = _species(species, n, walls)
         self.gravity = None if gravity is None else _vector3(gravity, "gravity")
 
         if orientation not in ORIENTATION_CHOICES:
@@ -277,6 +308,9 @@ class Scene:
                     f"pair_kernel='cpu' implements the lecture's law (SpringDashpotHaffWerner) only, not "
                     f"{law!r}; use pair_kernel='jax' for other laws."
                 )
+            if self.species is not None:
+                raise ValueError("pair_kernel='cpu' takes one material (scalar parameters); with species use "
+                                 "pair_kernel='jax'.")
             compiled.check_available()
         self.pair_kernel = pair_kernel
 
@@ -301,6 +335,10 @@ class Scene:
     def wall_normals(self):
         return np.array([w.normal for w in self.walls]).reshape(-1, 3)
 
+    @property
+    def wall_species(self):
+        return np.array([w.species for w in self.walls], dtype=np.int32)
+
     # ---- host-side checks -------------------------------------------------
 
     def shortest_contact_duration(self, params) -> float:
@@ -309,18 +347,24 @@ class Scene:
         The lightest effective mass gives the shortest duration: the two lightest
         spheres for sphere-sphere contacts, the lightest sphere for walls.
         """
-        order = np.argsort(self.mass, kind="stable")
-        m, r = self.mass[order], self.radius[order]
+        from jaxrot import materials
+
         durations = []
-        if self.n >= 2:
-            durations.append(self.law.contact_duration(params, m[0], m[1], r[0], r[1]))
-        if self.walls:
-            durations.append(self.law.contact_duration(params, m[0], math.inf, r[0], None))
+        for a, b, (i, j) in materials.lightest_pairs(self):
+            p = materials.pair_params(params, a, b)
+            if j is None:
+                durations.append(self.law.contact_duration(p, self.mass[i], math.inf, self.radius[i], None))
+            else:
+                durations.append(self.law.contact_duration(p, self.mass[i], self.mass[j], self.radius[i],
+                                                           self.radius[j]))
         return float(min(durations)) if durations else math.inf
 
     def check_params(self, params) -> None:
         """Validate concrete parameters (the law's checks) and refuse a dt above a tenth of the contact duration."""
+        from jaxrot import materials
+
         self.law.check_params(params)
+        materials.check_tables(self, params)
         if not is_concrete(params):
             return
         t_c = self.shortest_contact_duration(params)
@@ -333,7 +377,11 @@ class Scene:
             )
         # within the refusal limit, the law can still be unstable or inaccurate (explicit friction
         # chatters): warn, naming the limit
-        for message in self.law.time_step_warnings(self, params):
+        messages = []
+        for a, b in materials.species_pairs(self):  # the law's checks see one material at a time
+            messages += [m for m in self.law.time_step_warnings(self, materials.pair_params(params, a, b))
+                         if m not in messages]
+        for message in messages:
             warnings.warn(message, RuntimeWarning, stacklevel=3)
 
     def _per_sphere(self, value, name, width, dtype, default):

@@ -34,12 +34,39 @@ def from_lammps(text):
     """(law, params) from LAMMPS text, with LAMMPS' meaning of every coefficient: a classic pair_style
     line ("gran/hooke/history kn kt gamman gammat xmu dampflag", `jaxrot.laws.gran.from_lammps`) or a
     `pair_style granular` pair_coeff after the type numbers ("hertz/material E damp nu tangential mindlin
-    NULL xt mu ...", `jaxrot.laws.granular.from_lammps`)."""
+    NULL xt mu ...", `jaxrot.laws.granular.from_lammps`). For several species (`Scene(species=...)`), a
+    dict {(i, j): text} (0-based, i <= j) gives params of (S, S) tables, the pairs not given mixed."""
     from jaxrot.laws import gran, granular
 
+    if isinstance(text, dict):
+        return _from_lammps_species(text)
     if text.split()[:1] and text.split()[0].startswith("gran/"):
         return gran.from_lammps(text)
     return granular.from_lammps(text)
+
+
+def _from_lammps_species(texts):
+    """(law, params with (S, S) tables) from {(i, j): text}, 0-based species i <= j: the pairs not given
+    mixed by the law's rule from (i, i) and (j, j) (`jaxrot.materials.table`), as LAMMPS mixes them."""
+    from jaxrot import materials
+
+    for key in texts:
+        if not (isinstance(key, tuple) and len(key) == 2 and all(isinstance(k, int) and k >= 0 for k in key)
+                and key[0] <= key[1]):
+            raise ValueError(f"from_lammps key {key!r}: give (i, j) with 0 <= i <= j, the 0-based species.")
+    s = 1 + max(j for _, j in texts)
+    made = {key: from_lammps(text) for key, text in texts.items()}
+    law = next(iter(made.values()))[0]
+    for key, (other, _) in made.items():
+        if other != law:
+            raise ValueError(f"from_lammps: species {key} have the law {other!r}, species {next(iter(made))} "
+                             f"{law!r}; one scene has one law (its coefficients may differ per species pair).")
+    missing = [a for a in range(s) if (a, a) not in made]
+    if missing:
+        raise ValueError(f"from_lammps: species {missing} have no ({missing[0]}, {missing[0]}) entry; every "
+                         "species needs its own coefficients (the unlike pairs may be mixed from them).")
+    pairs = {key: p for key, (_, p) in made.items() if key[0] != key[1]}
+    return law, materials.table(law, [made[a, a][1] for a in range(s)], pairs)
 
 
 def get(name, **options):

@@ -6,8 +6,9 @@ specific to it, so that nothing else in the package names its parameters:
 
 - `Params`: the class of its parameter pytree, a dataclass decorated with
   `params_dataclass`; each field is one differentiable parameter (a scalar,
-  or an array once materials give per-contact values), with its physical
-  domain in the field's metadata (`param(..., domain=">= 0")`).
+  or with species an (S, S) table that `jaxrot.materials` gathers to
+  per-contact arrays before `block` sees it: write the law elementwise), with
+  its physical domain in the field's metadata (`param(..., domain=">= 0")`).
 - `block(contacts, params, history, dt) -> (force, f_t, history)`: the
   physics of one block of candidate contacts (`jaxrot.contacts.Contacts`,
   shape S) over a step dt: the force on sphere i (a `jaxrot.vector.Vec3` of S
@@ -36,6 +37,8 @@ and may override, where the defaults here do not fit:
   limit that is still unstable or inaccurate for the law; default none.
 - `sliding(contacts, params, history) -> S bool`: which contacts slide
   (Coulomb branch), for `jaxrot.calibrate.slip_statistics`; optional.
+- `mix(params_a, params_b)`: the parameters of a contact between two species
+  from theirs (`jaxrot.materials.table`); default the geometric mean.
 - `table_keys()` and `params_from_table(table, mass_i, mass_j)`: the keys of
   a scene file's [contact] table (name -> (domain, default, description)) and
   the `Params` it gives; default: the table holds the parameters by name.
@@ -167,6 +170,12 @@ class ContactLaw(abc.ABC):
 
     def time_step_warnings(self, scene, params):
         return []
+
+    def mix(self, params_a, params_b):
+        """The `Params` of a contact between species a and b from theirs (`jaxrot.materials.table`): the
+        geometric mean sqrt(p_a p_b) of every parameter, LAMMPS' rule for pair granular."""
+        return type(params_a)(**{n: float(np.sqrt(float(getattr(params_a, n)) * float(getattr(params_b, n))))
+                                 for n in param_names(params_a)})
 
     def sliding(self, c, params, history=()):
         raise NotImplementedError(f"{type(self).__name__} does not say which contacts slide.")
