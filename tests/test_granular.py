@@ -254,3 +254,33 @@ def test_gradients_while_sliding_and_while_rolling_equal_the_closed_forms():
     exact = -5 / 7 * G * math.cos(theta) * (n - 0.5) * INCLINE_DT
     # measured: within 1.3e-10 (the rolling force stays at its cap)
     assert float(grad.mu_roll) == pytest.approx(exact, rel=1e-8), (float(grad.mu_roll), exact)
+
+
+@pytest.mark.parametrize("rolling", ["epsd2", "constant"])
+def test_the_angle_of_repose_resistances_hold_below_their_angle_and_roll_above(rolling):
+    """Ai et al.'s models C (epsd2, an elastic-plastic spring) and A (a constant torque) on one incline
+    (gravity tilted by theta = atan 0.1): sphere 0 with mu_roll = tan(theta) / 0.7 holds, sphere 1 with
+    tan(theta) / 1.3 rolls at a = 5/7 g (sin(theta) - mu_roll cos(theta)); the two are species of one scene,
+    far apart, on a floor of a third."""
+    theta = math.atan(0.1)
+    mus = [math.tan(theta) / 0.7, math.tan(theta) / 1.3]
+    text = "hertz/material 1e5 0.5 0.3 tangential mindlin NULL 1.0 0.8 damping tsuji rolling {} {}"
+    law, _ = laws.from_lammps(text.format(rolling, mus[0]))
+    params = laws.from_lammps({(a, b): text.format(rolling, mus[a] if b == 2 > a else 0.0)
+                               for a in range(3) for b in range(a, 3)})[1]
+    scene = jaxrot.Scene([R, R], [M, M], walls=[jaxrot.Plane((0, 0, 0), (0, 0, 1), species=2)],
+                         gravity=(G * math.sin(theta), 0, -G * math.cos(theta)), dt=INCLINE_DT, law=law,
+                         orientation=None, species=[0, 1])
+    rest = (M * G * math.cos(theta) / (float(law.stiffness(laws.from_lammps(INCLINE)[1])) * math.sqrt(R))) ** (2 / 3)
+    state = scene.init(np.array([[0.0, 0.0, R - rest], [0.0, 5.0, R - rest]]), np.zeros((2, 3)), params=params)
+    start = jaxrot.run(scene, state, params, n_steps=SETTLE)
+    end = jaxrot.run(scene, start, params, n_steps=MEASURE)
+    a = float(end.v[1, 0] - start.v[1, 0]) / (MEASURE * INCLINE_DT)
+    exact = 5 / 7 * G * (math.sin(theta) - mus[1] * math.cos(theta))
+    held = abs(float(end.x[0, 0] - start.x[0, 0])) / R
+    rolled = float(end.x[1, 0] - start.x[1, 0]) / R
+    # measured: a within 5e-14 (at the cap, no error from dt); over the 1000 steps the held sphere moves
+    # 1.8e-3 R (epsd2: its undamped spring rocks) or 5.7e-3 R (constant: the torque flips as the spin
+    # does) and the rolling one 0.80 R or 0.67 R
+    assert abs(a / exact - 1) < 1e-10, (a, exact)
+    assert held < 1e-2 and rolled > 0.5, (held, rolled)

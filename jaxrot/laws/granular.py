@@ -26,7 +26,13 @@ m (a wall: R_i, m_i), relative velocity v_ij and spin omega_ij = omega_i - omega
   when the contact unloads;
 - rolling `sds`: a displacement xi_r growing by v_r dt, v_r = R (omega_ij x n),
   F_r = -k_roll xi_r - gamma_roll v_r capped at mu_roll F_crit the same way;
-  torque R n x F_r on i;
+  torque R n x F_r on i. Two more, not in LAMMPS, for angle-of-repose work
+  (Ai et al., Powder Technol. 206, 2011): `constant`, a constant directional
+  torque (their model A; EDEM's and JaxDEM's), F_r = -mu_roll F_crit
+  v_r / |v_r|; `epsd2`, the elastic-plastic spring (their model C, LIGGGHTS'
+  epsd2), the sds spring with k_roll = 2.25 k_n mu_roll^2 (k_n = dF_ne/ddelta,
+  the normal stiffness: a rotational stiffness 2.25 k_n mu_roll^2 R^2) and no
+  damping;
 - twisting `sds`: an angle growing by (omega_ij . n) dt, M = -k_twist angle -
   gamma_twist (omega_ij . n) capped at mu_twist F_crit; `marshall` the same
   with k = kt a^2 / 2, gamma = eta_t a^2 / 2, mu = 2/3 mu a; torque M n on i.
@@ -52,7 +58,7 @@ from jaxrot.vector import Vec3, cross, dot, safe_norm, safe_sqrt
 NORMAL = {"hooke": 2, "hertz": 2, "hertz/material": 3, "dmt": 4}  # model -> number of coefficients
 DAMPING = ("velocity", "mass_velocity", "viscoelastic", "tsuji")
 TANGENTIAL = {"linear_nohistory": 2, "linear_history": 3, "mindlin": 3, "mindlin_rescale": 3}
-ROLLING = {"none": 0, "sds": 3}
+ROLLING = {"none": 0, "sds": 3, "constant": 1, "epsd2": 1}  # constant and epsd2: not LAMMPS', mu_roll only
 TWISTING = {"none": 0, "sds": 3, "marshall": 0}
 EPSILON = 1e-10  # LAMMPS': below it a history vector already lies in the tangent plane
 
@@ -123,7 +129,7 @@ class Granular(ContactLaw):
       damping: "velocity", "mass_velocity", "viscoelastic" (LAMMPS' default) or "tsuji".
       tangential: "linear_nohistory", "linear_history", "mindlin" or "mindlin_rescale".
       kt_from_material: mindlin's kt = 8 G* from E and nu (LAMMPS' NULL kt).
-      rolling: "none" or "sds".
+      rolling: "none", "sds", "constant" or "epsd2".
       twisting: "none", "sds" or "marshall".
       limit_damping: clamp the normal force at zero.
       dt_overlap: the overlap, as a fraction of R, at which a Hertz contact's
@@ -172,6 +178,8 @@ class Granular(ContactLaw):
             used.add("kt")
         if self.rolling == "sds":
             used |= {"k_roll", "gamma_roll", "mu_roll"}
+        elif self.rolling != "none":
+            used.add("mu_roll")
         if self.twisting == "sds":
             used |= {"k_twist", "gamma_twist", "mu_twist"}
         return used
@@ -193,6 +201,17 @@ class Granular(ContactLaw):
             if _concrete(getattr(params, name)) and not float(jnp.min(getattr(params, name))) > 0:
                 raise ValueError(f"GranularParams.{name} = {getattr(params, name)} must be > 0 for normal "
                                  f"{self.normal!r}.")
+
+    def mix(self, a, b):
+        """LAMMPS' pair granular mixing: E* = 1 / ((1 - nu_a^2) / E_a + (1 - nu_b^2) / E_b) (stored as the E that
+        gives it with the mixed nu, E = 2 (1 - nu^2) E*), every other parameter the geometric mean. (With a NULL
+        Mindlin kt LAMMPS takes 8 G* of unlike species from the mixed E* itself; here 8 G* comes from the pair's
+        E and nu, as for like species: give kt to match LAMMPS there.)"""
+        mixed = super().mix(a, b)
+        if not self.material:
+            return mixed
+        e_star = 1.0 / ((1 - float(a.nu) ** 2) / float(a.E) + (1 - float(b.nu) ** 2) / float(b.E))
+        return dataclasses.replace(mixed, E=2.0 * (1.0 - float(mixed.nu) ** 2) * e_star)
 
     # -- the physics -------------------------------------------------------
 
@@ -223,7 +242,7 @@ class Granular(ContactLaw):
             history["shear"] = Vec3(z, z, z)
         if self.tangential == "mindlin_rescale":
             history["a_prev"] = z
-        if self.rolling != "none":
+        if self.rolling in ("sds", "epsd2"):
             history["roll"] = Vec3(z, z, z)
         if self.twisting != "none":
             history["twist"] = z
@@ -288,14 +307,23 @@ class Granular(ContactLaw):
         lever = c.radius_i if c.wall else c.radius_i - 0.5 * c.overlap
         torque = cross(n, f_t) * (c.arm - lever)
 
-        if self.rolling == "sds":
+        if self.rolling != "none":
             v_r = cross(c.omega_ij, n) * c.radius_eff
-            h = Vec3(*history["roll"])
             crit_r = p.mu_roll * crit
-            turn = (jnp.abs(dot(h, n)) * p.k_roll > EPSILON * crit_r) & (update > 0)
-            h = _where(turn, _rotate_rescale(h, n), h)
-            f_r, h, _ = _spring_dashpot(h, v_r, p.k_roll, p.gamma_roll, crit_r, dt, update)
-            new["roll"] = h if update else history["roll"]  # LAMMPS keeps the rolling history at setup
+            if self.rolling == "constant":
+                speed = safe_norm(v_r)
+                f_r = v_r * -(crit_r * _inv(speed))
+            else:
+                if self.rolling == "sds":
+                    k_r, gamma_r = p.k_roll, p.gamma_roll
+                else:  # epsd2: the normal stiffness dF_ne/ddelta sets the spring
+                    k_n = self.stiffness(p) if self.normal == "hooke" else 1.5 * self.stiffness(p) * a
+                    k_r, gamma_r = 2.25 * k_n * p.mu_roll**2, 0.0
+                h = Vec3(*history["roll"])
+                turn = (jnp.abs(dot(h, n)) * k_r > EPSILON * crit_r) & (update > 0)
+                h = _where(turn, _rotate_rescale(h, n), h)
+                f_r, h, _ = _spring_dashpot(h, v_r, k_r, gamma_r, crit_r, dt, update)
+                new["roll"] = h if update else history["roll"]  # LAMMPS keeps the rolling history at setup
             torque = torque + cross(n, f_r) * c.radius_eff
 
         if self.twisting != "none":
@@ -339,7 +367,11 @@ class Granular(ContactLaw):
             k_t = self.tangential_stiffness(p) * (1.0 if self.tangential == "linear_history" else a)
             energy = energy + 0.5 * k_t * dot(history["shear"], history["shear"])
         if "roll" in history:
-            energy = energy + 0.5 * p.k_roll * dot(history["roll"], history["roll"])
+            if self.rolling == "sds":
+                k_r = p.k_roll
+            else:
+                k_r = 2.25 * p.mu_roll**2 * (k if self.normal == "hooke" else 1.5 * k * a)
+            energy = energy + 0.5 * k_r * dot(history["roll"], history["roll"])
         if self.twisting == "sds":
             energy = energy + 0.5 * p.k_twist * history["twist"] ** 2
         elif self.twisting == "marshall":
@@ -425,9 +457,14 @@ def from_lammps(text):
             if model not in ROLLING:
                 raise ValueError(f"{text!r}: rolling {model!r}; choose one of {tuple(ROLLING)}.")
             options["rolling"] = model
-            (k, g, mu), i = numbers(model, i + 2, 3) if model == "sds" else ((None,) * 3, i + 2)
             if model == "sds":
+                (k, g, mu), i = numbers(model, i + 2, 3)
                 values.update(k_roll=k, gamma_roll=g, mu_roll=mu)
+            elif model != "none":  # jaxrot's own: "rolling constant mu_roll", "rolling epsd2 mu_roll"
+                (mu,), i = numbers(model, i + 2, 1)
+                values["mu_roll"] = mu
+            else:
+                i += 2
         elif key == "twisting":
             if model not in TWISTING:
                 raise ValueError(f"{text!r}: twisting {model!r}; choose one of {tuple(TWISTING)}.")
