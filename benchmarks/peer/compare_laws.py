@@ -1,19 +1,28 @@
 """jaxrot's LAMMPS-compatible laws against LAMMPS itself, float64, on identical scenes.
 
-    python benchmarks/peer/compare_laws.py [--quick]
+    python benchmarks/peer/compare_laws.py [--quick] [--only I ...]
 
-For each pair_style line (gran/hooke/history, gran/hertz/history, with and
-without limit_damping), `jaxrot.laws.from_lammps(line)` gives the law and its
-parameters, and the same periodic gas of polydisperse spheres (radii 0.4-0.6,
-masses ~ R^3, so every pair has its own effective mass and radius) runs in
-both codes with LAMMPS' scheme: velocity Verlet with the half-step velocities
-in the forces (`damping_velocity="half_step"`), the same neighbour skin
-(rebuilt when a sphere has moved skin/2). Contacts form, slide, stick and
-break, and the lists rebuild, over the run. Reported: the largest position
-difference (minimum image) relative to the smallest radius, the largest
-velocity and spin differences relative to the largest speed and spin, and the
-relative differences of the kinetic and rotational energies, at several step
-counts.
+For each classic pair_style line (gran/hooke/history, gran/hertz/history, with
+and without limit_damping) and each `pair_style granular` pair_coeff text (every
+normal, damping, tangential, rolling and twisting sub-model jaxrot has),
+`jaxrot.laws.from_lammps(text)` gives the law and its parameters, and the same
+scene runs in both codes with LAMMPS' scheme: velocity Verlet with the
+half-step velocities in the forces (`damping_velocity="half_step"`), the same
+neighbour skin (rebuilt when a sphere has moved skin/2). Three scenes:
+
+- a periodic gas of polydisperse spheres (radii 0.4-0.6, masses ~ R^3, so
+  every pair has its own effective mass and radius): contacts form, slide,
+  stick and break, and the lists rebuild;
+- the same spheres settling into a bed on a floor (LAMMPS' fix wall/gran with
+  the pair's law), for one law of each kind: lasting contacts, walls;
+- two spheres held by cohesion, rolling and twisting against each other while
+  they cross the periodic box: one contact through every rebuild.
+
+Reported: the largest position difference (minimum image) relative to the
+smallest radius, the largest velocity and spin differences relative to the
+largest speed and spin, and the relative differences of the energies, at
+several step counts; beside them, LAMMPS against itself from positions nudged
+by 1e-15 (relative): the scene's own chaos, the floor of any agreement.
 
 Writes benchmarks/results/lammps_laws.{json,md}. Needs `pip install lammps mpich`.
 """
@@ -35,13 +44,36 @@ from lammps_peer import run_lammps  # noqa: E402
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "..", "results")
 
+# classic pair_style lines, then pair_style granular pair_coeff texts (every sub-model at least once)
 STYLES = [
     "gran/hooke/history 2e5 NULL 50 NULL 0.5 1",
     "gran/hooke/history 2e5 NULL 50 NULL 0.5 1 limit_damping",
     "gran/hertz/history 2e6 NULL 50 NULL 0.5 1",
     "gran/hertz/history 2e6 NULL 50 NULL 0.5 1 limit_damping",
     "gran/hooke/history 2e5 1e5 20 5 0.3 0",  # a stiff tangential spring, no tangential damping
+    "hooke 2e5 20 tangential linear_history 5e4 0.5 0.5 damping velocity",
+    "hooke 2e5 50 tangential linear_nohistory 0.5 0.5 damping mass_velocity limit_damping",
+    "hertz/material 1e6 200 0.3 tangential mindlin NULL 1.0 0.5",  # viscoelastic damping, LAMMPS' default
+    "hertz/material 1e6 0.5 0.3 tangential mindlin_rescale NULL 1.0 0.5 damping tsuji rolling sds 500 20 0.1 "
+    "twisting marshall",
+    "hertz 2e6 50 tangential mindlin 5e5 0.5 0.4 damping mass_velocity rolling sds 1000 5 0.2 twisting sds 100 1 0.1",
+    "dmt 1e6 50 0.3 0.5 tangential mindlin NULL 0.5 0.5 damping mass_velocity",
 ]
+
+
+# LAMMPS against itself with every position scaled by (1 + NUDGE): the growth of a roundoff-sized difference in
+# the scene itself, the floor below which no two codes can agree (a granular flow is chaotic)
+NUDGE = 1e-15
+# the laws also run on a bed settling onto a floor (fix wall/gran): one of each normal, tangential, rolling, twisting.
+# Not the classic styles: LAMMPS 22Jul2025's classic fix wall/gran hooke/history differs from its own granular wall
+# with the same coefficients from the first step (the wall's tangential force lacks most of the spring's kt v_s dt),
+# while jaxrot agrees with the granular wall to roundoff
+BED_STYLES = [STYLES[i] for i in (5, 7, 8, 9, 10)]
+
+
+def peer_law(style):
+    """run_lammps' keyword for a style: a classic pair_style line, or a pair granular pair_coeff text."""
+    return {"pair_style": style} if style.startswith("gran/") else {"pair_coeff": style}
 
 
 def gas(n, phi, seed):
@@ -79,15 +111,20 @@ def compare(style, steps, n, phi, seed, skin=0.2):
         state = jaxrot.run(scene, state, params, n_steps=target - done, chunk_steps=min(500, target - done))
         done = target
         ours = {"x": np.asarray(state.x), "v": np.asarray(state.v), "omega": np.asarray(state.omega)}
-        peer = run_lammps(x, v, omega, radius, mass, box, 0, 0, 0, 0, dt, skin, target, pair_style=style)
+        peer = run_lammps(x, v, omega, radius, mass, box, 0, 0, 0, 0, dt, skin, target, **peer_law(style))
+        nudged = run_lammps(x * (1 + NUDGE), v, omega, radius, mass, box, 0, 0, 0, 0, dt, skin, target,
+                            **peer_law(style))
         dx = ours["x"] - (peer["x"] + peer["image"] * box)
         dx -= box * np.round(dx / box)
+        floor = (nudged["x"] + nudged["image"] * box) - (peer["x"] + peer["image"] * box)
+        floor -= box * np.round(floor / box)
         ke = 0.5 * np.sum(mass * np.sum(ours["v"] ** 2, 1))
         re = 0.5 * np.sum(0.4 * mass * radius**2 * np.sum(ours["omega"] ** 2, 1))
         rows.append({
             "style": style, "steps": target, "n": n, "phi": phi, "dt": dt,
             "contacts_per_sphere_lammps": peer["contacts_per_sphere"],
             "x": float(np.max(np.abs(dx)) / radius.min()),
+            "lammps_vs_nudged_lammps_x": float(np.max(np.abs(floor)) / radius.min()),
             "v": float(np.max(np.abs(ours["v"] - peer["v"])) / np.max(np.abs(peer["v"]))),
             "omega": float(np.max(np.abs(ours["omega"] - peer["omega"])) / np.max(np.abs(peer["omega"]))),
             "kinetic": float(abs(ke - peer["kinetic_energy"]) / peer["kinetic_energy"]),
@@ -99,35 +136,199 @@ def compare(style, steps, n, phi, seed, skin=0.2):
     return rows
 
 
+def bed(n, seed, side=4.5, height=30.0):
+    """n spheres of radii 0.4-0.6 (mass ~ R^3) on a loose lattice (spacing 1.25) just above a floor at z = 0,
+    in a box periodic in x and y (side) and tall in z (height, never reached), with small random velocities."""
+    rng = np.random.default_rng(seed)
+    per = int(side // 1.25)
+    cells = [(i, j, k) for k in range(n // per**2 + 1) for j in range(per) for i in range(per)][:n]
+    x = (np.array(cells, float) + 0.5) * [side / per, side / per, 1.25]
+    x[:, 2] += 0.05 - 0.625 + 0.6
+    radius = rng.uniform(0.4, 0.6, n)
+    return x, 0.1 * rng.normal(size=(n, 3)), 0.1 * rng.normal(size=(n, 3)), radius, (radius / 0.5) ** 3, \
+        np.array([side, side, height])
+
+
+def settle(style, steps, n, seed, g=50.0, skin=0.2):
+    """Rows for `style` on a bed falling onto a floor (`bed`) under gravity g: the differences of `compare`."""
+    law, params = jaxrot.laws.from_lammps(style)
+    x, v, omega, radius, mass, box = bed(n, seed)
+    light = np.argsort(mass)[:2]
+    dt = law.contact_duration(params, mass[light[0]], mass[light[1]], radius[light[0]], radius[light[1]]) / 50
+    scene = jaxrot.Scene(radius, mass, box=box, dt=dt, law=law, damping_velocity="half_step", skin=skin,
+                         orientation=None, walls=[jaxrot.Plane((0, 0, 0), (0, 0, 1))], gravity=(0, 0, -g))
+    state, rows, done = scene.init(x, v, omega, params=params), [], 0
+    for target in steps:
+        state = jaxrot.run(scene, state, params, n_steps=target - done, chunk_steps=min(500, target - done))
+        done = target
+        peer, nudged = (run_lammps(x0, v, omega, radius, mass, box, 0, 0, 0, 0, dt, skin, target, gravity=(0, 0, -g),
+                                   floor=0.0, **peer_law(style)) for x0 in (x, x * (1 + NUDGE)))
+        dx = np.asarray(state.x) - (peer["x"] + peer["image"] * box)
+        dx[:, :2] -= box[:2] * np.round(dx[:, :2] / box[:2])
+        floor = (nudged["x"] + nudged["image"] * box) - (peer["x"] + peer["image"] * box)
+        floor[:, :2] -= box[:2] * np.round(floor[:, :2] / box[:2])
+        ke = 0.5 * np.sum(mass * np.sum(np.asarray(state.v) ** 2, 1))
+        pe = g * np.sum(mass * np.asarray(state.x)[:, 2])
+        pe_peer = g * np.sum(mass * peer["x"][:, 2])
+        rows.append({
+            "style": style, "steps": target, "n": n, "dt": dt,
+            "contacts_per_sphere_lammps": peer["contacts_per_sphere"],
+            "x": float(np.max(np.abs(dx)) / radius.min()),
+            "lammps_vs_nudged_lammps_x": float(np.max(np.abs(floor)) / radius.min()),
+            "v": float(np.max(np.abs(np.asarray(state.v) - peer["v"])) / np.max(np.abs(peer["v"]))),
+            "omega": float(np.max(np.abs(np.asarray(state.omega) - peer["omega"])) / np.max(np.abs(peer["omega"]))),
+            "kinetic": float(abs(ke - peer["kinetic_energy"]) / peer["kinetic_energy"]),
+            "potential": float(abs(pe - pe_peer) / pe_peer),
+        })
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+# two species (alternate spheres) with their own coefficients; LAMMPS mixes the unlike pair (E* from E and nu,
+# the rest geometric means), jaxrot by the law's rule (`jaxrot.materials.table`)
+SPECIES = {(0, 0): "hertz/material 1e6 200 0.3 tangential mindlin 2e5 1.0 0.5 rolling sds 500 20 0.1",
+           (1, 1): "hertz/material 4e6 100 0.2 tangential mindlin 5e5 0.5 0.3 rolling sds 200 10 0.3"}
+
+
+def species_gas(steps, n, seed, skin=0.2):
+    """Rows for the SPECIES gas (`gas`, species i % 2)."""
+    law, params = jaxrot.laws.from_lammps(SPECIES)
+    x, v, omega, radius, mass, box = gas(n, 0.3, seed)
+    types = np.arange(n) % 2
+    dt = min(law.contact_duration(jaxrot.materials.pair_params(params, a, b), 0.512, 0.512, 0.4, 0.4)
+             for a, b in ((0, 0), (0, 1), (1, 1))) / 50  # the lightest pair: radius 0.4, mass 0.512
+    scene = jaxrot.Scene(radius, mass, box=box, dt=dt, law=law, damping_velocity="half_step", skin=skin,
+                         orientation=None, species=types)
+    state, rows, done = scene.init(x, v, omega, params=params), [], 0
+    for target in steps:
+        state = jaxrot.run(scene, state, params, n_steps=target - done, chunk_steps=min(500, target - done))
+        done = target
+        peer, nudged = (run_lammps(x0, v, omega, radius, mass, box, 0, 0, 0, 0, dt, skin, target, pair_coeff=SPECIES,
+                                   types=types) for x0 in (x, x * (1 + NUDGE)))
+        dx = np.asarray(state.x) - (peer["x"] + peer["image"] * box)
+        dx -= box * np.round(dx / box)
+        floor = (nudged["x"] + nudged["image"] * box) - (peer["x"] + peer["image"] * box)
+        floor -= box * np.round(floor / box)
+        ke = 0.5 * np.sum(mass * np.sum(np.asarray(state.v) ** 2, 1))
+        re = 0.5 * np.sum(0.4 * mass * radius**2 * np.sum(np.asarray(state.omega) ** 2, 1))
+        rows.append({
+            "style": " / ".join(f"{k}: {t}" for k, t in SPECIES.items()), "steps": target,
+            "contacts_per_sphere_lammps": peer["contacts_per_sphere"],
+            "x": float(np.max(np.abs(dx)) / radius.min()),
+            "lammps_vs_nudged_lammps_x": float(np.max(np.abs(floor)) / radius.min()),
+            "v": float(np.max(np.abs(np.asarray(state.v) - peer["v"])) / np.max(np.abs(peer["v"]))),
+            "omega": float(np.max(np.abs(np.asarray(state.omega) - peer["omega"])) / np.max(np.abs(peer["omega"]))),
+            "kinetic": float(abs(ke - peer["kinetic_energy"]) / peer["kinetic_energy"]),
+            "rotational": float(abs(re - peer["rotational_energy"]) / peer["rotational_energy"]),
+        })
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+# a pair held together by DMT cohesion, rolling and twisting against each other while it crosses the
+# periodic box: one contact that lasts the whole run, through every neighbour-list rebuild
+HELD_PAIR = ("dmt 1e5 5 0.3 2.0 tangential mindlin NULL 0.5 0.5 damping mass_velocity rolling sds 500 5 0.3 "
+             "twisting sds 50 0.5 0.3")
+
+
+def held_pair(steps, dt=2e-4, skin=0.1):
+    """Rows for HELD_PAIR: position and spin differences (over the radius and the largest spin) after `steps`."""
+    law, params = jaxrot.laws.from_lammps(HELD_PAIR)
+    radius, mass, box = np.full(2, 0.5), np.ones(2), np.full(3, 4.0)
+    x = np.array([[1.0, 1.0, 1.0], [1.995, 1.0, 1.0]])
+    v = np.array([[5.0, 3.5, 1.5]] * 2)
+    omega = np.array([[2.0, 0.0, 3.0], [-2.0, 0.0, -3.0]])  # rolling about z, twisting about x
+    scene = jaxrot.Scene(radius, mass, box=box, dt=dt, law=law, damping_velocity="half_step", skin=skin,
+                         orientation=None)
+    state, rows, done = scene.init(x, v, omega, params=params), [], 0
+    for target in steps:
+        state = jaxrot.run(scene, state, params, n_steps=target - done)
+        done = target
+        peer = run_lammps(x, v, omega, radius, mass, box, 0, 0, 0, 0, dt, skin, target, pair_coeff=HELD_PAIR)
+        dx = np.asarray(state.x) - (peer["x"] + peer["image"] * box)
+        dx -= box * np.round(dx / box)
+        rows.append({"style": HELD_PAIR, "steps": target, "x": float(np.max(np.abs(dx)) / 0.5),
+                     "omega": float(np.max(np.abs(np.asarray(state.omega) - peer["omega"])) / np.max(np.abs(omega))),
+                     "contacts_per_sphere_lammps": peer["contacts_per_sphere"]})
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="one style, 32 spheres, 1000 steps")
+    ap.add_argument("--quick", action="store_true", help="32 spheres, 1000 steps, nothing written")
+    ap.add_argument("--only", type=int, nargs="*", help="the indices of STYLES to run (default all)")
     ap.add_argument("--out", default=RESULTS)
     args = ap.parse_args()
-    styles, n, steps = (STYLES[:1], 32, (1000,)) if args.quick else (STYLES, 128, (1000, 2000, 4000))
+    styles = STYLES if args.only is None else [STYLES[i] for i in args.only]
+    n, steps = (32, (1000,)) if args.quick else (128, (1000, 2000, 4000))
     rows = []
     for style in styles:
         rows += compare(style, steps, n, phi=0.3, seed=0)
-    if args.quick:
+    if args.quick or args.only is not None:
         return
+    beds = []
+    for style in BED_STYLES:
+        beds += settle(style, (2000, 3000, 4000), n, seed=0)
+    held = held_pair((1000, 2000, 4000))
+    mixed = species_gas((1000, 2000, 4000), n, seed=0)
     with open(os.path.join(args.out, "lammps_laws.json"), "w") as f:
-        json.dump(rows, f, indent=1)
+        json.dump({"gas": rows, "bed": beds, "held_pair": held, "species": mixed}, f, indent=1)
+    columns = ("| LAMMPS law (a pair_style line, or a pair_style granular pair_coeff) | steps | contacts/sphere | x "
+               "| LAMMPS vs nudged LAMMPS, x | v | omega | kinetic | {} |")
+
+    def table(rows, last, fmt):
+        out = [columns.format(last), "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        for r in rows:
+            out.append(f"| `{r['style']}` | {r['steps']} | {r['contacts_per_sphere_lammps']:.2f} | {r['x']:.1e} | "
+                       f"{r['lammps_vs_nudged_lammps_x']:.1e} | {r['v']:.1e} | {r['omega']:.1e} | "
+                       f"{r['kinetic']:.1e} | {fmt(r)} |")
+        return out
+
     lines = [
         "# jaxrot's LAMMPS laws against LAMMPS (float64)",
         "",
-        f"`python benchmarks/peer/compare_laws.py`, LAMMPS {rows[0]['lammps_version']}. A periodic gas of {n} "
-        "spheres (radii 0.4-0.6, mass ~ R^3, packing fraction 0.3, random speeds and spins ~1, seed 0), "
-        "dt = t_c/50 of the lightest pair, skin 0.2, both codes with LAMMPS' scheme (half-step velocities in "
-        "the forces). Differences after `steps` steps: positions (minimum image) over the smallest radius; "
-        "velocities and spins over the largest; kinetic and rotational energies, relative.",
+        f"`python benchmarks/peer/compare_laws.py`, LAMMPS {rows[0]['lammps_version']}, both codes with LAMMPS' "
+        "scheme (velocity Verlet, half-step velocities in the forces, `damping_velocity=\"half_step\"`), the same "
+        "neighbour skin (0.2) and dt = t_c/50 of the lightest pair (`law.contact_duration`). Differences after "
+        "`steps` steps: positions (minimum image) over the smallest radius; velocities and spins over the largest; "
+        "energies relative. *LAMMPS vs nudged LAMMPS*: LAMMPS against itself started from positions scaled by "
+        f"(1 + {NUDGE:g}), the floor set by the scene's own chaos: no two codes can agree better than that.",
         "",
-        "| pair_style | steps | contacts/sphere | x | v | omega | kinetic | rotational | KE lost |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
-    ]
-    for r in rows:
-        lines.append(f"| `{r['style']}` | {r['steps']} | {r['contacts_per_sphere_lammps']:.2f} | {r['x']:.1e} | "
-                     f"{r['v']:.1e} | {r['omega']:.1e} | {r['kinetic']:.1e} | {r['rotational']:.1e} | "
-                     f"{r['kinetic_lost']:.0%} |")
+        f"## A periodic gas of {n} spheres",
+        "",
+        "Radii 0.4-0.6, mass ~ R^3, packing fraction 0.3, random speeds and spins ~1, seed 0: contacts form, "
+        "slide, stick and break, and the lists rebuild.",
+        "",
+    ] + table(rows, "rotational", lambda r: f"{r['rotational']:.1e}") + [
+        "",
+        f"## A bed of {n} spheres settling onto a floor (`fix wall/gran`)",
+        "",
+        "The same spheres on a loose lattice just above a floor at z = 0 (the pair's law, LAMMPS' `fix wall/gran "
+        "... zplane`), periodic in x and y (4.5 x 4.5), gravity 50 down, small random speeds and spins: the "
+        "bottom layer lands first and the bed packs, with lasting contacts. The classic styles are not here: "
+        "LAMMPS' classic `fix wall/gran hooke/history` gives the wall's tangential force without most of the "
+        "spring after the first step, unlike its own `fix wall/gran granular` with the same coefficients, which "
+        "jaxrot matches to roundoff.",
+        "",
+    ] + table(beds, "potential", lambda r: f"{r['potential']:.1e}") + [
+        "",
+        "## Two species",
+        "",
+        "The gas above with alternate spheres of two materials, `pair_coeff 1 1` and `2 2` only (LAMMPS mixes "
+        "`1 2`; jaxrot's `from_lammps({(0, 0): ..., (1, 1): ...})` by the law's rule, `jaxrot.materials`).",
+        "",
+    ] + table(mixed, "rotational", lambda r: f"{r['rotational']:.1e}") + [
+        "",
+        "## One contact through every rebuild",
+        "",
+        f"Two spheres held by DMT cohesion (`{HELD_PAIR}`), rolling and twisting against each other while they "
+        "cross the periodic box (4 x 4 x 4, speed ~6, dt = 2e-4, skin 0.1). Differences: positions over the "
+        "radius, spins over the largest initial spin.",
+        "",
+        "| steps | x | omega |",
+        "|---:|---:|---:|",
+    ] + [f"| {r['steps']} | {r['x']:.1e} | {r['omega']:.1e} |" for r in held]
     with open(os.path.join(args.out, "lammps_laws.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
 

@@ -64,7 +64,8 @@ import numpy as np
 
 def run_lammps(x, v, omega, radius, mass, box, k_n, gamma_n, gamma_t, mu, dt, skin, n_steps,
                threads=1, gravity=None, walls=(), dimension=3, seed=0, warmup_steps=0,
-               limit_damping=False, python=None, pair_style=None):
+               limit_damping=False, python=None, pair_style=None, pair_coeff=None, sort=True, floor=None,
+               types=None):
     """Run the scene in LAMMPS gran/hooke and return timings and observables.
 
     Parameters follow jaxrot's conventions (see module docstring): ``gamma_n``,
@@ -80,6 +81,16 @@ def run_lammps(x, v, omega, radius, mass, box, k_n, gamma_n, gamma_t, mu, dt, sk
     the converted coefficients (e.g. ``"gran/hooke/history 2e5 NULL 50 NULL 0.5 1"``,
     LAMMPS' own meaning of every number); ``k_n``, ``gamma_n``, ``gamma_t``,
     ``mu`` and ``limit_damping`` are then ignored.
+    ``pair_coeff``: the text of a ``pair_style granular`` pair_coeff after the
+    type numbers (e.g. ``"hertz/material 1e6 0.5 0.3 tangential mindlin NULL 1.0 0.5"``),
+    run as ``pair_style granular`` / ``pair_coeff * * <text>``; the same is then ignored.
+    ``floor``: the height of a floor plane (z up) with the pair's law, LAMMPS'
+    ``fix wall/gran`` (zplane; the box is then not periodic in z, and every
+    sphere must stay inside it); needs ``pair_style`` or ``pair_coeff``.
+    ``sort``: False switches off LAMMPS' spatial sorting of atoms.
+    ``types``: (N,) 0-based species of the spheres (LAMMPS atom types 1..S);
+    ``pair_coeff`` is then a dict ``{(i, j): text}`` (0-based, i <= j) and
+    LAMMPS mixes the pairs not given.
 
     Returns a dict: ``wall_s`` (the timed ``n_steps`` only, after setup and
     ``warmup_steps``), ``cpu_s`` (process CPU time of the same span, all
@@ -93,8 +104,9 @@ def run_lammps(x, v, omega, radius, mass, box, k_n, gamma_n, gamma_t, mu, dt, sk
     ``lammps_params`` (the converted pair_style numbers).
     """
     if walls:
-        raise NotImplementedError("walls are not implemented in the LAMMPS peer yet; "
-                                  "only fully periodic boxes are supported")
+        raise NotImplementedError("walls other than a floor (floor=z) are not implemented in the LAMMPS peer yet")
+    if floor is not None and pair_style is None and pair_coeff is None:
+        raise ValueError("floor= needs the law as pair_style= or pair_coeff= (fix wall/gran takes its text)")
     x, v, omega = (np.array(a, dtype=float).reshape(-1, 3) for a in (x, v, omega))
     n = len(x)
     radius = np.broadcast_to(np.asarray(radius, dtype=float), (n,)).copy()
@@ -108,6 +120,8 @@ def run_lammps(x, v, omega, radius, mass, box, k_n, gamma_n, gamma_t, mu, dt, sk
         raise ValueError("LAMMPS accepts xmu in [0, 1e4]")
 
     # Exact damping conversion needs a single m_eff, i.e. one particle mass.
+    if pair_coeff is not None:
+        pair_style = "granular"
     if pair_style is not None:
         k_n = gamma_n = gamma_t = mu = 0.0
     if (gamma_n != 0 or gamma_t != 0) and np.ptp(mass) > 1e-12 * mass.max():
@@ -124,7 +138,10 @@ def run_lammps(x, v, omega, radius, mass, box, k_n, gamma_n, gamma_t, mu, dt, sk
         gravity=np.zeros(3) if gravity is None else np.asarray(gravity, dtype=float).reshape(3),
         dt=float(dt), skin=float(skin), n_steps=int(n_steps), warmup_steps=int(warmup_steps),
         threads=int(threads), dimension=int(dimension), limit_damping=bool(limit_damping),
-        pair_style="" if pair_style is None else str(pair_style), **params,
+        pair_style="" if pair_style is None else str(pair_style),
+        pair_coeff="" if pair_coeff is None else repr(pair_coeff), sort=bool(sort),
+        types=np.zeros(n, np.int64) if types is None else np.asarray(types, np.int64),
+        floor=np.nan if floor is None else float(floor), **params,
     )
 
     python = python or os.environ.get("LAMMPS_PEER_PYTHON") or sys.executable
@@ -167,6 +184,18 @@ def _num(value):
     return repr(float(value))
 
 
+def _pair_coeffs(text):
+    """The pair_coeff commands of run_lammps' pair_coeff (the repr of a text or a {(i, j): text} dict)."""
+    if not text:
+        return ["pair_coeff * *"]
+    import ast
+
+    value = ast.literal_eval(text)
+    if isinstance(value, str):
+        return [f"pair_coeff * * {value}"]
+    return [f"pair_coeff {i + 1} {j + 1} {t}" for (i, j), t in sorted(value.items())]
+
+
 def _run_here(job):
     """Build and run the scene in this process (the child); returns the result dict."""
     lammps = _import_lammps()
@@ -184,18 +213,18 @@ def _run_here(job):
         "units lj",
         f"dimension {dim}",
         "atom_style sphere",
-        "atom_modify map array",
-        "boundary p p p",
+        "atom_modify map array" + ("" if job.get("sort", True) else " sort 0 0.0"),
+        "boundary p p " + ("p" if np.isnan(job["floor"]) else "f"),
         "comm_modify vel yes",  # gran pair styles need ghost velocities
         f"region box block 0 {_num(box[0])} 0 {_num(box[1])} {_num(zlo)} {_num(zhi)}",
-        "create_box 1 box",
+        f"create_box {int(job['types'].max()) + 1} box",
     ])
     # Wrap into [0, L) ourselves so LAMMPS never drops an atom on a face.
     x = np.mod(job["x"], box)
     x[x >= box] -= box[np.nonzero(x >= box)[1]]
     if dim == 2:
         x[:, 2] = 0.0
-    created = lmp.create_atoms(n, list(range(1, n + 1)), [1] * n, x.ravel().tolist(),
+    created = lmp.create_atoms(n, list(range(1, n + 1)), (job["types"] + 1).tolist(), x.ravel().tolist(),
                                job["v"].ravel().tolist())
     if created != n or lmp.get_natoms() != n:
         raise RuntimeError(f"created {created} of {n} atoms")
@@ -213,7 +242,7 @@ def _run_here(job):
     )
     lmp.commands_list([
         f"pair_style {style}",
-        "pair_coeff * *",
+        *_pair_coeffs(str(job["pair_coeff"])),
         f"neighbor {_num(job['skin'])} bin",
         "neigh_modify delay 0 every 1 check yes",
         f"timestep {_num(job['dt'])}",
@@ -227,6 +256,19 @@ def _run_here(job):
         gmag = float(np.linalg.norm(g))
         gdir = g / gmag
         lmp.command(f"fix gravity all gravity {_num(gmag)} vector {_num(gdir[0])} {_num(gdir[1])} {_num(gdir[2])}")
+    if not np.isnan(job["floor"]):  # the pair's law on a floor plane
+        if str(job["pair_coeff"]):
+            import ast
+
+            coeff = ast.literal_eval(str(job["pair_coeff"]))
+            if not isinstance(coeff, str):
+                raise ValueError("floor= takes one pair_coeff text (no types)")
+            wall = f"granular {coeff}"
+        else:
+            # a classic style's coefficients, then limit_damping, then the wall (fix wall/gran's order)
+            wall = " ".join([str(job["pair_style"]).split()[0].removeprefix("gran/")]
+                            + str(job["pair_style"]).split()[1:])
+        lmp.command(f"fix floor all wall/gran {wall} zplane {_num(job['floor'])} NULL")
     if dim == 2:
         lmp.command("fix twod all enforce2d")
 
