@@ -227,7 +227,7 @@ def test_gradients_while_sliding_and_while_rolling_equal_the_closed_forms():
     """Sliding: a sphere pushed along a floor without spin slides at dv/dt = -mu g until it rolls, so
     d v / d mu = -g t once the tangential spring has loaded to its cap. Rolling against rolling
     resistance down an incline: d v / d mu_roll = -5/7 g cos(theta) t. AD against both, and a finite
-    difference."""
+    difference; and calibrate fits the rolling friction by name."""
     law, params = laws.from_lammps("hertz/material 1e5 0.5 0.3 tangential mindlin NULL 1.0 0.3 damping tsuji")
     rest = (M * G / (float(law.stiffness(params)) * math.sqrt(R))) ** (2 / 3)
     dt, steps = 2e-4, 250  # 0.05, half the time to rolling, 2 v0 / (7 mu g) = 0.095
@@ -254,6 +254,15 @@ def test_gradients_while_sliding_and_while_rolling_equal_the_closed_forms():
     exact = -5 / 7 * G * math.cos(theta) * (n - 0.5) * INCLINE_DT
     # measured: within 1.3e-10 (the rolling force stays at its cap)
     assert float(grad.mu_roll) == pytest.approx(exact, rel=1e-8), (float(grad.mu_roll), exact)
+
+    # calibrate fits the rolling friction by name, from a guess 30 % off, to the rolling speed it gave
+    from jaxrot import calibrate
+
+    observed = float(jaxrot.rollout(scene, settled, rolling, n).v[0, 0])
+    loss = lambda p: (jaxrot.rollout(scene, settled, p, n).v[0, 0] - observed) ** 2  # noqa: E731
+    result = calibrate.fit(loss, rolling, {"mu_roll": 0.7 * MU_ROLL}, max_iter=20)
+    # measured: 1.1e-12 relative after 7 iterations
+    assert result.params["mu_roll"] == pytest.approx(MU_ROLL, rel=1e-6), result.params
 
 
 @pytest.mark.parametrize("rolling", ["epsd2", "constant"])
@@ -284,3 +293,26 @@ def test_the_angle_of_repose_resistances_hold_below_their_angle_and_roll_above(r
     # does) and the rolling one 0.80 R or 0.67 R
     assert abs(a / exact - 1) < 1e-10, (a, exact)
     assert held < 1e-2 and rolled > 0.5, (held, rolled)
+
+
+def test_oblique_impacts_in_gross_sliding_follow_coulomb_s_impulse():
+    """An elastic Hertz-Mindlin sphere hits a wall at tan(theta) = v_t / v_n above 7/2 mu (1 + e): it slides
+    throughout (Thornton et al. 2013, their large normalised angles), so the tangential impulse is mu times
+    the normal one: v_t' = v_t - mu (1 + e) v_n and R omega' = 5/2 mu (1 + e) v_n, with e = 1 (undamped);
+    head-on it rebounds at v_n without spin."""
+    mu = 0.3
+    law, params = laws.from_lammps(f"hertz/material 1e6 0 0.3 tangential mindlin NULL 0 {mu}")
+    e_star = 1e6 / (2 * (1 - 0.3**2))
+    overlap = (15 * M / (16 * e_star * math.sqrt(R))) ** 0.4  # a sphere on a wall at v_n = 1
+    t_c = 2 * math.sqrt(math.pi) * math.gamma(1.4) / math.gamma(0.9) * overlap
+    scene = jaxrot.Scene([R], [M], walls=[jaxrot.Plane((0, 0, 0), (0, 0, 1))], dt=t_c / 200, law=law,
+                         orientation=None, damping_velocity="half_step")
+    for tan_theta in (0.0, 3.0, 6.0):
+        state = scene.init(np.array([[0.0, 0.0, R + 1e-3]]), np.array([[tan_theta, 0.0, -1.0]]), params=params)
+        end = jaxrot.run(scene, state, params, n_steps=300)
+        v_t, v_n, spin = float(end.v[0, 0]), float(end.v[0, 2]), float(end.omega[0, 1]) * R
+        sliding = tan_theta > 0
+        # measured: within 3e-8 at t_c/200 (5.6e-10 at t_c/800: the scheme's error); margin ~30x
+        assert v_n == pytest.approx(1.0, abs=1e-6), (tan_theta, v_n)
+        assert v_t == pytest.approx(tan_theta - 2 * mu * sliding, abs=1e-6), (tan_theta, v_t)
+        assert spin == pytest.approx(5 * mu * sliding, abs=1e-6), (tan_theta, spin)
