@@ -88,29 +88,36 @@ def pair_sums(scene, d, v, omega, idx, offset, params, history=(), blocks=True, 
     mass = jnp.asarray(scene.mass, d.dtype)
     species = None if scene.species is None else jnp.asarray(scene.species)
     law = scene.law
-    carry = (jnp.zeros_like(d), jnp.zeros_like(d), jnp.int32(0)), history
+    sums = (jnp.zeros_like(d), jnp.zeros_like(d), jnp.int32(0))
     if blocks and n >= PAIR_BLOCKS_FROM:
         bounds = batching.block_bounds(width, PAIR_BLOCK, double_after=PAIR_DOUBLE_AFTER)
     else:
         bounds = [(0, width)] * (width > 0)
+    pieces = []  # each block's new history, joined once at the end (a carried .at[].set copies it per block)
     for b, (k0, k1) in enumerate(bounds):
 
-        def add(carry, k0=k0, k1=k1):
-            (force, torque, flags), hist = carry
+        def add(sums, hist, k0=k0, k1=k1):
+            force, torque, flags = sums
             block = contacts.pair_contacts(
                 d, v, omega, radius, idx[:, k0:k1], offset[:, :, k0:k1], scene.contact_arm, mass, species
             )
-            f, f_t, h, extra = law_block(law, block, params, jax.tree_util.tree_map(lambda a: a[:, k0:k1], hist), dt)
+            f, f_t, h, extra = law_block(law, block, params, hist, dt)
             h = law.forget(h, block.mask)
             f, t, block_flags = _block_sums(scene, block, f, f_t, extra)
-            hist = jax.tree_util.tree_map(lambda a, b: a.at[:, k0:k1].set(b), hist, h)
-            return (force + f, torque if t is None else torque + t, flags | block_flags), hist
+            return (force + f, torque if t is None else torque + t, flags | block_flags), h
 
+        def skip(sums, hist, k0=k0, k1=k1):  # no row reaches the block: no contact, nothing to remember
+            return sums, law.forget(hist, jnp.zeros((n, k1 - k0), bool))
+
+        hist = jax.tree_util.tree_map(lambda a: a[:, k0:k1], history)
         if b == 0:
-            carry = add(carry)
+            sums, h = add(sums, hist)
         else:  # slot k0 holds a neighbour in some row (rows are front-packed)
-            carry = jax.lax.cond(batching.any_member(jnp.any(idx[:, k0] < n)), add, lambda c: c, carry)
-    (force, torque, flags), history = carry
+            sums, h = jax.lax.cond(batching.any_member(jnp.any(idx[:, k0] < n)), add, skip, sums, hist)
+        pieces.append(h)
+    if pieces:
+        history = jax.tree_util.tree_map(lambda *p: jnp.concatenate(p, axis=1), *pieces)
+    force, torque, flags = sums
     return force, torque, flags, history
 
 
