@@ -15,5 +15,5 @@ from jaxrot.state import State
 __all__ = [
     "ContactParams", "Plane", "Scene", "SimulationError", "SpringDashpotHaffWerner", "State", "Trajectory",
     "angular_momentum", "box_walls", "contact_duration", "contacts_per_sphere", "effective_mass", "energy",
-    "ensemble", "laws", "make_step", "momentum", "params_from_restitution", "quaternion", "rollout", "run", "stability",
+    "ensemble", "laws", "make_step", "materials", "momentum", "params_from_restitution", "quaternion", "rollout", "run", "stability",
 ]

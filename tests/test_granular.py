@@ -316,3 +316,29 @@ def test_oblique_impacts_in_gross_sliding_follow_coulomb_s_impulse():
         assert v_n == pytest.approx(1.0, abs=1e-6), (tan_theta, v_n)
         assert v_t == pytest.approx(tan_theta - 2 * mu * sliding, abs=1e-6), (tan_theta, v_t)
         assert spin == pytest.approx(5 * mu * sliding, abs=1e-6), (tan_theta, spin)
+
+
+@pytest.mark.slow  # CI's budget (four compiles, ~20 s)
+def test_a_smooth_cap_gives_a_sticking_contact_a_gradient_in_mu():
+    """The three-sphere stack sticks at mu = 0.5: with LAMMPS' exact cap its motion does not depend on mu
+    (d/dmu is exactly 0); with Granular(smoothing=eps) the caps are soft, d/dmu is finite and nonzero, and
+    the motion stays within O(eps^2) of the exact law's."""
+    law, params = laws.from_lammps(STACK.format(mu=0.5))
+    smooth = dataclasses.replace(law, smoothing=0.05)
+    weight = (1.5 * M * G / (float(law.stiffness(params)) * math.sqrt(R))) ** (2 / 3)
+    out = {}
+    for name, which in (("exact", law), ("smooth", smooth)):
+        scene, state, _ = _stack(which, params, weight)
+        state = jaxrot.run(scene, state, params, n_steps=400 * 50)  # settled: every contact sticks
+
+        def x_final(mu, scene=scene, state=state):
+            return jaxrot.rollout(scene, state, dataclasses.replace(params, mu=mu), 600).x[1, 0]
+
+        out[name] = jax.value_and_grad(x_final)(params.mu)
+    (x_exact, g_exact), (x_smooth, g_smooth) = out["exact"], out["smooth"]
+    # measured: exact 0.0, smooth -8.0e-7 per unit mu; the smooth stack sits 5.1e-6 R from the exact one
+    # (eps^2 = 2.5e-3); margin 20x
+    assert float(g_exact) == 0.0 and np.isfinite(float(g_smooth)) and float(g_smooth) != 0.0
+    assert abs(float(x_smooth - x_exact)) < 1e-4 * R
+    with pytest.raises(ValueError, match="smoothing = 1.5 must be a number in"):
+        dataclasses.replace(law, smoothing=1.5)

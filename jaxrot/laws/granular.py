@@ -100,13 +100,26 @@ def _inv(k):
     return jnp.where(k != 0, 1.0 / jnp.where(k != 0, k, 1.0), 0.0)
 
 
-def _spring_dashpot(h, rate, k, gamma, crit, dt, update):
+def _smooth_cap(fmag, crit, smoothing):
+    """crit / smax(fmag, crit), the soft form of min(1, crit / fmag) (`jaxrot.laws.smooth`'s smooth maximum);
+    1 where both are 0."""
+    total = fmag + crit
+    safe = total > 0
+    t = jnp.where(safe, total, 1.0)  # double where: no 0/0 in value or gradient
+    smax = 0.5 * (t + jnp.sqrt((fmag - crit) ** 2 + (smoothing * t) ** 2))
+    return jnp.where(safe, crit / smax, 1.0)
+
+
+def _spring_dashpot(h, rate, k, gamma, crit, dt, update, smoothing=0.0):
     """One history spring-dashpot of LAMMPS' granular models (tangential, rolling).
 
     h: displacement (Vec3), already in the tangent plane; rate: its velocity;
     force -k h - gamma rate, capped at crit. Returns (force, new h, the
     damping force): at the cap, h becomes the displacement whose spring plus
-    the damping gives the capped force; a zero h gives a zero force.
+    the damping gives the capped force; a zero h gives a zero force. With
+    smoothing > 0 the force is scaled by the soft cap crit / smax(|f|, crit)
+    everywhere (below the cap by 1 - O(smoothing^2), so a sticking contact's
+    force depends on mu), h is reset as in the exact law.
     """
     h = h + rate * (dt * update)
     damping = rate * -gamma
@@ -114,8 +127,11 @@ def _spring_dashpot(h, rate, k, gamma, crit, dt, update):
     fmag = safe_norm(f)
     slip = fmag > crit
     held = safe_norm(h) != 0
-    scale = crit / jnp.where(slip, fmag, 1.0)
-    capped = f * jnp.where(slip, jnp.where(held, scale, 0.0), 1.0)
+    if smoothing:
+        scale = _smooth_cap(fmag, crit, smoothing)
+    else:
+        scale = jnp.where(slip, crit / jnp.where(slip, fmag, 1.0), 1.0)
+    capped = f * jnp.where(slip & ~held, 0.0, scale)
     h = _where(slip & held, (capped - damping) * -_inv(k), h)
     return capped, h, damping
 
@@ -132,6 +148,10 @@ class Granular(ContactLaw):
       rolling: "none", "sds", "constant" or "epsd2".
       twisting: "none", "sds" or "marshall".
       limit_damping: clamp the normal force at zero.
+      smoothing: 0 (LAMMPS' law), or eps > 0: the Coulomb caps of the tangential and rolling springs
+        become soft (`_smooth_cap`, the smooth maximum of `jaxrot.laws.smooth`), so that a sticking
+        contact's force depends on mu and mu_roll (by O(eps^2)) and gradients see them; a different
+        model, converging to the exact one as eps -> 0 (`tests/test_granular.py`).
       dt_overlap: the overlap, as a fraction of R, at which a Hertz contact's
         stiffness sets the contact duration of the dt check.
     """
@@ -143,6 +163,7 @@ class Granular(ContactLaw):
     rolling: str = "none"
     twisting: str = "none"
     limit_damping: bool = False
+    smoothing: float = 0.0
     dt_overlap: float = 0.05
 
     Params = GranularParams
@@ -159,6 +180,12 @@ class Granular(ContactLaw):
             raise ValueError("tsuji damping cannot be used with the cohesive dmt normal model (as in LAMMPS).")
         if self.limit_damping and self.normal == "dmt":
             raise ValueError("limit_damping cannot be used with the cohesive dmt normal model (as in LAMMPS).")
+        smoothing = self.smoothing
+        if isinstance(smoothing, bool) or not (isinstance(smoothing, (int, float)) and 0 <= smoothing < 1):
+            raise ValueError(f"smoothing = {self.smoothing!r} must be a number in [0, 1) (0: the exact law).")
+        if self.smoothing and self.tangential == "linear_nohistory":
+            raise ValueError("smoothing softens the history springs' caps; linear_nohistory has none (use "
+                             "jaxrot.laws.SmoothSpringDashpotHaffWerner for a smooth history-free law).")
         if not (isinstance(self.dt_overlap, (int, float)) and 0 < self.dt_overlap < 1):
             raise ValueError(f"dt_overlap = {self.dt_overlap!r} must be a number in (0, 1).")
 
@@ -300,7 +327,7 @@ class Granular(ContactLaw):
                 new["a_prev"] = jnp.where(update > 0, a, history["a_prev"])
             turn = (jnp.abs(dot(h, n)) * k > EPSILON * cap) & (update > 0)
             h = _where(turn, _rotate_rescale(h, n), h)
-            f_t, new["shear"], _ = _spring_dashpot(h, v_t, k, eta_t, cap, dt, update)
+            f_t, new["shear"], _ = _spring_dashpot(h, v_t, k, eta_t, cap, dt, update, self.smoothing)
 
         force = n * f_n + f_t
         # LAMMPS' lever arms: R_i - delta/2 for a pair, R_i for a wall; forces adds -c.arm n x F_t
@@ -322,7 +349,7 @@ class Granular(ContactLaw):
                 h = Vec3(*history["roll"])
                 turn = (jnp.abs(dot(h, n)) * k_r > EPSILON * crit_r) & (update > 0)
                 h = _where(turn, _rotate_rescale(h, n), h)
-                f_r, h, _ = _spring_dashpot(h, v_r, k_r, gamma_r, crit_r, dt, update)
+                f_r, h, _ = _spring_dashpot(h, v_r, k_r, gamma_r, crit_r, dt, update, self.smoothing)
                 new["roll"] = h if update else history["roll"]  # LAMMPS keeps the rolling history at setup
             torque = torque + cross(n, f_r) * c.radius_eff
 
