@@ -275,6 +275,9 @@ def scene_fingerprint(scene, dtype) -> str:
     for name in ("orientation", "damping_velocity", "contact_arm"):
         add(name, str(getattr(scene, name)))
     add("law", repr(scene.law))
+    if scene.species is not None:  # (a scene without species keeps the fingerprint it had before species)
+        add("species", scene.species)
+        add("wall_species", scene.wall_species)
     return h.hexdigest()
 
 

@@ -130,3 +130,14 @@ def test_an_ensemble_over_table_entries_equals_its_members():
     assert abs(float(out.omega[0, 0, 2] - out.omega[1, 0, 2])) > 1e-3  # the friction entry matters
     shared = ensemble.run(scene, ensemble.stack_states(scene, [state, state]), members[1], 2000)
     np.testing.assert_allclose(np.asarray(shared.omega[0]), np.asarray(out.omega[1]), rtol=0, atol=1e-12)
+
+
+def test_a_checkpoint_knows_the_species():
+    from jaxrot import io
+
+    law, p = laws.from_lammps({(0, 0): SOFT, (1, 1): STIFF})
+    a = jaxrot.Scene([R, R], [M, M], dt=1e-5, law=law, species=[0, 1])
+    b = jaxrot.Scene([R, R], [M, M], dt=1e-5, law=law, species=[1, 0])
+    plain = jaxrot.Scene([R, R], [M, M], dt=1e-5, law=law)
+    fingerprints = {io.scene_fingerprint(s, np.float64) for s in (a, b, plain)}
+    assert len(fingerprints) == 3
