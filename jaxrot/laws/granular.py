@@ -52,14 +52,15 @@ from typing import Any
 
 import jax.numpy as jnp
 
-from jaxrot.laws.base import ContactLaw, effective_mass, param, param_names, params_dataclass
+from jaxrot.laws.base import ContactLaw, effective_mass, is_concrete, param, param_names, params_dataclass
 from jaxrot.vector import Vec3, cross, dot, safe_norm, safe_sqrt
 
 NORMAL = {"hooke": 2, "hertz": 2, "hertz/material": 3, "dmt": 4}  # model -> number of coefficients
 DAMPING = ("velocity", "mass_velocity", "viscoelastic", "tsuji")
 TANGENTIAL = {"linear_nohistory": 2, "linear_history": 3, "mindlin": 3, "mindlin_rescale": 3}
-ROLLING = {"none": 0, "sds": 3, "constant": 1, "epsd2": 1}  # constant and epsd2: not LAMMPS', mu_roll only
-TWISTING = {"none": 0, "sds": 3, "marshall": 0}
+# model -> the GranularParams it reads, in LAMMPS' coefficient order (constant and epsd2 are not LAMMPS')
+ROLLING = {"none": (), "sds": ("k_roll", "gamma_roll", "mu_roll"), "constant": ("mu_roll",), "epsd2": ("mu_roll",)}
+TWISTING = {"none": (), "sds": ("k_twist", "gamma_twist", "mu_twist"), "marshall": ()}
 EPSILON = 1e-10  # LAMMPS': below it a history vector already lies in the tangent plane
 
 
@@ -203,29 +204,23 @@ class Granular(ContactLaw):
             used.add("cohesion")
         if self.tangential != "linear_nohistory" and not self.kt_from_material:
             used.add("kt")
-        if self.rolling == "sds":
-            used |= {"k_roll", "gamma_roll", "mu_roll"}
-        elif self.rolling != "none":
-            used.add("mu_roll")
-        if self.twisting == "sds":
-            used |= {"k_twist", "gamma_twist", "mu_twist"}
-        return used
+        return used | set(ROLLING[self.rolling]) | set(TWISTING[self.twisting])
 
     def check_params(self, params):
         super().check_params(params)
         unused = [n for n in param_names(params) if n not in self.used_params()
-                  and not isinstance(getattr(params, n), type(None)) and _nonzero(getattr(params, n))]
+                  and _nonzero(getattr(params, n))]
         if unused:
             raise ValueError(f"GranularParams sets {unused}, which the law {self!r} does not use; "
                              "leave them 0 or choose the sub-model that uses them.")
-        if self.material and _concrete(params.nu) and not (float(jnp.max(params.nu)) < 0.5):
+        if self.material and is_concrete(params.nu) and not (float(jnp.max(params.nu)) < 0.5):
             raise ValueError(f"GranularParams.nu = {params.nu}: Poisson's ratio must be below 0.5.")
-        if self.damping == "tsuji" and _concrete(params.damp) and not (0 < float(jnp.min(params.damp)) <= 1):
+        if self.damping == "tsuji" and is_concrete(params.damp) and not (0 < float(jnp.min(params.damp)) <= 1):
             raise ValueError(f"GranularParams.damp = {params.damp}: with tsuji damping it is the coefficient of "
                              "restitution, in (0, 1].")
         needed = ("E",) if self.material else ("kn",)
         for name in needed:
-            if _concrete(getattr(params, name)) and not float(jnp.min(getattr(params, name))) > 0:
+            if is_concrete(getattr(params, name)) and not float(jnp.min(getattr(params, name))) > 0:
                 raise ValueError(f"GranularParams.{name} = {getattr(params, name)} must be > 0 for normal "
                                  f"{self.normal!r}.")
 
@@ -412,14 +407,8 @@ class Granular(ContactLaw):
         return c.mask & (safe_norm(f_t) >= (1.0 - 1e-9) * p.mu * crit)
 
 
-def _concrete(value):
-    import jax
-
-    return not isinstance(value, jax.core.Tracer)
-
-
 def _nonzero(value):
-    return _concrete(value) and bool(jnp.any(jnp.asarray(value) != 0))
+    return is_concrete(value) and bool(jnp.any(jnp.asarray(value) != 0))
 
 
 def from_lammps(text):
@@ -480,27 +469,13 @@ def from_lammps(text):
                 else:
                     values["kt"] = kt
                 values.update(xt=xt, mu=mu)
-        elif key == "rolling":
-            if model not in ROLLING:
-                raise ValueError(f"{text!r}: rolling {model!r}; choose one of {tuple(ROLLING)}.")
-            options["rolling"] = model
-            if model == "sds":
-                (k, g, mu), i = numbers(model, i + 2, 3)
-                values.update(k_roll=k, gamma_roll=g, mu_roll=mu)
-            elif model != "none":  # jaxrot's own: "rolling constant mu_roll", "rolling epsd2 mu_roll"
-                (mu,), i = numbers(model, i + 2, 1)
-                values["mu_roll"] = mu
-            else:
-                i += 2
-        elif key == "twisting":
-            if model not in TWISTING:
-                raise ValueError(f"{text!r}: twisting {model!r}; choose one of {tuple(TWISTING)}.")
-            options["twisting"] = model
-            if model == "sds":
-                (k, g, mu), i = numbers(model, i + 2, 3)
-                values.update(k_twist=k, gamma_twist=g, mu_twist=mu)
-            else:
-                i += 2
+        elif key in ("rolling", "twisting"):  # "rolling constant mu_roll", "rolling epsd2 mu_roll": jaxrot's own
+            models = ROLLING if key == "rolling" else TWISTING
+            if model not in models:
+                raise ValueError(f"{text!r}: {key} {model!r}; choose one of {tuple(models)}.")
+            options[key] = model
+            coeffs, i = numbers(model, i + 2, len(models[model]))
+            values.update(zip(models[model], coeffs))
         else:
             raise ValueError(f"{text!r}: {key!r} is not a pair granular keyword here; give damping, tangential, "
                              "rolling, twisting or limit_damping.")
