@@ -48,7 +48,6 @@ import numpy as np
 import optax
 
 from jaxrot import errors, materials
-from jaxrot.forces import species_arrays
 from jaxrot.contacts import pair_contacts, pair_offsets_now, wall_contacts
 from jaxrot.forces import total_forces
 from jaxrot.neighbors import rebuild_now
@@ -776,7 +775,7 @@ def slip_statistics(scene, trajectory, params):
         v_seen = v - 0.5 * scene.dt * force / mass
         w_seen = omega - 0.5 * scene.dt * torque / inertia
         d, offset = pair_offsets_now(x, idx, scene.box)
-        species, wall_species = species_arrays(scene)
+        species, wall_species = materials.species_arrays(scene)
         pairs = pair_contacts(d, v_seen, w_seen, radius, idx, offset, scene.contact_arm, mass[:, 0], species)
         upper = idx > jnp.arange(n)[:, None]  # each pair once
         walls = wall_contacts(x, v_seen, w_seen, radius, points, normals, scene.contact_arm, mass=mass[:, 0],

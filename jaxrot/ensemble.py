@@ -141,9 +141,9 @@ def stack_states(scene, states, extra_capacity=0):
 # ---- batch axes ---------------------------------------------------------------
 
 
-def _batch_size(states, params, scene=None):
-    """B, from the batched sides, after checking that they agree (a leaf of rank 2 is one species table
-    (S, S) in a scene with species, of rank 3 a batch of them)."""
+def _batch_size(states, params, tables=False):
+    """B, from the batched sides, after checking that they agree (with `tables`, a scene with species: a leaf
+    of rank 2 is one (S, S) table, of rank 3 a batch of them)."""
     if not isinstance(states, State):
         raise ValueError(f"states is a {type(states).__name__}; give a State (scene.init) or ensemble.stack_states(...).")
     if not is_params(params):
@@ -156,7 +156,6 @@ def _batch_size(states, params, scene=None):
         sizes["states"] = states.x.shape[0]
     elif states.x.ndim != 2:
         raise ValueError(f"states.x has shape {states.x.shape}; give (N, 3) for one state or (B, N, 3) for B members.")
-    tables = scene is not None and scene.species is not None
     for name in param_names(params):
         shape = jnp.shape(getattr(params, name))
         if len(shape) in ((1, 3) if tables else (1,)):
@@ -182,14 +181,15 @@ def _batch_size(states, params, scene=None):
 
 def _broadcast(states, params, scene=None):
     """(states, params) with every leaf batched to B members; params in the states' dtype."""
-    b = _batch_size(states, params, scene)
+    tables = scene is not None and scene.species is not None
+    b = _batch_size(states, params, tables)
     if states.x.ndim == 2:
         states = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (b,) + jnp.shape(a)), states)
     dtype = states.x.dtype
 
     def batch(p):
         p = jnp.asarray(p, dtype)
-        shared = p.ndim == 0 or (p.ndim == 2 and scene is not None and scene.species is not None)
+        shared = p.ndim == 0 or (p.ndim == 2 and tables)
         return jnp.broadcast_to(p, (b,) + p.shape) if shared else p
 
     return states, jax.tree_util.tree_map(batch, params), b

@@ -86,7 +86,7 @@ def pair_sums(scene, d, v, omega, idx, offset, params, history=(), blocks=True, 
     n, width = idx.shape
     radius = jnp.asarray(scene.radius, d.dtype)
     mass = jnp.asarray(scene.mass, d.dtype)
-    species = None if scene.species is None else jnp.asarray(scene.species)
+    species = materials.species_arrays(scene)[0]
     law = scene.law
     sums = (jnp.zeros_like(d), jnp.zeros_like(d), jnp.int32(0))
     if blocks and n >= PAIR_BLOCKS_FROM:
@@ -133,13 +133,6 @@ def lecture_pair_sums(scene, d, v, omega, idx, offset, params):
     return pair_sums(scene, d, v, omega, idx, offset, params, blocks=False)[:3]
 
 
-def species_arrays(scene):
-    """(species (N,), wall species (W,)) as arrays, or (None, None) in a scene without species."""
-    if scene.species is None:
-        return None, None
-    return jnp.asarray(scene.species), jnp.asarray(scene.wall_species)
-
-
 def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None, dt=None):
     """Force and torque on every sphere at positions x, with the velocities the damping sees.
 
@@ -171,7 +164,7 @@ def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None, dt=N
     walls = contacts.wall_contacts(
         x, v, omega, radius,
         jnp.asarray(scene.wall_points, dtype), jnp.asarray(scene.wall_normals, dtype), scene.contact_arm, x_lo, mass,
-        *species_arrays(scene),
+        *materials.species_arrays(scene),
     )
     wall_force, wall_f_t, wall_history, wall_extra = law_block(scene.law, walls, params, wall_history, dt)
     wall_history = scene.law.forget(wall_history, walls.mask)

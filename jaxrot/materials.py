@@ -23,6 +23,13 @@ import jax.numpy as jnp
 import numpy as np
 
 
+def species_arrays(scene):
+    """(species (N,), wall species (W,)) as arrays for the contacts, or (None, None) in a scene without species."""
+    if scene.species is None:
+        return None, None
+    return jnp.asarray(scene.species), jnp.asarray(scene.wall_species)
+
+
 def per_contact(params, c):
     """`params` with every (S, S) leaf gathered to the contacts' species pairs (shape S of `c`)."""
     if c.species_i is None:

@@ -2,7 +2,7 @@
 
 import jax.numpy as jnp
 
-from jaxrot import contacts, forces, materials
+from jaxrot import contacts, materials
 from jaxrot.state import State
 
 
@@ -28,7 +28,7 @@ def energy(scene, state: State, params=None):
     }
     if params is not None:
         radius = jnp.asarray(scene.radius, dtype)
-        species, wall_species = forces.species_arrays(scene)
+        species, wall_species = materials.species_arrays(scene)
         pairs = _pairs(scene, state)
         walls = contacts.wall_contacts(
             state.x, state.v, state.omega, radius,
@@ -69,5 +69,5 @@ def _pairs(scene, state):
     d = contacts.displacements(state.x, state.x_lo, nb.reference_position, scene.box)
     radius = jnp.asarray(scene.radius, state.x.dtype)
     mass = jnp.asarray(scene.mass, state.x.dtype)
-    species = forces.species_arrays(scene)[0]
+    species = materials.species_arrays(scene)[0]
     return contacts.pair_contacts(d, state.v, state.omega, radius, nb.idx, nb.offset, scene.contact_arm, mass, species)
