@@ -96,39 +96,70 @@ def gas(n, phi, seed):
     return np.array(x), v, omega, radius, mass, np.full(3, side)
 
 
-def compare(style, steps, n, phi, seed, skin=0.2):
-    law, params = jaxrot.laws.from_lammps(style)
-    x, v, omega, radius, mass, box = gas(n, phi, seed)
-    # dt = t_c / 50 for the lightest pair (law.contact_duration; Hertz at its dt_overlap)
-    light = np.argsort(mass)[:2]
-    t_c = law.contact_duration(params, mass[light[0]], mass[light[1]], radius[light[0]], radius[light[1]])
-    dt = t_c / 50
-    scene = jaxrot.Scene(radius, mass, box=box, dt=dt, law=law, damping_velocity="half_step", skin=skin,
-                         orientation=None)
-    state = scene.init(x, v, omega, params=params)
-    rows, done = [], 0
+def advance(scene, state, params, steps):
+    """(steps, state) after each of the step counts `steps` (increasing), run with `jaxrot.run`."""
+    done = 0
     for target in steps:
         state = jaxrot.run(scene, state, params, n_steps=target - done, chunk_steps=min(500, target - done))
         done = target
-        ours = {"x": np.asarray(state.x), "v": np.asarray(state.v), "omega": np.asarray(state.omega)}
-        peer = run_lammps(x, v, omega, radius, mass, box, 0, 0, 0, 0, dt, skin, target, **peer_law(style))
-        nudged = run_lammps(x * (1 + NUDGE), v, omega, radius, mass, box, 0, 0, 0, 0, dt, skin, target,
-                            **peer_law(style))
-        dx = ours["x"] - (peer["x"] + peer["image"] * box)
-        dx -= box * np.round(dx / box)
-        floor = (nudged["x"] + nudged["image"] * box) - (peer["x"] + peer["image"] * box)
-        floor -= box * np.round(floor / box)
-        ke = 0.5 * np.sum(mass * np.sum(ours["v"] ** 2, 1))
-        re = 0.5 * np.sum(0.4 * mass * radius**2 * np.sum(ours["omega"] ** 2, 1))
+        yield target, state
+
+
+def lammps_and_nudged(x, *args, **kwargs):
+    """`run_lammps` from x, and from x scaled by (1 + NUDGE): the run and its chaos floor."""
+    return run_lammps(x, *args, **kwargs), run_lammps(x * (1 + NUDGE), *args, **kwargs)
+
+
+def differences(state, peer, nudged, box, periodic, radius, mass):
+    """The columns every scene reports: LAMMPS' contacts per sphere; positions (minimum image along the
+    `periodic` axes) over the smallest radius, against LAMMPS and LAMMPS against its nudged run; velocities and
+    spins over the largest; the kinetic energy, relative."""
+    def nearest(d):
+        d[:, periodic] -= box[periodic] * np.round(d[:, periodic] / box[periodic])
+        return d
+
+    x_peer = peer["x"] + peer["image"] * box
+    dx = nearest(np.asarray(state.x) - x_peer)
+    floor = nearest(nudged["x"] + nudged["image"] * box - x_peer)
+    v, omega = np.asarray(state.v), np.asarray(state.omega)
+    ke = 0.5 * np.sum(mass * np.sum(v**2, 1))
+    return {
+        "contacts_per_sphere_lammps": peer["contacts_per_sphere"],
+        "x": float(np.max(np.abs(dx)) / radius.min()),
+        "lammps_vs_nudged_lammps_x": float(np.max(np.abs(floor)) / radius.min()),
+        "v": float(np.max(np.abs(v - peer["v"])) / np.max(np.abs(peer["v"]))),
+        "omega": float(np.max(np.abs(omega - peer["omega"])) / np.max(np.abs(peer["omega"]))),
+        "kinetic": float(abs(ke - peer["kinetic_energy"]) / peer["kinetic_energy"]),
+    }
+
+
+def rotational(state, peer, radius, mass):
+    """The rotational energy's difference, relative."""
+    re = 0.5 * np.sum(0.4 * mass * radius**2 * np.sum(np.asarray(state.omega) ** 2, 1))
+    return float(abs(re - peer["rotational_energy"]) / peer["rotational_energy"])
+
+
+def lightest_dt(law, params, mass, radius):
+    """t_c / 50 for the lightest pair (law.contact_duration; Hertz at its dt_overlap)."""
+    a, b = np.argsort(mass)[:2]
+    return law.contact_duration(params, mass[a], mass[b], radius[a], radius[b]) / 50
+
+
+def compare(style, steps, n, phi, seed, skin=0.2):
+    """Rows for `style` on the periodic gas (`gas`)."""
+    law, params = jaxrot.laws.from_lammps(style)
+    x, v, omega, radius, mass, box = gas(n, phi, seed)
+    dt = lightest_dt(law, params, mass, radius)
+    scene = jaxrot.Scene(radius, mass, box=box, dt=dt, law=law, damping_velocity="half_step", skin=skin,
+                         orientation=None)
+    rows = []
+    for target, state in advance(scene, scene.init(x, v, omega, params=params), params, steps):
+        peer, nudged = lammps_and_nudged(x, v, omega, radius, mass, box, 0, 0, 0, 0, dt, skin, target,
+                                         **peer_law(style))
         rows.append({
             "style": style, "steps": target, "n": n, "phi": phi, "dt": dt,
-            "contacts_per_sphere_lammps": peer["contacts_per_sphere"],
-            "x": float(np.max(np.abs(dx)) / radius.min()),
-            "lammps_vs_nudged_lammps_x": float(np.max(np.abs(floor)) / radius.min()),
-            "v": float(np.max(np.abs(ours["v"] - peer["v"])) / np.max(np.abs(peer["v"]))),
-            "omega": float(np.max(np.abs(ours["omega"] - peer["omega"])) / np.max(np.abs(peer["omega"]))),
-            "kinetic": float(abs(ke - peer["kinetic_energy"]) / peer["kinetic_energy"]),
-            "rotational": float(abs(re - peer["rotational_energy"]) / peer["rotational_energy"]),
+            **differences(state, peer, nudged, box, [0, 1, 2], radius, mass),
+            "rotational": rotational(state, peer, radius, mass),
             "kinetic_lost": float(1 - peer["kinetic_energy"] / (0.5 * np.sum(mass * np.sum(v**2, 1)))),
             "lammps_version": peer["lammps_version"],
         })
@@ -153,31 +184,17 @@ def settle(style, steps, n, seed, g=50.0, skin=0.2):
     """Rows for `style` on a bed falling onto a floor (`bed`) under gravity g: the differences of `compare`."""
     law, params = jaxrot.laws.from_lammps(style)
     x, v, omega, radius, mass, box = bed(n, seed)
-    light = np.argsort(mass)[:2]
-    dt = law.contact_duration(params, mass[light[0]], mass[light[1]], radius[light[0]], radius[light[1]]) / 50
+    dt = lightest_dt(law, params, mass, radius)
     scene = jaxrot.Scene(radius, mass, box=box, dt=dt, law=law, damping_velocity="half_step", skin=skin,
                          orientation=None, walls=[jaxrot.Plane((0, 0, 0), (0, 0, 1))], gravity=(0, 0, -g))
-    state, rows, done = scene.init(x, v, omega, params=params), [], 0
-    for target in steps:
-        state = jaxrot.run(scene, state, params, n_steps=target - done, chunk_steps=min(500, target - done))
-        done = target
-        peer, nudged = (run_lammps(x0, v, omega, radius, mass, box, 0, 0, 0, 0, dt, skin, target, gravity=(0, 0, -g),
-                                   floor=0.0, **peer_law(style)) for x0 in (x, x * (1 + NUDGE)))
-        dx = np.asarray(state.x) - (peer["x"] + peer["image"] * box)
-        dx[:, :2] -= box[:2] * np.round(dx[:, :2] / box[:2])
-        floor = (nudged["x"] + nudged["image"] * box) - (peer["x"] + peer["image"] * box)
-        floor[:, :2] -= box[:2] * np.round(floor[:, :2] / box[:2])
-        ke = 0.5 * np.sum(mass * np.sum(np.asarray(state.v) ** 2, 1))
-        pe = g * np.sum(mass * np.asarray(state.x)[:, 2])
-        pe_peer = g * np.sum(mass * peer["x"][:, 2])
+    rows = []
+    for target, state in advance(scene, scene.init(x, v, omega, params=params), params, steps):
+        peer, nudged = lammps_and_nudged(x, v, omega, radius, mass, box, 0, 0, 0, 0, dt, skin, target,
+                                         gravity=(0, 0, -g), floor=0.0, **peer_law(style))
+        pe, pe_peer = (g * np.sum(mass * np.asarray(a)[:, 2]) for a in (state.x, peer["x"]))
         rows.append({
             "style": style, "steps": target, "n": n, "dt": dt,
-            "contacts_per_sphere_lammps": peer["contacts_per_sphere"],
-            "x": float(np.max(np.abs(dx)) / radius.min()),
-            "lammps_vs_nudged_lammps_x": float(np.max(np.abs(floor)) / radius.min()),
-            "v": float(np.max(np.abs(np.asarray(state.v) - peer["v"])) / np.max(np.abs(peer["v"]))),
-            "omega": float(np.max(np.abs(np.asarray(state.omega) - peer["omega"])) / np.max(np.abs(peer["omega"]))),
-            "kinetic": float(abs(ke - peer["kinetic_energy"]) / peer["kinetic_energy"]),
+            **differences(state, peer, nudged, box, [0, 1], radius, mass),
             "potential": float(abs(pe - pe_peer) / pe_peer),
         })
         print(json.dumps(rows[-1]), flush=True)
@@ -199,27 +216,14 @@ def species_gas(steps, n, seed, skin=0.2):
              for a, b in ((0, 0), (0, 1), (1, 1))) / 50  # the lightest pair: radius 0.4, mass 0.512
     scene = jaxrot.Scene(radius, mass, box=box, dt=dt, law=law, damping_velocity="half_step", skin=skin,
                          orientation=None, species=types)
-    state, rows, done = scene.init(x, v, omega, params=params), [], 0
-    for target in steps:
-        state = jaxrot.run(scene, state, params, n_steps=target - done, chunk_steps=min(500, target - done))
-        done = target
-        peer, nudged = (run_lammps(x0, v, omega, radius, mass, box, 0, 0, 0, 0, dt, skin, target, pair_coeff=SPECIES,
-                                   types=types) for x0 in (x, x * (1 + NUDGE)))
-        dx = np.asarray(state.x) - (peer["x"] + peer["image"] * box)
-        dx -= box * np.round(dx / box)
-        floor = (nudged["x"] + nudged["image"] * box) - (peer["x"] + peer["image"] * box)
-        floor -= box * np.round(floor / box)
-        ke = 0.5 * np.sum(mass * np.sum(np.asarray(state.v) ** 2, 1))
-        re = 0.5 * np.sum(0.4 * mass * radius**2 * np.sum(np.asarray(state.omega) ** 2, 1))
+    rows = []
+    for target, state in advance(scene, scene.init(x, v, omega, params=params), params, steps):
+        peer, nudged = lammps_and_nudged(x, v, omega, radius, mass, box, 0, 0, 0, 0, dt, skin, target,
+                                         pair_coeff=SPECIES, types=types)
         rows.append({
             "style": " / ".join(f"{k}: {t}" for k, t in SPECIES.items()), "steps": target,
-            "contacts_per_sphere_lammps": peer["contacts_per_sphere"],
-            "x": float(np.max(np.abs(dx)) / radius.min()),
-            "lammps_vs_nudged_lammps_x": float(np.max(np.abs(floor)) / radius.min()),
-            "v": float(np.max(np.abs(np.asarray(state.v) - peer["v"])) / np.max(np.abs(peer["v"]))),
-            "omega": float(np.max(np.abs(np.asarray(state.omega) - peer["omega"])) / np.max(np.abs(peer["omega"]))),
-            "kinetic": float(abs(ke - peer["kinetic_energy"]) / peer["kinetic_energy"]),
-            "rotational": float(abs(re - peer["rotational_energy"]) / peer["rotational_energy"]),
+            **differences(state, peer, nudged, box, [0, 1, 2], radius, mass),
+            "rotational": rotational(state, peer, radius, mass),
         })
         print(json.dumps(rows[-1]), flush=True)
     return rows
@@ -240,10 +244,8 @@ def held_pair(steps, dt=2e-4, skin=0.1):
     omega = np.array([[2.0, 0.0, 3.0], [-2.0, 0.0, -3.0]])  # rolling about z, twisting about x
     scene = jaxrot.Scene(radius, mass, box=box, dt=dt, law=law, damping_velocity="half_step", skin=skin,
                          orientation=None)
-    state, rows, done = scene.init(x, v, omega, params=params), [], 0
-    for target in steps:
-        state = jaxrot.run(scene, state, params, n_steps=target - done)
-        done = target
+    rows = []
+    for target, state in advance(scene, scene.init(x, v, omega, params=params), params, steps):
         peer = run_lammps(x, v, omega, radius, mass, box, 0, 0, 0, 0, dt, skin, target, pair_coeff=HELD_PAIR)
         dx = np.asarray(state.x) - (peer["x"] + peer["image"] * box)
         dx -= box * np.round(dx / box)
