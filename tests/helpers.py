@@ -67,3 +67,20 @@ def head_on(dt, k, gamma, clamp, v0=1.0, box=None, offset=(0.0, 0.0, 0.0), dtype
     else:
         end = crossing_time(t, overlap)[1]
     return v_rel[-1] / v0, end - start, traj, scene
+
+
+def scene_file(contact):
+    """A small scene file (8 spheres, 100 steps) whose [contact] table holds the lines `contact`."""
+    return f"""
+[spheres]
+count = 8
+radius = 0.5
+[contact]
+{contact}
+[time]
+dt = 1e-4
+steps = 100
+[output]
+every = 100
+checkpoint_every = 100
+"""

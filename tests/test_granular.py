@@ -12,6 +12,7 @@ import pytest
 
 import jaxrot
 from jaxrot import laws
+from helpers import scene_file
 
 
 def test_from_lammps_reads_a_pair_granular_coefficient_text():
@@ -143,19 +144,8 @@ def test_gradients_at_rest_are_finite_and_equal_finite_differences(holding):
 def test_a_scene_file_gives_the_law_as_lammps_text(tmp_path):
     from jaxrot import config
 
-    text = """
-[spheres]
-count = 8
-radius = 0.5
-[contact]
-lammps = "hertz/material 1e6 0.5 0.3 tangential mindlin NULL 1.0 0.5 damping tsuji rolling sds 500 20 0.1"
-[time]
-dt = 1e-4
-steps = 100
-[output]
-every = 100
-checkpoint_every = 100
-"""
+    text = scene_file('lammps = "hertz/material 1e6 0.5 0.3 tangential mindlin NULL 1.0 0.5 damping tsuji '
+                      'rolling sds 500 20 0.1"')
     path = tmp_path / "scene.toml"
     path.write_text(text)
     scene, _, _, params = config.build(config.load(path), tmp_path, path)

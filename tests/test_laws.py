@@ -18,6 +18,7 @@ import pytest
 import jaxrot
 from jaxrot import config, laws
 from jaxrot.laws import ContactLaw, param, params_dataclass
+from helpers import scene_file
 from jaxrot.vector import Vec3, dot, safe_norm
 
 
@@ -182,22 +183,7 @@ def test_gradient_by_the_law_s_parameter_name(passing):
 
 
 def test_a_scene_file_names_the_law(registered, tmp_path):
-    text = """
-[spheres]
-count = 8
-radius = 0.5
-[contact]
-law = "tangential_spring"
-k_n = 1e4
-k_t = 3e3
-mu = 0.5
-[time]
-dt = 1e-4
-steps = 100
-[output]
-every = 100
-checkpoint_every = 100
-"""
+    text = scene_file('law = "tangential_spring"\nk_n = 1e4\nk_t = 3e3\nmu = 0.5')
     path = tmp_path / "scene.toml"
     path.write_text(text)
     scene, x, v, params = config.build(config.load(path), tmp_path, path)
