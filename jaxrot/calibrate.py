@@ -48,7 +48,7 @@ import numpy as np
 import optax
 
 from jaxrot import errors, materials
-from jaxrot.contacts import pair_contacts, pair_offsets_now, wall_contacts
+from jaxrot.contacts import pair_contacts, pair_offsets_now, scene_wall_contacts
 from jaxrot.forces import total_forces
 from jaxrot.neighbors import rebuild_now
 from jaxrot.laws.base import is_params, param_domain, param_names
@@ -174,7 +174,8 @@ def with_forces(scene, state: State, params) -> State:
     """
     params = params.astype(state.x.dtype)
     force, torque, history, _ = total_forces(
-        scene, state.x, state.v, state.omega, state.neighbors, state.history, params, state.x_lo, dt=0.0
+        scene, state.x, state.v, state.omega, state.neighbors, state.history, params, state.x_lo, dt=0.0,
+        t=state.step.astype(state.x.dtype) * scene.dt, wall_args=state.walls,
     )
     return state.replace(force=force, torque=torque, history=history)
 
@@ -762,8 +763,6 @@ def slip_statistics(scene, trajectory, params):
     if n > 2000:
         raise ValueError(f"slip_statistics checks all pairs; N = {n} is too many (at most 2000), pass a subset of frames.")
     idx = jnp.asarray(idx)
-    points = jnp.asarray(scene.wall_points, dtype)
-    normals = jnp.asarray(scene.wall_normals, dtype)
 
     def counts(c, upper):
         history = scene.law.init_history(c.mask.shape, dtype)
@@ -771,20 +770,20 @@ def slip_statistics(scene, trajectory, params):
         return jnp.sum(c.mask & upper), jnp.sum(sliding)
 
     @jax.jit
-    def frame(x, v, omega, force, torque):
+    def frame(x, v, omega, force, torque, step):
         v_seen = v - 0.5 * scene.dt * force / mass
         w_seen = omega - 0.5 * scene.dt * torque / inertia
         d, offset = pair_offsets_now(x, idx, scene.box)
-        species, wall_species = materials.species_arrays(scene)
+        species = materials.species_arrays(scene)[0]
         pairs = pair_contacts(d, v_seen, w_seen, radius, idx, offset, scene.contact_arm, mass[:, 0], species)
         upper = idx > jnp.arange(n)[:, None]  # each pair once
-        walls = wall_contacts(x, v_seen, w_seen, radius, points, normals, scene.contact_arm, mass=mass[:, 0],
-                              species=species, wall_species=wall_species)
+        # moving walls at the frame's time, with their motions' own parameters (a trajectory has no State.walls)
+        walls = scene_wall_contacts(scene, x, v_seen, w_seen, t=step.astype(dtype) * scene.dt)
         return counts(pairs, upper) + counts(walls, jnp.ones(walls.mask.shape, bool))
 
     totals = np.zeros(4, dtype=np.int64)
     for t in range(len(trajectory)):
-        out = frame(*(jnp.asarray(getattr(trajectory, f)[t]) for f in ("x", "v", "omega", "force", "torque")))
+        out = frame(*(jnp.asarray(getattr(trajectory, f)[t]) for f in ("x", "v", "omega", "force", "torque", "step")))
         totals += np.asarray([int(o) for o in out])
     pair_contacts_n, pair_sliding, wall_contacts_n, wall_sliding = (int(a) for a in totals)
     total = pair_contacts_n + wall_contacts_n

@@ -171,7 +171,7 @@ def _clear_outputs(out):
         (out / name).unlink(missing_ok=True)
     traj = out / "trajectory"
     if traj.is_dir():
-        for p in list(traj.glob("frame_*.extxyz")) + list(traj.glob("frame_*.vtu")):
+        for p in list(traj.glob("frame_*.extxyz")) + list(traj.glob("frame_*.vtu")) + list(traj.glob("walls_*.vtu")):
             p.unlink()
         (traj / io.PVD_NAME).unlink(missing_ok=True)
         (traj / "walls.vtu").unlink(missing_ok=True)

@@ -29,6 +29,19 @@ A complete file (every table but [spheres], [contact] and [time] is optional)::
     [[planes]]                      # any number of extra walls (an incline is a tilted plane)
     point = [0.0, 0.0, 0.0]
     normal = [0.0, -0.3, 1.0]       # pointing to the spheres' side
+    # motion = { kind = "rigid", velocity = [1.0, 0.0, 0.0] }        # a conveyor (jaxrot.walls.Rigid)
+
+    # [[cylinders]]                 # cylinder walls (jaxrot.walls.Cylinder): a silo, a drum, a post
+    # point = [3.0, 3.0, 0.0]       # a point on the axis
+    # axis = [0.0, 0.0, 1.0]
+    # radius = 2.5
+    # inside = true                 # the spheres are inside (false: outside)
+    # motion = { kind = "rigid", angular_velocity = [0.0, 0.0, 1.0], center = [3.0, 3.0, 0.0] }  # a drum
+    # motion = { kind = "wiggle", amplitude = [0.0, 0.0, 0.1], period = 0.5 }  # LAMMPS' wiggle
+
+    # [[sphere_walls]]              # spherical walls (jaxrot.walls.SphereWall), the same keys as a cylinder's
+    # center = [3.0, 3.0, 3.0]      # but center instead of point and axis
+    # radius = 3.0
 
     [contact]                       # law = "lecture" (default; jaxrot.laws.REGISTRY) and its parameters,
                                     # or lammps = "<LAMMPS text>" alone (jaxrot.laws.from_lammps):
@@ -125,16 +138,75 @@ class Box(_Strict):
         return self
 
 
+class RigidSpec(_Strict):
+    kind: Literal["rigid"]
+    velocity: Vec3 = Field([0.0, 0.0, 0.0], description="velocity [x, y, z] of the wall")
+    angular_velocity: Vec3 = Field([0.0, 0.0, 0.0], description="angular velocity [x, y, z], radians / time")
+    center: Vec3 = Field([0.0, 0.0, 0.0], description="the point [x, y, z] the rotation turns about")
+
+    def build(self):
+        return _walls_module().Rigid(self.velocity, self.angular_velocity, self.center)
+
+
+class WiggleSpec(_Strict):
+    kind: Literal["wiggle"]
+    amplitude: Vec3 = Field(description="amplitude [x, y, z]: the wall moves by amplitude (1 - cos(2 pi t / period))")
+    period: float = Field(gt=0, description="period > 0")
+
+    def build(self):
+        return _walls_module().Wiggle(self.amplitude, self.period)
+
+
+Motion = Annotated[Union[RigidSpec, WiggleSpec], Field(discriminator="kind")]
+
+
+def _walls_module():
+    from jaxrot import walls
+
+    return walls
+
+
+def _nonzero(name):
+    def check(cls, n):
+        if not any(c != 0 for c in n):
+            raise ValueError(f"{name} must not be zero")
+        return n
+
+    return field_validator(name)(classmethod(check))
+
+
 class PlaneSpec(_Strict):
     point: Vec3 = Field(description="any point [x, y, z] on the plane")
     normal: Vec3 = Field(description="non-zero normal [x, y, z] pointing to the spheres' side")
+    motion: Optional[Motion] = Field(None, description='a motion: { kind = "rigid", ... } or { kind = "wiggle", ... }')
+    _normal = _nonzero("normal")
 
-    @field_validator("normal")
-    @classmethod
-    def _nonzero(cls, n):
-        if not any(c != 0 for c in n):
-            raise ValueError("normal must not be zero")
-        return n
+    def build(self):
+        return _walls_module().Plane(self.point, self.normal, motion=self.motion and self.motion.build())
+
+
+class CylinderSpec(_Strict):
+    point: Vec3 = Field(description="a point [x, y, z] on the axis")
+    axis: Vec3 = Field(description="non-zero axis direction [x, y, z]")
+    radius: float = Field(gt=0, description="radius > 0")
+    inside: bool = Field(True, description="true: the spheres are inside the cylinder; false: outside")
+    motion: Optional[Motion] = Field(None, description='a motion: { kind = "rigid", ... } or { kind = "wiggle", ... }')
+    _axis = _nonzero("axis")
+
+    def build(self):
+        return _walls_module().Cylinder(self.point, self.axis, self.radius, self.inside,
+                                       motion=self.motion and self.motion.build())
+
+
+class SphereWallSpec(_Strict):
+    center: Vec3 = Field(description="centre [x, y, z]")
+    radius: float = Field(gt=0, description="radius > 0")
+    inside: bool = Field(True, description="true: the spheres are inside it; false: outside")
+    motion: Optional[Motion] = Field(None, description='a motion: { kind = "rigid", ... } or { kind = "wiggle", ... }')
+
+    def build(self):
+        return _walls_module().SphereWall(self.center, self.radius, self.inside,
+                                         motion=self.motion and self.motion.build())
 
 
 _CONSTRAINTS = {">= 0": dict(ge=0), "> 0": dict(gt=0), "in (0, 1]": dict(gt=0, le=1), "any": {}}
@@ -209,6 +281,8 @@ class SceneConfig(_Strict):
     spheres: Spheres = Field(description="a [spheres] table: count, radius, density, or file")
     box: Optional[Box] = None
     planes: list[PlaneSpec] = []
+    cylinders: list[CylinderSpec] = []
+    sphere_walls: list[SphereWallSpec] = []
     contact: contact_model("lecture") = Field(
         description="a [contact] table: law (default lecture) and its parameters, for the lecture's law restitution "
         "and contact_time, or k_n"
@@ -578,7 +652,7 @@ def _build(config, base_dir):
     if config.box is not None:
         box_walls = jaxrot.box_walls(config.box.lower, config.box.upper)
         walls += [w for k, w in enumerate(box_walls) if not (config.box.open_top and k == 5)]
-    walls += [jaxrot.Plane(p.point, p.normal) for p in config.planes]
+    walls += [w.build() for w in (*config.planes, *config.cylinders, *config.sphere_walls)]
 
     order = np.argsort(mass, kind="stable")
     light, light_radius = mass[order], radius[order]

@@ -7,7 +7,7 @@ overlap, the relative velocities); what force results is the job of
 - pairs, (N, K): row i lists the K neighbour slots of sphere i from the jax-md
   dense neighbour list. Every pair appears in both rows, so each sphere sums
   the force on itself and no scatter-add is needed.
-- walls, (N, W): sphere i against each of the W planes.
+- walls, (N, W): sphere i against each of the W walls (`jaxrot.walls`).
 
 Vectors are `jaxrot.vector.Vec3`s of (N, K) or (N, W) component arrays.
 """
@@ -18,6 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxrot import materials
+from jaxrot import walls as primitives
 from jaxrot.vector import Vec3, cross, dot, safe_sqrt
 
 
@@ -177,42 +179,59 @@ def pair_offsets_now(x, idx, box=None):
     return jnp.zeros_like(x), offset
 
 
-def wall_contacts(x, v, omega, radius, points, normals, arm="radius", x_lo=None, mass=None, species=None,
-                  wall_species=None) -> Contacts:
-    """Sphere-plane candidates, (N, W); a wall is infinitely heavy and does not rotate.
+def wall_contacts(walls, x, v, omega, radius, arm="radius", x_lo=None, mass=None, species=None, wall_species=None,
+                  t=0.0, wall_args=None) -> Contacts:
+    """Sphere-wall candidates, (N, W); a wall is infinitely heavy, and moves only as its motion prescribes.
 
     Args:
+      walls: the scene's walls (`jaxrot.walls` primitives, static).
       x, v, omega: (N, 3).
       radius: (N,).
-      points, normals: (W, 3) a point on each plane and its unit normal.
-      arm: "radius" (R_i) or "contact_point" (R_i - overlap, the distance to the plane).
+      arm: "radius" (R_i) or "contact_point" (R_i - overlap, the distance to the wall).
       x_lo: (N, 3) or None, the low part of the positions (`State.x_lo`).
       mass: (N,) or None: the masses, for `Contacts.mass_eff`.
       species, wall_species: (N,) and (W,) int, or None: the species of the spheres and the walls.
+      t, wall_args: the time and the walls' motion parameters (`State.walls`; None: the walls' own),
+        for moving walls: the relative velocity is v_i less the wall's velocity at the contact
+        point, the relative spin omega_i less the wall's angular velocity.
     """
-    # (x - p) . n: the difference first, exact near a plane far from the origin
-    distance = sum((x[:, k, None] - points[None, :, k]) * normals[None, :, k] for k in range(3))  # (N, W)
-    if x_lo is not None:
-        distance = distance + jax.lax.stop_gradient(x_lo) @ normals.T
+    normal, distance, v_wall, omega_wall = primitives.surfaces(walls, x, x_lo, t, wall_args)  # (N, W)
     size = jnp.broadcast_to(radius[:, None], distance.shape)
     overlap = size - distance
     lever = distance if arm == "contact_point" else size
-    column = lambda c: c[:, None]
+    column = lambda c: c[:, None]  # noqa: E731
+    v_ij, omega_ij = Vec3.of(v).map(column), Vec3.of(omega).map(column)
+    if v_wall is not None:
+        v_ij, omega_ij = v_ij - v_wall, omega_ij - omega_wall
+    radius_eff = size
+    curvature = np.array([np.nan if w.curvature_radius is None else w.curvature_radius for w in walls])
+    if np.any(np.isfinite(curvature)):  # R_i r_w / (R_i + r_w) against a curved wall, R_i against a flat one
+        r_w = jnp.asarray(np.where(np.isfinite(curvature), curvature, 1.0), x.dtype)[None, :]
+        radius_eff = jnp.where(jnp.asarray(np.isfinite(curvature))[None, :], size * r_w / (size + r_w), size)
     return Contacts(
-        normal=Vec3.of(normals).map(lambda c: c[None, :]),
+        normal=normal,
         overlap=overlap,
-        v_ij=Vec3.of(v).map(column),
+        v_ij=v_ij,
         spin=Vec3.of(omega).map(column) * lever,
         arm=lever,
         size=size,
         mask=overlap > 0,
-        radius_eff=size,
+        radius_eff=radius_eff,
         mass_eff=None if mass is None else jnp.broadcast_to(mass[:, None], distance.shape),
-        omega_ij=Vec3.of(omega).map(column),
+        omega_ij=omega_ij,
         radius_i=size,
         species_i=None if species is None else jnp.broadcast_to(species[:, None], distance.shape),
         species_j=None if species is None else jnp.broadcast_to(wall_species[None, :], distance.shape),
         wall=True,
+    )
+
+
+def scene_wall_contacts(scene, x, v, omega, x_lo=None, t=0.0, wall_args=None) -> Contacts:
+    """`wall_contacts` of a scene's walls, with its radii, masses, species and contact arm."""
+    dtype = x.dtype
+    return wall_contacts(
+        scene.walls, x, v, omega, jnp.asarray(scene.radius, dtype), scene.contact_arm, x_lo,
+        jnp.asarray(scene.mass, dtype), *materials.species_arrays(scene), t=t, wall_args=wall_args,
     )
 
 

@@ -133,7 +133,7 @@ def lecture_pair_sums(scene, d, v, omega, idx, offset, params):
     return pair_sums(scene, d, v, omega, idx, offset, params, blocks=False)[:3]
 
 
-def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None, dt=None):
+def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None, dt=None, t=0.0, wall_args=None):
     """Force and torque on every sphere at positions x, with the velocities the damping sees.
 
     Args:
@@ -145,6 +145,8 @@ def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None, dt=N
       x_lo: the positions' low parts (`State.x_lo`), or None.
       dt: the step the law's history advances by: scene.dt (None), or 0 for
         the forces of a state at its start (`Scene.init`), as LAMMPS' setup.
+      t, wall_args: the time and the walls' motion parameters (`State.walls`),
+        where moving walls are (`jaxrot.walls.motion`).
     Returns:
       force (N, 3), torque (N, 3), the law's new history, and the overlap
       guard's bits (`overlap_flags`).
@@ -160,12 +162,7 @@ def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None, dt=N
         return force, torque, history, jnp.int32(0)
 
     pair_history, wall_history = history
-    radius = jnp.asarray(scene.radius, dtype)
-    walls = contacts.wall_contacts(
-        x, v, omega, radius,
-        jnp.asarray(scene.wall_points, dtype), jnp.asarray(scene.wall_normals, dtype), scene.contact_arm, x_lo, mass,
-        *materials.species_arrays(scene),
-    )
+    walls = contacts.scene_wall_contacts(scene, x, v, omega, x_lo, t, wall_args)
     wall_force, wall_f_t, wall_history, wall_extra = law_block(scene.law, walls, params, wall_history, dt)
     wall_history = scene.law.forget(wall_history, walls.mask)
     wall = _block_sums(scene, walls, wall_force, wall_f_t, wall_extra)

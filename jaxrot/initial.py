@@ -3,7 +3,7 @@
 import jax
 import jax.numpy as jnp
 
-from jaxrot import cache
+from jaxrot import cache, walls
 from jaxrot import neighbors as nlist
 from jaxrot.forces import total_forces
 from jaxrot.state import State
@@ -29,11 +29,12 @@ def init(scene, x, v=None, omega=None, q=None, params=None) -> State:
         force=jnp.zeros_like(x), torque=jnp.zeros_like(x),
         neighbors=neighbors, history=history,
         step=jnp.zeros((), jnp.int32), error=jnp.zeros((), jnp.int32), x_lo=x_lo,
+        walls=walls.initial_args(scene.walls, dtype),
     )
     if params is not None:
         scene.check_params(params)
         params = params.astype(dtype)
     forces = cache.per_scene(scene, "init_forces", lambda: jax.jit(cache.bind(total_forces, scene, dt=0.0)))
     # dt = 0: at t = 0 no time has passed, so the law's history (a shear displacement) does not advance
-    force, torque, history, _ = forces(x, v, omega, neighbors, history, params, x_lo)
+    force, torque, history, _ = forces(x, v, omega, neighbors, history, params, x_lo, wall_args=state.walls)
     return state.replace(force=force, torque=torque, history=history)

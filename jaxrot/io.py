@@ -198,19 +198,28 @@ def frame_path(folder, step, fmt):
 PVD_NAME = "trajectory.pvd"
 
 
+def walls_path(folder, step):
+    """The surface of moving walls at the frame of `step`: walls_000001200.vtu."""
+    return pathlib.Path(folder) / f"walls_{int(step):09d}.vtu"
+
+
 def write_frames(folder, scene, trajectory, formats=("extxyz", "vtk")):
     """Write every frame of a `Trajectory` to `folder`, one file per frame and format.
 
     With "vtk", the ParaView index folder/trajectory.pvd is then refreshed
     (`write_pvd`) to list every .vtu frame in the folder, including those
-    written by earlier calls (a resumed run).
+    written by earlier calls (a resumed run); moving walls get a surface per
+    frame (walls_<step>.vtu, `write_walls`), listed beside the frames.
     """
     folder = pathlib.Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
+    moving = "vtk" in formats and any(w.motion is not None for w in scene.walls)
     for i in range(len(trajectory)):
         f = frame(scene, trajectory, i)
         for fmt in formats:
             FORMATS[fmt][1](frame_path(folder, f["step"], fmt), scene, f)
+        if moving:  # the walls where they are at this frame (part 1 of the ParaView series)
+            write_walls(walls_path(folder, f["step"]), scene, f["x"], step=f["step"])
     if "vtk" in formats:
         write_pvd(folder, scene.dt)
 
@@ -218,13 +227,16 @@ def write_frames(folder, scene, trajectory, formats=("extxyz", "vtk")):
 def write_pvd(folder, dt):
     """Write folder/trajectory.pvd atomically: a ParaView collection of the folder's .vtu frames.
 
-    One DataSet per frame_<step>.vtu, in step order, with timestep = step * dt
+    One DataSet per frame_<step>.vtu (and per walls_<step>.vtu of moving walls, part 1), in step order, with
+    timestep = step * dt
     (the simulated time, in the scene's time unit), so ParaView opens the
     series with its real times (File > Open trajectory.pvd). Returns the path.
     """
     folder = pathlib.Path(folder)
     rows = "".join(
         f'    <DataSet timestep="{step * float(dt)!r}" group="" part="0" file="{frame_path(folder, step, "vtk").name}"/>\n'
+        + (f'    <DataSet timestep="{step * float(dt)!r}" group="" part="1" file="{walls_path(folder, step).name}"/>\n'
+           if walls_path(folder, step).exists() else "")
         for step in frame_steps(folder, "vtk")
     )
     text = (
@@ -264,8 +276,13 @@ def scene_fingerprint(scene, dtype) -> str:
     for name in ("radius", "mass", "inertia"):
         add(name, getattr(scene, name))
     add("box", -1.0 if scene.box is None else scene.box)
-    add("wall_points", scene.wall_points)
-    add("wall_normals", scene.wall_normals)
+    from jaxrot.walls import Plane
+
+    if all(isinstance(w, Plane) and w.motion is None for w in scene.walls):  # (the fingerprint it had before)
+        add("wall_points", np.array([w.point for w in scene.walls]).reshape(-1, 3))
+        add("wall_normals", np.array([w.normal for w in scene.walls]).reshape(-1, 3))
+    else:
+        add("walls", "; ".join(w.describe() for w in scene.walls))
     add("gravity", np.zeros(3) if scene.gravity is None else scene.gravity)
     for name in ("dt", "skin", "cutoff", "max_overlap"):
         add(name, getattr(scene, name))
@@ -291,6 +308,22 @@ def _cells_per_side(neighbors):
     if neighbors.cell_list_fn is None:
         return np.full(3, -1)
     return np.array(neighbors.cell_list_fn.per_side)
+
+
+def _wall_args(z, scene, dtype, path):
+    """`State.walls` from a checkpoint: each moving wall's motion parameters, as saved."""
+    from jaxrot.walls import initial_args
+
+    out = []
+    for k, args in enumerate(initial_args(scene.walls, dtype)):
+        if args is not None:
+            missing = [name for name in args if f"wall_{k}_{name}" not in z]
+            if missing:
+                raise CheckpointError(f"{path} has no motion parameters {missing} for walls[{k}]; it was written "
+                                      "for a scene whose wall did not move.")
+            args = {name: jnp.asarray(z[f"wall_{k}_{name}"], dtype) for name in args}
+        out.append(args)
+    return tuple(out)
 
 
 def save_checkpoint(path, scene, state, params=None, **metadata):
@@ -323,6 +356,9 @@ def save_checkpoint(path, scene, state, params=None, **metadata):
     }
     for k, leaf in enumerate(leaves):
         arrays[f"history_{k}"] = leaf
+    for k, args in enumerate(state.walls):  # moving walls' motion parameters (State.walls)
+        for name, value in (args or {}).items():
+            arrays[f"wall_{k}_{name}"] = value
     if params is not None:
         arrays["params"] = _params_array(params)
         arrays["param_names"] = np.array(param_names(params))
@@ -450,6 +486,7 @@ def _restore(path, scene, params, z):
         neighbors=nb, history=history,
         step=jnp.asarray(z["step"]), error=jnp.asarray(z["error"]),
         x_lo=jnp.asarray(z["x_lo"]) if z["x_lo"].shape[0] else None,
+        walls=_wall_args(z, scene, x.dtype, path),
     )
     for name in ("x", "v", "q", "omega", "force", "torque"):
         a = getattr(state, name)
@@ -529,7 +566,7 @@ def render_spheres(scene, f, color="speed", view="3d", ax=None, title=None, cmap
     ax.set_xlim(a[keep].min() - pad, a[keep].max() + pad)
     ax.set_ylim(b[keep].min() - pad, b[keep].max() + pad)
     if view in ("cut", "side"):
-        for wall in scene.walls:  # a plane seen edge-on when its normal lies in the picture
+        for wall in (w for w in scene.walls if w.kind == "plane"):  # a plane seen edge-on when its normal lies in the picture
             n2 = np.array([wall.normal @ right, wall.normal @ up])
             if abs(wall.normal @ toward) < 1e-9 and np.linalg.norm(n2) > 0:
                 p2, t2 = np.array([wall.point @ right, wall.point @ up]), np.array([-n2[1], n2[0]])
@@ -549,33 +586,42 @@ def render_spheres(scene, f, color="speed", view="3d", ax=None, title=None, cmap
     return fig
 
 
-def write_walls(path, scene, x, margin=None):
-    """Write the scene's walls to `path` as a VTK surface (.vtu, through meshio): one quad per plane.
+def write_walls(path, scene, x, margin=None, step=0):
+    """Write the scene's walls to `path` as a VTK surface (.vtu, through meshio), moving walls where they are at
+    `step` (with their motions' own parameters).
 
-    An infinite plane is drawn as the square on it, centred under the spheres,
-    that covers the spheres' extent (positions x (N, 3)) plus `margin` (default
-    two diameters). Cell data "wall" is the index in `scene.walls`. ParaView
-    shows it beside the frames (File > Open walls.vtu).
+    Each primitive draws its surface (`Wall.surface_mesh`): an infinite plane
+    as the square on it, centred under the spheres, and a cylinder as the
+    tube, covering the spheres' extent (positions x (N, 3)) plus `margin`
+    (default two diameters); a spherical wall whole. Cell data "wall" is the
+    index in `scene.walls`. ParaView shows it beside the frames (File > Open
+    walls.vtu; `write_frames` writes walls_<step>.vtu per frame when walls move).
     """
     import meshio
+
+    from jaxrot import walls as primitives
 
     x = np.asarray(x, float)
     margin = 4 * float(np.max(scene.radius)) if margin is None else float(margin)
     half = 0.5 * float(np.max(np.ptp(x, axis=0))) + margin
     centre = x.mean(axis=0)
-    points, quads = [], []
+    args = primitives.initial_args(scene.walls, np.float64)
+    points, quads, index = [], [], []
     for k, wall in enumerate(scene.walls):
-        n = wall.normal
-        c = centre - ((centre - wall.point) @ n) * n  # the centre projected onto the plane
-        t1 = np.cross(n, np.eye(3)[int(np.argmin(np.abs(n)))])
-        t1 /= np.linalg.norm(t1)
-        t2 = np.cross(n, t1)
-        points += [c + half * (s1 * t1 + s2 * t2) for s1, s2 in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
-        quads.append(np.arange(4 * k, 4 * k + 4))
+        if wall.motion is None:
+            p, q = wall.surface_mesh(centre, half)
+        else:
+            d, rot, _, _ = (np.asarray(a) for a in wall.motion.frame(np.float64(step * scene.dt), args[k]))
+            c = wall.motion.center
+            p, q = wall.surface_mesh(c + rot.T @ (centre - c - d), half)
+            p = c + d + (p - c) @ rot.T
+        quads.append(q + sum(len(a) for a in points))
+        points.append(p)
+        index += [k] * len(q)
     mesh = meshio.Mesh(
-        points=np.asarray(points).reshape(-1, 3),
-        cells=[("quad", np.asarray(quads, int).reshape(-1, 4))],
-        cell_data={"wall": [np.arange(len(scene.walls), dtype=float)]},
+        points=np.concatenate(points).reshape(-1, 3) if points else np.zeros((0, 3)),
+        cells=[("quad", np.concatenate(quads).reshape(-1, 4) if quads else np.zeros((0, 4), int))],
+        cell_data={"wall": [np.asarray(index, dtype=float)]},
     )
     with atomic_path(path) as tmp:
         meshio.write(tmp, mesh, file_format="vtu")

@@ -27,14 +27,9 @@ def energy(scene, state: State, params=None):
         else -jnp.sum(mass * (state.x @ jnp.asarray(scene.gravity, dtype))),
     }
     if params is not None:
-        radius = jnp.asarray(scene.radius, dtype)
-        species, wall_species = materials.species_arrays(scene)
         pairs = _pairs(scene, state)
-        walls = contacts.wall_contacts(
-            state.x, state.v, state.omega, radius,
-            jnp.asarray(scene.wall_points, dtype), jnp.asarray(scene.wall_normals, dtype), scene.contact_arm,
-            x_lo=state.x_lo, mass=mass, species=species, wall_species=wall_species,
-        )
+        walls = contacts.scene_wall_contacts(scene, state.x, state.v, state.omega, state.x_lo,
+                                             state.step.astype(dtype) * scene.dt, state.walls)
         p = params.astype(dtype)
         pair_history, wall_history = state.history
         stored = lambda c, h: jnp.sum(jnp.where(  # noqa: E731

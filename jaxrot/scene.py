@@ -6,7 +6,6 @@ gravity, dt, and which physics is switched on. It is validated once, on the
 host, with messages that say what to change; nothing in it is traced.
 """
 
-import dataclasses
 import math
 import warnings
 from typing import Optional, Sequence
@@ -16,6 +15,8 @@ import numpy as np
 from jaxrot import compiled, contacts, laws
 from jaxrot.laws.base import is_concrete
 from jaxrot.state import State
+from jaxrot.walls import Plane, Wall
+from jaxrot.walls.base import vector3
 
 # dt may be at most this fraction of the shortest contact duration (refused by check_params);
 # finer choices for a target accuracy are documented in the README.
@@ -24,50 +25,6 @@ MAX_DT_FRACTION = 0.1
 ORIENTATION_CHOICES = ("lecture", "exponential", None)
 DAMPING_VELOCITY_CHOICES = ("half_step", "predicted")
 PAIR_KERNEL_CHOICES = ("jax", "cpu")
-
-
-def _vector3(value, name):
-    a = np.asarray(value, dtype=float)
-    if a.shape != (3,):
-        raise ValueError(f"{name} must be a 3-vector, got shape {a.shape}.")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} = {a.tolist()} must be finite.")
-    return a
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class Plane:
-    """An infinite, immovable, non-rotating wall.
-
-    Args:
-      point: (3,) any point on the plane.
-      normal: (3,) normal pointing into the half-space where spheres live
-        (normalised here).
-      species: the wall's material, an index into the scene's species tables
-        (`Scene(species=...)`, `jaxrot.materials`); 0 by default.
-    """
-
-    point: np.ndarray
-    normal: np.ndarray
-    species: int = 0
-
-    def __post_init__(self):
-        if isinstance(self.species, (bool, np.bool_)) or not isinstance(self.species, (int, np.integer)) \
-                or self.species < 0:
-            raise ValueError(f"Plane species = {self.species!r} must be a whole number >= 0 (an index into the "
-                             "scene's species tables).")
-        object.__setattr__(self, "species", int(self.species))
-        point = _vector3(self.point, "Plane point")
-        normal = _vector3(self.normal, "Plane normal")
-        length = np.linalg.norm(normal)
-        if length == 0:
-            raise ValueError("Plane normal is zero; give the direction pointing towards the spheres.")
-        object.__setattr__(self, "point", point)
-        object.__setattr__(self, "normal", normal / length)
-
-    def distance(self, x):
-        """Signed distance of points (..., 3) from the plane, positive on the spheres' side."""
-        return (np.asarray(x) - self.point) @ self.normal
 
 
 def _species(species, n, walls):
@@ -87,9 +44,12 @@ def _species(species, n, walls):
 
 
 def _check_distinct(walls):
-    """Refuse two walls that are the same plane: each would push, so its force would count twice."""
+    """Refuse two walls that are the same still plane: each would push, so its force would count twice."""
+    still = lambda w: isinstance(w, Plane) and w.motion is None  # noqa: E731
     for j, b in enumerate(walls):
         for i, a in enumerate(walls[:j]):
+            if not (still(a) and still(b)):
+                continue
             offset_a, offset_b = a.point @ a.normal, b.point @ b.normal
             scale = max(1.0, abs(offset_a), abs(offset_b))
             if np.allclose(a.normal, b.normal, rtol=0, atol=1e-12) and abs(offset_a - offset_b) <= 1e-12 * scale:
@@ -102,8 +62,8 @@ def _check_distinct(walls):
 
 def box_walls(lower, upper):
     """The six inward-facing planes of the closed box lower <= x <= upper."""
-    lower = _vector3(lower, "box_walls lower")
-    upper = _vector3(upper, "box_walls upper")
+    lower = vector3(lower, "box_walls lower")
+    upper = vector3(upper, "box_walls upper")
     walls = []
     for axis in range(3):
         e = np.eye(3)[axis]
@@ -137,7 +97,8 @@ class Scene:
       mass: (N,) masses m_i > 0.
       box: three edge lengths of a periodic box with its corner at the origin,
         or None for free space. Positions are wrapped into [0, box).
-      walls: sequence of `Plane`s.
+      walls: sequence of walls (`jaxrot.walls`: `Plane`, `Cylinder`,
+        `SphereWall`, each still or moving with a `motion`).
       gravity: (3,) acceleration, or None.
       dt: time step (required).
       inertia: (N,) moments of inertia; default 2/5 m R^2 (solid spheres).
@@ -203,7 +164,7 @@ class Scene:
         radius,
         mass,
         box=None,
-        walls: Sequence[Plane] = (),
+        walls: Sequence[Wall] = (),
         gravity=None,
         dt: Optional[float] = None,
         *,
@@ -258,12 +219,17 @@ class Scene:
 
         walls = tuple(walls)
         for k, w in enumerate(walls):
-            if not isinstance(w, Plane):
-                raise ValueError(f"walls[{k}] is a {type(w).__name__}; give jaxrot.Plane(point, normal) objects.")
+            if not isinstance(w, Wall):
+                raise ValueError(f"walls[{k}] is a {type(w).__name__}; give jaxrot.Plane, Cylinder or SphereWall "
+                                 "objects (jaxrot.walls).")
         _check_distinct(walls)
+        for k, w in enumerate(walls):
+            if w.curvature_radius is not None and w.curvature_radius < 0 and -w.curvature_radius <= self.radius.max():
+                raise ValueError(f"walls[{k}] ({w.describe()}) is too small for the spheres inside it (radius up "
+                                 f"to {self.radius.max():g}); make it larger.")
         self.walls = walls
         self.species, self.n_species = _species(species, n, walls)
-        self.gravity = None if gravity is None else _vector3(gravity, "gravity")
+        self.gravity = None if gravity is None else vector3(gravity, "gravity")
 
         if orientation not in ORIENTATION_CHOICES:
             raise ValueError(f"orientation = {orientation!r}; choose one of {ORIENTATION_CHOICES}.")
@@ -328,14 +294,6 @@ class Scene:
         )
 
     @property
-    def wall_points(self):
-        return np.array([w.point for w in self.walls]).reshape(-1, 3)
-
-    @property
-    def wall_normals(self):
-        return np.array([w.normal for w in self.walls]).reshape(-1, 3)
-
-    @property
     def wall_species(self):
         return np.array([w.species for w in self.walls], dtype=np.int32)
 
@@ -345,15 +303,19 @@ class Scene:
         """The shortest contact duration (the law's) among the scene's kinds of contact.
 
         The lightest effective mass gives the shortest duration: the two lightest
-        spheres for sphere-sphere contacts, the lightest sphere for walls.
+        spheres for sphere-sphere contacts, the lightest sphere for walls (on the
+        most curved convex wall, for a law whose duration depends on the radius).
         """
         from jaxrot import materials
 
         durations = []
         for a, b, (i, j) in materials.lightest_pairs(self):
             p = materials.pair_params(params, a, b)
-            if j is None:
-                durations.append(self.law.contact_duration(p, self.mass[i], math.inf, self.radius[i], None))
+            if j is None:  # a wall: the most curved convex one of the lightest sphere's kind is the stiffest
+                convex = [w.curvature_radius for w in self.walls
+                          if (w.curvature_radius or 0) > 0 and (self.species is None or w.species in (a, b))]
+                durations.append(self.law.contact_duration(p, self.mass[i], math.inf, self.radius[i],
+                                                           min(convex) if convex else None))
             else:
                 durations.append(self.law.contact_duration(p, self.mass[i], self.mass[j], self.radius[i],
                                                            self.radius[j]))
@@ -396,17 +358,25 @@ class Scene:
         return jnp.asarray(a, dtype)
 
     def _check_walls(self, x):
+        from jaxrot import walls
+
+        if not self.walls:
+            return
+        # where the walls are at t = 0 (a prescribed motion need not start at its still pose)
+        distances = np.asarray(walls.surfaces(self.walls, jnp.asarray(x, float))[1])
         for k, wall in enumerate(self.walls):
-            d = wall.distance(x)
+            d = distances[:, k]
             limit = (1.0 - self.max_overlap) * self.radius
             bad = np.flatnonzero(d < limit)
             if bad.size:
                 i = bad[0]
                 side = "behind" if d[i] < 0 else "too deep into"
+                where = (f"the side the normal {wall.normal.tolist()} points to" if isinstance(wall, Plane)
+                         else "the spheres' side (inside, or outside with inside=False)")
                 raise ValueError(
-                    f"sphere {i} at {np.asarray(x[i]).tolist()} is {side} walls[{k}] (distance {d[i]:.4g} from the "
-                    f"plane, radius {self.radius[i]:.4g}); move it to the side the normal "
-                    f"{wall.normal.tolist()} points to, at least a radius away."
+                    f"sphere {i} at {np.asarray(x[i]).tolist()} is {side} walls[{k}], a {wall.kind} (distance "
+                    f"{d[i]:.4g} from its surface, radius {self.radius[i]:.4g}); move it to {where}, at least a "
+                    "radius away."
                 )
 
     # ---- the initial state -------------------------------------------------

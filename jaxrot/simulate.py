@@ -88,8 +88,10 @@ def finish_step(scene, old: State, half: State, neighbors, params) -> State:
     v_seen, omega_seen = v, omega
     if scene.damping_velocity == "predicted":
         v_seen, omega_seen = half_kick(v, omega, old.force, old.torque, mass, inertia, dt)
+    step = old.step + 1
     force, torque, history, overlap_flags = total_forces(
-        scene, x, v_seen, omega_seen, neighbors, history, params, half.x_lo
+        scene, x, v_seen, omega_seen, neighbors, history, params, half.x_lo,
+        t=step.astype(dtype) * dt, wall_args=old.walls,
     )
 
     v, new_omega = half_kick(v, omega, force, torque, mass, inertia, dt)
@@ -104,7 +106,7 @@ def finish_step(scene, old: State, half: State, neighbors, params) -> State:
     )
     return State(
         x=x, v=v, q=half.q, omega=omega, force=force, torque=torque,
-        neighbors=neighbors, history=history, step=old.step + 1, error=error, x_lo=half.x_lo,
+        neighbors=neighbors, history=history, step=step, error=error, x_lo=half.x_lo, walls=old.walls,
     )
 
 

@@ -36,6 +36,12 @@ class State:
         the drift and the contact geometry use x + x_lo, so a scene 1e4 radii
         out is as accurate as at the origin. x alone is the position rounded
         to float32; it carries all derivatives (x_lo none).
+      walls: one entry per wall of the scene: None for a still wall, the
+        motion's parameters (a dict of arrays, e.g. "velocity",
+        "angular_velocity" of `jaxrot.walls.Rigid`) for a moving one; set by
+        `Scene.init` from the walls' motions. Change them with
+        `state.replace(walls=...)`; derivatives with respect to them are
+        derivatives with respect to the motion (d outcome / d drum speed).
     """
 
     x: jax.Array
@@ -49,6 +55,7 @@ class State:
     step: jax.Array
     error: jax.Array
     x_lo: Any = None
+    walls: Any = ()
 
     def replace(self, **changes):
         return dataclasses.replace(self, **changes)

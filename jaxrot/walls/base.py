@@ -1,0 +1,156 @@
+"""What a wall primitive provides, and how a wall's motion places it at time t.
+
+A wall is static geometry in the scene's frame (a `Wall` subclass, one file
+each), a material (`species`, an index into the scene's species tables) and an
+optional `motion` (`jaxrot.walls.motion`). Per sphere it gives the signed
+distance from the sphere's centre to the wall's surface and the unit normal
+there, pointing from the wall to the centre; `jaxrot.contacts.wall_contacts`
+turns that into candidate contacts, and the scene's law gives the forces.
+
+A moving wall is its still geometry carried by a rigid pose: a point p of the
+scene frame is at y = c + d(t) + R(t) (p - c) at time t (c the motion's
+centre). Spheres are taken into the still frame, the distance found there,
+and the normal taken back; the wall's velocity at the contact point
+y_c = x - distance n is v_w = d'(t) + Omega(t) x (y_c - c - d(t)).
+"""
+
+import abc
+import dataclasses
+from typing import ClassVar, Optional
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxrot.vector import Vec3
+
+
+def vector3(value, name):
+    """A finite (3,) float array, or a ValueError naming `name`."""
+    a = np.asarray(value, dtype=float)
+    if a.shape != (3,):
+        raise ValueError(f"{name} must be a 3-vector, got shape {a.shape}.")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} = {a.tolist()} must be finite.")
+    return a
+
+
+def unit3(value, name):
+    """vector3 normalised; a zero vector is refused."""
+    a = vector3(value, name)
+    length = np.linalg.norm(a)
+    if length == 0:
+        raise ValueError(f"{name} is zero; give a direction.")
+    return a / length
+
+
+def constant(a, like):
+    """The static vector a (3,) as a Vec3 of scalars in the dtype of the traced `like` (a float64 numpy
+    scalar would promote a float32 computation)."""
+    dtype = jnp.result_type(like)
+    return Vec3(*(jnp.asarray(c, dtype) for c in a))
+
+
+def positive(value, name):
+    if isinstance(value, bool) or not (isinstance(value, (int, float, np.floating, np.integer))
+                                       and np.isfinite(value) and value > 0):
+        raise ValueError(f"{name} = {value!r} must be a finite number > 0.")
+    return float(value)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Wall(abc.ABC):
+    """A wall primitive. Subclasses are frozen dataclasses whose fields are static
+    (numbers and numpy arrays, validated in `__post_init__`, which calls
+    `_check_common`); every wall has two keyword fields:
+
+      species: the wall's material, an index into the scene's species tables
+        (`Scene(species=...)`, `jaxrot.materials`); 0 by default.
+      motion: None (still), or a `jaxrot.walls.motion.Motion`.
+
+    A subclass sets `kind` (its registry name) and implements `reference`,
+    `gap` and `curvature_radius`.
+    """
+
+    kind: ClassVar[str] = ""
+    species: int = dataclasses.field(default=0, kw_only=True)
+    motion: Optional["Motion"] = dataclasses.field(default=None, kw_only=True)  # noqa: F821
+
+    def _check_common(self):
+        from jaxrot.walls.motion import Motion
+
+        if isinstance(self.species, (bool, np.bool_)) or not isinstance(self.species, (int, np.integer)) \
+                or self.species < 0:
+            raise ValueError(f"{type(self).__name__} species = {self.species!r} must be a whole number >= 0 (an "
+                             "index into the scene's species tables).")
+        object.__setattr__(self, "species", int(self.species))
+        if self.motion is not None and not isinstance(self.motion, Motion):
+            raise ValueError(f"{type(self).__name__} motion = {self.motion!r}; give None (still) or a "
+                             "jaxrot.walls.Rigid, Wiggle or Prescribed.")
+
+    @property
+    @abc.abstractmethod
+    def reference(self) -> np.ndarray:
+        """(3,) a point of the wall's still frame; `gap` gets positions relative to it."""
+
+    @abc.abstractmethod
+    def gap(self, r: Vec3):
+        """(normal, distance) of sphere centres at r = x - reference in the still frame.
+
+        Args:
+          r: Vec3 of (N,) arrays.
+        Returns:
+          normal: Vec3 of (N,) (or scalar) arrays, the unit normal of the surface
+            at the point nearest the centre, pointing towards the centre (the
+            side the spheres live on).
+          distance: (N,), the signed distance of the centre from the surface,
+            positive on the spheres' side; the overlap is R_i - distance.
+        """
+
+    @property
+    def curvature_radius(self) -> Optional[float]:
+        """The wall's radius for the effective radius R_i r_w / (R_i + r_w) of a
+        curvature-dependent law (Hertz): None for a flat wall (R_eff = R_i),
+        negative for a concave one (spheres inside)."""
+        return None
+
+    @abc.abstractmethod
+    def surface_mesh(self, center, half):
+        """(points (P, 3), quads (Q, 4) int) of the still wall's surface for a picture (VTK): near `center`
+        (3,), covering at least `half` on each side of it for an unbounded wall."""
+
+    def distance(self, x):
+        """Signed distances (N,) of points x (N, 3) from the still wall (host side, numpy)."""
+        r = np.asarray(x, dtype=float) - self.reference
+        return np.asarray(self.gap(Vec3.of(r))[1], dtype=float)
+
+    def describe(self) -> str:
+        """A text that changes with every number of the geometry, the material and the motion."""
+        fields = [f"{f.name}={_text(getattr(self, f.name))}" for f in dataclasses.fields(self)]
+        return f"{self.kind}({', '.join(fields)})"
+
+
+def _frame(axis):
+    """Two unit vectors that make a right-handed frame with the unit `axis`."""
+    t1 = np.cross(axis, np.eye(3)[int(np.argmin(np.abs(axis)))])
+    t1 /= np.linalg.norm(t1)
+    return t1, np.cross(axis, t1)
+
+
+def ring_mesh(point, axis, radius, z, around=48):
+    """(points, quads) of a surface of revolution about the line point + s axis, radii `radius` (M,) at the
+    axial positions `z` (M,), `around` segments round."""
+    t1, t2 = _frame(axis)
+    angles = np.linspace(0, 2 * np.pi, around, endpoint=False)
+    points = np.array([point + zi * axis + ri * (np.cos(a) * t1 + np.sin(a) * t2)
+                       for zi, ri in zip(z, radius) for a in angles])
+    quads = [[i * around + k, i * around + (k + 1) % around, (i + 1) * around + (k + 1) % around,
+              (i + 1) * around + k] for i in range(len(z) - 1) for k in range(around)]
+    return points, np.asarray(quads, int).reshape(-1, 4)
+
+
+def _text(value):
+    if isinstance(value, np.ndarray):
+        return repr(value.tolist())
+    if hasattr(value, "describe"):
+        return value.describe()
+    return repr(value)

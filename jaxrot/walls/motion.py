@@ -1,0 +1,141 @@
+"""Rigid motion of walls: a pose (d(t), R(t)) about a centre c, traced in t and in its parameters.
+
+A point p of a wall's still geometry is at y = c + d(t) + R(t) (p - c) at time
+t = step * dt. A motion's parameters (`args`, a dict of arrays) live in the
+state (`State.walls`, one entry per wall), so `jax.grad` and `vmap` see them:
+d outcome / d drum speed is a derivative with respect to
+`state.walls[k]["angular_velocity"]`. The velocities the contacts need come
+from the pose itself (forward mode in t): v = d'(t), Omega = 2 vec(q' q*).
+
+- `Rigid(velocity, angular_velocity, center)`: constant velocity and angular
+  velocity (a conveyor floor, LAMMPS' `shear`; a rotating drum).
+- `Wiggle(amplitude, period)`: LAMMPS' `wiggle`, d(t) = A (1 - cos(2 pi t / T)).
+- `Prescribed(pose, args, center)`: any traceable pose(t, args) -> (d (3,), q (4,)).
+"""
+
+import dataclasses
+import math
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxrot import quaternion
+from jaxrot.vector import safe_norm
+from jaxrot.walls.base import positive, vector3
+
+
+def rotation(phi):
+    """The unit quaternion of the rotation vector phi (3,): angle |phi| about phi / |phi|; smooth at phi = 0."""
+    angle = safe_norm(phi)
+    half = 0.5 * angle
+    # sin(a/2) / a, written with sinc so that phi = 0 has the limit 1/2 and a finite derivative
+    return jnp.concatenate([jnp.cos(half)[None], phi * (0.5 * jnp.sinc(half / math.pi))])
+
+
+class Motion:
+    """A wall's rigid motion. Subclasses give `center` (3,), `args` (the initial
+    parameters, a dict of float arrays) and `pose(t, args) -> (d (3,), q (4,))`."""
+
+    center: np.ndarray
+    args: dict
+
+    def pose(self, t, args):
+        raise NotImplementedError
+
+    def frame(self, t, args):
+        """(d, R, v, Omega) at time t: displacement (3,), rotation matrix (3, 3), and the velocity and
+        angular velocity of the pose (3,), by forward mode in t."""
+        (d, q), (d_dot, q_dot) = jax.jvp(lambda s: self.pose(s, args), (t,), (jnp.ones_like(t),))
+        omega = 2.0 * quaternion.multiply(q_dot, quaternion.conjugate(q))[1:]
+        return d, quaternion.rotate(q[None], jnp.eye(3, dtype=q.dtype)).T, d_dot, omega
+
+    def describe(self):
+        args = ", ".join(f"{k}={np.asarray(v).tolist()}" for k, v in sorted(self.args.items()))
+        return f"{type(self).__name__}(center={self.center.tolist()}, {args})"
+
+
+def _arg_vectors(**values):
+    return {k: vector3(v, k) for k, v in values.items()}
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Rigid(Motion):
+    """Constant velocity V and angular velocity Omega about `center`: d = V t, R = exp(Omega t).
+
+    A plane moving in itself is LAMMPS' `fix wall/gran ... shear`; a cylinder
+    turning about its own axis is a rotating drum (geometry unchanged, its
+    surface moves at Omega x r).
+    """
+
+    velocity: np.ndarray = (0.0, 0.0, 0.0)
+    angular_velocity: np.ndarray = (0.0, 0.0, 0.0)
+    center: np.ndarray = (0.0, 0.0, 0.0)
+
+    def __post_init__(self):
+        object.__setattr__(self, "center", vector3(self.center, "Rigid center"))
+        args = _arg_vectors(velocity=self.velocity, angular_velocity=self.angular_velocity)
+        object.__setattr__(self, "velocity", args["velocity"])
+        object.__setattr__(self, "angular_velocity", args["angular_velocity"])
+
+    @property
+    def args(self):
+        return {"velocity": self.velocity, "angular_velocity": self.angular_velocity}
+
+    def pose(self, t, args):
+        return args["velocity"] * t, rotation(args["angular_velocity"] * t)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Wiggle(Motion):
+    """LAMMPS' `wiggle`: d(t) = A (1 - cos(w t)), w = 2 pi / period, so d'(t) = A w sin(w t), no rotation."""
+
+    amplitude: np.ndarray
+    period: float
+
+    def __post_init__(self):
+        object.__setattr__(self, "amplitude", vector3(self.amplitude, "Wiggle amplitude"))
+        object.__setattr__(self, "period", positive(self.period, "Wiggle period"))
+
+    center = property(lambda self: np.zeros(3))
+
+    @property
+    def args(self):
+        return {"amplitude": self.amplitude, "angular_frequency": np.asarray(2 * math.pi / self.period)}
+
+    def pose(self, t, args):
+        a, w = args["amplitude"], args["angular_frequency"]
+        return a * (1 - jnp.cos(w * t)), jnp.asarray(quaternion.IDENTITY, a.dtype)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Prescribed(Motion):
+    """A pose given as a function: pose(t, args) -> (d (3,), q (4,) unit quaternion), traceable in t and args.
+
+    Args:
+      pose: the function (static; it must not capture traced values, pass them in `args`).
+      args: dict of its parameters (numbers or arrays): they start `State.walls[k]`.
+      center: (3,) the point the rotation turns about.
+    """
+
+    pose_fn: Callable
+    args: dict = dataclasses.field(default_factory=dict)
+    center: np.ndarray = (0.0, 0.0, 0.0)
+
+    def __post_init__(self):
+        if not callable(self.pose_fn):
+            raise ValueError(f"Prescribed pose = {self.pose_fn!r} must be a function pose(t, args) -> (d, q).")
+        if not isinstance(self.args, dict):
+            raise ValueError(f"Prescribed args = {self.args!r} must be a dict of numbers or arrays.")
+        object.__setattr__(self, "args", {k: np.asarray(v, dtype=float) for k, v in self.args.items()})
+        object.__setattr__(self, "center", vector3(self.center, "Prescribed center"))
+        d, q = jax.eval_shape(self.pose_fn, jnp.zeros(()), self.args)
+        if d.shape != (3,) or q.shape != (4,):
+            raise ValueError(f"Prescribed pose returns shapes {d.shape}, {q.shape}; it must return (d (3,), q (4,)).")
+
+    def pose(self, t, args):
+        return self.pose_fn(t, args)
+
+    def describe(self):
+        return f"Prescribed({getattr(self.pose_fn, '__qualname__', repr(self.pose_fn))}, " + super().describe()
