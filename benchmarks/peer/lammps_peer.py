@@ -65,7 +65,7 @@ import numpy as np
 def run_lammps(x, v, omega, radius, mass, box, k_n, gamma_n, gamma_t, mu, dt, skin, n_steps,
                threads=1, gravity=None, walls=(), dimension=3, seed=0, warmup_steps=0,
                limit_damping=False, python=None, pair_style=None, pair_coeff=None, sort=True, floor=None,
-               types=None):
+               types=None, box_lo=None, boundary=None, variables=()):
     """Run the scene in LAMMPS gran/hooke and return timings and observables.
 
     Parameters follow jaxrot's conventions (see module docstring): ``gamma_n``,
@@ -87,6 +87,16 @@ def run_lammps(x, v, omega, radius, mass, box, k_n, gamma_n, gamma_t, mu, dt, sk
     ``floor``: the height of a floor plane (z up) with the pair's law, LAMMPS'
     ``fix wall/gran`` (zplane; the box is then not periodic in z, and every
     sphere must stay inside it); needs ``pair_style`` or ``pair_coeff``.
+    ``walls``: walls with the pair's law (needs ``pair_coeff``, one text),
+    each a text: the geometry part of a ``fix wall/gran granular <coeff> ...``
+    command (e.g. ``"zcylinder 3.0"``, ``"zplane 0 NULL wiggle z 0.2 0.5"``,
+    ``"zplane 0 NULL shear x 1.0"``), or ``"region <region args>"``: a region
+    (e.g. ``"region cylinder z 0 0 3 0 8 side in open 1 open 2 rotate v_theta 0 0 0 0 0 1"``)
+    whose surface is the wall (``fix wall/gran/region``).
+    ``box_lo``: (3,) the box's lower corner (default the origin; a zcylinder's
+    axis is x = y = 0); ``boundary``: LAMMPS' boundary line (default periodic,
+    ``p p f`` with a floor); ``variables``: LAMMPS ``variable`` lines (e.g.
+    ``"theta equal 0.5*step*dt"``) for the walls' motion.
     ``sort``: False switches off LAMMPS' spatial sorting of atoms.
     ``types``: (N,) 0-based species of the spheres (LAMMPS atom types 1..S);
     ``pair_coeff`` is then a dict ``{(i, j): text}`` (0-based, i <= j) and
@@ -103,8 +113,8 @@ def run_lammps(x, v, omega, radius, mass, box, k_n, gamma_n, gamma_t, mu, dt, sk
     input state), ``lammps_version``, ``threads``, and
     ``lammps_params`` (the converted pair_style numbers).
     """
-    if walls:
-        raise NotImplementedError("walls other than a floor (floor=z) are not implemented in the LAMMPS peer yet")
+    if walls and pair_coeff is None:
+        raise ValueError("walls= needs the law as pair_coeff= (fix wall/gran granular takes its text)")
     if floor is not None and pair_style is None and pair_coeff is None:
         raise ValueError("floor= needs the law as pair_style= or pair_coeff= (fix wall/gran takes its text)")
     x, v, omega = (np.array(a, dtype=float).reshape(-1, 3) for a in (x, v, omega))
@@ -142,6 +152,9 @@ def run_lammps(x, v, omega, radius, mass, box, k_n, gamma_n, gamma_t, mu, dt, sk
         pair_coeff="" if pair_coeff is None else repr(pair_coeff), sort=bool(sort),
         types=np.zeros(n, np.int64) if types is None else np.asarray(types, np.int64),
         floor=np.nan if floor is None else float(floor), **params,
+        walls=np.array(list(walls), dtype=str), variables=np.array(list(variables), dtype=str),
+        box_lo=np.zeros(3) if box_lo is None else np.asarray(box_lo, dtype=float).reshape(3),
+        boundary=boundary or "",
     )
 
     python = python or os.environ.get("LAMMPS_PEER_PYTHON") or sys.executable
@@ -207,21 +220,25 @@ def _run_here(job):
     lmp = lammps.lammps(cmdargs=args)
     box = job["box"]
     dim = int(job["dimension"])
-    # 2d LAMMPS wants a z slab around z = 0; 3d uses the box corner at the origin.
-    zlo, zhi = (-0.5, 0.5) if dim == 2 else (0.0, box[2])
+    # 2d LAMMPS wants a z slab around z = 0; 3d uses the box corner at box_lo (the origin by default).
+    lo = job["box_lo"]
+    zlo, zhi = (-0.5, 0.5) if dim == 2 else (lo[2], lo[2] + box[2])
+    boundary = str(job["boundary"]) or "p p " + ("p" if np.isnan(job["floor"]) else "f")
     lmp.commands_list([
         "units lj",
         f"dimension {dim}",
         "atom_style sphere",
         "atom_modify map array" + ("" if job.get("sort", True) else " sort 0 0.0"),
-        "boundary p p " + ("p" if np.isnan(job["floor"]) else "f"),
+        f"boundary {boundary}",
         "comm_modify vel yes",  # gran pair styles need ghost velocities
-        f"region box block 0 {_num(box[0])} 0 {_num(box[1])} {_num(zlo)} {_num(zhi)}",
+        f"region box block {_num(lo[0])} {_num(lo[0] + box[0])} {_num(lo[1])} {_num(lo[1] + box[1])} "
+        f"{_num(zlo)} {_num(zhi)}",
         f"create_box {int(job['types'].max()) + 1} box",
     ])
-    # Wrap into [0, L) ourselves so LAMMPS never drops an atom on a face.
-    x = np.mod(job["x"], box)
+    # Wrap into [lo, lo + L) ourselves so LAMMPS never drops an atom on a face.
+    x = np.mod(job["x"] - lo, box)
     x[x >= box] -= box[np.nonzero(x >= box)[1]]
+    x = x + lo
     if dim == 2:
         x[:, 2] = 0.0
     created = lmp.create_atoms(n, list(range(1, n + 1)), (job["types"] + 1).tolist(), x.ravel().tolist(),
@@ -269,6 +286,20 @@ def _run_here(job):
             wall = " ".join([str(job["pair_style"]).split()[0].removeprefix("gran/")]
                             + str(job["pair_style"]).split()[1:])
         lmp.command(f"fix floor all wall/gran {wall} zplane {_num(job['floor'])} NULL")
+    for line in job["variables"]:
+        lmp.command(f"variable {line}")
+    for k, text in enumerate(job["walls"]):  # walls with the pair's law
+        import ast
+
+        coeff = ast.literal_eval(str(job["pair_coeff"]))
+        if not isinstance(coeff, str):
+            raise ValueError("walls= take one pair_coeff text (no types)")
+        text = str(text)
+        if text.startswith("region "):
+            lmp.command(f"region wall{k} {text.removeprefix('region ')}")
+            lmp.command(f"fix wall{k} all wall/gran/region granular {coeff} region wall{k}")
+        else:
+            lmp.command(f"fix wall{k} all wall/gran granular {coeff} {text}")
     if dim == 2:
         lmp.command("fix twod all enforce2d")
 
