@@ -43,6 +43,11 @@ A complete file (every table but [spheres], [contact] and [time] is optional)::
     # center = [3.0, 3.0, 3.0]      # but center instead of point and axis
     # radius = 3.0
 
+    # [[revolutions]]               # a profile turned about an axis (jaxrot.walls.Revolution): a hopper
+    # point = [3.0, 3.0, 0.0]
+    # axis = [0.0, 0.0, 1.0]
+    # profile = [[0.0, 0.5], [2.0, 2.5], [8.0, 2.5]]   # [z, rho]: an outlet of radius 0.5, a cone, a side
+
     [contact]                       # law = "lecture" (default; jaxrot.laws.REGISTRY) and its parameters,
                                     # or lammps = "<LAMMPS text>" alone (jaxrot.laws.from_lammps):
                                     # restitution + contact_time (lightest pair) ...
@@ -198,6 +203,18 @@ class CylinderSpec(_Strict):
                                        motion=self.motion and self.motion.build())
 
 
+class RevolutionSpec(_Strict):
+    point: Vec3 = Field(description="the origin [x, y, z] of the axis (z = 0 of the profile)")
+    axis: Vec3 = Field(description="non-zero axis direction [x, y, z]")
+    profile: list[Annotated[list[float], Field(min_length=2, max_length=2)]] = Field(
+        min_length=2, description="points [z, rho] of the profile polyline, rho >= 0")
+    motion: Optional[Motion] = Field(None, description='a motion: { kind = "rigid", ... } or { kind = "wiggle", ... }')
+    _axis = _nonzero("axis")
+
+    def build(self):
+        return _walls_module().Revolution(self.point, self.axis, self.profile, motion=self.motion and self.motion.build())
+
+
 class SphereWallSpec(_Strict):
     center: Vec3 = Field(description="centre [x, y, z]")
     radius: float = Field(gt=0, description="radius > 0")
@@ -283,6 +300,7 @@ class SceneConfig(_Strict):
     planes: list[PlaneSpec] = []
     cylinders: list[CylinderSpec] = []
     sphere_walls: list[SphereWallSpec] = []
+    revolutions: list[RevolutionSpec] = []
     contact: contact_model("lecture") = Field(
         description="a [contact] table: law (default lecture) and its parameters, for the lecture's law restitution "
         "and contact_time, or k_n"
@@ -652,7 +670,7 @@ def _build(config, base_dir):
     if config.box is not None:
         box_walls = jaxrot.box_walls(config.box.lower, config.box.upper)
         walls += [w for k, w in enumerate(box_walls) if not (config.box.open_top and k == 5)]
-    walls += [w.build() for w in (*config.planes, *config.cylinders, *config.sphere_walls)]
+    walls += [w.build() for w in (*config.planes, *config.cylinders, *config.sphere_walls, *config.revolutions)]
 
     order = np.argsort(mass, kind="stable")
     light, light_radius = mass[order], radius[order]

@@ -195,7 +195,7 @@ def wall_contacts(walls, x, v, omega, radius, arm="radius", x_lo=None, mass=None
         for moving walls: the relative velocity is v_i less the wall's velocity at the contact
         point, the relative spin omega_i less the wall's angular velocity.
     """
-    normal, distance, v_wall, omega_wall = primitives.surfaces(walls, x, x_lo, t, wall_args)  # (N, W)
+    normal, distance, inverse_radius, v_wall, omega_wall = primitives.surfaces(walls, x, x_lo, t, wall_args)  # (N, W)
     size = jnp.broadcast_to(radius[:, None], distance.shape)
     overlap = size - distance
     lever = distance if arm == "contact_point" else size
@@ -203,11 +203,8 @@ def wall_contacts(walls, x, v, omega, radius, arm="radius", x_lo=None, mass=None
     v_ij, omega_ij = Vec3.of(v).map(column), Vec3.of(omega).map(column)
     if v_wall is not None:
         v_ij, omega_ij = v_ij - v_wall, omega_ij - omega_wall
-    radius_eff = size
-    curvature = np.array([np.nan if w.curvature_radius is None else w.curvature_radius for w in walls])
-    if np.any(np.isfinite(curvature)):  # R_i r_w / (R_i + r_w) against a curved wall, R_i against a flat one
-        r_w = jnp.asarray(np.where(np.isfinite(curvature), curvature, 1.0), x.dtype)[None, :]
-        radius_eff = jnp.where(jnp.asarray(np.isfinite(curvature))[None, :], size * r_w / (size + r_w), size)
+    # R_i r_w / (R_i + r_w) against a curved wall, R_i against a flat one (1 / r_w = 0)
+    radius_eff = size / (1.0 + size * inverse_radius)
     return Contacts(
         normal=normal,
         overlap=overlap,

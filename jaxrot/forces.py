@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxrot import batching, compiled, contacts, errors, materials
+from jaxrot import walls as primitives
 from jaxrot.vector import cross
 
 # pair slots are evaluated PAIR_BLOCK columns at a time; a block runs only if some row has a neighbour
@@ -163,6 +164,7 @@ def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None, dt=N
 
     pair_history, wall_history = history
     walls = contacts.scene_wall_contacts(scene, x, v, omega, x_lo, t, wall_args)
+    wall_history = primitives.carry_history(scene.walls, wall_history, walls.mask)
     wall_force, wall_f_t, wall_history, wall_extra = law_block(scene.law, walls, params, wall_history, dt)
     wall_history = scene.law.forget(wall_history, walls.mask)
     wall = _block_sums(scene, walls, wall_force, wall_f_t, wall_extra)

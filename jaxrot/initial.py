@@ -12,7 +12,7 @@ from jaxrot.state import State
 def initial_history(scene, pair_shape, dtype):
     """The law's per-contact state at the start: (pair history (N, K, ...), wall history (N, W, ...))."""
     n = pair_shape[0]
-    return scene.law.init_history(tuple(pair_shape), dtype), scene.law.init_history((n, len(scene.walls)), dtype)
+    return scene.law.init_history(tuple(pair_shape), dtype), scene.law.init_history((n, scene.wall_columns), dtype)
 
 
 def init(scene, x, v=None, omega=None, q=None, params=None) -> State:

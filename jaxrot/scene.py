@@ -294,8 +294,13 @@ class Scene:
         )
 
     @property
+    def wall_columns(self):
+        """The number of sphere-wall contact columns, W of the (N, W) wall block (`Wall.columns` summed)."""
+        return sum(w.columns for w in self.walls)
+
+    @property
     def wall_species(self):
-        return np.array([w.species for w in self.walls], dtype=np.int32)
+        return np.array([w.species for w in self.walls for _ in range(w.columns)], dtype=np.int32)
 
     # ---- host-side checks -------------------------------------------------
 
@@ -364,8 +369,9 @@ class Scene:
             return
         # where the walls are at t = 0 (a prescribed motion need not start at its still pose)
         distances = np.asarray(walls.surfaces(self.walls, jnp.asarray(x, float))[1])
+        first = np.cumsum([0] + [w.columns for w in self.walls])
         for k, wall in enumerate(self.walls):
-            d = distances[:, k]
+            d = distances[:, first[k]:first[k + 1]].min(axis=1)
             limit = (1.0 - self.max_overlap) * self.radius
             bad = np.flatnonzero(d < limit)
             if bad.size:

@@ -14,7 +14,7 @@ import pytest
 import jaxrot
 from helpers import crossing_time
 from jaxrot import io, quaternion, walls
-from jaxrot.walls import Cylinder, Plane, Prescribed, Rigid, SphereWall, Wiggle
+from jaxrot.walls import Cylinder, Plane, Prescribed, Revolution, Rigid, SphereWall, Wiggle
 
 LECTURE = jaxrot.ContactParams(k_n=1e5, gamma_n=20.0, gamma_t=50.0, mu=0.3)
 
@@ -35,7 +35,7 @@ def test_each_primitive_s_distance_normal_and_moved_pose():
         (SphereWall(a, 2.5), None), (SphereWall(a, 1.0, inside=False), None),
     ]
     for wall, exact in cases:
-        n, d, _, _ = walls.surfaces((wall,), jnp.asarray(x))
+        n, d, _, _, _ = walls.surfaces((wall,), jnp.asarray(x))
         n, d = np.stack([np.asarray(c)[:, 0] for c in n], 1), np.asarray(d)[:, 0]
         if exact is None:
             r = x - a
@@ -48,7 +48,7 @@ def test_each_primitive_s_distance_normal_and_moved_pose():
             exact_d, exact_n = exact(x)
         assert np.max(np.abs(d - exact_d)) < 1e-14 and np.max(np.abs(n - exact_n)) < 1e-14
         # the surface point x - d n lies on the wall (distance 0 there)
-        _, d0, _, _ = walls.surfaces((wall,), jnp.asarray(x - d[:, None] * n))
+        _, d0, _, _, _ = walls.surfaces((wall,), jnp.asarray(x - d[:, None] * n))
         assert np.max(np.abs(np.asarray(d0))) < 1e-13
 
     V, W, c, t = np.array([0.4, -0.1, 0.3]), np.array([0.5, 1.2, -0.7]), np.array([1.0, 0.5, -0.5]), 0.8
@@ -58,8 +58,8 @@ def test_each_primitive_s_distance_normal_and_moved_pose():
               SphereWall(a, 1.0, inside=False, motion=Rigid(V, W, c))]
     still = [Plane(posed(a), R @ e), Cylinder(posed(a), R @ e, 2.0), SphereWall(posed(a), 1.0, inside=False)]
     for m, s in zip(moving, still):
-        n_m, d_m, v_m, w_m = walls.surfaces((m,), jnp.asarray(x), t=t)
-        n_s, d_s, _, _ = walls.surfaces((s,), jnp.asarray(x))
+        n_m, d_m, _, v_m, w_m = walls.surfaces((m,), jnp.asarray(x), t=t)
+        n_s, d_s, _, _, _ = walls.surfaces((s,), jnp.asarray(x))
         assert np.max(np.abs(np.asarray(d_m) - np.asarray(d_s))) < 1e-13
         assert max(np.max(np.abs(np.asarray(p) - np.asarray(q))) for p, q in zip(n_m, n_s)) < 1e-13
         assert np.allclose([np.asarray(w)[0, 0] for w in w_m], W, rtol=0, atol=1e-14)
@@ -279,3 +279,65 @@ def test_trajectories_draw_moving_walls_where_they_are(tmp_path):
     before = meshio.read(tmp_path / "walls_000000010.vtu").points[on_drum]
     angle = np.arctan2(p[on_drum, 1], p[on_drum, 0]) - np.arctan2(before[:, 1], before[:, 0])
     assert np.allclose(np.mod(angle, 2 * np.pi), 10 * scene.dt * 1.0, atol=1e-12)
+
+
+def _forces(walls_, x, law=None, params=LECTURE, gravity=None):
+    """Force and torque on one sphere of radius 0.5 at x, against walls_ (t = 0)."""
+    scene = _one_sphere(walls_, gravity, law=law, dt=1e-4)
+    state = scene.init(np.array([x], float), params=params)
+    return np.asarray(state.force[0]), scene
+
+
+def test_a_revolution_counts_each_touch_once_at_its_joins_and_twice_in_a_corner():
+    """Revolution (a polyline profile turned about an axis): bands split at a straight join act as one band,
+    to the last bits, even on the join; a convex rim is touched once, along the line to the rim; a sphere in a
+    cup's corner touches floor and side both, as the two planes there would push."""
+    axis = (0, 0, 1)
+    k = LECTURE.k_n
+    one = Revolution((0, 0, 0), axis, [(0.0, 1.0), (0.0, 3.0)])  # an annulus: a floor with a hole of radius 1
+    split = Revolution((0, 0, 0), axis, [(0.0, 1.0), (0.0, 2.0), (0.0, 3.0)])
+    for x in ([2.0, 0, 0.45], [1.7, 0.3, 0.48], [0, 1.5, 0.4]):  # on the join, near it, off it
+        f_one, _ = _forces([one], x)
+        f_split, _ = _forces([split], x)
+        assert np.array_equal(f_one, f_split)
+        assert np.allclose(f_one, [0, 0, k * (0.5 - x[2])], rtol=1e-14, atol=0)
+    # the hole's rim: a sphere over the hole, its centre at rho = 0.8, z = 0.3, touches the rim circle only
+    x = np.array([0.8, 0.0, 0.3])
+    d = np.array([0.8 - 1.0, 0, 0.3])
+    f, _ = _forces([split], x)
+    assert np.allclose(f, k * (0.5 - np.linalg.norm(d)) * d / np.linalg.norm(d), rtol=1e-13, atol=1e-12)
+    # a cup: floor disc and side; a sphere in the corner feels both, the same as from the two planes
+    cup = Revolution.cylinder((0, 0, 0), axis, 2.0, 3.0, caps=("bottom",))
+    x = [1.52, 0.0, 0.47]
+    f, _ = _forces([cup], x)
+    planes = [Plane((0, 0, 0), (0, 0, 1)), Plane((2.0, 0, 0), (-1, 0, 0))]
+    f_planes, _ = _forces(planes, x)
+    assert np.allclose(f, f_planes, rtol=1e-14, atol=1e-10)
+    assert cup.columns == 2 and abs(f_planes[0]) > 1e3 and abs(f_planes[2]) > 1e3
+
+
+def test_a_sphere_rolling_across_a_join_feels_one_band():
+    """A sphere rolling round the inside of a cylinder across the join of two bands, under gravity into the
+    wall and a history law, follows the one-band cylinder to roundoff: its tangential spring crosses the join
+    (`walls.carry_history`; dropped there, the run parts by 2e-6); a cup's corner holds a sphere pushed
+    into it, with the overlaps of the two reactions, m g_z / k_n and m g_rho / k_n."""
+    law, params = jaxrot.laws.from_lammps("hooke 1e5 20 tangential linear_history 5e4 0.5 0.5 damping velocity")
+    axis = (0, 0, 1)
+    one = Revolution((0, 0, 0), axis, [(-5.0, 2.0), (5.0, 2.0)])
+    split = Revolution((0, 0, 0), axis, [(-5.0, 2.0), (0.0, 2.0), (5.0, 2.0)])
+    out = []
+    for wall in (one, split):
+        scene = _one_sphere([wall], (9.81, 0, 0), law=law, dt=5e-5)
+        state = scene.init(np.array([[1.5, 0.0, -0.1]]), np.array([[0.0, 1.0, 1.0]]), params=params)
+        out.append(jaxrot.run(scene, state, params, 4000))
+    assert float(out[0].x[0, 2]) > 0.05  # it crossed z = 0 (the join)
+    for name in ("x", "v", "omega"):
+        assert np.max(np.abs(np.asarray(getattr(out[0], name)) - np.asarray(getattr(out[1], name)))) < 1e-12
+
+    cup = Revolution.cylinder((0, 0, 0), axis, 2.0, 3.0, caps=("bottom",))
+    g = np.array([6.0, 0.0, -8.0])
+    damped = jaxrot.ContactParams(k_n=1e5, gamma_n=200.0, gamma_t=50.0, mu=0.3)
+    scene = _one_sphere([cup], g, dt=5e-5)
+    state = scene.init(np.array([[1.45, 0.0, 0.55]]), params=damped)
+    x = np.asarray(jaxrot.run(scene, state, damped, 20000).x[0])
+    assert abs((0.5 - x[2]) - 8.0 / damped.k_n) < 1e-9 and abs((x[0] - 1.5) - 6.0 / damped.k_n) < 1e-9

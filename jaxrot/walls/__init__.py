@@ -14,11 +14,13 @@ from jaxrot.walls.base import Wall
 from jaxrot.walls.cylinder import Cylinder
 from jaxrot.walls.motion import Motion, Prescribed, Rigid, Wiggle
 from jaxrot.walls.plane import Plane
+from jaxrot.walls.revolution import Revolution
 from jaxrot.walls.sphere import SphereWall
 
-REGISTRY = {cls.kind: cls for cls in (Plane, Cylinder, SphereWall)}
+REGISTRY = {cls.kind: cls for cls in (Plane, Cylinder, SphereWall, Revolution)}
 
-__all__ = ["REGISTRY", "Cylinder", "Motion", "Plane", "Prescribed", "Rigid", "SphereWall", "Wall", "Wiggle",
+__all__ = ["REGISTRY", "Cylinder", "Motion", "Plane", "Prescribed", "Revolution", "Rigid", "SphereWall", "Wall",
+           "Wiggle",
            "initial_args", "surfaces"]
 
 
@@ -29,7 +31,7 @@ def initial_args(walls, dtype):
 
 
 def surfaces(walls, x, x_lo=None, t=0.0, args=None):
-    """Each wall's surface as the spheres see it, stacked to (N, W).
+    """Each wall's contact columns as the spheres see them, stacked to (N, W), W = sum of `Wall.columns`.
 
     Args:
       walls: the scene's walls (static).
@@ -38,46 +40,87 @@ def surfaces(walls, x, x_lo=None, t=0.0, args=None):
       args: `State.walls` (the motion parameters), or None for the walls' own initial values.
     Returns:
       normal: Vec3 of (N, W), from the wall to the centre; distance: (N, W);
+      inverse_radius: (N, W), 1 / r_w of the wall where it is touched (0 flat);
       v_wall: Vec3 of (N, W) or None (all walls still), the wall's velocity at
       the contact point; omega_wall: Vec3 of (1, W) or None, its angular velocity.
     """
     n, dtype = x.shape[0], x.dtype
     if not walls:
         empty = jnp.zeros((n, 0), dtype)
-        return Vec3(empty, empty, empty), empty, None, None
+        return Vec3(empty, empty, empty), empty, empty, None, None
     if not args:  # None, or a State built without walls: the motions' own parameters
         args = initial_args(walls, dtype)
     moving = any(w.motion is not None for w in walls)
     t = jnp.asarray(t, dtype)
-    normals, distances, velocities, spins = [], [], [], []
+    full = lambda c: jnp.broadcast_to(jnp.asarray(c, dtype), (n,))  # noqa: E731
+    normals, distances, inverse_radii, velocities, spins = [], [], [], [], []
     for wall, a in zip(walls, args):
         r = x - jnp.asarray(wall.reference, dtype)  # the difference first: exact near a wall far from the origin
         if wall.motion is None:
-            normal, distance = wall.gap(Vec3.of(r))
-            normal = Vec3(*(jnp.broadcast_to(jnp.asarray(c, dtype), (n,)) for c in normal))
-            v_wall, omega = Vec3(*(jnp.zeros((n,), dtype),) * 3), jnp.zeros((3,), dtype)
+            columns = wall.columns_gap(Vec3.of(r))
+            normal_world = [Vec3(*(full(c) for c in nk)) for nk in columns[0]]
+            frame = None
         else:
             d, rot, v, omega = wall.motion.frame(t, a)
             # into the still frame: p - ref = R^T (r - d) + (I - R^T)(c - ref), r = x - ref (rows: v R^T = v @ R)
             local = (r - d) @ rot + jnp.asarray(wall.motion.center - wall.reference, dtype) @ (
                 jnp.eye(3, dtype=dtype) - rot)
-            normal_local, distance = wall.gap(Vec3.of(local))
-            normal_local = jnp.stack([jnp.broadcast_to(jnp.asarray(c, dtype), (n,)) for c in normal_local], axis=1)
-            normal = Vec3.of(normal_local @ rot.T)
-            contact = x - distance[:, None] * jnp.stack(normal, axis=1)  # the wall's surface point
-            arm = contact - jnp.asarray(wall.motion.center, dtype) - d
-            v_wall = Vec3.of(v) + cross(Vec3.of(omega), Vec3.of(arm))
-        if x_lo is not None:  # the low parts, to first order (the distance's gradient is the normal)
-            distance = distance + dot(Vec3.of(jax.lax.stop_gradient(x_lo)), normal)
-        normals.append(normal)
-        distances.append(distance)
-        velocities.append(v_wall)
-        spins.append(omega)
+            columns = wall.columns_gap(Vec3.of(local))
+            normal_world = [Vec3.of(jnp.stack([full(c) for c in nk], axis=1) @ rot.T) for nk in columns[0]]
+            frame = d, v, omega
+        for normal, distance, inverse in zip(normal_world, *columns[1:]):
+            if x_lo is not None:  # the low parts, to first order (the distance's gradient is the normal)
+                distance = distance + dot(Vec3.of(jax.lax.stop_gradient(x_lo)), normal)
+            if frame is None:
+                v_wall, omega = Vec3(*(jnp.zeros((n,), dtype),) * 3), jnp.zeros((3,), dtype)
+            else:
+                d, v, omega = frame
+                contact = x - distance[:, None] * jnp.stack(normal, axis=1)  # the wall's surface point
+                arm = contact - jnp.asarray(wall.motion.center, dtype) - d
+                v_wall = Vec3.of(v) + cross(Vec3.of(omega), Vec3.of(arm))
+            normals.append(normal)
+            distances.append(full(distance))
+            inverse_radii.append(full(inverse))
+            velocities.append(v_wall)
+            spins.append(omega)
     stack = lambda cs: jnp.stack(cs, axis=1)  # noqa: E731
     normal = Vec3(*(stack([v[k] for v in normals]) for k in range(3)))
-    distance = stack(distances)
+    distance, inverse_radius = stack(distances), stack(inverse_radii)
     if not moving:
-        return normal, distance, None, None
-    v_wall = Vec3(*(stack([jnp.broadcast_to(v[k], (n,)) for v in velocities]) for k in range(3)))
+        return normal, distance, inverse_radius, None, None
+    v_wall = Vec3(*(stack([full(v[k]) for v in velocities]) for k in range(3)))
     omega_wall = Vec3(*(jnp.stack([s[k] for s in spins])[None, :] for k in range(3)))
-    return normal, distance, v_wall, omega_wall
+    return normal, distance, inverse_radius, v_wall, omega_wall
+
+
+def carry_history(walls, history, mask):
+    """A contact moving from one column of a wall to its neighbour (across a join of a `Revolution`'s
+    bands) keeps the law's history (a tangential spring): a column that starts touching with an empty
+    history takes that of the neighbour that stopped touching in this step.
+
+    Args:
+      walls: the scene's walls (static); history: the law's wall history, leaves (N, W, ...);
+      mask: (N, W) bool, the columns in contact now.
+    A column's history is zero exactly when it was not in contact at the last step (the law's `forget`).
+    """
+    leaves = jax.tree_util.tree_leaves(history)
+    if not leaves or all(w.columns == 1 for w in walls):
+        return history
+    first = 0
+    pairs = []
+    for w in walls:
+        pairs += [(first + k, first + k + 1) for k in range(w.columns - 1)]
+        first += w.columns
+    held = jnp.zeros(mask.shape, bool)  # (N, W): some history there
+    for leaf in leaves:
+        held = held | jnp.any(leaf.reshape(leaf.shape[:2] + (-1,)) != 0, axis=-1)
+
+    def carry(leaf):
+        for a, b in pairs:
+            for src, dst in ((a, b), (b, a)):
+                take = mask[:, dst] & ~held[:, dst] & ~mask[:, src] & held[:, src]
+                take = take.reshape(take.shape + (1,) * (leaf.ndim - 2))
+                leaf = leaf.at[:, dst].set(jnp.where(take, leaf[:, src], leaf[:, dst]))
+        return leaf
+
+    return jax.tree_util.tree_map(carry, history)

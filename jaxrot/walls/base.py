@@ -106,6 +106,17 @@ class Wall(abc.ABC):
             positive on the spheres' side; the overlap is R_i - distance.
         """
 
+    # contact columns per sphere: one for a primitive that touches a sphere at one point at most
+    columns: ClassVar[int] = 1
+
+    def columns_gap(self, r: Vec3):
+        """([normal], [distance], [1 / r_w]) per contact column (one here): `gap`, and the inverse of the
+        signed curvature radius the contact's effective radius takes (0 for a flat wall). A primitive that
+        can touch a sphere at several places (`Revolution`) gives a column each."""
+        normal, distance = self.gap(r)
+        r_w = self.curvature_radius
+        return [normal], [distance], [0.0 if r_w is None else 1.0 / r_w]
+
     @property
     def curvature_radius(self) -> Optional[float]:
         """The wall's radius for the effective radius R_i r_w / (R_i + r_w) of a
@@ -119,7 +130,8 @@ class Wall(abc.ABC):
         (3,), covering at least `half` on each side of it for an unbounded wall."""
 
     def distance(self, x):
-        """Signed distances (N,) of points x (N, 3) from the still wall (host side, numpy)."""
+        """Signed distances (N,) of points x (N, 3) from the still wall (host side, numpy; the nearest
+        column's)."""
         r = np.asarray(x, dtype=float) - self.reference
         return np.asarray(self.gap(Vec3.of(r))[1], dtype=float)
 
