@@ -212,7 +212,8 @@ class RevolutionSpec(_Strict):
     _axis = _nonzero("axis")
 
     def build(self):
-        return _walls_module().Revolution(self.point, self.axis, self.profile, motion=self.motion and self.motion.build())
+        return _walls_module().Revolution(self.point, self.axis, self.profile,
+                                          motion=self.motion and self.motion.build())
 
 
 class SphereWallSpec(_Strict):
@@ -594,8 +595,9 @@ def _read_sphere_file(file, base):
     return x, cols["radius"], v
 
 
-def _lattice(config, radius, rng):
-    """Spheres on a loose cubic lattice in the box (or above the floor), jittered within the gaps."""
+def _lattice(config, radius, rng, walls=()):
+    """Spheres on a loose cubic lattice in the box (or above the floor), jittered within the gaps, at the
+    first sites clear of the walls."""
     n = radius.shape[0]
     s = config.spheres.spacing * 2 * radius.max()
     if config.box is not None:
@@ -621,10 +623,28 @@ def _lattice(config, radius, rng):
             "or the spacing"
         )
     nx, ny = int(cells[0]), int(cells[1])
-    i = np.arange(n)
-    ijk = np.stack([i % nx, (i // nx) % ny, i // (nx * ny)], axis=1)
     gap = s - 2 * radius.max()
-    return lower + (ijk + 0.5) * s + rng.uniform(-0.4 * gap, 0.4 * gap, (n, 3))
+
+    def sites(i):
+        ijk = np.stack([i % nx, (i // nx) % ny, i // (nx * ny)], axis=1)
+        return lower + (ijk + 0.5) * s + rng.uniform(-0.4 * gap, 0.4 * gap, (len(i), 3))
+
+    def clear(x):  # every wall (where it is at t = 0) at least a largest radius away
+        return np.all([w.distance(x) >= radius.max() for w in walls], axis=0) if walls else np.ones(len(x), bool)
+
+    x = sites(np.arange(n))
+    if np.all(clear(x)):
+        return x
+    # curved walls (a drum, a silo) leave only part of the lattice: the first n sites clear of every wall
+    total = fit if np.isfinite(fit) else nx * ny * (n + 1)
+    x = sites(np.arange(int(total)))
+    ok = clear(x)
+    if ok.sum() < n:
+        raise ValueError(
+            f"'spheres.count' = {n}: only {int(ok.sum())} lattice sites at spacing {config.spheres.spacing:g} "
+            "diameters lie clear of the walls; lower the count or the spacing, or widen the walls"
+        )
+    return x[ok][:n]
 
 
 def build(config: SceneConfig, base_dir=".", path="<scene>"):
@@ -643,22 +663,6 @@ def _build(config, base_dir):
     import jaxrot
     import jaxrot.laws
 
-    rng = np.random.default_rng(config.seed)
-    sp = config.spheres
-    if sp.file is not None:
-        x, radius, v = _read_sphere_file(sp.file, base_dir)
-        if not np.all(radius > 0):
-            raise ValueError(f"'spheres.file' = {sp.file!r}: every radius must be > 0")
-    else:
-        lo, hi = (sp.radius, sp.radius) if isinstance(sp.radius, (int, float)) else sp.radius
-        radius = rng.uniform(lo, hi, sp.count)
-        x = _lattice(config, radius, rng)
-        v = np.zeros_like(x)
-    if sp.speed > 0:
-        d = rng.normal(size=x.shape)
-        v = v + sp.speed * d / np.linalg.norm(d, axis=1, keepdims=True)
-    mass = sp.density * 4 / 3 * math.pi * radius**3
-
     walls = []
     if config.floor is not None and config.box is not None and config.floor == config.box.lower[2]:
         raise ValueError(
@@ -671,6 +675,22 @@ def _build(config, base_dir):
         box_walls = jaxrot.box_walls(config.box.lower, config.box.upper)
         walls += [w for k, w in enumerate(box_walls) if not (config.box.open_top and k == 5)]
     walls += [w.build() for w in (*config.planes, *config.cylinders, *config.sphere_walls, *config.revolutions)]
+
+    rng = np.random.default_rng(config.seed)
+    sp = config.spheres
+    if sp.file is not None:
+        x, radius, v = _read_sphere_file(sp.file, base_dir)
+        if not np.all(radius > 0):
+            raise ValueError(f"'spheres.file' = {sp.file!r}: every radius must be > 0")
+    else:
+        lo, hi = (sp.radius, sp.radius) if isinstance(sp.radius, (int, float)) else sp.radius
+        radius = rng.uniform(lo, hi, sp.count)
+        x = _lattice(config, radius, rng, walls)
+        v = np.zeros_like(x)
+    if sp.speed > 0:
+        d = rng.normal(size=x.shape)
+        v = v + sp.speed * d / np.linalg.norm(d, axis=1, keepdims=True)
+    mass = sp.density * 4 / 3 * math.pi * radius**3
 
     order = np.argsort(mass, kind="stable")
     light, light_radius = mass[order], radius[order]

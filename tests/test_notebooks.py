@@ -13,8 +13,9 @@ import pytest
 NOTEBOOKS = sorted((pathlib.Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 
 
-# speed_vs_error times the schemes (a benchmark, not a check): outside CI's budget, with the slow checks
-SLOW_NOTEBOOKS = {"speed_vs_error.ipynb"}
+# speed_vs_error times the schemes (a benchmark, not a check); rotating_drum turns four drums for 33500 steps
+# (90 s): outside CI's budget, with the slow checks
+SLOW_NOTEBOOKS = {"speed_vs_error.ipynb", "rotating_drum.ipynb"}
 
 
 @pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.name in SLOW_NOTEBOOKS else p
@@ -38,5 +39,6 @@ def test_notebook_runs(path, tmp_path):
 
 
 def test_the_notebooks_are_there():
-    assert {"quickstart.ipynb", "calibration.ipynb", "ensembles.ipynb", "speed_vs_error.ipynb"} <= \
+    assert {"quickstart.ipynb", "calibration.ipynb", "ensembles.ipynb", "speed_vs_error.ipynb",
+            "rotating_drum.ipynb"} <= \
         {p.name for p in NOTEBOOKS}

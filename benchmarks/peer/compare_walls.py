@@ -110,7 +110,8 @@ def compare(name, law_text, steps, n, seed=0, skin=0.2):
     law, params = jaxrot.laws.from_lammps(law_text)
     s = scene_setup(name, n, seed)
     dt = lightest_dt(law, params, s["mass"], s["radius"])
-    scene = jaxrot.Scene(s["radius"], s["mass"], box=None if name == "silo" else s["box"], dt=dt, law=law, damping_velocity="half_step",
+    scene = jaxrot.Scene(s["radius"], s["mass"], box=None if name == "silo" else s["box"], dt=dt, law=law,
+                         damping_velocity="half_step",
                          skin=skin, orientation=None, walls=s["walls"], gravity=s["gravity"])
     rows = []
     for target, state in advance(scene, scene.init(s["x"], s["v"], s["omega"], params=params), params, steps):
