@@ -147,7 +147,8 @@ class RigidSpec(_Strict):
     kind: Literal["rigid"]
     velocity: Vec3 = Field([0.0, 0.0, 0.0], description="velocity [x, y, z] of the wall")
     angular_velocity: Vec3 = Field([0.0, 0.0, 0.0], description="angular velocity [x, y, z], radians / time")
-    center: Vec3 = Field([0.0, 0.0, 0.0], description="the point [x, y, z] the rotation turns about")
+    center: Optional[Vec3] = Field(None, description="the point [x, y, z] the rotation turns about (default: the "
+                                   "wall's own point: a cylinder's axis point, a sphere's centre)")
 
     def build(self):
         return _walls_module().Rigid(self.velocity, self.angular_velocity, self.center)
@@ -597,7 +598,7 @@ def _read_sphere_file(file, base):
 
 def _lattice(config, radius, rng, walls=()):
     """Spheres on a loose cubic lattice in the box (or above the floor), jittered within the gaps, at the
-    first sites clear of the walls."""
+    first sites clear of the walls (a two-sided wall, a `Revolution`, is clear from either side)."""
     n = radius.shape[0]
     s = config.spheres.spacing * 2 * radius.max()
     if config.box is not None:

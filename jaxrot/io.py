@@ -588,7 +588,7 @@ def render_spheres(scene, f, color="speed", view="3d", ax=None, title=None, cmap
 
 def write_walls(path, scene, x, margin=None, step=0):
     """Write the scene's walls to `path` as a VTK surface (.vtu, through meshio), moving walls where they are at
-    `step` (with their motions' own parameters).
+    `step` with their motions' own parameters (a run whose `State.walls` were replaced moved otherwise).
 
     Each primitive draws its surface (`Wall.surface_mesh`): an infinite plane
     as the square on it, centred under the spheres, and a cylinder as the

@@ -44,10 +44,14 @@ def _species(species, n, walls):
 
 
 def _check_distinct(walls):
-    """Refuse two walls that are the same still plane: each would push, so its force would count twice."""
+    """Refuse two walls that are the same (the same still plane, or equal in every number): each would push, so
+    its force would count twice."""
     still = lambda w: isinstance(w, Plane) and w.motion is None  # noqa: E731
     for j, b in enumerate(walls):
         for i, a in enumerate(walls[:j]):
+            if a.describe() == b.describe():
+                raise ValueError(f"walls[{i}] and walls[{j}] are the same wall ({a.describe()}): a sphere touching "
+                                 "it would feel its force twice. Remove one of them.")
             if not (still(a) and still(b)):
                 continue
             offset_a, offset_b = a.point @ a.normal, b.point @ b.normal
@@ -98,7 +102,7 @@ class Scene:
       box: three edge lengths of a periodic box with its corner at the origin,
         or None for free space. Positions are wrapped into [0, box).
       walls: sequence of walls (`jaxrot.walls`: `Plane`, `Cylinder`,
-        `SphereWall`, each still or moving with a `motion`).
+        `SphereWall`, `Revolution`, each still or moving with a `motion`).
       gravity: (3,) acceleration, or None.
       dt: time step (required).
       inertia: (N,) moments of inertia; default 2/5 m R^2 (solid spheres).
@@ -220,11 +224,11 @@ class Scene:
         walls = tuple(walls)
         for k, w in enumerate(walls):
             if not isinstance(w, Wall):
-                raise ValueError(f"walls[{k}] is a {type(w).__name__}; give jaxrot.Plane, Cylinder or SphereWall "
-                                 "objects (jaxrot.walls).")
+                raise ValueError(f"walls[{k}] is a {type(w).__name__}; give jaxrot.Plane, Cylinder, SphereWall or "
+                                 "Revolution objects (jaxrot.walls).")
         _check_distinct(walls)
         for k, w in enumerate(walls):
-            if w.curvature_radius is not None and w.curvature_radius < 0 and -w.curvature_radius <= self.radius.max():
+            if getattr(w, "inside", False) and w.radius <= self.radius.max():
                 raise ValueError(f"walls[{k}] ({w.describe()}) is too small for the spheres inside it (radius up "
                                  f"to {self.radius.max():g}); make it larger.")
         self.walls = walls
@@ -308,19 +312,22 @@ class Scene:
         """The shortest contact duration (the law's) among the scene's kinds of contact.
 
         The lightest effective mass gives the shortest duration: the two lightest
-        spheres for sphere-sphere contacts, the lightest sphere for walls (on the
-        most curved convex wall, for a law whose duration depends on the radius).
+        spheres for sphere-sphere contacts, the lightest sphere for walls (inside
+        the most curved concave wall, whose R_eff is the largest, for a law whose
+        duration depends on the radius).
         """
         from jaxrot import materials
 
         durations = []
         for a, b, (i, j) in materials.lightest_pairs(self):
             p = materials.pair_params(params, a, b)
-            if j is None:  # a wall: the most curved convex one of the lightest sphere's kind is the stiffest
-                convex = [w.curvature_radius for w in self.walls
-                          if (w.curvature_radius or 0) > 0 and (self.species is None or w.species in (a, b))]
-                durations.append(self.law.contact_duration(p, self.mass[i], math.inf, self.radius[i],
-                                                           min(convex) if convex else None))
+            if j is None:  # a wall: the one of the largest R_eff (most concave) is the stiffest for Hertz
+                r_i = float(self.radius[i])
+                curved = [w.curvature_radius for w in self.walls if w.curvature_radius is not None
+                          and abs(w.curvature_radius) > r_i and (self.species is None or w.species in (a, b))]
+                concave = [r_w for r_w in curved if r_w < 0]
+                r_j = max(concave) if concave else None  # r_w closest to -R_i: the largest R_i r_w / (R_i + r_w)
+                durations.append(self.law.contact_duration(p, self.mass[i], math.inf, r_i, r_j))
             else:
                 durations.append(self.law.contact_duration(p, self.mass[i], self.mass[j], self.radius[i],
                                                            self.radius[j]))

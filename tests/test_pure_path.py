@@ -64,7 +64,9 @@ def _occupancy(state):
     return int(np.max(np.sum(np.asarray(state.neighbors.idx) < state.x.shape[0], axis=1)))
 
 
-@pytest.mark.parametrize("case", list(CASES))
+# the crystal runs with the slow checks (CI's budget; the gas and the pour densify the list in CI)
+@pytest.mark.parametrize("case", [pytest.param(c, marks=pytest.mark.slow) if c == "crystal that melts" else c
+                                  for c in CASES])
 def test_a_plain_scan_from_init_loses_no_contact(case):
     make, options, n_steps = CASES[case]
     x, v = make()

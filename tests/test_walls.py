@@ -54,9 +54,11 @@ def test_each_primitive_s_distance_normal_and_moved_pose():
     V, W, c, t = np.array([0.4, -0.1, 0.3]), np.array([0.5, 1.2, -0.7]), np.array([1.0, 0.5, -0.5]), 0.8
     R, shift = _rotation_matrix(W * t), V * t
     posed = lambda p: c + shift + R @ (p - c)  # noqa: E731
+    profile = [(-1.0, 0.0), (-1.0, 2.0), (1.5, 1.0)]
     moving = [Plane(a, e, motion=Rigid(V, W, c)), Cylinder(a, e, 2.0, motion=Rigid(V, W, c)),
-              SphereWall(a, 1.0, inside=False, motion=Rigid(V, W, c))]
-    still = [Plane(posed(a), R @ e), Cylinder(posed(a), R @ e, 2.0), SphereWall(posed(a), 1.0, inside=False)]
+              SphereWall(a, 1.0, inside=False, motion=Rigid(V, W, c)), Revolution(a, e, profile, motion=Rigid(V, W, c))]
+    still = [Plane(posed(a), R @ e), Cylinder(posed(a), R @ e, 2.0), SphereWall(posed(a), 1.0, inside=False),
+             Revolution(posed(a), R @ e, profile)]
     for m, s in zip(moving, still):
         n_m, d_m, _, v_m, w_m = walls.surfaces((m,), jnp.asarray(x), t=t)
         n_s, d_s, _, _, _ = walls.surfaces((s,), jnp.asarray(x))
@@ -69,7 +71,8 @@ def test_each_primitive_s_distance_normal_and_moved_pose():
         h = 1e-5
         carried = lambda s_: (c[:, None] + (V * s_)[:, None] + _rotation_matrix(W * s_) @ (p - c[:, None])).T  # noqa
         fd = (carried(t + h) - carried(t - h)) / (2 * h)
-        assert np.max(np.abs(np.stack([np.asarray(q)[:, 0] for q in v_m], 1) - fd)) < 1e-8
+        near = d_m < 100  # (a Revolution's column dropped by its ownership rule is far away)
+        assert np.max(np.abs(np.stack([np.asarray(q)[:, 0] for q in v_m], 1) - fd)[near]) < 1e-8 and near.sum() > 10
 
 
 def _one_sphere(walls_, gravity, params=LECTURE, dt=2e-5, law=None, **kw):
@@ -79,12 +82,12 @@ def _one_sphere(walls_, gravity, params=LECTURE, dt=2e-5, law=None, **kw):
 def test_a_sphere_dropped_on_a_conveyor_rolls_at_two_sevenths_of_its_speed():
     """A sphere at rest put on a floor sliding at V (LAMMPS' shear; Rigid(velocity)) slips, then rolls: angular
     momentum about the contact point is conserved, so it ends at v = 2/7 V with its contact point moving at V.
-    d v / d V = 2/7 by AD through the run, and by finite differences."""
+    d v / d V = 2/7 by AD through the run (10000 steps), and by finite differences."""
     V = 1.0
     scene = _one_sphere([Plane((0, 0, 0), (0, 0, 1), motion=Rigid(velocity=(V, 0, 0)))], (0, 0, -9.81))
     state = scene.init(np.array([[0, 0, 0.5 - 9.81 / 1e5]]), params=LECTURE)
     assert state.walls[0]["velocity"].tolist() == [V, 0, 0]
-    end = jaxrot.run(scene, state, LECTURE, 30000)
+    end = jaxrot.run(scene, state, LECTURE, 10000)  # rolling from t = 2/7 V / (mu g) = 0.1 (4900 steps) on
     v, w = np.asarray(end.v[0]), np.asarray(end.omega[0])
     assert abs(v[0] - 2 / 7 * V) < 1e-9 and abs(v[1]) < 1e-12  # measured 1e-12
     assert abs((v[0] - 0.5 * w[1]) - V) < 1e-9  # the contact point moves with the belt
@@ -92,7 +95,7 @@ def test_a_sphere_dropped_on_a_conveyor_rolls_at_two_sevenths_of_its_speed():
     def final_speed(speed):
         moved = state.replace(walls=({"velocity": jnp.array([1.0, 0, 0]) * speed,
                                       "angular_velocity": jnp.zeros(3)},))
-        return jaxrot.rollout(scene, moved, LECTURE, 30000).v[0, 0]
+        return jaxrot.rollout(scene, moved, LECTURE, 10000).v[0, 0]
 
     g = jax.grad(final_speed)(V)
     fd = (final_speed(V + 1e-4) - final_speed(V - 1e-4)) / 2e-4
@@ -203,8 +206,16 @@ def test_moving_walls_in_checkpoints_ensembles_and_scene_checks(tmp_path):
         Wiggle((0, 0, 1), 0.0)
     with pytest.raises(ValueError, match=r"d \(3,\), q \(4,\)"):
         Prescribed(lambda t, a: (jnp.zeros(2), jnp.zeros(4)))
-    with pytest.raises(ValueError, match="give jaxrot.Plane, Cylinder or SphereWall"):
+    with pytest.raises(ValueError, match="give jaxrot.Plane, Cylinder, SphereWall or Revolution"):
         jaxrot.Scene(np.ones(1), np.ones(1), walls=[(0, 0, 1)], dt=1e-3)
+    with pytest.raises(ValueError, match=r"walls\[0\] and walls\[1\] are the same wall"):
+        jaxrot.Scene(np.ones(1), np.ones(1), walls=[Cylinder((0, 0, 0), (0, 0, 1), 3.0)] * 2, dt=1e-3)
+    with pytest.raises(ValueError, match="too small for the spheres inside it"):
+        jaxrot.Scene(np.ones(1), np.ones(1), walls=[SphereWall((0, 0, 0), 0.9)], dt=1e-3)
+    with pytest.raises(ValueError, match="profile is closed"):
+        Revolution((0, 0, 0), (0, 0, 1), [(0, 1), (1, 1), (0, 1)])
+    with pytest.raises(ValueError, match="lies on the axis"):
+        Revolution((0, 0, 0), (0, 0, 1), [(0, 0), (1, 0), (1, 1)])
 
 
 def test_a_prescribed_pose_is_a_rigid_motion_when_it_says_so():
@@ -341,3 +352,30 @@ def test_a_sphere_rolling_across_a_join_feels_one_band():
     state = scene.init(np.array([[1.45, 0.0, 0.55]]), params=damped)
     x = np.asarray(jaxrot.run(scene, state, damped, 20000).x[0])
     assert abs((0.5 - x[2]) - 8.0 / damped.k_n) < 1e-9 and abs((x[0] - 1.5) - 6.0 / damped.k_n) < 1e-9
+
+
+def test_curved_walls_in_hertz_float32_and_the_dt_check():
+    """A Revolution band acts as the Cylinder it sweeps under Hertz (its curvature in R_eff, to roundoff); the dt
+    check takes the stiffest wall, inside the drum (t_c ratio sqrt(R / R_eff) to a floor); a float32 drum stays
+    float32 with float64 motion parameters put in; a drum given only its angular velocity turns about its axis."""
+    law, params = jaxrot.laws.from_lammps("hertz/material 1e6 0.5 0.3 tangential mindlin NULL 1.0 0.5 damping tsuji")
+    c, axis = np.array([3.0, 2.0, 0.0]), (0, 0, 1)
+    x = c + [1.48, 0.3, 0.1]
+    f_band, _ = _forces([Revolution(c, axis, [(-2.0, 2.0), (2.0, 2.0)])], x, law, params)
+    f_cyl, scene = _forces([Cylinder(c, axis, 2.0)], x, law, params)
+    assert np.allclose(f_band, f_cyl, rtol=1e-13, atol=1e-10) and np.linalg.norm(f_cyl) > 100
+    _, flat = _forces([Plane((0, 0, -5.0), (0, 0, 1))], x, law, params)
+    r_eff = 0.5 * 4.0 / (4.0 - 0.5)  # r_w = -2 r_c
+    ratio = scene.shortest_contact_duration(params) / flat.shortest_contact_duration(params)
+    assert abs(ratio - math.sqrt(0.5 / r_eff)) < 1e-12
+
+    drum = Cylinder(c, axis, 2.0, motion=Rigid(angular_velocity=(0, 0, 1.0)))
+    assert drum.motion.center.tolist() == c.tolist()
+    scene = _one_sphere([drum], (0, -9.81, 0))
+    state = scene.init(np.array([c + [0, -1.5, 0]], np.float32), params=LECTURE)
+    state = state.replace(walls=({"velocity": np.zeros(3), "angular_velocity": np.array([0, 0, 2.0])},))
+    end = jaxrot.run(scene, state, LECTURE, 100)
+    assert end.x.dtype == end.force.dtype == end.omega.dtype == jnp.float32
+    assert float(end.omega[0, 2]) > 0  # dragged the drum's way
+    with pytest.raises(ValueError, match="State.walls has 2 entries for 1 walls"):
+        jaxrot.run(scene, state.replace(walls=(None, None)), LECTURE, 10)

@@ -50,6 +50,11 @@ def surfaces(walls, x, x_lo=None, t=0.0, args=None):
         return Vec3(empty, empty, empty), empty, empty, None, None
     if not args:  # None, or a State built without walls: the motions' own parameters
         args = initial_args(walls, dtype)
+    if len(args) != len(walls) or any((a is None) != (w.motion is None) for w, a in zip(walls, args)):
+        raise ValueError(f"State.walls has {len(args)} entries for {len(walls)} walls; give one per wall: None for a "
+                         "still wall, its motion's parameters (a dict) for a moving one (as Scene.init sets them).")
+    # in the positions' dtype (a replaced entry may be float64 in a float32 run)
+    args = [None if a is None else {k: jnp.asarray(v, dtype) for k, v in a.items()} for a in args]
     moving = any(w.motion is not None for w in walls)
     t = jnp.asarray(t, dtype)
     full = lambda c: jnp.broadcast_to(jnp.asarray(c, dtype), (n,))  # noqa: E731

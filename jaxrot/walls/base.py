@@ -60,8 +60,8 @@ def positive(value, name):
 @dataclasses.dataclass(frozen=True, eq=False)
 class Wall(abc.ABC):
     """A wall primitive. Subclasses are frozen dataclasses whose fields are static
-    (numbers and numpy arrays, validated in `__post_init__`, which calls
-    `_check_common`); every wall has two keyword fields:
+    (numbers and numpy arrays, validated in `__post_init__`, which ends by
+    calling `_check_common`); every wall has two keyword fields:
 
       species: the wall's material, an index into the scene's species tables
         (`Scene(species=...)`, `jaxrot.materials`); 0 by default.
@@ -86,6 +86,8 @@ class Wall(abc.ABC):
         if self.motion is not None and not isinstance(self.motion, Motion):
             raise ValueError(f"{type(self).__name__} motion = {self.motion!r}; give None (still) or a "
                              "jaxrot.walls.Rigid, Wiggle or Prescribed.")
+        if self.motion is not None and self.motion.center is None:  # turning about the wall's own point
+            object.__setattr__(self, "motion", dataclasses.replace(self.motion, center=self.reference))
 
     @property
     @abc.abstractmethod

@@ -34,13 +34,13 @@ class Cylinder(Wall):
     inside: bool = True
 
     def __post_init__(self):
-        self._check_common()
         object.__setattr__(self, "point", vector3(self.point, "Cylinder point"))
         object.__setattr__(self, "axis", unit3(self.axis, "Cylinder axis"))
         object.__setattr__(self, "radius", positive(self.radius, "Cylinder radius"))
         if not isinstance(self.inside, (bool, np.bool_)):
             raise ValueError(f"Cylinder inside = {self.inside!r} must be True (spheres inside) or False (outside).")
         object.__setattr__(self, "inside", bool(self.inside))
+        self._check_common()
 
     @property
     def reference(self):

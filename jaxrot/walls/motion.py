@@ -10,7 +10,7 @@ from the pose itself (forward mode in t): v = d'(t), Omega = 2 vec(q' q*).
 - `Rigid(velocity, angular_velocity, center)`: constant velocity and angular
   velocity (a conveyor floor, LAMMPS' `shear`; a rotating drum).
 - `Wiggle(amplitude, period)`: LAMMPS' `wiggle`, d(t) = A (1 - cos(2 pi t / T)).
-- `Prescribed(pose, args, center)`: any traceable pose(t, args) -> (d (3,), q (4,)).
+- `Prescribed(pose_fn, args, center)`: any traceable pose_fn(t, args) -> (d (3,), q (4,)).
 """
 
 import dataclasses
@@ -35,8 +35,8 @@ def rotation(phi):
 
 
 class Motion:
-    """A wall's rigid motion. Subclasses give `center` (3,), `args` (the initial
-    parameters, a dict of float arrays) and `pose(t, args) -> (d (3,), q (4,))`."""
+    """A wall's rigid motion. Subclasses give `center` (3,) (None: the wall's reference point, filled in by
+    the wall), `args` (the initial parameters, a dict of float arrays) and `pose(t, args) -> (d (3,), q (4,))`."""
 
     center: np.ndarray
     args: dict
@@ -53,7 +53,7 @@ class Motion:
 
     def describe(self):
         args = ", ".join(f"{k}={np.asarray(v).tolist()}" for k, v in sorted(self.args.items()))
-        return f"{type(self).__name__}(center={self.center.tolist()}, {args})"
+        return f"{type(self).__name__}(center={np.asarray(self.center).tolist()}, {args})"
 
 
 def _arg_vectors(**values):
@@ -64,6 +64,10 @@ def _arg_vectors(**values):
 class Rigid(Motion):
     """Constant velocity V and angular velocity Omega about `center`: d = V t, R = exp(Omega t).
 
+    `center` defaults to the wall's own reference point (a cylinder's `point`
+    on its axis, a sphere's centre, a plane's point), so a drum given only
+    its angular velocity turns about its axis.
+
     A plane moving in itself is LAMMPS' `fix wall/gran ... shear`; a cylinder
     turning about its own axis is a rotating drum (geometry unchanged, its
     surface moves at Omega x r).
@@ -71,10 +75,11 @@ class Rigid(Motion):
 
     velocity: np.ndarray = (0.0, 0.0, 0.0)
     angular_velocity: np.ndarray = (0.0, 0.0, 0.0)
-    center: np.ndarray = (0.0, 0.0, 0.0)
+    center: np.ndarray = None
 
     def __post_init__(self):
-        object.__setattr__(self, "center", vector3(self.center, "Rigid center"))
+        if self.center is not None:
+            object.__setattr__(self, "center", vector3(self.center, "Rigid center"))
         args = _arg_vectors(velocity=self.velocity, angular_velocity=self.angular_velocity)
         object.__setattr__(self, "velocity", args["velocity"])
         object.__setattr__(self, "angular_velocity", args["angular_velocity"])
@@ -114,14 +119,15 @@ class Prescribed(Motion):
     """A pose given as a function: pose(t, args) -> (d (3,), q (4,) unit quaternion), traceable in t and args.
 
     Args:
-      pose: the function (static; it must not capture traced values, pass them in `args`).
+      pose_fn: the function (static; it must not capture traced values, pass them in `args`); q must be a
+        unit quaternion.
       args: dict of its parameters (numbers or arrays): they start `State.walls[k]`.
-      center: (3,) the point the rotation turns about.
+      center: (3,) the point the rotation turns about; default the wall's reference point.
     """
 
     pose_fn: Callable
     args: dict = dataclasses.field(default_factory=dict)
-    center: np.ndarray = (0.0, 0.0, 0.0)
+    center: np.ndarray = None
 
     def __post_init__(self):
         if not callable(self.pose_fn):
@@ -129,7 +135,11 @@ class Prescribed(Motion):
         if not isinstance(self.args, dict):
             raise ValueError(f"Prescribed args = {self.args!r} must be a dict of numbers or arrays.")
         object.__setattr__(self, "args", {k: np.asarray(v, dtype=float) for k, v in self.args.items()})
-        object.__setattr__(self, "center", vector3(self.center, "Prescribed center"))
+        bad = [k for k, v in self.args.items() if not np.all(np.isfinite(v))]
+        if bad:
+            raise ValueError(f"Prescribed args {bad} must be finite.")
+        if self.center is not None:
+            object.__setattr__(self, "center", vector3(self.center, "Prescribed center"))
         d, q = jax.eval_shape(self.pose_fn, jnp.zeros(()), self.args)
         if d.shape != (3,) or q.shape != (4,):
             raise ValueError(f"Prescribed pose returns shapes {d.shape}, {q.shape}; it must return (d (3,), q (4,)).")

@@ -24,11 +24,11 @@ class Plane(Wall):
     normal: np.ndarray
 
     def __post_init__(self):
-        self._check_common()
         object.__setattr__(self, "point", vector3(self.point, "Plane point"))
         if not np.any(vector3(self.normal, "Plane normal")):
             raise ValueError("Plane normal is zero; give the direction pointing towards the spheres.")
         object.__setattr__(self, "normal", unit3(self.normal, "Plane normal"))
+        self._check_common()
 
     @property
     def reference(self):

@@ -27,8 +27,9 @@ import numpy as np
 from jaxrot.vector import Vec3, dot, safe_sqrt
 from jaxrot.walls.base import Wall, constant, ring_mesh, unit3, vector3
 
-# a contact column dropped by the ownership rule is this far away (no overlap, no force)
-FAR = 1e30
+# a contact column dropped by the ownership rule is this many times the profile's size away: no overlap, and
+# finite squares in float32 (a 1e30 would overflow to inf, and a masked inf still poisons gradients)
+FAR = 1e3
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -44,8 +45,8 @@ class Revolution(Wall):
         with an outlet of radius 0.5.
       species, motion: see `jaxrot.walls.Wall`.
 
-    Its `curvature_radius` (for the dt check) is twice the smallest rho > 0
-    of the profile: the most curved convex band. Contacts take each band's
+    Its `curvature_radius` (for the dt check) is -2 rho_min, the smallest
+    rho > 0 of the profile seen from inside: the stiffest band for Hertz. Contacts take each band's
     curvature where they are: R_eff = R_i / (1 + R_i n_rho / (2 rho_Q)) on a
     band (mean curvature; LAMMPS' -2 r_c inside a cylinder), R_i at a vertex.
     """
@@ -56,7 +57,6 @@ class Revolution(Wall):
     profile: np.ndarray
 
     def __post_init__(self):
-        self._check_common()
         object.__setattr__(self, "point", vector3(self.point, "Revolution point"))
         object.__setattr__(self, "axis", unit3(self.axis, "Revolution axis"))
         p = np.asarray(self.profile, dtype=float)
@@ -68,8 +68,16 @@ class Revolution(Wall):
                              "distance from the axis, >= 0.")
         if np.any(np.all(np.diff(p, axis=0) == 0, axis=1)):
             raise ValueError("Revolution profile has two equal consecutive points; remove one.")
+        if np.all(p[0] == p[-1]):
+            raise ValueError("Revolution profile is closed (its first point is its last); leave it open: a join "
+                             "between the last and the first band would count a touch twice.")
+        on_axis = (p[:-1, 1] == 0) & (p[1:, 1] == 0)
+        if np.any(on_axis):
+            raise ValueError(f"Revolution profile segment {int(np.argmax(on_axis))} lies on the axis (rho = 0 at both "
+                             "ends): it sweeps no surface; remove it.")
         p.setflags(write=False)
         object.__setattr__(self, "profile", p)
+        self._check_common()
 
     @classmethod
     def cylinder(cls, point, axis, radius, length, caps=(), **kw):
@@ -78,6 +86,8 @@ class Revolution(Wall):
         bad = set(caps) - {"bottom", "top"}
         if bad:
             raise ValueError(f"caps = {caps!r}: name 'bottom' and/or 'top'.")
+        if not (radius > 0 and length > 0):
+            raise ValueError(f"Revolution.cylinder radius = {radius!r} and length = {length!r} must be > 0.")
         profile = [(0.0, radius), (length, radius)]
         if "bottom" in caps:
             profile = [(0.0, 0.0)] + profile
@@ -88,6 +98,9 @@ class Revolution(Wall):
     @classmethod
     def cone(cls, point, axis, radii, length, **kw):
         """A cone frustum from radius radii[0] at z = 0 to radii[1] at z = length (a hopper's funnel)."""
+        if not (length > 0 and min(radii) >= 0 and max(radii) > 0):
+            raise ValueError(f"Revolution.cone radii = {radii!r} must be >= 0 (not both 0) and length = {length!r} "
+                             "> 0.")
         return cls(point, axis, [(0.0, radii[0]), (length, radii[1])], **kw)
 
     @property
@@ -101,7 +114,7 @@ class Revolution(Wall):
     @property
     def curvature_radius(self):
         rho = self.profile[:, 1]
-        return 2.0 * float(rho[rho > 0].min()) if np.any(rho > 0) else None
+        return -2.0 * float(rho[rho > 0].min()) if np.any(rho > 0) else None
 
     def gap(self, r: Vec3):
         """The nearest band's (normal, distance)."""
@@ -116,7 +129,8 @@ class Revolution(Wall):
         radial = r - e * z
         rho = safe_sqrt(dot(radial, radial))
         u = radial * (1.0 / (rho + (rho == 0)))  # the radial direction (0 on the axis)
-        a, b = self.profile[:-1], self.profile[1:]
+        a, b = self.profile[:-1].tolist(), self.profile[1:].tolist()  # python floats: no float64 in a float32 run
+        far = FAR * (1.0 + float(np.abs(self.profile).max()))
         normals, distances, inv_radii, ends = [], [], [], []
         for (za, ra), (zb, rb) in zip(a, b):
             dz, dr = zb - za, rb - ra
@@ -138,8 +152,8 @@ class Revolution(Wall):
             face_prev, face_next = ends[k - 1][2], ends[k][2]
             drop_prev = at_end & face_next  # the next segment's face owns it
             drop_next = at_start & (face_prev | at_end)  # the previous segment's face, or the vertex once
-            distances[k - 1] = jnp.where(drop_prev, FAR, distances[k - 1])
-            distances[k] = jnp.where(drop_next, FAR, distances[k])
+            distances[k - 1] = jnp.where(drop_prev, far, distances[k - 1])
+            distances[k] = jnp.where(drop_next, far, distances[k])
         return normals, distances, inv_radii
 
     def surface_mesh(self, center, half):

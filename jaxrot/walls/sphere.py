@@ -28,12 +28,12 @@ class SphereWall(Wall):
     inside: bool = True
 
     def __post_init__(self):
-        self._check_common()
         object.__setattr__(self, "center", vector3(self.center, "SphereWall center"))
         object.__setattr__(self, "radius", positive(self.radius, "SphereWall radius"))
         if not isinstance(self.inside, (bool, np.bool_)):
             raise ValueError(f"SphereWall inside = {self.inside!r} must be True (spheres inside) or False (outside).")
         object.__setattr__(self, "inside", bool(self.inside))
+        self._check_common()
 
     @property
     def reference(self):
