@@ -374,11 +374,12 @@ class Scene:
 
         if not self.walls:
             return
-        # where the walls are at t = 0 (a prescribed motion need not start at its still pose)
-        distances = np.asarray(walls.surfaces(self.walls, jnp.asarray(x, float))[1])
-        first = np.cumsum([0] + [w.columns for w in self.walls])
+        x = np.asarray(x, float)
         for k, wall in enumerate(self.walls):
-            d = distances[:, first[k]:first[k + 1]].min(axis=1)
+            if wall.motion is None:  # on the host, in numpy
+                d = wall.distance(x)
+            else:  # where it is at t = 0 (a prescribed motion need not start at its still pose)
+                d = np.asarray(walls.surfaces((wall,), jnp.asarray(x))[1]).min(axis=1)
             limit = (1.0 - self.max_overlap) * self.radius
             bad = np.flatnonzero(d < limit)
             if bad.size:

@@ -10,6 +10,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 class Vec3(NamedTuple):
@@ -60,7 +61,9 @@ def cross(a, b):
 
 
 def safe_sqrt(s):
-    """sqrt(s) for s >= 0 whose gradient at s = 0 is zero instead of inf (or NaN)."""
+    """sqrt(s) for s >= 0 whose gradient at s = 0 is zero instead of inf (or NaN); numpy in, numpy out."""
+    if isinstance(s, (np.ndarray, np.generic)):  # host-side checks: no device ops to compile
+        return np.sqrt(np.maximum(s, 0))
     positive = s > 0
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, s, 1.0)), 0.0)
 

@@ -8,6 +8,7 @@ material (`species`).
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxrot.vector import Vec3, cross, dot
 from jaxrot.walls.base import Wall
@@ -58,8 +59,28 @@ def surfaces(walls, x, x_lo=None, t=0.0, args=None):
     moving = any(w.motion is not None for w in walls)
     t = jnp.asarray(t, dtype)
     full = lambda c: jnp.broadcast_to(jnp.asarray(c, dtype), (n,))  # noqa: E731
-    normals, distances, inverse_radii, velocities, spins = [], [], [], [], []
+    zeros = lambda c: jnp.zeros((n, c), dtype)  # noqa: E731
+    blocks = []  # (normal, distance, inverse radius, v_wall, omega_wall) of consecutive columns, (N, c) each
+
+    def still_planes(planes):  # one (N, P) block for a run of still planes (a box): one fused computation
+        points = jnp.asarray(np.array([w.point for w in planes]), dtype)
+        units = jnp.asarray(np.array([w.normal for w in planes]), dtype)
+        # (x - p) . n: the difference first, exact near a plane far from the origin
+        distance = sum((x[:, k, None] - points[None, :, k]) * units[None, :, k] for k in range(3))
+        if x_lo is not None:
+            distance = distance + jax.lax.stop_gradient(x_lo) @ units.T
+        p = len(planes)
+        normal = Vec3(*(jnp.broadcast_to(units[None, :, k], (n, p)) for k in range(3)))
+        return normal, distance, zeros(p), Vec3(zeros(p), zeros(p), zeros(p)), Vec3(*(jnp.zeros((1, p), dtype),) * 3)
+
+    run = []
     for wall, a in zip(walls, args):
+        if isinstance(wall, Plane) and wall.motion is None:
+            run.append(wall)
+            continue
+        if run:
+            blocks.append(still_planes(run))
+            run = []
         r = x - jnp.asarray(wall.reference, dtype)  # the difference first: exact near a wall far from the origin
         if wall.motion is None:
             columns = wall.columns_gap(Vec3.of(r))
@@ -73,6 +94,7 @@ def surfaces(walls, x, x_lo=None, t=0.0, args=None):
             columns = wall.columns_gap(Vec3.of(local))
             normal_world = [Vec3.of(jnp.stack([full(c) for c in nk], axis=1) @ rot.T) for nk in columns[0]]
             frame = d, v, omega
+        normals, distances, inverse_radii, velocities, spins = [], [], [], [], []
         for normal, distance, inverse in zip(normal_world, *columns[1:]):
             if x_lo is not None:  # the low parts, to first order (the distance's gradient is the normal)
                 distance = distance + dot(Vec3.of(jax.lax.stop_gradient(x_lo)), normal)
@@ -86,15 +108,21 @@ def surfaces(walls, x, x_lo=None, t=0.0, args=None):
             normals.append(normal)
             distances.append(full(distance))
             inverse_radii.append(full(inverse))
-            velocities.append(v_wall)
+            velocities.append(Vec3(*(full(c) for c in v_wall)))
             spins.append(omega)
-    stack = lambda cs: jnp.stack(cs, axis=1)  # noqa: E731
-    normal = Vec3(*(stack([v[k] for v in normals]) for k in range(3)))
-    distance, inverse_radius = stack(distances), stack(inverse_radii)
+        stack = lambda cs: jnp.stack(cs, axis=1)  # noqa: E731
+        blocks.append((Vec3(*(stack([v[k] for v in normals]) for k in range(3))), stack(distances),
+                       stack(inverse_radii), Vec3(*(stack([v[k] for v in velocities]) for k in range(3))),
+                       Vec3(*(jnp.stack([s_[k] for s_ in spins])[None, :] for k in range(3)))))
+    if run:
+        blocks.append(still_planes(run))
+    join = lambda cs: cs[0] if len(cs) == 1 else jnp.concatenate(cs, axis=1)  # noqa: E731
+    normal = Vec3(*(join([b[0][k] for b in blocks]) for k in range(3)))
+    distance, inverse_radius = join([b[1] for b in blocks]), join([b[2] for b in blocks])
     if not moving:
         return normal, distance, inverse_radius, None, None
-    v_wall = Vec3(*(stack([full(v[k]) for v in velocities]) for k in range(3)))
-    omega_wall = Vec3(*(jnp.stack([s[k] for s in spins])[None, :] for k in range(3)))
+    v_wall = Vec3(*(join([b[3][k] for b in blocks]) for k in range(3)))
+    omega_wall = Vec3(*(join([b[4][k] for b in blocks]) for k in range(3)))
     return normal, distance, inverse_radius, v_wall, omega_wall
 
 

@@ -46,6 +46,8 @@ def unit3(value, name):
 def constant(a, like):
     """The static vector a (3,) as a Vec3 of scalars in the dtype of the traced `like` (a float64 numpy
     scalar would promote a float32 computation)."""
+    if isinstance(like, (np.ndarray, np.generic)):  # host-side checks stay numpy
+        return Vec3(*(like.dtype.type(c) for c in a))
     dtype = jnp.result_type(like)
     return Vec3(*(jnp.asarray(c, dtype) for c in a))
 

@@ -118,12 +118,14 @@ class Revolution(Wall):
 
     def gap(self, r: Vec3):
         """The nearest band's (normal, distance)."""
+        xp = np if isinstance(r.x, (np.ndarray, np.generic)) else jnp  # numpy for host-side checks
         normals, distances, _ = self.columns_gap(r)
-        k = jnp.argmin(jnp.stack(distances), axis=0)
-        pick = lambda cs: jnp.choose(k, cs)  # noqa: E731
+        k = xp.argmin(xp.stack([xp.broadcast_to(d, r.x.shape) for d in distances]), axis=0)
+        pick = lambda cs: xp.choose(k, [xp.broadcast_to(c, r.x.shape) for c in cs])  # noqa: E731
         return Vec3(*(pick([n[i] for n in normals]) for i in range(3))), pick(distances)
 
     def columns_gap(self, r: Vec3):
+        xp = np if isinstance(r.x, (np.ndarray, np.generic)) else jnp  # numpy for host-side checks
         e = constant(self.axis, r.x)
         z = dot(r, e)
         radial = r - e * z
@@ -134,7 +136,7 @@ class Revolution(Wall):
         normals, distances, inv_radii, ends = [], [], [], []
         for (za, ra), (zb, rb) in zip(a, b):
             dz, dr = zb - za, rb - ra
-            s = jnp.clip(((z - za) * dz + (rho - ra) * dr) / (dz * dz + dr * dr), 0.0, 1.0)
+            s = xp.clip(((z - za) * dz + (rho - ra) * dr) / (dz * dz + dr * dr), 0.0, 1.0)
             qz, qr = za + s * dz, ra + s * dr
             pz, pr = z - qz, rho - qr
             d = safe_sqrt(pz * pz + pr * pr)
@@ -144,7 +146,7 @@ class Revolution(Wall):
             distances.append(d)
             # the band's mean curvature where it is touched (1/r_w = n_rho / (2 rho_Q)); none at a vertex
             face = (s > 0) & (s < 1)
-            inv_radii.append(jnp.where(face & (qr > 0), nr / (2 * jnp.where(qr > 0, qr, 1.0)), 0.0))
+            inv_radii.append(xp.where(face & (qr > 0), nr / (2 * xp.where(qr > 0, qr, 1.0)), 0.0))
             ends.append((s <= 0, s >= 1, face))
         # ownership at each shared vertex k (end of segment k-1, start of segment k)
         for k in range(1, len(distances)):
@@ -152,8 +154,8 @@ class Revolution(Wall):
             face_prev, face_next = ends[k - 1][2], ends[k][2]
             drop_prev = at_end & face_next  # the next segment's face owns it
             drop_next = at_start & (face_prev | at_end)  # the previous segment's face, or the vertex once
-            distances[k - 1] = jnp.where(drop_prev, far, distances[k - 1])
-            distances[k] = jnp.where(drop_next, far, distances[k])
+            distances[k - 1] = xp.where(drop_prev, far, distances[k - 1])
+            distances[k] = xp.where(drop_next, far, distances[k])
         return normals, distances, inv_radii
 
     def surface_mesh(self, center, half):
