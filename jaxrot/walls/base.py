@@ -21,7 +21,7 @@ from typing import ClassVar, Optional
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrot.vector import Vec3
+from jaxrot.vector import Vec3, dot, safe_sqrt
 
 
 def vector3(value, name):
@@ -50,6 +50,22 @@ def constant(a, like):
         return Vec3(*(like.dtype.type(c) for c in a))
     dtype = jnp.result_type(like)
     return Vec3(*(jnp.asarray(c, dtype) for c in a))
+
+
+def side(value, name):
+    """`inside` of a closed surface: a bool, or a ValueError naming `name`."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} inside = {value!r} must be True (spheres inside) or False (outside).")
+    return bool(value)
+
+
+def radial_gap(radial: Vec3, radius, inside):
+    """(normal, distance) of a centre at `radial` from the axis or centre of a round surface of `radius`:
+    the normal points to the centre's side (inwards for spheres inside); on the axis (radial = 0) the
+    direction is undefined and the normal is 0 (no contact there unless the surface is smaller than R)."""
+    rho = safe_sqrt(dot(radial, radial))
+    outward = radial * (1.0 / (rho + (rho == 0)))
+    return (-outward, radius - rho) if inside else (outward, rho - radius)
 
 
 def positive(value, name):

@@ -4,8 +4,8 @@ import dataclasses
 
 import numpy as np
 
-from jaxrot.vector import Vec3, dot, safe_sqrt
-from jaxrot.walls.base import Wall, constant, positive, ring_mesh, unit3, vector3
+from jaxrot.vector import Vec3, dot
+from jaxrot.walls.base import Wall, constant, positive, radial_gap, ring_mesh, side, unit3, vector3
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -37,9 +37,7 @@ class Cylinder(Wall):
         object.__setattr__(self, "point", vector3(self.point, "Cylinder point"))
         object.__setattr__(self, "axis", unit3(self.axis, "Cylinder axis"))
         object.__setattr__(self, "radius", positive(self.radius, "Cylinder radius"))
-        if not isinstance(self.inside, (bool, np.bool_)):
-            raise ValueError(f"Cylinder inside = {self.inside!r} must be True (spheres inside) or False (outside).")
-        object.__setattr__(self, "inside", bool(self.inside))
+        object.__setattr__(self, "inside", side(self.inside, "Cylinder"))
         self._check_common()
 
     @property
@@ -52,13 +50,7 @@ class Cylinder(Wall):
 
     def gap(self, r: Vec3):
         e = constant(self.axis, r.x)
-        radial = r - e * dot(r, e)
-        rho = safe_sqrt(dot(radial, radial))
-        # on the axis the direction is undefined; the normal is then 0 (no contact there unless r_c < R)
-        outward = radial * (1.0 / (rho + (rho == 0)))
-        if self.inside:
-            return -outward, self.radius - rho
-        return outward, rho - self.radius
+        return radial_gap(r - e * dot(r, e), self.radius, self.inside)
 
     def surface_mesh(self, center, half):
         mid = (center - self.point) @ self.axis

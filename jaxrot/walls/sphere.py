@@ -4,8 +4,8 @@ import dataclasses
 
 import numpy as np
 
-from jaxrot.vector import Vec3, dot, safe_sqrt
-from jaxrot.walls.base import Wall, positive, ring_mesh, vector3
+from jaxrot.vector import Vec3
+from jaxrot.walls.base import Wall, positive, radial_gap, ring_mesh, side, vector3
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -30,9 +30,7 @@ class SphereWall(Wall):
     def __post_init__(self):
         object.__setattr__(self, "center", vector3(self.center, "SphereWall center"))
         object.__setattr__(self, "radius", positive(self.radius, "SphereWall radius"))
-        if not isinstance(self.inside, (bool, np.bool_)):
-            raise ValueError(f"SphereWall inside = {self.inside!r} must be True (spheres inside) or False (outside).")
-        object.__setattr__(self, "inside", bool(self.inside))
+        object.__setattr__(self, "inside", side(self.inside, "SphereWall"))
         self._check_common()
 
     @property
@@ -44,11 +42,7 @@ class SphereWall(Wall):
         return -self.radius if self.inside else self.radius
 
     def gap(self, r: Vec3):
-        rho = safe_sqrt(dot(r, r))
-        outward = r * (1.0 / (rho + (rho == 0)))
-        if self.inside:
-            return -outward, self.radius - rho
-        return outward, rho - self.radius
+        return radial_gap(r, self.radius, self.inside)
 
     def surface_mesh(self, center, half):
         polar = np.linspace(0, np.pi, 25)
