@@ -8,13 +8,13 @@ from jaxrot.errors import SimulationError
 from jaxrot.laws import SpringDashpotHaffWerner
 from jaxrot.observables import angular_momentum, contacts_per_sphere, energy, momentum
 from jaxrot.scene import Scene, box_walls
-from jaxrot.walls import Cylinder, Plane, SphereWall
+from jaxrot.walls import Cylinder, Plane, SphereWall, TriangleMesh
 from jaxrot.simulate import Trajectory, make_step, rollout, run
 from jaxrot.laws import ContactParams, contact_duration, effective_mass, params_from_restitution
 from jaxrot.state import State
 
 __all__ = [
-    "ContactParams", "Cylinder", "Plane", "SphereWall", "Scene", "SimulationError", "SpringDashpotHaffWerner", "State", "Trajectory",
+    "ContactParams", "Cylinder", "Plane", "SphereWall", "Scene", "TriangleMesh", "SimulationError", "SpringDashpotHaffWerner", "State", "Trajectory",
     "angular_momentum", "box_walls", "contact_duration", "contacts_per_sphere", "effective_mass", "energy",
     "ensemble", "laws", "make_step", "materials", "momentum", "params_from_restitution", "quaternion", "rollout", "run", "stability",
     "walls",

@@ -48,6 +48,10 @@ A complete file (every table but [spheres], [contact] and [time] is optional)::
     # axis = [0.0, 0.0, 1.0]
     # profile = [[0.0, 0.5], [2.0, 2.5], [8.0, 2.5]]   # [z, rho]: an outlet of radius 0.5, a cone, a side
 
+    # [[meshes]]                    # a triangle mesh (jaxrot.walls.TriangleMesh): any shape from a CAD file
+    # file = "hopper.stl"           # STL, OBJ, PLY, VTK (meshio), relative to this file
+    # motion = { kind = "rigid", velocity = [0.0, 0.0, 0.1] }
+
     [contact]                       # law = "lecture" (default; jaxrot.laws.REGISTRY) and its parameters,
                                     # or lammps = "<LAMMPS text>" alone (jaxrot.laws.from_lammps):
                                     # restitution + contact_time (lightest pair) ...
@@ -228,6 +232,21 @@ class SphereWallSpec(_Strict):
                                          motion=self.motion and self.motion.build())
 
 
+class MeshSpec(_Strict):
+    file: str = Field(description="a triangle mesh file (STL, OBJ, PLY, VTK, ...), relative to the scene file")
+    reach: Optional[float] = Field(None, gt=0, description="the largest sphere radius its candidate grid serves "
+                                                          "(default: the largest radius)")
+    motion: Optional[Motion] = Field(None, description='a motion: { kind = "rigid", ... } or { kind = "wiggle", ... }')
+
+    def build(self, base_dir=".", reach=None):
+        path = pathlib.Path(base_dir) / self.file
+        if not path.is_file():
+            raise ValueError(f"'meshes.file' = {self.file!r}: no such file ({path}); give the mesh's path "
+                             "relative to the scene file")
+        return _walls_module().TriangleMesh.load(path, reach=self.reach or reach,
+                                                 motion=self.motion and self.motion.build())
+
+
 _CONSTRAINTS = {">= 0": dict(ge=0), "> 0": dict(gt=0), "in (0, 1]": dict(gt=0, le=1), "any": {}}
 
 
@@ -303,6 +322,7 @@ class SceneConfig(_Strict):
     cylinders: list[CylinderSpec] = []
     sphere_walls: list[SphereWallSpec] = []
     revolutions: list[RevolutionSpec] = []
+    meshes: list[MeshSpec] = []
     contact: contact_model("lecture") = Field(
         description="a [contact] table: law (default lecture) and its parameters, for the lecture's law restitution "
         "and contact_time, or k_n"
@@ -683,9 +703,11 @@ def _build(config, base_dir):
         x, radius, v = _read_sphere_file(sp.file, base_dir)
         if not np.all(radius > 0):
             raise ValueError(f"'spheres.file' = {sp.file!r}: every radius must be > 0")
+        walls += [m.build(base_dir, float(radius.max())) for m in config.meshes]
     else:
         lo, hi = (sp.radius, sp.radius) if isinstance(sp.radius, (int, float)) else sp.radius
         radius = rng.uniform(lo, hi, sp.count)
+        walls += [m.build(base_dir, float(radius.max())) for m in config.meshes]
         x = _lattice(config, radius, rng, walls)
         v = np.zeros_like(x)
     if sp.speed > 0:

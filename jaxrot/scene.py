@@ -6,16 +6,18 @@ gravity, dt, and which physics is switched on. It is validated once, on the
 host, with messages that say what to change; nothing in it is traced.
 """
 
+import dataclasses
 import math
 import warnings
 from typing import Optional, Sequence
 
 import jax.numpy as jnp
 import numpy as np
+
 from jaxrot import compiled, contacts, laws
 from jaxrot.laws.base import is_concrete
 from jaxrot.state import State
-from jaxrot.walls import Plane, Wall
+from jaxrot.walls import Plane, TriangleMesh, Wall
 from jaxrot.walls.base import vector3
 
 # dt may be at most this fraction of the shortest contact duration (refused by check_params);
@@ -102,7 +104,8 @@ class Scene:
       box: three edge lengths of a periodic box with its corner at the origin,
         or None for free space. Positions are wrapped into [0, box).
       walls: sequence of walls (`jaxrot.walls`: `Plane`, `Cylinder`,
-        `SphereWall`, `Revolution`, each still or moving with a `motion`).
+        `SphereWall`, `Revolution`, `TriangleMesh`, each still or moving
+        with a `motion`).
       gravity: (3,) acceleration, or None.
       dt: time step (required).
       inertia: (N,) moments of inertia; default 2/5 m R^2 (solid spheres).
@@ -221,11 +224,20 @@ class Scene:
             box.setflags(write=False)
         self.box = box
 
-        walls = tuple(walls)
+        walls = list(walls)
         for k, w in enumerate(walls):
             if not isinstance(w, Wall):
-                raise ValueError(f"walls[{k}] is a {type(w).__name__}; give jaxrot.Plane, Cylinder, SphereWall or "
-                                 "Revolution objects (jaxrot.walls).")
+                raise ValueError(f"walls[{k}] is a {type(w).__name__}; give jaxrot.Plane, Cylinder, SphereWall, "
+                                 "Revolution or TriangleMesh objects (jaxrot.walls).")
+            if isinstance(w, TriangleMesh):  # its candidate grid serves the largest sphere
+                largest = float(self.radius.max())
+                if w.reach is None:
+                    walls[k] = dataclasses.replace(w, reach=largest)
+                elif w.reach < largest:
+                    raise ValueError(f"walls[{k}] (a TriangleMesh) has reach = {w.reach:g}, less than the largest "
+                                     f"sphere radius {largest:g}: it would miss triangles a sphere touches; give "
+                                     f"reach >= {largest:g}, or None (the largest radius).")
+        walls = tuple(walls)
         _check_distinct(walls)
         for k, w in enumerate(walls):
             if getattr(w, "inside", False) and w.radius <= self.radius.max():

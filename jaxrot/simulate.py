@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrot import batching, cache, errors
+from jaxrot import batching, cache, errors, walls
 from jaxrot import neighbors as nlist
 from jaxrot.errors import SimulationError
 from jaxrot.forces import total_forces
@@ -82,13 +82,16 @@ def finish_step(scene, old: State, half: State, neighbors, params) -> State:
     inertia = jnp.asarray(scene.inertia, dtype)
     x, v, omega = half.x, half.v, half.omega
     history = _remap_history(scene, old.history, old.neighbors.idx, neighbors.idx)
+    step = old.step + 1
+    if any(w.moving_columns for w in scene.walls):  # a mesh's columns follow the spheres: so does their history
+        history = history[0], walls.remap_history(scene.walls, history[1], old.x, x, old.step.astype(dtype) * dt,
+                                                  step.astype(dtype) * dt, old.walls)
 
     # The dashpot and the friction see the half-step velocities (as LAMMPS'
     # velocity Verlet does), or an explicit estimate of the full-step ones.
     v_seen, omega_seen = v, omega
     if scene.damping_velocity == "predicted":
         v_seen, omega_seen = half_kick(v, omega, old.force, old.torque, mass, inertia, dt)
-    step = old.step + 1
     force, torque, history, overlap_flags = total_forces(
         scene, x, v_seen, omega_seen, neighbors, history, params, half.x_lo,
         t=step.astype(dtype) * dt, wall_args=old.walls,

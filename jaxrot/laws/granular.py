@@ -51,6 +51,7 @@ import math
 from typing import Any
 
 import jax.numpy as jnp
+import numpy as np
 
 from jaxrot.laws.base import ContactLaw, effective_mass, is_concrete, param, param_names, params_dataclass
 from jaxrot.vector import Vec3, cross, dot, safe_norm, safe_sqrt
@@ -213,14 +214,14 @@ class Granular(ContactLaw):
         if unused:
             raise ValueError(f"GranularParams sets {unused}, which the law {self!r} does not use; "
                              "leave them 0 or choose the sub-model that uses them.")
-        if self.material and is_concrete(params.nu) and not (float(jnp.max(params.nu)) < 0.5):
+        if self.material and is_concrete(params.nu) and not (float(np.max(params.nu)) < 0.5):
             raise ValueError(f"GranularParams.nu = {params.nu}: Poisson's ratio must be below 0.5.")
-        if self.damping == "tsuji" and is_concrete(params.damp) and not (0 < float(jnp.min(params.damp)) <= 1):
+        if self.damping == "tsuji" and is_concrete(params.damp) and not (0 < float(np.min(params.damp)) <= 1):
             raise ValueError(f"GranularParams.damp = {params.damp}: with tsuji damping it is the coefficient of "
                              "restitution, in (0, 1].")
         needed = ("E",) if self.material else ("kn",)
         for name in needed:
-            if is_concrete(getattr(params, name)) and not float(jnp.min(getattr(params, name))) > 0:
+            if is_concrete(getattr(params, name)) and not float(np.min(getattr(params, name))) > 0:
                 raise ValueError(f"GranularParams.{name} = {getattr(params, name)} must be > 0 for normal "
                                  f"{self.normal!r}.")
 
@@ -408,7 +409,8 @@ class Granular(ContactLaw):
 
 
 def _nonzero(value):
-    return is_concrete(value) and bool(jnp.any(jnp.asarray(value) != 0))
+    # numpy: under an outer jit even a concrete (closed-over) value's jnp comparison is traced
+    return is_concrete(value) and bool(np.any(np.asarray(value) != 0))
 
 
 def from_lammps(text):

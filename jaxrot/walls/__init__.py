@@ -13,16 +13,17 @@ import numpy as np
 from jaxrot.vector import Vec3, cross, dot
 from jaxrot.walls.base import Wall
 from jaxrot.walls.cylinder import Cylinder
+from jaxrot.walls.mesh import TriangleMesh
 from jaxrot.walls.motion import Motion, Prescribed, Rigid, Wiggle
 from jaxrot.walls.plane import Plane
 from jaxrot.walls.revolution import Revolution
 from jaxrot.walls.sphere import SphereWall
 
-REGISTRY = {cls.kind: cls for cls in (Plane, Cylinder, SphereWall, Revolution)}
+REGISTRY = {cls.kind: cls for cls in (Plane, Cylinder, SphereWall, Revolution, TriangleMesh)}
 
-__all__ = ["REGISTRY", "Cylinder", "Motion", "Plane", "Prescribed", "Revolution", "Rigid", "SphereWall", "Wall",
-           "Wiggle",
-           "initial_args", "surfaces"]
+__all__ = ["REGISTRY", "Cylinder", "Motion", "Plane", "Prescribed", "Revolution", "Rigid", "SphereWall",
+           "TriangleMesh", "Wall", "Wiggle",
+           "carry_history", "initial_args", "remap_history", "surfaces"]
 
 
 def initial_args(walls, dtype):
@@ -49,13 +50,7 @@ def surfaces(walls, x, x_lo=None, t=0.0, args=None):
     if not walls:
         empty = jnp.zeros((n, 0), dtype)
         return Vec3(empty, empty, empty), empty, empty, None, None
-    if not args:  # None, or a State built without walls: the motions' own parameters
-        args = initial_args(walls, dtype)
-    if len(args) != len(walls) or any((a is None) != (w.motion is None) for w, a in zip(walls, args)):
-        raise ValueError(f"State.walls has {len(args)} entries for {len(walls)} walls; give one per wall: None for a "
-                         "still wall, its motion's parameters (a dict) for a moving one (as Scene.init sets them).")
-    # in the positions' dtype (a replaced entry may be float64 in a float32 run)
-    args = [None if a is None else {k: jnp.asarray(v, dtype) for k, v in a.items()} for a in args]
+    args = _checked_args(walls, args, dtype)
     moving = any(w.motion is not None for w in walls)
     t = jnp.asarray(t, dtype)
     full = lambda c: jnp.broadcast_to(jnp.asarray(c, dtype), (n,))  # noqa: E731
@@ -81,19 +76,14 @@ def surfaces(walls, x, x_lo=None, t=0.0, args=None):
         if run:
             blocks.append(still_planes(run))
             run = []
-        r = x - jnp.asarray(wall.reference, dtype)  # the difference first: exact near a wall far from the origin
-        if wall.motion is None:
-            columns = wall.columns_gap(Vec3.of(r))
+        local, frame = _still_frame(wall, x, t, a)
+        columns = wall.columns_gap(local)
+        if frame is None:
             normal_world = [Vec3(*(full(c) for c in nk)) for nk in columns[0]]
-            frame = None
         else:
-            d, rot, v, omega = wall.motion.frame(t, a)
-            # into the still frame: p - ref = R^T (r - d) + (I - R^T)(c - ref), r = x - ref (rows: v R^T = v @ R)
-            local = (r - d) @ rot + jnp.asarray(wall.motion.center - wall.reference, dtype) @ (
-                jnp.eye(3, dtype=dtype) - rot)
-            columns = wall.columns_gap(Vec3.of(local))
+            rot = frame[1]
             normal_world = [Vec3.of(jnp.stack([full(c) for c in nk], axis=1) @ rot.T) for nk in columns[0]]
-            frame = d, v, omega
+            frame = frame[0], frame[2], frame[3]
         normals, distances, inverse_radii, velocities, spins = [], [], [], [], []
         for normal, distance, inverse in zip(normal_world, *columns[1:]):
             if x_lo is not None:  # the low parts, to first order (the distance's gradient is the normal)
@@ -126,6 +116,67 @@ def surfaces(walls, x, x_lo=None, t=0.0, args=None):
     return normal, distance, inverse_radius, v_wall, omega_wall
 
 
+def _checked_args(walls, args, dtype):
+    """`State.walls` checked against the walls and cast to the positions' dtype (a replaced entry may be
+    float64 in a float32 run); None: the motions' own parameters."""
+    if not args:  # None, or a State built without walls
+        args = initial_args(walls, dtype)
+    if len(args) != len(walls) or any((a is None) != (w.motion is None) for w, a in zip(walls, args)):
+        raise ValueError(f"State.walls has {len(args)} entries for {len(walls)} walls; give one per wall: None for a "
+                         "still wall, its motion's parameters (a dict) for a moving one (as Scene.init sets them).")
+    return [None if a is None else {k: jnp.asarray(v, dtype) for k, v in a.items()} for a in args]
+
+
+def _still_frame(wall, x, t, a):
+    """(r, frame): centres x (N, 3) in the wall's still frame relative to its reference point (a Vec3), and
+    None for a still wall or its pose (d, R, v, Omega) at t."""
+    dtype = x.dtype
+    r = x - jnp.asarray(wall.reference, dtype)  # the difference first: exact near a wall far from the origin
+    if wall.motion is None:
+        return Vec3.of(r), None
+    d, rot, v, omega = wall.motion.frame(jnp.asarray(t, dtype), a)
+    # into the still frame: p - ref = R^T (r - d) + (I - R^T)(c - ref), r = x - ref (rows: v R^T = v @ R)
+    local = (r - d) @ rot + jnp.asarray(wall.motion.center - wall.reference, dtype) @ (jnp.eye(3, dtype=dtype) - rot)
+    return Vec3.of(local), (d, rot, v, omega)
+
+
+def remap_history(walls, history, x_old, x_new, t_old, t_new, args=None):
+    """The law's wall history, laid out for the columns at positions `x_old` (time `t_old`), moved to those
+    at `x_new`: for walls whose columns change with position (`Wall.moving_columns`, a mesh's candidate
+    triangles), a column takes the history held by the old column of the same key (`Wall.column_keys`:
+    a mesh's flat facet); other walls' columns stay. A traced function; free when no wall needs it.
+
+    Args:
+      history: the law's wall history, leaves (N, W, ...); x_old, x_new: (N, 3); args: `State.walls`.
+    """
+    leaves = jax.tree_util.tree_leaves(history)
+    if not leaves or not any(w.moving_columns for w in walls):
+        return history
+    args = _checked_args(walls, args, x_new.dtype)
+    held = jnp.zeros(leaves[0].shape[:2], bool)  # (N, W): some history there
+    for leaf in leaves:
+        held = held | jnp.any(leaf.reshape(leaf.shape[:2] + (-1,)) != 0, axis=-1)
+    first, moves = 0, []
+    for wall, a in zip(walls, args):
+        if wall.moving_columns:
+            old = wall.column_keys(_still_frame(wall, x_old, t_old, a)[0])
+            new = wall.column_keys(_still_frame(wall, x_new, t_new, a)[0])
+            same = (new[:, :, None] == old[:, None, :]) & (new[:, :, None] >= 0) \
+                & held[:, None, first:first + wall.columns]
+            moves.append((first, wall.columns, jnp.any(same, axis=-1), jnp.argmax(same, axis=-1)))
+        first += wall.columns
+
+    def move(leaf):
+        for start, width, found, source in moves:
+            block = leaf[:, start:start + width]
+            extra = (1,) * (leaf.ndim - 2)
+            moved = jnp.take_along_axis(block, source.reshape(source.shape + extra), axis=1)
+            leaf = leaf.at[:, start:start + width].set(jnp.where(found.reshape(found.shape + extra), moved, 0))
+        return leaf
+
+    return jax.tree_util.tree_map(move, history)
+
+
 def carry_history(walls, history, mask):
     """A contact moving from one column of a wall to its neighbour (across a join of a `Revolution`'s
     bands) keeps the law's history (a tangential spring): a column that starts touching with an empty
@@ -137,12 +188,13 @@ def carry_history(walls, history, mask):
     A column's history is zero exactly when it was not in contact at the last step (the law's `forget`).
     """
     leaves = jax.tree_util.tree_leaves(history)
-    if not leaves or all(w.columns == 1 for w in walls):
+    if not leaves or not any(w.adjacent_columns and w.columns > 1 for w in walls):
         return history
     first = 0
     pairs = []
     for w in walls:
-        pairs += [(first + k, first + k + 1) for k in range(w.columns - 1)]
+        if w.adjacent_columns:
+            pairs += [(first + k, first + k + 1) for k in range(w.columns - 1)]
         first += w.columns
     held = jnp.zeros(mask.shape, bool)  # (N, W): some history there
     for leaf in leaves:

@@ -128,6 +128,12 @@ class Wall(abc.ABC):
 
     # contact columns per sphere: one for a primitive that touches a sphere at one point at most
     columns: ClassVar[int] = 1
+    # consecutive columns are neighbouring pieces of one surface (a `Revolution`'s bands): a contact moving
+    # from one to the next keeps the law's history (`jaxrot.walls.carry_history`)
+    adjacent_columns: ClassVar[bool] = False
+    # a column's piece of surface depends on where the sphere is (a mesh's candidate triangles): the history
+    # follows the column's key (`column_keys`, `jaxrot.walls.remap_history`)
+    moving_columns: ClassVar[bool] = False
 
     def columns_gap(self, r: Vec3):
         """([normal], [distance], [1 / r_w]) per contact column (one here): `gap`, and the inverse of the

@@ -107,6 +107,8 @@ class Revolution(Wall):
     def columns(self):
         return len(self.profile) - 1
 
+    adjacent_columns = True
+
     @property
     def reference(self):
         return self.point
