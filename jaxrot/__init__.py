@@ -14,7 +14,8 @@ from jaxrot.laws import ContactParams, contact_duration, effective_mass, params_
 from jaxrot.state import State
 
 __all__ = [
-    "ContactParams", "Cylinder", "Plane", "SphereWall", "Scene", "TriangleMesh", "SimulationError", "SpringDashpotHaffWerner", "State", "Trajectory",
+    "ContactParams", "Cylinder", "Plane", "SphereWall", "Scene", "TriangleMesh", "SimulationError",
+    "SpringDashpotHaffWerner", "State", "Trajectory",
     "angular_momentum", "box_walls", "contact_duration", "contacts_per_sphere", "effective_mass", "energy",
     "ensemble", "laws", "make_step", "materials", "momentum", "params_from_restitution", "quaternion", "rollout", "run", "stability",
     "walls",

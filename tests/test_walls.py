@@ -206,7 +206,7 @@ def test_moving_walls_in_checkpoints_ensembles_and_scene_checks(tmp_path):
         Wiggle((0, 0, 1), 0.0)
     with pytest.raises(ValueError, match=r"d \(3,\), q \(4,\)"):
         Prescribed(lambda t, a: (jnp.zeros(2), jnp.zeros(4)))
-    with pytest.raises(ValueError, match="give jaxrot.Plane, Cylinder, SphereWall or Revolution"):
+    with pytest.raises(ValueError, match="give jaxrot.Plane, Cylinder, SphereWall, Revolution or TriangleMesh"):
         jaxrot.Scene(np.ones(1), np.ones(1), walls=[(0, 0, 1)], dt=1e-3)
     with pytest.raises(ValueError, match=r"walls\[0\] and walls\[1\] are the same wall"):
         jaxrot.Scene(np.ones(1), np.ones(1), walls=[Cylinder((0, 0, 0), (0, 0, 1), 3.0)] * 2, dt=1e-3)

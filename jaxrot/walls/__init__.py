@@ -53,7 +53,6 @@ def surfaces(walls, x, x_lo=None, t=0.0, args=None):
     args = _checked_args(walls, args, dtype)
     moving = any(w.motion is not None for w in walls)
     t = jnp.asarray(t, dtype)
-    full = lambda c: jnp.broadcast_to(jnp.asarray(c, dtype), (n,))  # noqa: E731
     zeros = lambda c: jnp.zeros((n, c), dtype)  # noqa: E731
     blocks = []  # (normal, distance, inverse radius, v_wall, omega_wall) of consecutive columns, (N, c) each
 
@@ -77,33 +76,23 @@ def surfaces(walls, x, x_lo=None, t=0.0, args=None):
             blocks.append(still_planes(run))
             run = []
         local, frame = _still_frame(wall, x, t, a)
-        columns = wall.columns_gap(local)
+        normal, distance, inverse = wall.columns_block(local)  # Vec3 of (N, c), (N, c), (N, c)
+        c = distance.shape[1]
+        if frame is not None:  # the normal back into the scene frame
+            d, rot, v, omega = frame
+            normal = Vec3(*jnp.moveaxis(jnp.stack(normal, axis=-1) @ rot.T, -1, 0))
+        if x_lo is not None:  # the low parts, to first order (the distance's gradient is the normal)
+            distance = distance + dot(Vec3.of(jax.lax.stop_gradient(x_lo)).map(lambda a: a[:, None]), normal)
         if frame is None:
-            normal_world = [Vec3(*(full(c) for c in nk)) for nk in columns[0]]
+            v_wall, spin = Vec3(zeros(c), zeros(c), zeros(c)), Vec3(*(jnp.zeros((1, c), dtype),) * 3)
         else:
-            rot = frame[1]
-            normal_world = [Vec3.of(jnp.stack([full(c) for c in nk], axis=1) @ rot.T) for nk in columns[0]]
-            frame = frame[0], frame[2], frame[3]
-        normals, distances, inverse_radii, velocities, spins = [], [], [], [], []
-        for normal, distance, inverse in zip(normal_world, *columns[1:]):
-            if x_lo is not None:  # the low parts, to first order (the distance's gradient is the normal)
-                distance = distance + dot(Vec3.of(jax.lax.stop_gradient(x_lo)), normal)
-            if frame is None:
-                v_wall, omega = Vec3(*(jnp.zeros((n,), dtype),) * 3), jnp.zeros((3,), dtype)
-            else:
-                d, v, omega = frame
-                contact = x - distance[:, None] * jnp.stack(normal, axis=1)  # the wall's surface point
-                arm = contact - jnp.asarray(wall.motion.center, dtype) - d
-                v_wall = Vec3.of(v) + cross(Vec3.of(omega), Vec3.of(arm))
-            normals.append(normal)
-            distances.append(full(distance))
-            inverse_radii.append(full(inverse))
-            velocities.append(Vec3(*(full(c) for c in v_wall)))
-            spins.append(omega)
-        stack = lambda cs: jnp.stack(cs, axis=1)  # noqa: E731
-        blocks.append((Vec3(*(stack([v[k] for v in normals]) for k in range(3))), stack(distances),
-                       stack(inverse_radii), Vec3(*(stack([v[k] for v in velocities]) for k in range(3))),
-                       Vec3(*(jnp.stack([s_[k] for s_ in spins])[None, :] for k in range(3)))))
+            # the wall's velocity at its surface point x - distance n
+            centre = jnp.asarray(wall.motion.center, dtype)
+            arm = Vec3(*(x[:, k, None] - distance * normal[k] - centre[k] - d[k] for k in range(3)))
+            v_wall = Vec3.of(v) + cross(Vec3.of(omega), arm)
+            v_wall = Vec3(*(jnp.broadcast_to(vk, (n, c)) for vk in v_wall))
+            spin = Vec3(*(jnp.broadcast_to(omega[k], (1, c)) for k in range(3)))
+        blocks.append((normal, distance, inverse, v_wall, spin))
     if run:
         blocks.append(still_planes(run))
     join = lambda cs: cs[0] if len(cs) == 1 else jnp.concatenate(cs, axis=1)  # noqa: E731

@@ -143,6 +143,14 @@ class Wall(abc.ABC):
         r_w = self.curvature_radius
         return [normal], [distance], [0.0 if r_w is None else 1.0 / r_w]
 
+    def columns_block(self, r: Vec3):
+        """`columns_gap` as arrays: (normal Vec3 of (N, c), distance (N, c), 1 / r_w (N, c)) of traced r."""
+        normals, distances, inverses = self.columns_gap(r)
+        dtype = jnp.result_type(r.x)
+        full = lambda c: jnp.broadcast_to(jnp.asarray(c, dtype), jnp.shape(r.x))  # noqa: E731
+        stack = lambda cs: jnp.stack([full(c) for c in cs], axis=1)  # noqa: E731
+        return Vec3(*(stack([nk[i] for nk in normals]) for i in range(3))), stack(distances), stack(inverses)
+
     @property
     def curvature_radius(self) -> Optional[float]:
         """The wall's radius for the effective radius R_i r_w / (R_i + r_w) of a

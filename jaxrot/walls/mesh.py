@@ -161,11 +161,14 @@ class TriangleMesh(Wall):
 
     def columns_gap(self, r: Vec3):
         normal, distance, _ = self._contacts(r)
-        if _xp(r.x) is jnp:
-            normal, distance = _stored((normal, distance))
         k = distance.shape[-1]
         inverse = [0.0] * k  # flat triangles: R_eff = R_i (an edge or a vertex too)
         return [Vec3(*(a[:, j] for a in normal)) for j in range(k)], [distance[:, j] for j in range(k)], inverse
+
+    def columns_block(self, r: Vec3):
+        normal, distance, _ = self._contacts(r)
+        normal, distance = _stored((normal, distance))
+        return normal, distance, jnp.zeros_like(distance)  # flat triangles: R_eff = R_i (an edge, a vertex too)
 
     def column_keys(self, r: Vec3):
         """(N, columns) int32: the flat facet of each column's triangle (-1 for an empty column), the key a
