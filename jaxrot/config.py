@@ -153,9 +153,10 @@ class RigidSpec(_Strict):
     angular_velocity: Vec3 = Field([0.0, 0.0, 0.0], description="angular velocity [x, y, z], radians / time")
     center: Optional[Vec3] = Field(None, description="the point [x, y, z] the rotation turns about (default: the "
                                    "wall's own point: a cylinder's axis point, a sphere's centre)")
+    start: float = Field(0.0, ge=0, description="the time >= 0 the motion begins (still before it)")
 
     def build(self):
-        return _walls_module().Rigid(self.velocity, self.angular_velocity, self.center)
+        return _walls_module().Rigid(self.velocity, self.angular_velocity, self.center, self.start)
 
 
 class WiggleSpec(_Strict):

@@ -197,7 +197,7 @@ def test_gradients_of_mesh_touches_equal_finite_differences():
     """Over a roof's convex ridge (two sheets meeting at 160 degrees) and around its open corner, where a
     sphere's nearest point is a face, the ridge's edge or a corner vertex: the gradient of its touches'
     distance by AD is the unit normal, and equals a central finite difference (converged: h = 1e-6, away from
-    the features' borders); a centre exactly above the ridge gets finite gradients."""
+    the features' borders); a centre exactly above the ridge gets finite gradients; vmap equals the loop."""
     t = math.tan(math.radians(10))
     v = np.array([[-2, -2, 0], [2, -2, 0], [2, 0, 2 * t], [-2, 0, 2 * t], [2, 2, 0], [-2, 2, 0]], float)
     roof = TriangleMesh(v, np.array([[0, 1, 2], [0, 2, 3], [3, 2, 4], [3, 4, 5]]), reach=0.5)
@@ -222,6 +222,8 @@ def test_gradients_of_mesh_touches_equal_finite_differences():
         np.testing.assert_allclose(ad[:, k], fd, atol=1e-8)  # measured below 1e-9
     ridge = jnp.asarray([[0.0, 0.0, 2 * t + 0.3]])
     assert np.all(np.isfinite(np.asarray(jax.grad(lambda y: touches(y).sum())(ridge))))
+    batch = jnp.stack([x, x + 0.01])  # vmap = loop
+    np.testing.assert_array_equal(np.asarray(jax.vmap(touches)(batch)), np.stack([touches(b) for b in batch]))
 
 
 def test_meshes_from_files_in_scene_files_and_refusals(tmp_path):

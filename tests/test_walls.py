@@ -4,6 +4,7 @@ LAMMPS agreement (zcylinder, wiggle, shear, a rotating cylinder region) is
 benchmarks/peer/compare_walls.py -> benchmarks/results/lammps_walls.md.
 """
 
+import dataclasses
 import math
 
 import jax
@@ -14,7 +15,7 @@ import pytest
 import jaxrot
 from helpers import crossing_time
 from jaxrot import io, quaternion, walls
-from jaxrot.walls import Cylinder, Plane, Prescribed, Revolution, Rigid, SphereWall, Wiggle
+from jaxrot.walls import Cylinder, Plane, Prescribed, Revolution, Rigid, SphereWall, TriangleMesh, Wiggle
 
 LECTURE = jaxrot.ContactParams(k_n=1e5, gamma_n=20.0, gamma_t=50.0, mu=0.3)
 
@@ -73,6 +74,21 @@ def test_each_primitive_s_distance_normal_and_moved_pose():
         fd = (carried(t + h) - carried(t - h)) / (2 * h)
         near = d_m < 100  # (a Revolution's column dropped by its ownership rule is far away)
         assert np.max(np.abs(np.stack([np.asarray(q)[:, 0] for q in v_m], 1) - fd)[near]) < 1e-8 and near.sum() > 10
+    # a mesh's columns are its candidates, in another order once moved: the touches compared as sets
+    box = TriangleMesh.box(a - 1, a + [1.0, 1.5, 2.0], reach=8.0)
+    moved = TriangleMesh(np.array([posed(p) for p in box.vertices]), box.faces, reach=8.0)
+    d_m = np.sort(np.asarray(walls.surfaces((dataclasses.replace(box, motion=Rigid(V, W, c)),), jnp.asarray(x),
+                                            t=t)[1]), axis=1)
+    d_s = np.sort(np.asarray(walls.surfaces((moved,), jnp.asarray(x))[1]), axis=1)
+    assert np.max(np.abs(np.where(d_s < 100, d_m - d_s, 0))) < 1e-13 and np.all((d_m < 100) == (d_s < 100))
+    # a motion that starts late: still until then, then carried by V (t - start)
+    late = Rigid(V, W, c, start=0.5)
+    for when, tau in ((0.3, 0.0), (0.8, 0.3)):
+        d, rot, v, omega = (np.asarray(q) for q in late.frame(jnp.asarray(when), late.args))
+        assert np.allclose(d, V * tau, atol=1e-15) and np.allclose(rot, _rotation_matrix(W * tau), atol=1e-15)
+        assert np.allclose(v, V * (tau > 0), atol=1e-15) and np.allclose(omega, W * (tau > 0), atol=1e-14)
+    with pytest.raises(ValueError, match="Rigid start"):
+        Rigid(V, start=-1.0)
 
 
 def _one_sphere(walls_, gravity, params=LECTURE, dt=2e-5, law=None, **kw):

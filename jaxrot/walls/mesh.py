@@ -59,9 +59,11 @@ class TriangleMesh(Wall):
       reach: the largest sphere radius the candidate grid serves: every
         triangle within `reach` of a sphere's centre is among its candidates.
         None: the scene's largest radius (`Scene` fills it in).
-      cell: the grid's cell size (default `reach`, larger for big meshes:
-        at most 2e6 cells). Columns (candidates per sphere) = the most
-        triangles any cell sees.
+      cell: the grid's cell size (default `reach`, larger where the mesh
+        would need over 2e6 cells). Columns (candidates per sphere) = the
+        most triangles within reach of any cell: smaller cells give fewer
+        (a floor of triangles of legs 2 reach: 14 at `reach`, 10 at reach / 2)
+        at a longer build and a larger table (`benchmarks/mesh_cost.py`).
       species, motion: see `jaxrot.walls.Wall`; a motion turns about the
         vertices' centroid unless it names a centre.
     """
@@ -259,7 +261,7 @@ class TriangleMesh(Wall):
         v, f = self.vertices, self.faces
         reach = self.reach
         lo, hi = v.min(axis=0) - reach, v.max(axis=0) + reach
-        h = max(self.cell or reach, reach * 1e-6)
+        h = self.cell or reach
         while np.prod(np.ceil((hi - lo) / h)) > MAX_CELLS:
             h *= 1.25
         dims = np.maximum(np.ceil((hi - lo) / h).astype(np.int64), 1)
@@ -268,15 +270,23 @@ class TriangleMesh(Wall):
         i1 = np.clip(np.floor((tri.max(axis=1) + reach - lo) / h).astype(np.int64), 0, dims - 1)
         span = i1 - i0 + 1
         count = span.prod(axis=1)
-        owner = np.repeat(np.arange(len(f)), count)
-        offset = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
-        sy, sz = span[owner, 1], span[owner, 2]
-        ijk = i0[owner] + np.stack([offset // (sy * sz), (offset // sz) % sy, offset % sz], axis=1)
-        # keep the cells whose centre is within reach + half a diagonal of the triangle's plane
-        centre = lo + (ijk + 0.5) * h
-        normal = self._topology["normal"]
-        near = np.abs(np.einsum("pk,pk->p", centre - tri[owner, 0], normal[owner])) <= reach + 0.87 * h
-        owner, ijk = owner[near], ijk[near]
+        # the cells whose centre is within reach + half a cell's diagonal of the triangle (its bounding box
+        # grown by reach holds them), a few thousand triangles at a time
+        owners, cells_ijk = [], []
+        ends = np.searchsorted(np.cumsum(count), np.arange(1, count.sum() // 2_000_000 + 2) * 2_000_000)
+        for start, stop in zip(np.concatenate([[0], ends[:-1] + 1]), np.minimum(ends + 1, len(f))):
+            if start >= stop:
+                continue
+            part = np.arange(start, stop)
+            owner = np.repeat(part, count[part])
+            offset = np.arange(len(owner)) - np.repeat(np.cumsum(count[part]) - count[part], count[part])
+            sy, sz = span[owner, 1], span[owner, 2]
+            ijk = i0[owner] + np.stack([offset // (sy * sz), (offset // sz) % sy, offset % sz], axis=1)
+            centre = lo + (ijk + 0.5) * h
+            near = _point_triangle_distance(centre, tri[owner]) <= reach + 0.87 * h
+            owners.append(owner[near])
+            cells_ijk.append(ijk[near])
+        owner, ijk = np.concatenate(owners), np.concatenate(cells_ijk)
         cell = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
         order = np.lexsort((owner, cell))
         cell, owner = cell[order], owner[order]
@@ -416,6 +426,24 @@ def _stored(values):
     keep = jnp.isfinite(leaves[0].ravel()[0])
     lost = lambda a: jnp.full_like(a, jnp.nan if jnp.issubdtype(a.dtype, jnp.floating) else -1)  # noqa: E731
     return jax.lax.cond(keep, lambda v: v, lambda v: jax.tree_util.tree_map(lost, v), values)
+
+
+def _point_triangle_distance(p, tri):
+    """Distances (P,) from points p (P, 3) to triangles tri (P, 3, 3), numpy: the nearest of the face's foot
+    point (when it lies on the face) and the three edges' nearest points."""
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    n = np.cross(b - a, c - a)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    h = np.einsum("pk,pk->p", p - a, n)
+    foot = p - h[:, None] * n
+    on = np.all([np.einsum("pk,pk->p", np.cross(y - x, foot - x), n) >= 0 for x, y in ((a, b), (b, c), (c, a))],
+                axis=0)
+    best = np.where(on, np.abs(h), np.inf)
+    for x, y in ((a, b), (b, c), (c, a)):
+        e = y - x
+        s = np.clip(np.einsum("pk,pk->p", p - x, e) / np.einsum("pk,pk->p", e, e), 0.0, 1.0)
+        best = np.minimum(best, np.linalg.norm(p - x - s[:, None] * e, axis=1))
+    return best
 
 
 def _where(mask, a, b, xp):

@@ -71,15 +71,24 @@ class Rigid(Motion):
     A plane moving in itself is LAMMPS' `fix wall/gran ... shear`; a cylinder
     turning about its own axis is a rotating drum (geometry unchanged, its
     surface moves at Omega x r).
+
+    `start` (static, >= 0): the wall stays still until t = start and moves
+    from there, d = V (t - start) (a cylinder lifted off a settled heap, a lid
+    set going once the bed has settled).
     """
 
     velocity: np.ndarray = (0.0, 0.0, 0.0)
     angular_velocity: np.ndarray = (0.0, 0.0, 0.0)
     center: np.ndarray = None
+    start: float = 0.0
 
     def __post_init__(self):
         if self.center is not None:
             object.__setattr__(self, "center", vector3(self.center, "Rigid center"))
+        if isinstance(self.start, bool) or not (isinstance(self.start, (int, float, np.floating, np.integer))
+                                                and np.isfinite(self.start) and self.start >= 0):
+            raise ValueError(f"Rigid start = {self.start!r} must be a finite time >= 0 (when the motion begins).")
+        object.__setattr__(self, "start", float(self.start))
         args = _arg_vectors(velocity=self.velocity, angular_velocity=self.angular_velocity)
         object.__setattr__(self, "velocity", args["velocity"])
         object.__setattr__(self, "angular_velocity", args["angular_velocity"])
@@ -89,7 +98,12 @@ class Rigid(Motion):
         return {"velocity": self.velocity, "angular_velocity": self.angular_velocity}
 
     def pose(self, t, args):
+        if self.start:
+            t = jnp.maximum(t - self.start, 0.0)
         return args["velocity"] * t, rotation(args["angular_velocity"] * t)
+
+    def describe(self):
+        return super().describe() + (f" from t = {self.start!r}" if self.start else "")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
