@@ -67,7 +67,7 @@ def main():
     ap.add_argument("--spheres", type=int, default=4096)
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--cell", type=float, default=None, help="the grid's cell size (default: the mesh's, reach)")
+    ap.add_argument("--cell", type=float, default=None, help="the grid's cell size (default: the mesh's, reach / 2)")
     args = ap.parse_args()
     sides = (32, 100, 224)
     n = args.spheres
@@ -127,7 +127,7 @@ def main():
         f"{meta['jax']}: {n} spheres of radius 0.5 on a wavy floor of triangles of legs 1 (the spheres' "
         f"diameter), medians of {args.rounds} interleaved rounds of 20 calls. `surfaces`: the contacts' "
         "geometry; `total_forces`: the lecture's law, pairs and walls. Plane: the same spheres on a flat "
-        f"analytic plane. Grid cells of {'reach (the default)' if args.cell is None else args.cell}.",
+        f"analytic plane. Grid cells of {'reach / 2 (the default)' if args.cell is None else args.cell}.",
         "",
         "| triangles | build (s) | columns | grid cells | tables (MB) | surfaces f64 mesh / plane (ms) | "
         "total_forces f64 mesh / plane (ms) | surfaces f32 mesh / plane (ms) | total_forces f32 mesh / plane "

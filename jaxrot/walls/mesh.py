@@ -59,11 +59,12 @@ class TriangleMesh(Wall):
       reach: the largest sphere radius the candidate grid serves: every
         triangle within `reach` of a sphere's centre is among its candidates.
         None: the scene's largest radius (`Scene` fills it in).
-      cell: the grid's cell size (default `reach`, larger where the mesh
+      cell: the grid's cell size (default reach / 2, larger where the mesh
         would need over 2e6 cells). Columns (candidates per sphere) = the
         most triangles within reach of any cell: smaller cells give fewer
-        (a floor of triangles of legs 2 reach: 14 at `reach`, 10 at reach / 2)
-        at a longer build and a larger table (`benchmarks/mesh_cost.py`).
+        (a floor of triangles of legs 2 reach: 14 at `reach`, 10 at reach / 2,
+        whose contacts cost a third) at a longer build and a larger table
+        (`benchmarks/mesh_cost.py`).
       species, motion: see `jaxrot.walls.Wall`; a motion turns about the
         vertices' centroid unless it names a centre.
     """
@@ -261,7 +262,7 @@ class TriangleMesh(Wall):
         v, f = self.vertices, self.faces
         reach = self.reach
         lo, hi = v.min(axis=0) - reach, v.max(axis=0) + reach
-        h = self.cell or reach
+        h = self.cell or 0.5 * reach  # fewer candidates than at `reach` (10 against 14 on a floor), 2.8x faster
         while np.prod(np.ceil((hi - lo) / h)) > MAX_CELLS:
             h *= 1.25
         dims = np.maximum(np.ceil((hi - lo) / h).astype(np.int64), 1)
@@ -272,8 +273,8 @@ class TriangleMesh(Wall):
         count = span.prod(axis=1)
         # the cells whose centre is within reach + half a cell's diagonal of the triangle (its bounding box
         # grown by reach holds them), a few thousand triangles at a time
-        owners, cells_ijk = [], []
-        ends = np.searchsorted(np.cumsum(count), np.arange(1, count.sum() // 2_000_000 + 2) * 2_000_000)
+        owners, cells_ijk, top = [], [], self._topology
+        ends = np.searchsorted(np.cumsum(count), np.arange(1, count.sum() // 200_000 + 2) * 200_000)
         for start, stop in zip(np.concatenate([[0], ends[:-1] + 1]), np.minimum(ends + 1, len(f))):
             if start >= stop:
                 continue
@@ -283,7 +284,8 @@ class TriangleMesh(Wall):
             sy, sz = span[owner, 1], span[owner, 2]
             ijk = i0[owner] + np.stack([offset // (sy * sz), (offset // sz) % sy, offset % sz], axis=1)
             centre = lo + (ijk + 0.5) * h
-            near = _point_triangle_distance(centre, tri[owner]) <= reach + 0.87 * h
+            near = _point_triangle_distance(centre, tri[owner], top["normal"][owner], top["side_out"][owner]) \
+                <= reach + 0.87 * h
             owners.append(owner[near])
             cells_ijk.append(ijk[near])
         owner, ijk = np.concatenate(owners), np.concatenate(cells_ijk)
@@ -428,22 +430,17 @@ def _stored(values):
     return jax.lax.cond(keep, lambda v: v, lambda v: jax.tree_util.tree_map(lost, v), values)
 
 
-def _point_triangle_distance(p, tri):
-    """Distances (P,) from points p (P, 3) to triangles tri (P, 3, 3), numpy: the nearest of the face's foot
-    point (when it lies on the face) and the three edges' nearest points."""
-    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
-    n = np.cross(b - a, c - a)
-    n /= np.linalg.norm(n, axis=1, keepdims=True)
-    h = np.einsum("pk,pk->p", p - a, n)
-    foot = p - h[:, None] * n
-    on = np.all([np.einsum("pk,pk->p", np.cross(y - x, foot - x), n) >= 0 for x, y in ((a, b), (b, c), (c, a))],
-                axis=0)
-    best = np.where(on, np.abs(h), np.inf)
-    for x, y in ((a, b), (b, c), (c, a)):
-        e = y - x
-        s = np.clip(np.einsum("pk,pk->p", p - x, e) / np.einsum("pk,pk->p", e, e), 0.0, 1.0)
-        best = np.minimum(best, np.linalg.norm(p - x - s[:, None] * e, axis=1))
-    return best
+def _point_triangle_distance(p, corners, normal, out):
+    """Distances (P,) from points p (P, 3) to triangles (numpy): corners (P, 3, 3), unit normals (P, 3), the
+    edges' in-plane outward normals (P, 3, 3): the face's foot point where it lies on the face, else the
+    nearest of the three edges' nearest points."""
+    dot = lambda a, b: np.einsum("...k,...k->...", a, b)  # noqa: E731
+    rel = p[:, None, :] - corners  # (P, 3, 3): from each corner (edge j starts at corner j)
+    on = np.all(dot(rel, out) <= 0, axis=1)
+    best = np.where(on, np.abs(dot(rel[:, 0], normal)), np.inf)
+    e = np.roll(corners, -1, axis=1) - corners
+    s = np.clip(dot(rel, e) / dot(e, e), 0.0, 1.0)
+    return np.minimum(best, np.sqrt(dot(rel - s[..., None] * e, rel - s[..., None] * e)).min(axis=1))
 
 
 def _where(mask, a, b, xp):
