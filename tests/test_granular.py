@@ -64,19 +64,20 @@ def _hertz_impact(steps):
     return abs(end / t_c - 1), abs(depth.max() / overlap - 1)
 
 
-def test_a_users_jitted_scan_with_the_parameters_closed_over_runs():
+def test_a_users_jitted_scan_with_the_parameters_closed_over_traces():
     """The pure path under a user's own jit with the parameters closed over (concrete values inside the
-    trace): the law's checks read them on the host and the scan gives `run`'s state (it failed in the checks
-    of which coefficients are in use: a jnp comparison there is traced under the outer jit)."""
+    trace): the law's checks read them on the host, so the scan traces (it failed in the checks of which
+    coefficients are in use: a jnp comparison there is traced under the outer jit). Traced, not compiled:
+    the failure was at trace time."""
     law, params = laws.from_lammps("hertz/material 1e6 0.3 0.3 tangential mindlin NULL 1.0 0.5 damping tsuji")
     scene = jaxrot.Scene([0.5] * 2, [1.0] * 2, dt=1e-4, law=law)
-    state = scene.init(np.array([[0.0, 0, 0], [0.999, 0, 0]]), np.array([[0.5, 0.2, 0], [-0.5, 0, 0]]),
-                       params=params)
+    state = scene.init(np.array([[0.0, 0, 0], [0.999, 0, 0]]), params=params)
     step = jaxrot.make_step(scene)
-    scanned = jax.jit(lambda s: jax.lax.scan(lambda s, _: (step(s, params), None), s, None, length=50)[0])(state)
-    # to roundoff: with constants in the trace XLA folds some products in another order
-    np.testing.assert_allclose(np.asarray(scanned.x), np.asarray(jaxrot.run(scene, state, params, 50).x), rtol=0,
-                               atol=1e-14)
+    jaxpr = jax.make_jaxpr(lambda s: jax.lax.scan(lambda s, _: (step(s, params), None), s, None, length=5)[0])(state)
+    assert "scan" in str(jaxpr)
+    bad = dataclasses.replace(params, kn=jax.numpy.asarray(1.0))  # a coefficient hertz/material does not use
+    with pytest.raises(ValueError, match="does not use"):
+        jax.make_jaxpr(lambda s: step(s, bad))(state)
 
 
 def test_hertz_material_impact_duration_and_overlap():

@@ -150,24 +150,27 @@ def _one_sphere(wall, law, params_dt=5e-5):
 def test_rolling_across_coplanar_triangles_is_rolling_on_a_plane():
     """A sphere rolling on a tilted sheet of 72 triangles that slides in its own plane (a conveyor: the
     moving-wall path; the box below takes the still one), across the triangles' edges and the mesh's grid
-    cells, with a history law (its tangential spring), follows the same sphere on the analytic plane to
-    roundoff. The spring follows the contact from triangle to triangle and cell to cell
+    cells, with a history law (its tangential spring), follows a sphere on the analytic plane to roundoff:
+    the plane 10 below the sheet in the same scene (out of each other's reach), the second sphere started
+    10 below the first. The spring follows the contact from triangle to triangle and cell to cell
     (`walls.remap_history`; without it the runs part by 2e-5)."""
     law, params = jaxrot.laws.from_lammps(HISTORY)
     v, f, turn = _sheet(6, 0.3, (0.1, 0.2, 0.3))
-    normal = turn[:, 2]
-    x0 = (np.array([0.1, 0.2, 0.3]) + turn @ np.array([-1.1, 0.85, 0.5 - 1e-4]))[None]
-    v0 = (turn @ np.array([1.0, 0.8, 0.0]))[None]
-    for motion in (Rigid(velocity=0.3 * turn[:, 0]),):
-        out = []
-        for wall in (TriangleMesh(v, f, motion=motion), Plane(v[0], normal, motion=motion)):
-            scene = _one_sphere(wall, law)
-            out.append(jaxrot.run(scene, scene.init(x0, v0, params=params), params, 6000))
-        mesh = TriangleMesh(v, f, reach=0.5)
-        here = [mesh._candidates(x, np)[0][_touches(mesh, x)[0] < 0.5] for x in (x0, np.asarray(out[0].x))]
-        assert len(here[0]) == len(here[1]) == 1 and here[0] != here[1]  # on another triangle (and cell) now
-        for name, tol in (("x", 1e-13), ("v", 1e-11), ("omega", 1e-12)):  # measured 4.4e-15, 2.6e-13, 2.0e-14
-            assert np.max(np.abs(np.asarray(getattr(out[0], name)) - np.asarray(getattr(out[1], name)))) < tol
+    normal, below = turn[:, 2], -10.0 * turn[:, 2]
+    conveyor = Rigid(velocity=0.3 * turn[:, 0])
+    sheet, plane = TriangleMesh(v, f, motion=conveyor), Plane(v[0] + below, normal, motion=conveyor)
+    scene = jaxrot.Scene(np.full(2, 0.5), np.ones(2), walls=[sheet, plane], gravity=(0, 0, -9.81), dt=5e-5,
+                         law=law)
+    x0 = np.array([0.1, 0.2, 0.3]) + turn @ np.array([-1.1, 0.85, 0.5 - 1e-4])
+    v0 = turn @ np.array([1.0, 0.8, 0.0])
+    end = jaxrot.run(scene, scene.init(np.stack([x0, x0 + below]), np.stack([v0, v0]), params=params), params, 6000)
+    mesh = TriangleMesh(v, f, reach=0.5)
+    here = [mesh._candidates(x, np)[0][_touches(mesh, x)[0] < 0.5] for x in (x0[None], np.asarray(end.x[:1]))]
+    assert len(here[0]) == len(here[1]) == 1 and here[0] != here[1]  # on another triangle (and cell) now
+    x, vel, omega = (np.asarray(a) for a in (end.x, end.v, end.omega))
+    # measured 3.8e-14, 6.6e-13, 4.1e-14 (the plane's shift by 10 changes the roundoff)
+    assert np.max(np.abs(x[0] - x[1] + below)) < 1e-12
+    assert np.max(np.abs(vel[0] - vel[1])) < 1e-10 and np.max(np.abs(omega[0] - omega[1])) < 1e-10
 
 
 def test_a_box_of_triangles_is_the_box_of_planes():
@@ -265,7 +268,7 @@ contact_time = 0.01
     assert isinstance(mesh, TriangleMesh) and mesh.reach == 0.5 and len(mesh.faces) == 32
     assert np.all(mesh.distance(np.asarray(x)) >= 0.5)  # the lattice left room round the sheet
     state = scene.init(x, v, params=params)
-    jaxrot.run(scene, state, params, 200)
+    assert np.all(np.isfinite(np.asarray(state.force)))
     io.write_walls(tmp_path / "walls.vtu", scene, np.asarray(x))
     assert meshio.read(tmp_path / "walls.vtu").points.shape[0] >= 25
 

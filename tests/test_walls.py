@@ -77,9 +77,9 @@ def test_each_primitive_s_distance_normal_and_moved_pose():
     # a mesh's columns are its candidates, in another order once moved: the touches compared as sets
     box = TriangleMesh.box(a - 1, a + [1.0, 1.5, 2.0], reach=8.0)
     moved = TriangleMesh(np.array([posed(p) for p in box.vertices]), box.faces, reach=8.0)
-    d_m = np.sort(np.asarray(walls.surfaces((dataclasses.replace(box, motion=Rigid(V, W, c)),), jnp.asarray(x),
-                                            t=t)[1]), axis=1)
-    d_s = np.sort(np.asarray(walls.surfaces((moved,), jnp.asarray(x))[1]), axis=1)
+    carried = dataclasses.replace(box, motion=Rigid(V, W, c))
+    d_m = np.sort(np.asarray(jax.jit(lambda y: walls.surfaces((carried,), y, t=t)[1])(jnp.asarray(x))), axis=1)
+    d_s = np.sort(np.asarray(jax.jit(lambda y: walls.surfaces((moved,), y)[1])(jnp.asarray(x))), axis=1)
     assert np.max(np.abs(np.where(d_s < 100, d_m - d_s, 0))) < 1e-13 and np.all((d_m < 100) == (d_s < 100))
     # a motion that starts late: still until then, then carried by V (t - start)
     late = Rigid(V, W, c, start=0.5)
