@@ -229,6 +229,7 @@ def test_the_lecture_s_viscous_friction_lets_the_stack_creep():
     assert drift > 1.0, drift
 
 
+@pytest.mark.slow  # CI's budget (38 s): AD = FD of the laws at rest stays in CI (test_gradients_at_rest_...)
 def test_gradients_while_sliding_and_while_rolling_equal_the_closed_forms():
     """Sliding: a sphere pushed along a floor without spin slides at dv/dt = -mu g until it rolls, so
     d v / d mu = -g t once the tangential spring has loaded to its cap. Rolling against rolling

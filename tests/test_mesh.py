@@ -147,6 +147,7 @@ def _one_sphere(wall, law, params_dt=5e-5):
     return jaxrot.Scene(np.full(1, 0.5), np.ones(1), walls=[wall], gravity=(0, 0, -9.81), dt=params_dt, law=law)
 
 
+@pytest.mark.slow  # CI's budget (24 s): the still box of triangles (history across facets and cells) stays in CI
 def test_rolling_across_coplanar_triangles_is_rolling_on_a_plane():
     """A sphere rolling on a tilted sheet of 72 triangles that slides in its own plane (a conveyor: the
     moving-wall path; the box below takes the still one), across the triangles' edges and the mesh's grid
