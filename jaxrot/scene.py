@@ -6,7 +6,6 @@ gravity, dt, and which physics is switched on. It is validated once, on the
 host, with messages that say what to change; nothing in it is traced.
 """
 
-import dataclasses
 import math
 import warnings
 from typing import Optional, Sequence
@@ -17,7 +16,7 @@ import numpy as np
 from jaxrot import compiled, contacts, laws
 from jaxrot.laws.base import is_concrete
 from jaxrot.state import State
-from jaxrot.walls import Plane, TriangleMesh, Wall
+from jaxrot.walls import Plane, Wall
 from jaxrot.walls.base import vector3
 
 # dt may be at most this fraction of the shortest contact duration (refused by check_params);
@@ -229,14 +228,10 @@ class Scene:
             if not isinstance(w, Wall):
                 raise ValueError(f"walls[{k}] is a {type(w).__name__}; give jaxrot.Plane, Cylinder, SphereWall, "
                                  "Revolution or TriangleMesh objects (jaxrot.walls).")
-            if isinstance(w, TriangleMesh):  # its candidate grid serves the largest sphere
-                largest = float(self.radius.max())
-                if w.reach is None:
-                    walls[k] = dataclasses.replace(w, reach=largest)
-                elif w.reach < largest:
-                    raise ValueError(f"walls[{k}] (a TriangleMesh) has reach = {w.reach:g}, less than the largest "
-                                     f"sphere radius {largest:g}: it would miss triangles a sphere touches; give "
-                                     f"reach >= {largest:g}, or None (the largest radius).")
+            try:  # sized for these spheres (a mesh's candidate grid)
+                walls[k] = w.for_spheres(float(self.radius.max()))
+            except ValueError as e:
+                raise ValueError(f"walls[{k}]: {e}") from None
         walls = tuple(walls)
         _check_distinct(walls)
         for k, w in enumerate(walls):

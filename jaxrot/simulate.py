@@ -83,9 +83,9 @@ def finish_step(scene, old: State, half: State, neighbors, params) -> State:
     x, v, omega = half.x, half.v, half.omega
     history = _remap_history(scene, old.history, old.neighbors.idx, neighbors.idx)
     step = old.step + 1
-    if any(w.moving_columns for w in scene.walls):  # a mesh's columns follow the spheres: so does their history
-        history = history[0], walls.remap_history(scene.walls, history[1], old.x, x, old.step.astype(dtype) * dt,
-                                                  step.astype(dtype) * dt, old.walls)
+    # a mesh's columns follow the spheres, and so does their history (nothing to do without meshes)
+    history = history[0], walls.remap_history(scene.walls, history[1], old.x, x, old.step.astype(dtype) * dt,
+                                              step.astype(dtype) * dt, old.walls)
 
     # The dashpot and the friction see the half-step velocities (as LAMMPS'
     # velocity Verlet does), or an explicit estimate of the full-step ones.

@@ -142,9 +142,7 @@ def remap_history(walls, history, x_old, x_new, t_old, t_new, args=None):
     if not leaves or not any(w.moving_columns for w in walls):
         return history
     args = _checked_args(walls, args, x_new.dtype)
-    held = jnp.zeros(leaves[0].shape[:2], bool)  # (N, W): some history there
-    for leaf in leaves:
-        held = held | jnp.any(leaf.reshape(leaf.shape[:2] + (-1,)) != 0, axis=-1)
+    held = _held(leaves)
     first, moves = 0, []
     for wall, a in zip(walls, args):
         if wall.moving_columns:
@@ -166,6 +164,15 @@ def remap_history(walls, history, x_old, x_new, t_old, t_new, args=None):
     return jax.tree_util.tree_map(move, history)
 
 
+def _held(leaves):
+    """(N, W) bool: the columns holding some history (a law zeroes a column's history when it is not in
+    contact: its `forget`)."""
+    held = jnp.zeros(leaves[0].shape[:2], bool)
+    for leaf in leaves:
+        held = held | jnp.any(leaf.reshape(leaf.shape[:2] + (-1,)) != 0, axis=-1)
+    return held
+
+
 def carry_history(walls, history, mask):
     """A contact moving from one column of a wall to its neighbour (across a join of a `Revolution`'s
     bands) keeps the law's history (a tangential spring): a column that starts touching with an empty
@@ -185,9 +192,7 @@ def carry_history(walls, history, mask):
         if w.adjacent_columns:
             pairs += [(first + k, first + k + 1) for k in range(w.columns - 1)]
         first += w.columns
-    held = jnp.zeros(mask.shape, bool)  # (N, W): some history there
-    for leaf in leaves:
-        held = held | jnp.any(leaf.reshape(leaf.shape[:2] + (-1,)) != 0, axis=-1)
+    held = _held(leaves)
 
     def carry(leaf):
         for a, b in pairs:

@@ -151,6 +151,21 @@ class Wall(abc.ABC):
         stack = lambda cs: jnp.stack([full(c) for c in cs], axis=1)  # noqa: E731
         return Vec3(*(stack([nk[i] for nk in normals]) for i in range(3))), stack(distances), stack(inverses)
 
+    def nearest_column(self, r: Vec3):
+        """(normal, distance) of the nearest of `columns_gap`'s columns: `gap` for a primitive with several
+        (numpy for host-side checks, or traced)."""
+        xp = np if isinstance(r.x, (np.ndarray, np.generic)) else jnp
+        normals, distances, _ = self.columns_gap(r)
+        stack = lambda cs: xp.stack([xp.broadcast_to(c, xp.shape(r.x)) for c in cs], axis=-1)  # noqa: E731
+        k = xp.argmin(stack(distances), axis=-1)[..., None]
+        pick = lambda cs: xp.take_along_axis(stack(cs), k, axis=-1)[..., 0]  # noqa: E731
+        return Vec3(*(pick([n[i] for n in normals]) for i in range(3))), pick(distances)
+
+    def for_spheres(self, largest_radius: float) -> "Wall":
+        """The wall a scene with spheres up to `largest_radius` uses (a mesh sizes its candidate grid by it);
+        itself for most primitives. Raises a ValueError where the wall cannot serve such spheres."""
+        return self
+
     @property
     def curvature_radius(self) -> Optional[float]:
         """The wall's radius for the effective radius R_i r_w / (R_i + r_w) of a

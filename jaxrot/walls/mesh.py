@@ -155,12 +155,16 @@ class TriangleMesh(Wall):
 
     def gap(self, r: Vec3):
         """The nearest kept touch's (normal, distance)."""
-        normals, distances, _ = self.columns_gap(r)
-        xp = _xp(r.x)
-        d = xp.stack(distances, axis=-1)
-        k = xp.argmin(d, axis=-1)[..., None]
-        pick = lambda cs: xp.take_along_axis(xp.stack(cs, axis=-1), k, axis=-1)[..., 0]  # noqa: E731
-        return Vec3(*(pick([n[i] for n in normals]) for i in range(3))), pick(distances)
+        return self.nearest_column(r)
+
+    def for_spheres(self, largest_radius):
+        if self.reach is None:
+            return dataclasses.replace(self, reach=float(largest_radius))
+        if self.reach < largest_radius:
+            raise ValueError(f"a TriangleMesh with reach = {self.reach:g}, less than the largest sphere radius "
+                             f"{largest_radius:g}, would miss triangles a sphere touches; give reach >= "
+                             f"{largest_radius:g}, or None (the largest radius).")
+        return self
 
     def columns_gap(self, r: Vec3):
         normal, distance, _ = self._contacts(r)

@@ -120,11 +120,7 @@ class Revolution(Wall):
 
     def gap(self, r: Vec3):
         """The nearest band's (normal, distance)."""
-        xp = np if isinstance(r.x, (np.ndarray, np.generic)) else jnp  # numpy for host-side checks
-        normals, distances, _ = self.columns_gap(r)
-        k = xp.argmin(xp.stack([xp.broadcast_to(d, r.x.shape) for d in distances]), axis=0)
-        pick = lambda cs: xp.choose(k, [xp.broadcast_to(c, r.x.shape) for c in cs])  # noqa: E731
-        return Vec3(*(pick([n[i] for n in normals]) for i in range(3))), pick(distances)
+        return self.nearest_column(r)
 
     def columns_gap(self, r: Vec3):
         xp = np if isinstance(r.x, (np.ndarray, np.generic)) else jnp  # numpy for host-side checks
