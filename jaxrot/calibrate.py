@@ -176,6 +176,7 @@ def with_forces(scene, state: State, params) -> State:
     force, torque, history, _ = total_forces(
         scene, state.x, state.v, state.omega, state.neighbors, state.history, params, state.x_lo, dt=0.0,
         t=state.step.astype(state.x.dtype) * scene.dt, wall_args=state.walls,
+        active=None if state.pool is None else state.pool.active,
     )
     return state.replace(force=force, torque=torque, history=history)
 
@@ -321,6 +322,9 @@ def window_states(scene, observed, window, params_dtype=None):
     neighbour list rebuilt at its positions with one common capacity (so all
     windows share one compiled scan).
     """
+    if scene.pooled:
+        raise ValueError("windows of a scene with inserters or outlets (jaxrot.pool) would restart its inserters' "
+                         "clocks and counts at every window; fit the whole run from one state instead (trajectory_residuals, observable_residuals).")
     x = _check_array(observed.x, "observed.x")
     n_frames = x.shape[0]
     n_windows = (n_frames - 1) // window
@@ -770,20 +774,23 @@ def slip_statistics(scene, trajectory, params):
         return jnp.sum(c.mask & upper), jnp.sum(sliding)
 
     @jax.jit
-    def frame(x, v, omega, force, torque, step):
+    def frame(x, v, omega, force, torque, step, active):
         v_seen = v - 0.5 * scene.dt * force / mass
         w_seen = omega - 0.5 * scene.dt * torque / inertia
         d, offset = pair_offsets_now(x, idx, scene.box)
         species = materials.species_arrays(scene)[0]
         pairs = pair_contacts(d, v_seen, w_seen, radius, idx, offset, scene.contact_arm, mass[:, 0], species)
         upper = idx > jnp.arange(n)[:, None]  # each pair once
+        if active is not None:  # a pool's waiting spheres touch nothing
+            upper = upper & active[:, None] & active[jnp.minimum(idx, n - 1)]
         # moving walls at the frame's time, with their motions' own parameters (a trajectory has no State.walls)
-        walls = scene_wall_contacts(scene, x, v_seen, w_seen, t=step.astype(dtype) * scene.dt)
+        walls = scene_wall_contacts(scene, x, v_seen, w_seen, t=step.astype(dtype) * scene.dt, active=active)
         return counts(pairs, upper) + counts(walls, jnp.ones(walls.mask.shape, bool))
 
     totals = np.zeros(4, dtype=np.int64)
     for t in range(len(trajectory)):
-        out = frame(*(jnp.asarray(getattr(trajectory, f)[t]) for f in ("x", "v", "omega", "force", "torque", "step")))
+        out = frame(*(jnp.asarray(getattr(trajectory, f)[t]) for f in ("x", "v", "omega", "force", "torque", "step")),
+                    None if getattr(trajectory, "active", None) is None else jnp.asarray(trajectory.active[t]))
         totals += np.asarray([int(o) for o in out])
     pair_contacts_n, pair_sliding, wall_contacts_n, wall_sliding = (int(a) for a in totals)
     total = pair_contacts_n + wall_contacts_n

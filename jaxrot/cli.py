@@ -22,6 +22,7 @@ A mistake in a scene or config file is reported as one paragraph on stderr
 
 import argparse
 import csv
+import dataclasses
 import importlib.util
 import io as _stdio
 import json
@@ -110,10 +111,11 @@ def _energy_fn(scene, state):
     key = (id(scene), state.neighbors.idx.shape)
     if key not in _ENERGY_FNS:
 
-        def fn(s, x, v, omega, params):
-            nb = rebuild_now(scene, s.neighbors, x)
+        def fn(s, x, v, omega, params, active):
+            nb = rebuild_now(scene, s.neighbors, x, active)
             lo = None if s.x_lo is None else jnp.zeros_like(x)  # a frame holds x rounded to its dtype
-            e = jaxrot.energy(scene, s.replace(x=x, v=v, omega=omega, neighbors=nb, x_lo=lo), params)
+            pool = None if s.pool is None else dataclasses.replace(s.pool, active=active)
+            e = jaxrot.energy(scene, s.replace(x=x, v=v, omega=omega, neighbors=nb, x_lo=lo, pool=pool), params)
             return e, nb.did_buffer_overflow
 
         _ENERGY_FNS.clear()  # one scene at a time: keep the cache small
@@ -134,10 +136,12 @@ def frame_energies(scene, state, trajectory, params):
     rows = []
     for i in range(len(trajectory)):
         x, v, omega = trajectory.x[i], trajectory.v[i], trajectory.omega[i]
-        e, overflow = fn(state, x, v, omega, params)
+        active = None if trajectory.active is None else trajectory.active[i]
+        e, overflow = fn(state, x, v, omega, params, active)
         if bool(overflow):
-            s = state.replace(x=x, v=v, omega=omega, neighbors=nlist.allocate(scene, x),
-                              x_lo=None if state.x_lo is None else np.zeros_like(x))
+            pool = None if state.pool is None else dataclasses.replace(state.pool, active=active)
+            s = state.replace(x=x, v=v, omega=omega, neighbors=nlist.allocate(scene, x, active=active),
+                              x_lo=None if state.x_lo is None else np.zeros_like(x), pool=pool)
             e = jaxrot.energy(scene, s, params)
         step = int(trajectory.step[i])
         rows.append({"step": step, "time": step * scene.dt, **{k: float(e[k]) for k in ENERGY_COLUMNS[2:]}})
@@ -178,7 +182,7 @@ def _clear_outputs(out):
 
 
 def run_to_folder(scene, x, v, params, n_steps, out, every, checkpoint_every, formats=("extxyz", "vtk"),
-                  resume=False, picture=True, progress=True, log=print):
+                  resume=False, picture=True, progress=True, log=print, active=None):
     """Run `scene` for `n_steps`, writing frames, energies, checkpoints and a picture to `out`.
 
     The run advances in segments of `checkpoint_every` steps counted from step
@@ -220,7 +224,7 @@ def run_to_folder(scene, x, v, params, n_steps, out, every, checkpoint_every, fo
         log(f"resuming from {ckpt} at step {int(state.step)}")
     else:
         _clear_outputs(out)
-        state = scene.init(x, v, params=params)
+        state = scene.init(x, v, params=params, active=active)
         if scene.walls:
             io.write_walls(traj_dir / "walls.vtu", scene, np.asarray(state.x))
         first = jaxrot.Trajectory.concatenate([jax.tree_util.tree_map(lambda a: np.asarray(a)[None], jaxrot.Trajectory.of(state))])
@@ -327,7 +331,7 @@ def _cmd_run(args):
             jax.config.update("jax_enable_x64", True)
         scene, x, params = settling_scene(args.spheres if args.spheres is not None else 2000)
         x = x.astype(np.float32 if args.float32 else np.float64)
-        v = None
+        v, active = None, None
         n_steps = args.steps if args.steps is not None else 8000
         every = args.every if args.every is not None else 500
         chunk = args.checkpoint_every if args.checkpoint_every is not None else 500
@@ -341,6 +345,7 @@ def _cmd_run(args):
         if c.dtype == "float64":
             jax.config.update("jax_enable_x64", True)
         scene, x, v, params = cfg.build(c, path.parent, path)
+        active = cfg.start_active(c, scene.n)
         n_steps = args.steps if args.steps is not None else c.time.steps
         every = args.every if args.every is not None else c.output.every
         chunk = args.checkpoint_every if args.checkpoint_every is not None else c.output.checkpoint_every
@@ -351,7 +356,7 @@ def _cmd_run(args):
         raise UserError(f"--steps ({n_steps}) and --checkpoint-every ({chunk}) must be multiples of --every ({every}).")
     out = pathlib.Path(args.out)
     result = run_to_folder(scene, x, v, params, n_steps, out, every, chunk, formats,
-                           resume=args.resume, picture=picture, progress=not args.quiet)
+                           resume=args.resume, picture=picture, progress=not args.quiet, active=active)
     if args.scene is not None and pathlib.Path(args.scene).resolve() != (out / "scene.toml").resolve():
         shutil.copyfile(args.scene, out / "scene.toml")  # what was run, next to what it produced
     _report(scene, params, result, n_steps, out, picture, formats)

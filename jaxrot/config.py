@@ -20,6 +20,8 @@ A complete file (every table but [spheres], [contact] and [time] is optional)::
     density = 1.0                   # mass = density 4/3 pi R^3
     # file = "spheres.csv"          # ... or a .csv (header x,y,z,radius[,vx,vy,vz]) or
                                     # .npy (N, 4 or 7 columns in that order), relative to this file
+    # lower = [1.0, 1.0, 0.5]       # the region a count's lattice fills (default: the box; a silo: inside it)
+    # upper = [5.0, 5.0, 10.0]
 
     [box]                           # walls of the box lower <= x <= upper
     lower = [0.0, 0.0, 0.0]
@@ -51,6 +53,17 @@ A complete file (every table but [spheres], [contact] and [time] is optional)::
     # [[meshes]]                    # a triangle mesh (jaxrot.walls.TriangleMesh): any shape from a CAD file
     # file = "hopper.stl"           # STL, OBJ, PLY, VTK (meshio), relative to this file
     # motion = { kind = "rigid", velocity = [0.0, 0.0, 0.1] }
+
+    # [[inserters]]                 # pour spheres in (jaxrot.pool.Inserter): the [spheres] are then the pool,
+    # lower = [0.0, 0.0, 15.0]      # waiting until inserted (spheres.active: how many take part at the start)
+    # upper = [6.0, 6.0, 18.0]      # the region the inserted spheres lie in
+    # rate = 200.0                  # spheres per unit time
+    # count = 500                   # at most (default: as long as the pool lasts)
+    # velocity = [0.0, 0.0, -1.0]
+
+    # [[outlets]]                   # take out the spheres whose centres enter a region (jaxrot.pool.Outlet)
+    # lower = [-inf, -inf, -inf]
+    # upper = [inf, inf, -1.0]
 
     [contact]                       # law = "lecture" (default; jaxrot.laws.REGISTRY) and its parameters,
                                     # or lammps = "<LAMMPS text>" alone (jaxrot.laws.from_lammps):
@@ -115,6 +128,11 @@ class Spheres(_Strict):
     )
     spacing: float = Field(1.1, ge=1.0, le=10.0, description="lattice spacing in largest diameters, 1 to 10")
     speed: float = Field(0.0, ge=0.0, description="initial speed in random directions >= 0")
+    active: Optional[int] = Field(None, ge=0, description="how many spheres (the first) take part at the start, a "
+                                  "whole number >= 0 (default: all, none with [[inserters]])")
+    lower: Optional[Vec3] = Field(None, description="corner [x, y, z] of the region the lattice fills (default: the "
+                                  "box, the periodic box or the floor's side)")
+    upper: Optional[Vec3] = Field(None, description="opposite corner of that region, above lower on every axis")
 
     @field_validator("radius")
     @classmethod
@@ -132,6 +150,10 @@ class Spheres(_Strict):
             raise ValueError("count needs radius: one number or [min, max]")
         if self.file is not None and self.radius is not None:
             raise ValueError("with file the radii come from the file; remove radius")
+        if (self.lower is None) != (self.upper is None):
+            raise ValueError("give both lower and upper (the lattice's region), or neither")
+        if self.lower is not None and not all(u > l for l, u in zip(self.lower, self.upper)):
+            raise ValueError(f"upper = {self.upper} must exceed lower = {self.lower} on every axis")
         return self
 
 
@@ -248,6 +270,37 @@ class MeshSpec(_Strict):
                                                  motion=self.motion and self.motion.build())
 
 
+def _pool_module():
+    import jaxrot.pool
+
+    return jaxrot.pool
+
+
+class InserterSpec(_Strict):
+    lower: Vec3 = Field(description="corner [x, y, z] of the region the inserted spheres lie in")
+    upper: Vec3 = Field(description="opposite corner, above lower on every axis")
+    rate: float = Field(gt=0, description="spheres per unit time > 0")
+    count: Optional[int] = Field(None, gt=0, description="the most spheres to insert, a whole number > 0 (default: "
+                                 "as long as the pool lasts)")
+    velocity: Vec3 = Field([0.0, 0.0, 0.0], description="velocity [x, y, z] of the inserted spheres")
+    start: float = Field(0.0, ge=0, description="the time >= 0 of the first insertion")
+    every: int = Field(10, gt=0, description="steps between tries, a whole number > 0")
+
+    def build(self, seed):
+        pool = _pool_module()
+        return pool.Inserter(pool.Region(self.lower, self.upper), self.rate, self.count, self.velocity, self.start,
+                             self.every, seed)
+
+
+class OutletSpec(_Strict):
+    lower: Vec3 = Field(description="corner [x, y, z] of the region (-inf allowed)")
+    upper: Vec3 = Field(description="opposite corner, above lower on every axis (inf allowed)")
+
+    def build(self):
+        pool = _pool_module()
+        return pool.Outlet(pool.Region(self.lower, self.upper))
+
+
 _CONSTRAINTS = {">= 0": dict(ge=0), "> 0": dict(gt=0), "in (0, 1]": dict(gt=0, le=1), "any": {}}
 
 
@@ -324,6 +377,8 @@ class SceneConfig(_Strict):
     sphere_walls: list[SphereWallSpec] = []
     revolutions: list[RevolutionSpec] = []
     meshes: list[MeshSpec] = []
+    inserters: list[InserterSpec] = []
+    outlets: list[OutletSpec] = []
     contact: contact_model("lecture") = Field(
         description="a [contact] table: law (default lecture) and its parameters, for the lecture's law restitution "
         "and contact_time, or k_n"
@@ -336,6 +391,9 @@ class SceneConfig(_Strict):
     def _consistent(self):
         if self.periodic is not None and not all(e > 0 for e in self.periodic):
             raise ValueError(f"periodic = {self.periodic} must be three edge lengths > 0")
+        if self.spheres.active is not None and not (self.inserters or self.outlets):
+            raise ValueError("'spheres.active' needs [[inserters]] or [[outlets]]: without them every sphere takes "
+                             "part; remove 'active'")
         if self.time.steps % self.output.every:
             raise ValueError(
                 f"time.steps = {self.time.steps} must be a multiple of output.every = {self.output.every}"
@@ -622,7 +680,10 @@ def _lattice(config, radius, rng, walls=()):
     first sites clear of the walls (a two-sided wall, a `Revolution`, is clear from either side)."""
     n = radius.shape[0]
     s = config.spheres.spacing * 2 * radius.max()
-    if config.box is not None:
+    if config.spheres.lower is not None:  # a region of its own (inside a silo)
+        lower = np.asarray(config.spheres.lower, float)
+        extent = np.asarray(config.spheres.upper, float) - lower
+    elif config.box is not None:
         lower = np.asarray(config.box.lower, float)
         extent = np.asarray(config.box.upper, float) - lower
     elif config.periodic is not None:
@@ -631,14 +692,15 @@ def _lattice(config, radius, rng, walls=()):
         side = max(2, math.ceil(math.sqrt(n / 8)))
         lower = np.array([0.0, 0.0, 0.0 if config.floor is None else config.floor])
         extent = np.array([side * s, side * s, math.inf])
-    if config.box is not None and config.floor is not None:
+    if config.box is not None and config.floor is not None and config.spheres.lower is None:
         lower[2] = max(lower[2], config.floor)
         extent[2] = config.box.upper[2] - lower[2]
     cells = np.floor(extent / s).astype(float)
     cells[~np.isfinite(cells)] = math.inf
     fit = cells[0] * cells[1] * cells[2]
     if n > fit:
-        where = "box" if config.box is not None else "periodic box"
+        where = ("region spheres.lower - spheres.upper" if config.spheres.lower is not None
+                 else "box" if config.box is not None else "periodic box")
         raise ValueError(
             f"'spheres.count' = {n}: at most {int(fit)} spheres of radius up to {radius.max():g} fit in the "
             f"{where} at spacing {config.spheres.spacing:g} diameters; enlarge the {where}, lower the count "
@@ -669,8 +731,19 @@ def _lattice(config, radius, rng, walls=()):
     return x[ok][:n]
 
 
+def start_active(config, n):
+    """Which of the n spheres take part at the start: (n,) bool, or None in a scene without a pool."""
+    if not (config.inserters or config.outlets):
+        return None
+    count = config.spheres.active
+    if count is None:
+        count = 0 if config.inserters else n
+    return np.arange(n) < count
+
+
 def build(config: SceneConfig, base_dir=".", path="<scene>"):
-    """The scene a config describes: (scene, x, v, params), in the config's dtype.
+    """The scene a config describes: (scene, x, v, params), in the config's dtype; `start_active` says which
+    spheres take part at the start.
 
     Problems that only show once the numbers meet (spheres that do not fit,
     behind a wall, a dt too long for the contact) raise `ConfigError`.
@@ -709,7 +782,15 @@ def _build(config, base_dir):
         lo, hi = (sp.radius, sp.radius) if isinstance(sp.radius, (int, float)) else sp.radius
         radius = rng.uniform(lo, hi, sp.count)
         walls += [m.build(base_dir, float(radius.max())) for m in config.meshes]
-        x = _lattice(config, radius, rng, walls)
+        active = start_active(config, sp.count)
+        if active is None or active.all():
+            x = _lattice(config, radius, rng, walls)
+        else:  # the spheres that take part on the lattice; the waiting ones in the first inserter's region
+            x = np.zeros((sp.count, 3))
+            k = int(active.sum())
+            x[:k] = _lattice(config, radius[:k], rng, walls) if k else x[:k]
+            first = (config.inserters or config.outlets)[0]
+            x[k:] = 0.5 * (np.asarray(first.lower) + np.asarray(first.upper)) if config.inserters else 0.0
         v = np.zeros_like(x)
     if sp.speed > 0:
         d = rng.normal(size=x.shape)
@@ -733,10 +814,14 @@ def _build(config, base_dir):
             raise ValueError("'time.dt_fraction': a single sphere without walls has no contact; give time.dt")
         dt = t.dt_fraction * min(durations)
     orientation = None if config.physics.orientation == "none" else config.physics.orientation
+    if sp.active is not None and sp.active > radius.shape[0]:
+        raise ValueError(f"'spheres.active' = {sp.active} exceeds the {radius.shape[0]} spheres")
     scene = jaxrot.Scene(
         radius, mass, box=config.periodic, walls=walls,
         gravity=config.gravity, dt=dt, law=law, orientation=orientation,
         damping_velocity=config.physics.damping_velocity, pair_kernel=config.physics.pair_kernel,
+        inserters=[spec.build(config.seed + k) for k, spec in enumerate(config.inserters)],
+        outlets=[spec.build() for spec in config.outlets],
     )
     scene.check_params(params)
     return scene, x.astype(config.dtype), v.astype(config.dtype), params

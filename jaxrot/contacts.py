@@ -223,13 +223,15 @@ def wall_contacts(walls, x, v, omega, radius, arm="radius", x_lo=None, mass=None
     )
 
 
-def scene_wall_contacts(scene, x, v, omega, x_lo=None, t=0.0, wall_args=None) -> Contacts:
-    """`wall_contacts` of a scene's walls, with its radii, masses, species and contact arm."""
+def scene_wall_contacts(scene, x, v, omega, x_lo=None, t=0.0, wall_args=None, active=None) -> Contacts:
+    """`wall_contacts` of a scene's walls, with its radii, masses, species and contact arm; with `active`
+    (N,) bool (a scene's pool), the inactive spheres touch nothing."""
     dtype = x.dtype
-    return wall_contacts(
+    block = wall_contacts(
         scene.walls, x, v, omega, jnp.asarray(scene.radius, dtype), scene.contact_arm, x_lo,
         jnp.asarray(scene.mass, dtype), *materials.species_arrays(scene), t=t, wall_args=wall_args,
     )
+    return block if active is None else dataclasses.replace(block, mask=block.mask & active[:, None])
 
 
 def remap_pair_history(history, old_idx, new_idx):

@@ -75,7 +75,7 @@ def member(tree, i):
 # ---- shared neighbour lists ---------------------------------------------------
 
 
-def _shared_neighbors(scene, x, extra_capacity=0):
+def _shared_neighbors(scene, x, extra_capacity=0, active=None):
     """Neighbour lists for the members' positions x (B, N, 3), all with one capacity and one domain.
 
     In free space the cell grid is fitted to the positions of all members (so
@@ -87,7 +87,7 @@ def _shared_neighbors(scene, x, extra_capacity=0):
     own = [nlist.capacities(scene, xm, like=_corners(x)) for xm in x]
     k = max(c[0] for c in own) + extra_capacity
     c = None if own[0][1] is None else max(c[1] for c in own) + extra_capacity
-    return _lists_at(scene, x, k, c)
+    return _lists_at(scene, x, k, c, active)
 
 
 def _corners(x):
@@ -95,10 +95,15 @@ def _corners(x):
     return np.stack([x.min(axis=(0, 1)), x.max(axis=(0, 1))])
 
 
-def _lists_at(scene, x, capacity, cell_capacity):
-    """The members' lists built at x (B, N, 3), with these capacities, on one grid for all members."""
-    template = nlist.allocate(scene, x[0], capacity=capacity, cell_capacity=cell_capacity, like=_corners(x))
-    return jax.vmap(lambda xm: nlist.rebuild_now(scene, template, xm))(jnp.asarray(x))
+def _lists_at(scene, x, capacity, cell_capacity, active=None):
+    """The members' lists built at x (B, N, 3), with these capacities, on one grid for all members; with
+    `active` (B, N) (a scene's pool), of each member's active spheres."""
+    first = None if active is None else active[0]
+    template = nlist.allocate(scene, x[0], capacity=capacity, cell_capacity=cell_capacity, like=_corners(x),
+                              active=first)
+    if active is None:
+        return jax.vmap(lambda xm: nlist.rebuild_now(scene, template, xm))(jnp.asarray(x))
+    return jax.vmap(lambda xm, am: nlist.rebuild_now(scene, template, xm, am))(jnp.asarray(x), jnp.asarray(active))
 
 
 def _with_neighbors(scene, states, neighbors):
@@ -126,7 +131,8 @@ def stack_states(scene, states, extra_capacity=0):
                 f"states[{i}] has x of shape {s.x.shape} and dtype {s.x.dtype}; every member must have "
                 f"shape ({scene.n}, 3) and dtype {states[0].x.dtype} (use scene.init on this scene)."
             )
-    neighbors = _shared_neighbors(scene, np.stack([np.asarray(s.x) for s in states]), extra_capacity)
+    active = None if states[0].pool is None else np.stack([np.asarray(s.pool.active) for s in states])
+    neighbors = _shared_neighbors(scene, np.stack([np.asarray(s.x) for s in states]), extra_capacity, active)
     members = [
         s.replace(
             neighbors=None,
@@ -359,7 +365,8 @@ def _grow(states, scene, extra_capacity, cells=True):
     nb = states.neighbors
     k = nb.max_occupancy + extra_capacity
     c = nb.cell_list_capacity if nb.cell_list_capacity is None or not cells else nb.cell_list_capacity + extra_capacity
-    neighbors = _lists_at(scene, _to_host(states.x), k, c)
+    active = None if states.pool is None else _to_host(states.pool.active)
+    neighbors = _lists_at(scene, _to_host(states.x), k, c, active)
     sharding = states.x.sharding
     if isinstance(sharding, NamedSharding):  # keep the members on their devices
         neighbors = jax.device_put(neighbors, NamedSharding(sharding.mesh, PartitionSpec(sharding.spec[0])))

@@ -17,6 +17,8 @@ warnings: the run goes on and the drivers report them.
   steps: a spring soft for the impact speed (the peak overlap of a linear
   contact is v sqrt(m_eff / k_n)); LAMMPS runs such scenes, so does jaxrot,
   and the drivers warn.
+- `POOL_EMPTY` (warning): an inserter with a `count` was due more spheres than
+  the pool had waiting (`jaxrot.pool`): it inserts the rest when spheres leave.
 
 At the driver boundary `describe` names the bits with advice, `check(state)`
 raises a `SimulationError` for fatal ones (for a user's own `lax.scan`).
@@ -28,10 +30,11 @@ NEIGHBOR_OVERFLOW = 1
 NON_FINITE = 2
 LARGE_OVERLAP = 4
 UNRESOLVED_CONTACT = 8
+POOL_EMPTY = 16
 EXCESSIVE_OVERLAP = LARGE_OVERLAP  # the bit's earlier name
 
 FATAL = NEIGHBOR_OVERFLOW | NON_FINITE | UNRESOLVED_CONTACT
-WARNINGS = LARGE_OVERLAP
+WARNINGS = LARGE_OVERLAP | POOL_EMPTY
 
 # an overlap beyond the guard that grows by more than this fraction of itself in one step is unresolved:
 # a linear contact resolved in dt = t_c / m steps grows by about (pi / m) cot(omega t) of itself per step,
@@ -51,6 +54,7 @@ _MESSAGES = {
         "smaller radius, reached over many steps: the spring is soft for these impact speeds (a linear contact's "
         "peak overlap is v sqrt(m_eff / k_n))"
     ),
+    POOL_EMPTY: "an inserter was due more spheres than the pool had waiting (inactive)",
 }
 
 _ADVICE = {
@@ -66,6 +70,7 @@ _ADVICE = {
         "the run goes on; for smaller overlaps stiffen k_n (overlaps scale as k_n^-1/2) or lower the impact "
         "speeds; Scene(max_overlap=...) moves the threshold (and sizes the neighbour capacity for it)"
     ),
+    POOL_EMPTY: "give the scene more spheres (the pool's size), a smaller Inserter count, or an Outlet that frees them",
 }
 
 

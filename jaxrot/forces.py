@@ -134,7 +134,8 @@ def lecture_pair_sums(scene, d, v, omega, idx, offset, params):
     return pair_sums(scene, d, v, omega, idx, offset, params, blocks=False)[:3]
 
 
-def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None, dt=None, t=0.0, wall_args=None):
+def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None, dt=None, t=0.0, wall_args=None,
+                 active=None):
     """Force and torque on every sphere at positions x, with the velocities the damping sees.
 
     Args:
@@ -148,6 +149,8 @@ def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None, dt=N
         the forces of a state at its start (`Scene.init`), as LAMMPS' setup.
       t, wall_args: the time and the walls' motion parameters (`State.walls`),
         where moving walls are (`jaxrot.walls.motion`).
+      active: (N,) bool, the spheres taking part (`State.pool`), or None for all:
+        the others feel no gravity and touch no wall (and are in no list row).
     Returns:
       force (N, 3), torque (N, 3), the law's new history, and the overlap
       guard's bits (`overlap_flags`).
@@ -157,13 +160,14 @@ def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None, dt=N
     mass = jnp.asarray(scene.mass, dtype)
     force = jnp.zeros_like(x)
     if scene.gravity is not None:
-        force = force + mass[:, None] * jnp.asarray(scene.gravity, dtype)
+        weight = mass[:, None] * jnp.asarray(scene.gravity, dtype)
+        force = force + (weight if active is None else jnp.where(active[:, None], weight, 0.0))
     torque = jnp.zeros_like(x)
     if params is None:
         return force, torque, history, jnp.int32(0)
 
     pair_history, wall_history = history
-    walls = contacts.scene_wall_contacts(scene, x, v, omega, x_lo, t, wall_args)
+    walls = contacts.scene_wall_contacts(scene, x, v, omega, x_lo, t, wall_args, active)
     wall_history = primitives.carry_history(scene.walls, wall_history, walls.mask)
     wall_force, wall_f_t, wall_history, wall_extra = law_block(scene.law, walls, params, wall_history, dt)
     wall_history = scene.law.forget(wall_history, walls.mask)

@@ -1,9 +1,10 @@
 """The initial `State` of a scene: validated inputs, a neighbour list, the law's history and the t = 0 forces."""
 
 import jax
+import numpy as np
 import jax.numpy as jnp
 
-from jaxrot import cache, walls
+from jaxrot import cache, pool, walls
 from jaxrot import neighbors as nlist
 from jaxrot.forces import total_forces
 from jaxrot.state import State
@@ -15,11 +16,19 @@ def initial_history(scene, pair_shape, dtype):
     return scene.law.init_history(tuple(pair_shape), dtype), scene.law.init_history((n, scene.wall_columns), dtype)
 
 
-def init(scene, x, v=None, omega=None, q=None, params=None) -> State:
+def init(scene, x, v=None, omega=None, q=None, params=None, active=None) -> State:
     """`Scene.init`: the state at t = 0, with the forces of `params` (gravity alone without)."""
-    x, v, omega, q = scene.validated_start(x, v, omega, q)
+    x, v, omega, q = scene.validated_start(x, v, omega, q, active)
     dtype = x.dtype
-    neighbors = nlist.allocate(scene, x)
+    start = pool.initial(scene, active, dtype)
+    if start is None:
+        neighbors = nlist.allocate(scene, x)
+    else:  # the grid spans the active spheres and the insertion sites (in free space)
+        mask = np.asarray(start.active)
+        like = np.concatenate([np.asarray(x)[mask]] + [np.asarray(s) for s in scene.insertion_sites]
+                              + [np.asarray(x)[:1]])
+        neighbors = nlist.allocate(scene, x, like=jnp.asarray(like, dtype), active=start.active)
+        v, omega = (jnp.where(start.active[:, None], a, 0.0) for a in (v, omega))  # the waiting ones are still
     history = initial_history(scene, neighbors.idx.shape, dtype)
     # float32 positions get a low part (State.x_lo): a step's drift far from the origin
     # falls below float32's spacing there
@@ -29,12 +38,13 @@ def init(scene, x, v=None, omega=None, q=None, params=None) -> State:
         force=jnp.zeros_like(x), torque=jnp.zeros_like(x),
         neighbors=neighbors, history=history,
         step=jnp.zeros((), jnp.int32), error=jnp.zeros((), jnp.int32), x_lo=x_lo,
-        walls=walls.initial_args(scene.walls, dtype),
+        walls=walls.initial_args(scene.walls, dtype), pool=start,
     )
     if params is not None:
         scene.check_params(params)
         params = params.astype(dtype)
     forces = cache.per_scene(scene, "init_forces", lambda: jax.jit(cache.bind(total_forces, scene, dt=0.0)))
     # dt = 0: at t = 0 no time has passed, so the law's history (a shear displacement) does not advance
-    force, torque, history, _ = forces(x, v, omega, neighbors, history, params, x_lo, wall_args=state.walls)
+    force, torque, history, _ = forces(x, v, omega, neighbors, history, params, x_lo, wall_args=state.walls,
+                                       active=pool.active_of(state))
     return state.replace(force=force, torque=torque, history=history)

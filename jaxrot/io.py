@@ -36,6 +36,7 @@ from jaxrot import neighbors as nlist
 from jaxrot.laws.base import param_names
 
 CHECKPOINT_VERSION = 2
+POOL_FIELDS = ("active", "inserted", "removed", "removed_mass")
 _UMASK = os.umask(0o022)
 os.umask(_UMASK)
 
@@ -89,15 +90,22 @@ def write_text(path, text):
 def frame(scene, trajectory_or_state, i=None):
     """One frame as a dict of numpy arrays: step, x (N,3), v, omega, q (N,4), radius (N,), mass (N,).
 
-    Pass a `State`, or a `Trajectory` and the frame index `i`.
+    Pass a `State`, or a `Trajectory` and the frame index `i`. In a scene with
+    inserters or outlets (`jaxrot.pool`) the frame holds the active spheres
+    only, and "id" (M,) their indices in the scene.
     """
     t = trajectory_or_state
     pick = (lambda a: np.asarray(a)) if i is None else (lambda a: np.asarray(a[i]))
-    return {
+    active = t.active if hasattr(t, "active") else (None if t.pool is None else t.pool.active)
+    keep = slice(None) if active is None else pick(active)
+    f = {
         "step": int(pick(t.step)),
-        "x": pick(t.x), "v": pick(t.v), "omega": pick(t.omega), "q": pick(t.q),
-        "radius": np.asarray(scene.radius), "mass": np.asarray(scene.mass),
+        "x": pick(t.x)[keep], "v": pick(t.v)[keep], "omega": pick(t.omega)[keep], "q": pick(t.q)[keep],
+        "radius": np.asarray(scene.radius)[keep], "mass": np.asarray(scene.mass)[keep],
     }
+    if active is not None:
+        f["id"] = np.flatnonzero(keep)
+    return f
 
 
 def write_extxyz(path, scene, f):
@@ -120,6 +128,8 @@ def write_extxyz(path, scene, f):
     atoms.new_array("velocity", np.asarray(f["v"], float))
     atoms.new_array("omega", np.asarray(f["omega"], float))
     atoms.new_array("orientation", np.asarray(f["q"], float))
+    if "id" in f:
+        atoms.new_array("id", np.asarray(f["id"], int))
     atoms.info["step"] = int(f["step"])
     atoms.info["time"] = float(f["step"] * scene.dt)
     with atomic_path(path) as tmp:
@@ -131,11 +141,14 @@ def read_extxyz(path):
     import ase.io
 
     atoms = ase.io.read(path, format="extxyz")
-    return {
+    f = {
         "step": int(atoms.info["step"]),
         "x": atoms.get_positions(), "v": atoms.arrays["velocity"], "omega": atoms.arrays["omega"],
         "q": atoms.arrays["orientation"], "radius": atoms.arrays["radius"], "mass": atoms.arrays["mass"],
     }
+    if "id" in atoms.arrays:
+        f["id"] = atoms.arrays["id"]
+    return f
 
 
 def write_vtk(path, scene, f):
@@ -157,6 +170,7 @@ def write_vtk(path, scene, f):
             "velocity": np.asarray(f["v"], float),
             "angular_velocity": np.asarray(f["omega"], float),
             "orientation": np.asarray(f["q"], float),
+            **({"id": np.asarray(f["id"], np.int64)} if "id" in f else {}),
         },
     )  # meshio's .vtu writer keeps no field data: the step is in the file name (`frame_path`)
     with atomic_path(path) as tmp:
@@ -177,11 +191,14 @@ def read_vtk(path):
 
     mesh = meshio.read(path, file_format="vtu")
     p = mesh.point_data
-    return {
+    f = {
         "step": _step_of(path),
         "x": mesh.points, "v": p["velocity"], "omega": p["angular_velocity"], "q": p["orientation"],
         "radius": p["radius"], "mass": p["mass"],
     }
+    if "id" in p:
+        f["id"] = p["id"]
+    return f
 
 
 FORMATS = {"extxyz": (".extxyz", write_extxyz, read_extxyz), "vtk": (".vtu", write_vtk, read_vtk)}
@@ -295,6 +312,8 @@ def scene_fingerprint(scene, dtype) -> str:
     if scene.species is not None:  # (a scene without species keeps the fingerprint it had before species)
         add("species", scene.species)
         add("wall_species", scene.wall_species)
+    if scene.pooled:
+        add("pool", "; ".join(item.describe() for item in scene.inserters + scene.outlets))
     return h.hexdigest()
 
 
@@ -356,6 +375,9 @@ def save_checkpoint(path, scene, state, params=None, **metadata):
     }
     for k, leaf in enumerate(leaves):
         arrays[f"history_{k}"] = leaf
+    if state.pool is not None:  # the pool (jaxrot.pool) and the spheres the list was built for
+        arrays.update({f"pool_{name}": getattr(state.pool, name) for name in POOL_FIELDS})
+        arrays["neighbors_active"] = nb.active
     for k, args in enumerate(state.walls):  # moving walls' motion parameters (State.walls)
         for name, value in (args or {}).items():
             arrays[f"wall_{k}_{name}"] = value
@@ -463,6 +485,7 @@ def _restore(path, scene, params, z):
         error=dataclasses.replace(nb.error, code=jnp.asarray(z["neighbors_error"])),
         max_occupancy=int(z["neighbors_max_occupancy"]),
         cell_list_capacity=None if cl_capacity < 0 else cl_capacity,
+        active=jnp.asarray(z["neighbors_active"]) if scene.pooled else None,
     )
     if nb.idx.shape != (n, capacity) or not np.array_equal(_cells_per_side(nb), cells):
         raise CheckpointError(
@@ -478,6 +501,7 @@ def _restore(path, scene, params, z):
         raise CheckpointError(f"{path} holds {int(z['n_history'])} history arrays; the scene's law needs {len(leaves)}.")
     history = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(z[f"history_{k}"]) for k in range(len(leaves))])
 
+    from jaxrot.pool import Pool
     from jaxrot.state import State
 
     state = State(
@@ -487,6 +511,7 @@ def _restore(path, scene, params, z):
         step=jnp.asarray(z["step"]), error=jnp.asarray(z["error"]),
         x_lo=jnp.asarray(z["x_lo"]) if z["x_lo"].shape[0] else None,
         walls=_wall_args(z, scene, x.dtype, path),
+        pool=Pool(**{name: jnp.asarray(z[f"pool_{name}"]) for name in POOL_FIELDS}) if scene.pooled else None,
     )
     for name in ("x", "v", "q", "omega", "force", "torque"):
         a = getattr(state, name)

@@ -140,9 +140,13 @@ class NeighborList(partition.NeighborList):
       offset + d_i - d_j with d the spheres' displacements since the rebuild
       (`jaxrot.contacts.displacements`): small numbers, precise in float32
       wherever the spheres are, and no periodic image to find per step.
+    active: (N,) bool, the spheres the list was built for (`jaxrot.pool`), or
+      None in a scene without a pool (every sphere): inactive spheres are in
+      no cell and no row, and a change of the mask rebuilds the list.
     """
 
     offset: jax.Array = None
+    active: jax.Array = None
 
 
 def pair_offsets(x, idx, box):
@@ -174,24 +178,29 @@ class CellGrid:
     def count(self):
         return int(np.prod(self.per_side))
 
-    def bin(self, x, capacity):
+    def bin(self, x, capacity, active=None):
         """(slots (capacity, cells) of sphere ids: slots[k, c] is the k-th sphere of cell c, N where
-        cell c holds k or fewer; cell (N, 3) of each sphere; overflow: a cell held more than `capacity`)."""
+        cell c holds k or fewer; cell (N, 3) of each sphere; overflow: a cell held more than `capacity`).
+        With `active` (N,) bool, only the active spheres are binned."""
         n = x.shape[0]
         per_side = jnp.asarray(self.per_side, jnp.int32)
         cell = jnp.mod(jnp.floor(x / jnp.asarray(self.side, x.dtype)).astype(jnp.int32), per_side)
         hashes = cell[:, 0] + per_side[0] * (cell[:, 1] + per_side[1] * cell[:, 2])
+        if active is not None:  # the inactive go to a cell past the last, dropped
+            hashes = jnp.where(active, hashes, self.count)
         order = jnp.argsort(hashes).astype(jnp.int32)
         sorted_hash = hashes[order]
         # rank of each sphere within its cell: its place in the sorted order minus its cell's first
         # place (a scatter-min; a cumulative max over N lowers to an O(N^2) window on the CPU)
         i = jnp.arange(n, dtype=jnp.int32)
-        first = jnp.full((self.count,), n, jnp.int32).at[sorted_hash].min(i)
+        first = jnp.full((self.count + 1,), n, jnp.int32).at[sorted_hash].min(i)
         rank = i - first[sorted_hash]
         # slot-major: layer k holds every cell's k-th sphere, so a block of layers is one contiguous slice
-        flat = jnp.where(rank < capacity, rank * self.count + sorted_hash, self.count * capacity)
+        binned = (rank < capacity) & (sorted_hash < self.count)
+        flat = jnp.where(binned, rank * self.count + sorted_hash, self.count * capacity)
         slots = jnp.full((self.count * capacity + 1,), n, jnp.int32).at[flat].set(order)
-        return slots[:-1].reshape(capacity, self.count), cell, jnp.any(rank >= capacity)
+        overflow = jnp.any((rank >= capacity) & (sorted_hash < self.count))
+        return slots[:-1].reshape(capacity, self.count), cell, overflow
 
     def around(self, cell):
         """Flat indices (N, 27) of the 27 cells around each sphere's cell."""
@@ -292,12 +301,13 @@ def _measure(scene, x, grid):
     return neighbours, per_cell
 
 
-def _empty(scene, x, k, c, like=None):
+def _empty(scene, x, k, c, like=None, active=None):
     grid, update_fn = _static(scene, x if like is None else like)
     n = x.shape[0]
     return NeighborList(
         idx=jnp.full((n, k), n, jnp.int32),
         offset=jnp.zeros((3, n, k), x.dtype),
+        active=None if active is None else jnp.asarray(active),
         reference_position=x,
         error=partition.PartitionError(jnp.zeros((), jnp.uint8)),
         cell_list_capacity=c if grid is not None else None,
@@ -309,9 +319,10 @@ def _empty(scene, x, k, c, like=None):
     )
 
 
-def allocate(scene, x, capacity=None, cell_capacity=None, like=None):
+def allocate(scene, x, capacity=None, cell_capacity=None, like=None, active=None):
     """A new list of `scene` built at x (N, 3): K = `capacity` slots per sphere and C =
-    `cell_capacity` per cell, by default `capacities(scene, x)`.
+    `cell_capacity` per cell, by default `capacities(scene, x)`; with `active` (N,) bool (a scene's pool,
+    `jaxrot.pool`), of the active spheres.
 
     Lists allocated for the same domain share their static parts, so states
     of one scene reuse compiled code. In free space the domain is fitted to
@@ -323,13 +334,13 @@ def allocate(scene, x, capacity=None, cell_capacity=None, like=None):
     k = k if capacity is None else min(max(scene.n - 1, 0), int(capacity))
     grid, _ = _static(scene, x if like is None else like)
     c = (c if cell_capacity is None else min(scene.n, int(cell_capacity))) if grid is not None else None
-    return rebuild_now(scene, _empty(scene, x, k, c, like), x)
+    return rebuild_now(scene, _empty(scene, x, k, c, like, active), x, active)
 
 
 # ---- the rebuild -----------------------------------------------------------------
 
 
-def _add_block(x, box, reach, candidates, out, count):
+def _add_block(x, box, reach, candidates, out, count, active=None):
     """Append the candidates (N, M) closer than reach to each row of out (N, K + 1), after count (N,).
 
     A running count gives each kept candidate its slot, one scatter writes
@@ -348,13 +359,15 @@ def _add_block(x, box, reach, candidates, out, count):
         d2 = d2 + d * d
     self_id = jnp.arange(n, dtype=candidates.dtype)[:, None]
     keep = (d2 < reach**2) & (candidates < n) & (candidates != self_id)
+    if active is not None:
+        keep = keep & active[:, None] & active[present]
     slot = count[:, None] + jnp.cumsum(keep.astype(jnp.int32), axis=1)  # slot + 1 of each kept candidate
     slot = jnp.where(keep & (slot <= width), slot - 1, width)
     out = out.at[jnp.arange(n)[:, None], slot].set(candidates)
     return out, count + jnp.sum(keep, axis=1, dtype=jnp.int32)
 
 
-def _rows(neighbors, x, box, reach):
+def _rows(neighbors, x, box, reach, active=None):
     """The list's rows rebuilt at x: idx (N, K + 1) (last column spare), neighbours per row (N,),
     and whether a cell held more spheres than its slots."""
     n, k = x.shape[0], neighbors.max_occupancy
@@ -363,14 +376,14 @@ def _rows(neighbors, x, box, reach):
     grid = neighbors.cell_list_fn
     if grid is None:  # a small domain: every sphere is a candidate
         everyone = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[None], (n, n))
-        return (*_add_block(x, box, reach, everyone, out, count), jnp.bool_(False))
-    slots, cell, cell_overflow = grid.bin(x, neighbors.cell_list_capacity)
+        return (*_add_block(x, box, reach, everyone, out, count, active), jnp.bool_(False))
+    slots, cell, cell_overflow = grid.bin(x, neighbors.cell_list_capacity, active)
     around = grid.around(cell)
     for b, (c0, c1) in enumerate(batching.block_bounds(slots.shape[0], CELL_BLOCK)):
 
         def add(carry, c0=c0, c1=c1):
             candidates = jnp.concatenate([slots[k][around] for k in range(c0, c1)], axis=1)  # (N, 27 (c1 - c0))
-            return _add_block(x, box, reach, candidates, *carry)
+            return _add_block(x, box, reach, candidates, *carry, active)
 
         if b == 0:
             out, count = add((out, count))
@@ -380,19 +393,21 @@ def _rows(neighbors, x, box, reach):
     return out, count, cell_overflow
 
 
-def rebuild(neighbors, x, box, reach):
+def rebuild(neighbors, x, box, reach, active=None):
     """`neighbors` rebuilt at positions x (N, 3), same capacities; overflows flagged in its error.
 
     Args:
       neighbors: a dense list of this module (`allocate`).
       box: (3,) periodic box lengths, or None for free space.
       reach: pairs closer than this (cutoff + skin) are listed.
+      active: (N,) bool, the spheres to list (a scene's pool), or None for all.
     """
-    out, count, cell_overflow = _rows(neighbors, x, box, reach)
+    out, count, cell_overflow = _rows(neighbors, x, box, reach, active)
     error = neighbors.error.update(partition.PEC.NEIGHBOR_LIST_OVERFLOW, jnp.max(count) > neighbors.max_occupancy)
     error = error.update(partition.PEC.CELL_LIST_OVERFLOW, cell_overflow)
     idx = out[:, :-1]
-    return dataclasses.replace(neighbors, idx=idx, offset=pair_offsets(x, idx, box), reference_position=x, error=error)
+    return dataclasses.replace(neighbors, idx=idx, offset=pair_offsets(x, idx, box), reference_position=x, error=error,
+                               active=active)
 
 
 def cells_overflowed(neighbors):
@@ -404,14 +419,18 @@ def cells_overflowed(neighbors):
 # ---- the policy ------------------------------------------------------------------
 
 
-def needs_rebuild(scene, neighbors, x):
-    """True (a bool scalar) when a sphere has moved more than skin/2 since the list was built."""
-    return _moved_too_far(scene.box, scene.skin, neighbors, x)
+def needs_rebuild(scene, neighbors, x, active=None):
+    """True (a bool scalar) when a sphere has moved more than skin/2 since the list was built, or the
+    active spheres (`active`, a scene's pool) are not those it was built for."""
+    return _moved_too_far(scene.box, scene.skin, neighbors, x, active)
 
 
-def _moved_too_far(box, skin, neighbors, x):
+def _moved_too_far(box, skin, neighbors, x, active=None):
     d = minimum_image(x - neighbors.reference_position, box)
-    return jnp.max(jnp.sum(d * d, axis=-1)) > (0.5 * skin) ** 2
+    moved = jnp.max(jnp.sum(d * d, axis=-1)) > (0.5 * skin) ** 2
+    if active is not None:
+        moved = moved | jnp.any(active != neighbors.active)
+    return moved
 
 
 def _updater(scene):
@@ -421,33 +440,35 @@ def _updater(scene):
     box, skin, reach = scene.box, scene.skin, scene.cutoff + scene.skin
     needs_rebuild = functools.partial(_moved_too_far, box, skin)
 
-    def rebuilt(neighbors, x):
+    def rebuilt(neighbors, x, active):
         """The list rebuilt at x; if it no longer fits, the list as it was with the overflow flagged:
         the step that needed it is then flagged fatal, and the state it freezes at keeps a list
         that is complete for its positions."""
-        new = rebuild(neighbors, x, box, reach)
+        new = rebuild(neighbors, x, box, reach, active)
         fits = ~new.did_buffer_overflow
         keep = jax.tree_util.tree_map(lambda a, b: jnp.where(fits, a, b), new, neighbors)
         return dataclasses.replace(keep, error=new.error)
 
-    def one(neighbors, x):
-        return jax.lax.cond(needs_rebuild(neighbors, x), lambda: rebuilt(neighbors, x), lambda: neighbors)
+    def one(neighbors, x, active):
+        return jax.lax.cond(needs_rebuild(neighbors, x, active), lambda: rebuilt(neighbors, x, active),
+                            lambda: neighbors)
 
-    def batched(neighbors, x):  # off the CPU: rebuild all members when any needs it, keep the others' lists
-        need = jax.vmap(needs_rebuild)(neighbors, x)
+    def batched(neighbors, x, active):  # off the CPU: rebuild all members when any needs it, keep the others' lists
+        need = jax.vmap(needs_rebuild)(neighbors, x, active)
 
         def rebuild_needy():
-            new = jax.vmap(rebuilt)(neighbors, x)
+            new = jax.vmap(rebuilt)(neighbors, x, active)
             pick = lambda a, b: jnp.where(need.reshape(need.shape + (1,) * (a.ndim - 1)), a, b)
             return jax.tree_util.tree_map(pick, new, neighbors)
 
         return jax.lax.cond(jnp.any(need), rebuild_needy, lambda: neighbors)
 
-    return batching.per_member(one, batched, needed=needs_rebuild, unchanged=lambda nb, x: nb)
+    return batching.per_member(one, batched, needed=needs_rebuild, unchanged=lambda nb, x, active: nb)
 
 
-def update(scene, neighbors, x):
-    """The list for positions x: rebuilt if a sphere has moved more than skin/2 since it was built.
+def update(scene, neighbors, x, active=None):
+    """The list for positions x: rebuilt if a sphere has moved more than skin/2 since it was built, or
+    if the active spheres (`active` (N,) bool, a scene's pool; None: all) changed.
 
     Neither x nor the list carries a derivative here (`stop_gradient`): the
     list is integers and the positions it was built at, which only enter
@@ -458,13 +479,14 @@ def update(scene, neighbors, x):
     with respect to a whole `State`.
     """
     updater = cache.per_scene(scene, "neighbors_update", lambda: _updater(scene))
-    return updater(jax.tree_util.tree_map(jax.lax.stop_gradient, neighbors), jax.lax.stop_gradient(x))
+    return updater(jax.tree_util.tree_map(jax.lax.stop_gradient, neighbors), jax.lax.stop_gradient(x), active)
 
 
-def rebuild_now(scene, neighbors, x):
+def rebuild_now(scene, neighbors, x, active=None):
     """The list rebuilt at x unconditionally, same capacities (and overflow flags if it no longer fits).
     Jitted when called from the host (compiled once per list shape)."""
-    return _jitted_rebuild(neighbors, x, _static_box(scene.box), scene.cutoff + scene.skin)
+    return _jitted_rebuild(neighbors, x, _static_box(scene.box), scene.cutoff + scene.skin,
+                           None if active is None else jnp.asarray(active))
 
 
 def _static_box(box):

@@ -2,7 +2,7 @@
 
 import jax.numpy as jnp
 
-from jaxrot import contacts, materials
+from jaxrot import contacts, materials, pool
 from jaxrot.state import State
 
 
@@ -14,11 +14,15 @@ def energy(scene, state: State, params=None):
     (`law.elastic_energy`, 1/2 k_n overlap^2 for the lecture's) summed over
     sphere-sphere contacts (each once) and sphere-wall contacts (needs params);
     total: their sum. Damping and friction only remove energy, so in a closed
-    scene the total falls by what they dissipated.
+    scene the total falls by what they dissipated. In a scene with a pool
+    (`jaxrot.pool`) the sums run over the active spheres.
     """
     dtype = state.x.dtype
     mass = jnp.asarray(scene.mass, dtype)
     inertia = jnp.asarray(scene.inertia, dtype)
+    active = pool.active_of(state)
+    if active is not None:  # the waiting spheres are still (no kinetic energy) but sit somewhere
+        mass, inertia = jnp.where(active, mass, 0.0), jnp.where(active, inertia, 0.0)
     out = {
         "kinetic": 0.5 * jnp.sum(mass * jnp.sum(state.v**2, axis=1)),
         "rotational": 0.5 * jnp.sum(inertia * jnp.sum(state.omega**2, axis=1)),
@@ -29,7 +33,7 @@ def energy(scene, state: State, params=None):
     if params is not None:
         pairs = _pairs(scene, state)
         walls = contacts.scene_wall_contacts(scene, state.x, state.v, state.omega, state.x_lo,
-                                             state.step.astype(dtype) * scene.dt, state.walls)
+                                             state.step.astype(dtype) * scene.dt, state.walls, active)
         p = params.astype(dtype)
         pair_history, wall_history = state.history
         stored = lambda c, h: jnp.sum(jnp.where(  # noqa: E731
@@ -54,8 +58,10 @@ def angular_momentum(scene, state: State, origin=(0.0, 0.0, 0.0)):
 
 
 def contacts_per_sphere(scene, state: State):
-    """Average number of overlapping sphere-sphere pairs per sphere (each pair counted for both)."""
-    return jnp.sum(_pairs(scene, state).mask) / scene.n
+    """Average number of overlapping sphere-sphere pairs per (active) sphere (each pair counted for both)."""
+    active = pool.active_of(state)
+    count = scene.n if active is None else jnp.maximum(jnp.sum(active), 1)
+    return jnp.sum(_pairs(scene, state).mask) / count
 
 
 def _pairs(scene, state):

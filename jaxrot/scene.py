@@ -163,6 +163,10 @@ class Scene:
         scenes; derivatives (grad, jacfwd) are those of the "jax" path, and
         reverse mode runs a compiled reverse loop too (gradients several
         times faster). It is built on first use and needs a C++ compiler.
+      inserters: `jaxrot.pool.Inserter`s that bring waiting spheres of the
+        pool in (the N spheres are the pool; `Scene.init(..., active=...)`
+        says which take part at the start).
+      outlets: `jaxrot.pool.Outlet`s that take the spheres entering them out.
     """
 
     def __init__(
@@ -187,6 +191,8 @@ class Scene:
         law=None,
         pair_kernel: str = "jax",
         species=None,
+        inserters=(),
+        outlets=(),
     ):
         self.radius = _positive_per_sphere(radius, "radius")
         self.n = n = self.radius.shape[0]
@@ -290,6 +296,41 @@ class Scene:
                                  "pair_kernel='jax'.")
             compiled.check_available()
         self.pair_kernel = pair_kernel
+        self._pool(inserters, outlets)
+
+    def _pool(self, inserters, outlets):
+        """Validate the inserters and outlets; each inserter's sites clear of the still walls."""
+        from jaxrot.pool import Inserter, Outlet
+
+        for name, items, cls in (("inserters", inserters, Inserter), ("outlets", outlets, Outlet)):
+            for k, item in enumerate(items):
+                if not isinstance(item, cls):
+                    raise ValueError(f"{name}[{k}] is a {type(item).__name__}; give jaxrot.pool.{cls.__name__} "
+                                     "objects.")
+        self.inserters, self.outlets = tuple(inserters), tuple(outlets)
+        r_max = float(self.radius.max())
+        sites = []
+        for k, inserter in enumerate(self.inserters):
+            try:
+                s = inserter.sites(r_max, self.skin)
+            except ValueError as e:
+                raise ValueError(f"inserters[{k}]: {e}") from None
+            clearance = inserter.clearance(r_max, self.skin)
+            for wall in self.walls:
+                if wall.motion is None:
+                    s = s[wall.distance(s) >= clearance]
+            if not len(s):
+                raise ValueError(f"inserters[{k}]: no insertion site of {inserter.region.describe()} is a sphere's "
+                                 f"radius ({r_max:g}) plus its offset clear of the walls; move the region inside "
+                                 "the container, or enlarge it.")
+            s.setflags(write=False)
+            sites.append(s)
+        self.insertion_sites = tuple(sites)
+
+    @property
+    def pooled(self):
+        """True if spheres can enter or leave (inserters or outlets): the state then has a `pool`."""
+        return bool(self.inserters or self.outlets)
 
     # Scenes are immutable and compared by identity, so they can key jit caches (jaxrot.cache).
     __hash__ = object.__hash__
@@ -299,8 +340,9 @@ class Scene:
 
     def __repr__(self):
         space = "free space" if self.box is None else f"periodic box {self.box.tolist()}"
+        pool = f", inserters={len(self.inserters)}, outlets={len(self.outlets)}" if self.pooled else ""
         return (
-            f"Scene(N={self.n}, {space}, walls={len(self.walls)}, dt={self.dt:g}, "
+            f"Scene(N={self.n}, {space}, walls={len(self.walls)}{pool}, dt={self.dt:g}, "
             f"law={self.law}, orientation={self.orientation!r})"
         )
 
@@ -376,7 +418,7 @@ class Scene:
             raise ValueError(f"{name} of sphere {i} is not finite: {a[i].tolist()}.")
         return jnp.asarray(a, dtype)
 
-    def _check_walls(self, x):
+    def _check_walls(self, x, active=None):
         from jaxrot import walls
 
         if not self.walls:
@@ -388,7 +430,7 @@ class Scene:
             else:  # where it is at t = 0 (a prescribed motion need not start at its still pose)
                 d = np.asarray(walls.surfaces((wall,), jnp.asarray(x))[1]).min(axis=1)
             limit = (1.0 - self.max_overlap) * self.radius
-            bad = np.flatnonzero(d < limit)
+            bad = np.flatnonzero((d < limit) & (True if active is None else np.asarray(active)))
             if bad.size:
                 i = bad[0]
                 side = "behind" if d[i] < 0 else "too deep into"
@@ -402,23 +444,27 @@ class Scene:
 
     # ---- the initial state -------------------------------------------------
 
-    def init(self, x, v=None, omega=None, q=None, params=None) -> State:
+    def init(self, x, v=None, omega=None, q=None, params=None, active=None) -> State:
         """The initial `State`; the simulation runs in the dtype of `x`.
 
         Missing velocities and angular velocities are zero, missing orientations
         the identity. With `params` (the law's), the forces and torques at t = 0
         (contacts and gravity) are evaluated, so the first step is a true
         velocity-Verlet step; without, the initial force is gravity alone and
-        contacts act from the first step on. (`jaxrot.initial.init`.)
+        contacts act from the first step on. In a scene with inserters or
+        outlets, `active` (N,) bool says which spheres take part at the start
+        (default all); the others wait at their x (anywhere, unchecked) until
+        an inserter places them. (`jaxrot.initial.init`.)
         """
         from jaxrot import initial  # the state is built downstream of the scene
 
-        return initial.init(self, x, v, omega, q, params)
+        return initial.init(self, x, v, omega, q, params, active)
 
-    def validated_start(self, x, v=None, omega=None, q=None):
+    def validated_start(self, x, v=None, omega=None, q=None, active=None):
         """(x, v, omega, q) as arrays in the dtype of x, checked against the scene; x wrapped into a periodic box."""
-        from jaxrot import quaternion
+        from jaxrot import pool, quaternion
 
+        active = pool.checked_active(self, active)
         x_np = np.asarray(x)
         if x_np.shape != (self.n, 3):
             raise ValueError(f"x must have shape ({self.n}, 3) for this scene of {self.n} spheres, got {x_np.shape}.")
@@ -434,5 +480,5 @@ class Scene:
         q = quaternion.normalize(q)
         if self.box is not None:
             x = jnp.mod(x, jnp.asarray(self.box, dtype))
-        self._check_walls(np.asarray(x))
+        self._check_walls(np.asarray(x), active)
         return x, v, omega, q

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrot import batching, cache, errors, walls
+from jaxrot import batching, cache, errors, pool, walls
 from jaxrot import neighbors as nlist
 from jaxrot.errors import SimulationError
 from jaxrot.forces import total_forces
@@ -94,7 +94,7 @@ def finish_step(scene, old: State, half: State, neighbors, params) -> State:
         v_seen, omega_seen = half_kick(v, omega, old.force, old.torque, mass, inertia, dt)
     force, torque, history, overlap_flags = total_forces(
         scene, x, v_seen, omega_seen, neighbors, history, params, half.x_lo,
-        t=step.astype(dtype) * dt, wall_args=old.walls,
+        t=step.astype(dtype) * dt, wall_args=old.walls, active=pool.active_of(old),
     )
 
     v, new_omega = half_kick(v, omega, force, torque, mass, inertia, dt)
@@ -107,15 +107,19 @@ def finish_step(scene, old: State, half: State, neighbors, params) -> State:
         | errors.flag(neighbors.did_buffer_overflow, errors.NEIGHBOR_OVERFLOW)
         | errors.flag(~finite, errors.NON_FINITE)
     )
-    return State(
+    new = State(
         x=x, v=v, q=half.q, omega=omega, force=force, torque=torque,
         neighbors=neighbors, history=history, step=step, error=error, x_lo=half.x_lo, walls=old.walls,
+        pool=old.pool,
     )
+    # spheres leave through the outlets and enter from the inserters (the next step's list sees them)
+    new, pool_flags = pool.exchange(scene, new, scene.insertion_sites)
+    return new.replace(error=new.error | pool_flags)
 
 
 def _step(scene, state: State, params) -> State:
     half = kick_drift(scene, state)
-    return finish_step(scene, state, half, nlist.update(scene, state.neighbors, half.x), params)
+    return finish_step(scene, state, half, nlist.update(scene, state.neighbors, half.x, pool.active_of(state)), params)
 
 
 def _guarded_step(scene, state: State, params) -> State:
@@ -198,6 +202,7 @@ def keep_if_flagged(scene, new: State, old: State) -> State:
         force=pick(new.force, old.force), torque=pick(new.torque, old.torque), step=pick(new.step, old.step),
         x_lo=None if new.x_lo is None else pick(new.x_lo, old.x_lo),
         history=jax.tree_util.tree_map(pick, new.history, history),
+        pool=jax.tree_util.tree_map(pick, new.pool, old.pool),
     )
 
 
@@ -207,7 +212,8 @@ class Trajectory:
     """Frames of a run, leading axis the frame.
 
     x, v, omega, force, torque: (F, N, 3); q: (F, N, 4); step: (F,) the step
-    count of each frame (time = step * dt).
+    count of each frame (time = step * dt); active: (F, N) bool, the spheres
+    taking part in each frame (a scene with inserters or outlets), or None.
     """
 
     x: jax.Array
@@ -217,12 +223,13 @@ class Trajectory:
     force: jax.Array
     torque: jax.Array
     step: jax.Array
+    active: jax.Array = None
 
     @staticmethod
     def of(state: State) -> "Trajectory":
         return Trajectory(
             x=state.x, v=state.v, q=state.q, omega=state.omega,
-            force=state.force, torque=state.torque, step=state.step,
+            force=state.force, torque=state.torque, step=state.step, active=pool.active_of(state),
         )
 
     @staticmethod
@@ -255,7 +262,8 @@ def _differentiable_step(scene, params, remat):
 
     def step(state, _):
         half = kick_drift(scene, state)
-        return keep_if_flagged(scene, physics(state, half, nlist.update(scene, state.neighbors, half.x)), state), None
+        neighbors = nlist.update(scene, state.neighbors, half.x, pool.active_of(state))
+        return keep_if_flagged(scene, physics(state, half, neighbors), state), None
 
     return step
 
@@ -444,7 +452,8 @@ def grow_neighbors(scene, state: State, extra_capacity: int, cells=True) -> Stat
     nb = state.neighbors
     extra = int(extra_capacity)
     cells = nb.cell_list_capacity if nb.cell_list_capacity is None or not cells else nb.cell_list_capacity + extra
-    new = nlist.allocate(scene, state.x, capacity=nb.max_occupancy + extra, cell_capacity=cells)
+    new = nlist.allocate(scene, state.x, capacity=nb.max_occupancy + extra, cell_capacity=cells,
+                         active=pool.active_of(state))
     return state.replace(neighbors=new, history=_remap_history(scene, state.history, nb.idx, new.idx))
 
 

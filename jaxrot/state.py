@@ -42,6 +42,9 @@ class State:
         `Scene.init` from the walls' motions. Change them with
         `state.replace(walls=...)`; derivatives with respect to them are
         derivatives with respect to the motion (d outcome / d drum speed).
+      pool: None, or in a scene with inserters or outlets a `jaxrot.pool.Pool`:
+        `pool.active` (N,) bool, the spheres taking part (the others wait,
+        untouched and still), and the inserters' and outlets' counts.
     """
 
     x: jax.Array
@@ -56,6 +59,7 @@ class State:
     error: jax.Array
     x_lo: Any = None
     walls: Any = ()
+    pool: Any = None
 
     def replace(self, **changes):
         return dataclasses.replace(self, **changes)
