@@ -314,7 +314,13 @@ def _report(scene, params, result, n_steps, out, picture=True, formats=("extxyz"
     log("energy budget          start            end")
     for key in before:
         log(f"  {key:<13} {before[key]:>14.6g} {after[key]:>14.6g}")
-    log(f"  {'dissipated':<13} {'':>14} {before['total'] - after['total']:>14.6g}")
+    if scene.pooled:  # spheres came and went: the difference is not what the contacts dissipated
+        pool = final.pool
+        log(f"  {'start - end':<13} {'':>14} {before['total'] - after['total']:>14.6g} (an open scene: "
+            f"{int(np.sum(pool.inserted))} spheres in, {int(np.sum(pool.removed))} out, "
+            f"{float(np.sum(pool.removed_mass)):.6g} mass out)")
+    else:
+        log(f"  {'dissipated':<13} {'':>14} {before['total'] - after['total']:>14.6g}")
     frames = " and ".join({"extxyz": "frame_*.extxyz", "vtk": "frame_*.vtu with trajectory.pvd"}[f] for f in formats)
     if scene.walls:
         frames += ", walls.vtu"
@@ -427,6 +433,10 @@ def _cmd_calibrate(args):
         jax.config.update("jax_enable_x64", True)
     scene, _, _, params = cfg.build(scene_config, scene_path.parent, scene_path)
 
+    if scene.pooled:
+        raise UserError(f"{path}: the scene {scene_path} has inserters or outlets: its frames hold the spheres active "
+                        "at each frame, which a trajectory fit cannot compare; calibrate against a scene without them "
+                        "(or fit from Python with jaxrot.calibrate.observable_residuals).")
     frames = io.read_frames(observed_dir, "vtk")
     steps = np.array([f["step"] for f in frames])
     gaps = np.diff(steps)

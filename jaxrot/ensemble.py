@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxrot import cache, errors
+from jaxrot import cache, errors, pool
 from jaxrot import neighbors as nlist
 from jaxrot.errors import SimulationError
 from jaxrot.simulate import (
@@ -84,14 +84,18 @@ def _shared_neighbors(scene, x, extra_capacity=0, active=None):
     plus `extra_capacity` slots per sphere and per cell.
     """
     x = np.asarray(x)
-    own = [nlist.capacities(scene, xm, like=_corners(x)) for xm in x]
+    own = [nlist.capacities(scene, xm, like=_corners(x, scene, active), active=None if active is None else am)
+           for xm, am in zip(x, active if active is not None else [None] * len(x))]
     k = max(c[0] for c in own) + extra_capacity
     c = None if own[0][1] is None else max(c[1] for c in own) + extra_capacity
     return _lists_at(scene, x, k, c, active)
 
 
-def _corners(x):
-    """Two corners of the members' positions x (B, N, 3): the free-space grid's domain for them all."""
+def _corners(x, scene=None, active=None):
+    """Two corners of the members' positions x (B, N, 3): the free-space grid's domain for them all; with
+    `active` (B, N) (a pool), of what each member's grid must span (`jaxrot.pool.span`)."""
+    if active is not None:
+        x = np.concatenate([pool.span(scene, xm, am) for xm, am in zip(np.asarray(x), np.asarray(active))])[None]
     return np.stack([x.min(axis=(0, 1)), x.max(axis=(0, 1))])
 
 
@@ -99,8 +103,8 @@ def _lists_at(scene, x, capacity, cell_capacity, active=None):
     """The members' lists built at x (B, N, 3), with these capacities, on one grid for all members; with
     `active` (B, N) (a scene's pool), of each member's active spheres."""
     first = None if active is None else active[0]
-    template = nlist.allocate(scene, x[0], capacity=capacity, cell_capacity=cell_capacity, like=_corners(x),
-                              active=first)
+    template = nlist.allocate(scene, x[0], capacity=capacity, cell_capacity=cell_capacity,
+                              like=_corners(x, scene, active), active=first)
     if active is None:
         return jax.vmap(lambda xm: nlist.rebuild_now(scene, template, xm))(jnp.asarray(x))
     return jax.vmap(lambda xm, am: nlist.rebuild_now(scene, template, xm, am))(jnp.asarray(x), jnp.asarray(active))

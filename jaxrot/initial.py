@@ -1,7 +1,6 @@
 """The initial `State` of a scene: validated inputs, a neighbour list, the law's history and the t = 0 forces."""
 
 import jax
-import numpy as np
 import jax.numpy as jnp
 
 from jaxrot import cache, pool, walls
@@ -24,10 +23,8 @@ def init(scene, x, v=None, omega=None, q=None, params=None, active=None) -> Stat
     if start is None:
         neighbors = nlist.allocate(scene, x)
     else:  # the grid spans the active spheres and the insertion sites (in free space)
-        mask = np.asarray(start.active)
-        like = np.concatenate([np.asarray(x)[mask]] + [np.asarray(s) for s in scene.insertion_sites]
-                              + [np.asarray(x)[:1]])
-        neighbors = nlist.allocate(scene, x, like=jnp.asarray(like, dtype), active=start.active)
+        like = jnp.asarray(pool.span(scene, x, start.active), dtype)
+        neighbors = nlist.allocate(scene, x, like=like, active=start.active)
         v, omega = (jnp.where(start.active[:, None], a, 0.0) for a in (v, omega))  # the waiting ones are still
     history = initial_history(scene, neighbors.idx.shape, dtype)
     # float32 positions get a low part (State.x_lo): a step's drift far from the origin

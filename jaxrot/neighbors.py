@@ -247,9 +247,9 @@ def _static(scene, x):
 # ---- allocation ------------------------------------------------------------------
 
 
-def capacities(scene, x, like=None):
+def capacities(scene, x, like=None, active=None):
     """(K, C): slots per sphere and per cell that scene.init allocates at x (in the domain of `like`,
-    default x; see `allocate`).
+    default x; see `allocate`), measured where measured on the `active` spheres (a pool's; None: all).
 
     The geometric bounds for the scene (min with N - 1 and N), unless
     `Scene(capacity=...)` asks for K, or `Scene(capacity_multiplier=...)` for
@@ -269,8 +269,9 @@ def capacities(scene, x, like=None):
     if scene.capacity_multiplier is None and fits:
         return k, c
     multiplier = 1.25 if scene.capacity_multiplier is None else scene.capacity_multiplier
-    neighbours, per_cell = _measure(scene, np.asarray(x, float), grid)
-    measured_k = min(max(n - 1, 0), math.ceil(neighbours * multiplier))
+    at = np.asarray(x, float) if active is None else np.asarray(x, float)[np.asarray(active)]  # the waiting: nowhere
+    neighbours, per_cell = _measure(scene, at, grid) if len(at) else (0, 0)
+    measured_k = min(max(n - 1, 0), max(1, math.ceil(neighbours * multiplier)))
     measured_c = None if grid is None else min(n, max(1, math.ceil(per_cell * multiplier)))
     if scene.capacity_multiplier is None:
         warnings.warn(
@@ -330,7 +331,7 @@ def allocate(scene, x, capacity=None, cell_capacity=None, like=None, active=None
     list must cover, e.g. every member of an ensemble.
     """
     x = jnp.asarray(x)
-    k, c = capacities(scene, x, like) if capacity is None or cell_capacity is None else (None, None)
+    k, c = capacities(scene, x, like, active) if capacity is None or cell_capacity is None else (None, None)
     k = k if capacity is None else min(max(scene.n - 1, 0), int(capacity))
     grid, _ = _static(scene, x if like is None else like)
     c = (c if cell_capacity is None else min(scene.n, int(cell_capacity))) if grid is not None else None

@@ -1,5 +1,7 @@
 """Quantities measured on a state: energies and momenta."""
 
+import dataclasses
+
 import jax.numpy as jnp
 
 from jaxrot import contacts, materials, pool
@@ -71,4 +73,10 @@ def _pairs(scene, state):
     radius = jnp.asarray(scene.radius, state.x.dtype)
     mass = jnp.asarray(scene.mass, state.x.dtype)
     species = materials.species_arrays(scene)[0]
-    return contacts.pair_contacts(d, state.v, state.omega, radius, nb.idx, nb.offset, scene.contact_arm, mass, species)
+    pairs = contacts.pair_contacts(d, state.v, state.omega, radius, nb.idx, nb.offset, scene.contact_arm, mass, species)
+    active = pool.active_of(state)
+    if active is None:
+        return pairs
+    # the list may still hold a sphere the last step took out (the next step's list drops it)
+    both = active[:, None] & active[jnp.minimum(nb.idx, scene.n - 1)]
+    return dataclasses.replace(pairs, mask=pairs.mask & both)

@@ -27,6 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jax_md import partition
+
 from jaxrot import batching, errors
 from jaxrot.walls.base import vector3
 
@@ -217,6 +219,29 @@ def active_of(state):
     return None if state.pool is None else state.pool.active
 
 
+def span(scene, x, active):
+    """The points (M, 3) a pooled scene's free-space cell grid must span: the active spheres and the
+    insertion sites (not the waiting spheres, which may wait anywhere)."""
+    x = np.asarray(x, float).reshape(-1, 3)
+    a = np.asarray(active).reshape(-1)
+    return np.concatenate([x[a]] + [np.asarray(s) for s in scene.insertion_sites] + [x[:1]])
+
+
+def check_state(scene, state):
+    """Refuse (at trace time, on shapes) a state whose pool is not the scene's: stepped without one, a pooled
+    scene would never insert or remove; with another's counters, it would count into the wrong ones."""
+    if (state.pool is None) == scene.pooled:
+        want = "a pool (State.pool)" if scene.pooled else "no pool"
+        raise ValueError(f"the scene has {'inserters or outlets' if scene.pooled else 'no inserters or outlets'}, so "
+                         f"its state needs {want}; make the state with this scene's init.")
+    if state.pool is not None:
+        got = (state.pool.active.shape[-1], state.pool.inserted.shape[-1], state.pool.removed.shape[-1])
+        if got != (scene.n, len(scene.inserters), len(scene.outlets)):
+            raise ValueError(f"State.pool holds {got[0]} spheres, {got[1]} inserters' and {got[2]} outlets' counts; "
+                             f"the scene has {scene.n}, {len(scene.inserters)} and {len(scene.outlets)}: make the "
+                             "state with this scene's init.")
+
+
 def _crowded(scene, sites, x, active, neighbors, clearance):
     """(S,) bool: sites with an active sphere j closer than R_j + clearance, found in the 27 cells of the
     list's grid around each site (or among all spheres without a grid); and whether a cell overflowed."""
@@ -299,6 +324,10 @@ def _insert(scene, inserter, p, state, sites, t, go):
     )
     short = (due > k) & (jnp.sum(waiting) == k)
     bits = errors.flag(overflow, errors.NEIGHBOR_OVERFLOW)
+    # a cell overflowed in this search: the list's own flag too, so that jaxrot.run grows the cells
+    nb = state.neighbors
+    state = state.replace(neighbors=dataclasses.replace(
+        nb, error=nb.error.update(partition.PEC.CELL_LIST_OVERFLOW, overflow)))
     if inserter.count is not None:
         bits = bits | errors.flag(short, errors.POOL_EMPTY)
     return state, bits
@@ -312,6 +341,7 @@ def exchange(scene, state, sites):
     Returns:
       The state, and warning or fatal bits to OR into its error (`jaxrot.errors`).
     """
+    check_state(scene, state)
     if state.pool is None:
         return state, jnp.int32(0)
     dtype = state.x.dtype
@@ -336,7 +366,10 @@ def exchange(scene, state, sites):
         due = jnp.floor(inserter.rate * (t - inserter.start)).astype(jnp.int32)
         if inserter.count is not None:
             due = jnp.minimum(due, inserter.count)
-        go = tries & (due > state.pool.inserted[p]) & jnp.any(~state.pool.active)
+        behind = tries & (due > state.pool.inserted[p])
+        go = behind & jnp.any(~state.pool.active)
+        if inserter.count is not None:  # due, and nothing waiting at all (the try does not run)
+            bits = bits | errors.flag(behind & ~go, errors.POOL_EMPTY)
         # a try for any member runs for all under vmap: for the others it inserts nothing (due 0)
         state, b = jax.lax.cond(
             batching.any_member(jax.lax.stop_gradient(go)),

@@ -230,12 +230,18 @@ class Scene:
         self.box = box
 
         walls = list(walls)
+        # a mesh serves distances up to the largest radius, or to what an inserter's site check reads
+        from jaxrot.pool import Inserter
+
+        serve = float(self.radius.max())
+        if isinstance(inserters, (list, tuple)) and any(isinstance(i, Inserter) for i in inserters):
+            serve = max(i.clearance(serve, self.skin) for i in inserters if isinstance(i, Inserter))
         for k, w in enumerate(walls):
             if not isinstance(w, Wall):
                 raise ValueError(f"walls[{k}] is a {type(w).__name__}; give jaxrot.Plane, Cylinder, SphereWall, "
                                  "Revolution or TriangleMesh objects (jaxrot.walls).")
             try:  # sized for these spheres (a mesh's candidate grid)
-                walls[k] = w.for_spheres(float(self.radius.max()))
+                walls[k] = w.for_spheres(serve)
             except ValueError as e:
                 raise ValueError(f"walls[{k}]: {e}") from None
         walls = tuple(walls)
@@ -303,9 +309,12 @@ class Scene:
         from jaxrot.pool import Inserter, Outlet
 
         for name, items, cls in (("inserters", inserters, Inserter), ("outlets", outlets, Outlet)):
+            if not isinstance(items, (list, tuple)):
+                raise ValueError(f"{name} = {items!r} must be a list of jaxrot.pool.{cls.__name__} objects "
+                                 f"([] for none).")
             for k, item in enumerate(items):
                 if not isinstance(item, cls):
-                    raise ValueError(f"{name}[{k}] is a {type(item).__name__}; give jaxrot.pool.{cls.__name__} "
+                    raise ValueError(f"{name}[{k}] is of type {type(item).__name__}; give jaxrot.pool.{cls.__name__} "
                                      "objects.")
         self.inserters, self.outlets = tuple(inserters), tuple(outlets)
         r_max = float(self.radius.max())
@@ -315,6 +324,16 @@ class Scene:
                 s = inserter.sites(r_max, self.skin)
             except ValueError as e:
                 raise ValueError(f"inserters[{k}]: {e}") from None
+            edges = inserter.region.upper - inserter.region.lower
+            if self.box is not None and np.any(edges > self.box):
+                raise ValueError(f"inserters[{k}]: {inserter.region.describe()} is longer than the periodic box "
+                                 f"{self.box.tolist()} on some axis: its sites would wrap onto each other; make it "
+                                 "fit in the box.")
+            for o, outlet in enumerate(self.outlets):
+                if np.any(np.asarray(outlet.region.contains(s))):
+                    raise ValueError(f"inserters[{k}]: some of its sites lie in outlets[{o}] "
+                                     f"({outlet.region.describe()}): what it inserts would leave at once; move "
+                                     "one of the regions.")
             clearance = inserter.clearance(r_max, self.skin)
             for wall in self.walls:
                 if wall.motion is None:

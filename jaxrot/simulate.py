@@ -431,6 +431,7 @@ def _check_state(scene, state):
         raise ValueError(f"state is a {type(state).__name__}; make one with scene.init(x, ...).")
     if state.x.shape != (scene.n, 3):
         raise ValueError(f"state has {state.x.shape[0]} spheres but the scene has {scene.n}; use scene.init.")
+    pool.check_state(scene, state)
     if int(state.error) & errors.FATAL:
         raise ValueError(
             f"state carries error flags ({errors.describe(int(state.error) & errors.FATAL)}); "
@@ -452,8 +453,10 @@ def grow_neighbors(scene, state: State, extra_capacity: int, cells=True) -> Stat
     nb = state.neighbors
     extra = int(extra_capacity)
     cells = nb.cell_list_capacity if nb.cell_list_capacity is None or not cells else nb.cell_list_capacity + extra
-    new = nlist.allocate(scene, state.x, capacity=nb.max_occupancy + extra, cell_capacity=cells,
-                         active=pool.active_of(state))
+    active = pool.active_of(state)
+    like = None if active is None else jnp.asarray(pool.span(scene, state.x, active), state.x.dtype)
+    new = nlist.allocate(scene, state.x, capacity=nb.max_occupancy + extra, cell_capacity=cells, like=like,
+                         active=active)
     return state.replace(neighbors=new, history=_remap_history(scene, state.history, nb.idx, new.idx))
 
 

@@ -29,7 +29,7 @@ DT = 2e-4
 
 def test_waiting_spheres_are_absent():
     """27 spheres colliding in a box under gravity, and the same 27 in a pool whose 20 more spheres wait
-    right among them (overlapping them): the active spheres' motion is the same to roundoff (measured
+    right among them (overlapping them, one also a wall): the active spheres' motion is the same to roundoff (measured
     1.0e-15 in x, 6.3e-14 in v over 3000 steps; here 1500, asserted 1e-12), and the waiting ones never move."""
     rng = np.random.default_rng(1)
     lattice = np.stack(np.meshgrid(*[np.arange(3)] * 3, indexing="ij"), -1).reshape(-1, 3) * 1.05 + 1.0
@@ -42,6 +42,7 @@ def test_waiting_spheres_are_absent():
     r_pool = np.concatenate([radius, np.full(extra, 0.45)])
     pooled = jaxrot.Scene(r_pool, r_pool**3, outlets=[Outlet(([-np.inf] * 3, [np.inf, np.inf, -10.0]))], **kw)
     x_pool = np.concatenate([x, x[:extra] + 0.3])
+    x_pool[-1] = [0.2, 2.0, 2.0]  # a waiting sphere overlapping a wall (and an active sphere)
     active = np.arange(m + extra) < m
     a = jaxrot.run(plain, plain.init(x, v=v, params=PARAMS), PARAMS, 1500, chunk_steps=1500)
     b = jaxrot.run(pooled, pooled.init(x_pool, v=np.concatenate([v, v[:extra]]), params=PARAMS, active=active),
@@ -256,7 +257,15 @@ def test_bad_pools_are_refused_with_what_to_change():
         (lambda: Outlet(([0, 0, 0], [0, 1, 1])), "lower < upper"),
         (lambda: Outlet("floor"), "Region or a pair"),
         (lambda: jaxrot.Scene(radius, radius, dt=1e-3, inserters=[Outlet(([0, 0, 0], [1, 1, 1]))]),
-         r"inserters\[0\] is a Outlet"),
+         r"inserters\[0\] is of type Outlet"),
+        (lambda: jaxrot.Scene(radius, radius, dt=1e-3, inserters=ok), "must be a list"),
+        (lambda: jaxrot.Scene(radius, radius, dt=1e-3, box=[4, 4, 4], inserters=[
+            Inserter(([0, 0, 0], [5, 4, 4]), rate=1.0)]), "longer than the periodic box"),
+        (lambda: jaxrot.Scene(radius, radius, dt=1e-3, inserters=[ok], outlets=[Outlet(([0, 0, 0], [9, 9, 1]))]),
+         r"lie in outlets\[0\]"),
+        (lambda: jaxrot.run(jaxrot.Scene(radius, radius, dt=1e-3, inserters=[ok]),
+                            jaxrot.Scene(radius, radius, dt=1e-3).init(np.eye(4, 3) * 3), PARAMS, 1),
+         "its state needs a pool"),
         (lambda: jaxrot.Scene(radius, radius, dt=1e-3, walls=walls,
                               inserters=[Inserter(([10, 10, 10], [14, 14, 14]), rate=1.0)]), "clear of the walls"),
         (lambda: jaxrot.Scene(radius, radius, dt=1e-3).init(np.eye(4, 3) * 3, active=np.ones(4, bool) & False),
@@ -281,7 +290,8 @@ def test_calibrating_windows_of_a_pool_is_refused():
 
 def test_a_scene_file_pours_and_drains():
     """[[inserters]] and [[outlets]] in a scene file build the scene's pool; the spheres wait until
-    inserted (spheres.active says how many take part at the start)."""
+    inserted (spheres.active says how many take part at the start, on a lattice in the box or in
+    spheres.lower - spheres.upper)."""
     import tomllib
 
     from jaxrot import config
@@ -326,6 +336,12 @@ every = 100
     active = config.start_active(c, scene.n)
     assert active.sum() == 10 and active[:10].all()
     assert np.all(x[:10, 2] < 15.0) and np.all(x[10:] == [3.0, 3.0, 16.5])  # the lattice; the waiting ones
+    inside = "active = 10\nlower = [1.0, 1.0, 2.0]\nupper = [5.0, 5.0, 9.0]"  # the lattice's own region
+    c = config.validate(tomllib.loads(text.format(active=inside)), "scene.toml")
+    x = config.build(c, ".")[1]
+    assert np.all((x[:10] > [1, 1, 2]) & (x[:10] < [5, 5, 9]))
+    with pytest.raises(config.ConfigError, match="give both lower and upper"):
+        config.validate(tomllib.loads(text.format(active="lower = [1.0, 1.0, 2.0]")), "scene.toml")
     no_pool = text.format(active="active = 10").split("[[inserters]]")[0] + "[contact]" + text.split("[contact]")[1]
     with pytest.raises(config.ConfigError, match="'spheres.active' needs"):
         config.validate(tomllib.loads(no_pool), "scene.toml")
