@@ -14,8 +14,9 @@ NOTEBOOKS = sorted((pathlib.Path(__file__).parent.parent / "notebooks").glob("*.
 
 
 # speed_vs_error times the schemes (a benchmark, not a check); rotating_drum turns four drums for 33500 steps
-# (90 s): outside CI's budget, with the slow checks
-SLOW_NOTEBOOKS = {"speed_vs_error.ipynb", "rotating_drum.ipynb"}
+# (90 s), hopper empties a silo of 2000 spheres through three orifices (3 x 10000 steps, about 4 minutes):
+# outside CI's budget, with the slow checks
+SLOW_NOTEBOOKS = {"speed_vs_error.ipynb", "rotating_drum.ipynb", "hopper.ipynb"}
 
 
 @pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.name in SLOW_NOTEBOOKS else p
@@ -40,5 +41,5 @@ def test_notebook_runs(path, tmp_path):
 
 def test_the_notebooks_are_there():
     assert {"quickstart.ipynb", "calibration.ipynb", "ensembles.ipynb", "speed_vs_error.ipynb",
-            "rotating_drum.ipynb"} <= \
+            "rotating_drum.ipynb", "hopper.ipynb"} <= \
         {p.name for p in NOTEBOOKS}
