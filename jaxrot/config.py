@@ -150,6 +150,9 @@ class Spheres(_Strict):
             raise ValueError("count needs radius: one number or [min, max]")
         if self.file is not None and self.radius is not None:
             raise ValueError("with file the radii come from the file; remove radius")
+        if self.file is not None and self.lower is not None:
+            raise ValueError("lower and upper place a count's lattice; with file the positions come from the file: "
+                             "remove them")
         if (self.lower is None) != (self.upper is None):
             raise ValueError("give both lower and upper (the lattice's region), or neither")
         if self.lower is not None and not all(u > l for l, u in zip(self.lower, self.upper)):

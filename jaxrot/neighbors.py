@@ -271,7 +271,7 @@ def capacities(scene, x, like=None, active=None):
     multiplier = 1.25 if scene.capacity_multiplier is None else scene.capacity_multiplier
     at = np.asarray(x, float) if active is None else np.asarray(x, float)[np.asarray(active)]  # the waiting: nowhere
     neighbours, per_cell = _measure(scene, at, grid) if len(at) else (0, 0)
-    measured_k = min(max(n - 1, 0), max(1, math.ceil(neighbours * multiplier)))
+    measured_k = min(max(n - 1, 0), math.ceil(neighbours * multiplier))
     measured_c = None if grid is None else min(n, max(1, math.ceil(per_cell * multiplier)))
     if scene.capacity_multiplier is None:
         warnings.warn(

@@ -96,7 +96,8 @@ class Inserter:
       velocity: (3,) the inserted spheres' velocity (angular velocity zero).
       start: the time of the first insertion.
       every: steps between tries (each costs about a neighbour-list rebuild).
-      seed: the random order and offsets (the same seed, the same run).
+      seed: the random order and offsets (the same seed, the same run; the
+        members of an ensemble, which share the scene, draw the same).
     """
 
     region: Region
@@ -125,7 +126,8 @@ class Inserter:
                                  + (", or None (as long as the pool lasts)." if name == "count" else "."))
             object.__setattr__(self, name, int(value))
         object.__setattr__(self, "velocity", vector3(self.velocity, "Inserter velocity"))
-        if not (isinstance(self.start, (int, float, np.number)) and math.isfinite(self.start) and self.start >= 0):
+        if isinstance(self.start, (bool, np.bool_)) or not (
+                isinstance(self.start, (int, float, np.number)) and math.isfinite(self.start) and self.start >= 0):
             raise ValueError(f"Inserter start = {self.start!r} must be a finite time >= 0.")
         object.__setattr__(self, "start", float(self.start))
 

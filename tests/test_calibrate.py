@@ -293,6 +293,7 @@ def gas_residuals(observed, rel):
                                           record_every=EVERY4, scale=scale, checkpoint="step")
 
 
+@pytest.mark.slow  # CI's budget: the incline, bounce-height and noisy-restitution fits stay in CI
 def test_mu_and_gamma_n_from_a_cooling_gas_of_216_spheres():
     traj, observed = gas_data()
     f = len(observed) // 2

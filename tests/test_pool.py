@@ -241,6 +241,23 @@ def test_an_outlet_removes_spheres_when_they_reach_it_and_an_inserter_brings_the
     assert np.all(np.asarray(final.x)[:, 2] > 4)  # back in the inserter's region, falling
 
 
+def test_the_insertion_sites_are_a_lattice_clear_of_the_walls():
+    """Sites 2 R + 3 a apart (a = min(R, skin) / 4), a radius plus a inside the region's faces; a still wall
+    drops the sites nearer than R + a. R = 0.5, skin 0.25: a = 1/16, spacing 1.1875; a region 6 x 6 x 1.5
+    holds 5 x 5 x 1, and a plane x = 1 leaves the four columns at x >= 1.75."""
+    radius = np.full(4, 0.5)
+    inserter = Inserter(([0, 0, 20], [6, 6, 21.5]), rate=1.0)
+    sites = jaxrot.Scene(radius, radius, dt=1e-3, inserters=[inserter]).insertion_sites[0]
+    assert sites.shape == (25, 3)
+    gaps = np.linalg.norm(sites[:, None] - sites[None], axis=-1)[np.triu_indices(25, 1)]
+    assert np.isclose(gaps.min(), 1.1875, rtol=0, atol=1e-12)
+    assert np.allclose(sorted(set(sites[:, 0])), 0.5625 + 1.1875 * np.arange(5), rtol=0, atol=1e-12)
+    assert np.allclose(sites[:, 2], 20.5625, rtol=0, atol=1e-12)
+    wall = jaxrot.Plane((1.0, 0, 0), (1.0, 0, 0))
+    kept = jaxrot.Scene(radius, radius, dt=1e-3, walls=[wall], inserters=[inserter]).insertion_sites[0]
+    assert kept.shape == (20, 3) and kept[:, 0].min() == sites[:, 0][sites[:, 0] > 1].min()
+
+
 # ---- refusals ----------------------------------------------------------------------
 
 
