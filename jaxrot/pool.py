@@ -52,9 +52,10 @@ class Region:
         object.__setattr__(self, "upper", upper)
 
     def contains(self, x):
-        """(N,) bool: the points x (N, 3) inside (traced or numpy)."""
-        lower, upper = (jnp.asarray(a, x.dtype) for a in (self.lower, self.upper))
-        return jnp.all((x >= lower) & (x <= upper), axis=-1)
+        """(N,) bool: the points x (N, 3) inside (traced, or numpy on the host)."""
+        xp = np if isinstance(x, np.ndarray) else jnp
+        lower, upper = (xp.asarray(a, x.dtype) for a in (self.lower, self.upper))
+        return xp.all((x >= lower) & (x <= upper), axis=-1)
 
     def describe(self):
         return f"Region(lower={self.lower.tolist()}, upper={self.upper.tolist()})"

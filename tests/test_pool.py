@@ -241,6 +241,38 @@ def test_an_outlet_removes_spheres_when_they_reach_it_and_an_inserter_brings_the
     assert np.all(np.asarray(final.x)[:, 2] > 4)  # back in the inserter's region, falling
 
 
+@pytest.mark.slow  # CI's budget
+def test_a_float32_pour_in_a_periodic_box_with_two_inserters_and_an_outlet():
+    """80 spheres poured in float32 into a periodic box (a floor, an outlet strip on it) by two inserters at
+    two heights: nothing overlaps at insertion across the periodic images, every centre stays in the box,
+    the outlet takes spheres out and the inserters bring them back (measured: 70 + 40 in, 30 out over
+    10000 steps)."""
+    n = 80
+    rng = np.random.default_rng(2)
+    radius = rng.uniform(0.45, 0.5, n)
+    box = np.array([8.0, 8.0, 24.0])
+    scene = jaxrot.Scene(radius, radius**3, box=box, walls=[jaxrot.Plane((0, 0, 1.0), (0, 0, 1))],
+                         gravity=[0, 0, -G], dt=DT,
+                         inserters=[Inserter(([0, 0, 12], [8, 8, 14]), rate=300.0, velocity=[0, 0, -3], seed=1),
+                                    Inserter(([0, 0, 16], [8, 8, 18]), rate=300.0, velocity=[0, 0, -3], seed=2)],
+                         outlets=[Outlet(([0, 0, 1.0], [2.0, 8, 1.6]))])
+    state = scene.init(np.tile([4.0, 4.0, 20.0], (n, 1)).astype(np.float32), params=PARAMS,
+                       active=np.zeros(n, bool))
+    assert state.x.dtype == jnp.float32 and state.x_lo is not None
+    final, traj = jaxrot.run(scene, state, PARAMS, 10000, record_every=100)
+    active, x = np.asarray(traj.active), np.asarray(traj.x, float)
+    assert int(final.error) == 0 and int(final.pool.removed[0]) > 0 and np.all(np.asarray(final.pool.inserted) > 10)
+    assert np.all((x >= 0) & (x < box))
+    for f in range(1, len(traj)):
+        new = active[f] & ~active[f - 1]
+        if new.any():
+            d = x[f][new][:, None] - x[f][active[f]][None]
+            d -= box * np.round(d / box)
+            r = np.linalg.norm(d, axis=-1)
+            gap = np.where(r == 0, np.inf, r - radius[new][:, None] - radius[active[f]][None])
+            assert gap.min() > 0, f"frame {f}: a new sphere overlaps another by {-gap.min():.3g}"
+
+
 def test_the_insertion_sites_are_a_lattice_clear_of_the_walls():
     """Sites 2 R + 3 a apart (a = min(R, skin) / 4), a radius plus a inside the region's faces; a still wall
     drops the sites nearer than R + a. R = 0.5, skin 0.25: a = 1/16, spacing 1.1875; a region 6 x 6 x 1.5
