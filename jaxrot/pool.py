@@ -132,6 +132,13 @@ class Inserter:
             raise ValueError(f"Inserter start = {self.start!r} must be a finite time >= 0.")
         object.__setattr__(self, "start", float(self.start))
 
+    def inserted_by(self, t):
+        """floor(rate (t - start)), at most count: the spheres due by time t (traced int32). The product is
+        nudged up by 1e-6 of itself, so that a whole number in exact arithmetic (rate 100, t = 0.01) is not
+        floored to the one below by float32's rounding of t = step dt."""
+        due = jnp.floor(self.rate * (t - self.start) * (1 + 1e-6)).astype(jnp.int32)
+        return due if self.count is None else jnp.minimum(due, self.count)
+
     def jitter(self, r_max, skin):
         """a: the largest distance of a new sphere from its site."""
         return 0.25 * min(r_max, skin)
@@ -292,10 +299,7 @@ def _insert(scene, inserter, p, state, sites, t, go):
         distance = primitives.surfaces(moving, sites_t, None, t, args)[1]
         crowded = crowded | jnp.any(distance < clearance, axis=1)
 
-    target = jnp.floor(inserter.rate * (t - inserter.start)).astype(jnp.int32)
-    if inserter.count is not None:
-        target = jnp.minimum(target, inserter.count)
-    due = jnp.where(go, jnp.maximum(target - pool.inserted[p], 0), 0)
+    due = jnp.where(go, jnp.maximum(inserter.inserted_by(t) - pool.inserted[p], 0), 0)
     key = jax.random.fold_in(jax.random.PRNGKey(inserter.seed), state.step)
     order_key, offset_key = jax.random.split(key)
     order = jax.random.permutation(order_key, s).astype(jnp.int32)
@@ -366,10 +370,7 @@ def exchange(scene, state, sites):
     t = state.step.astype(dtype) * scene.dt
     for p, (inserter, site) in enumerate(zip(scene.inserters, sites)):
         tries = (state.step % inserter.every == 0) & (t >= inserter.start)
-        due = jnp.floor(inserter.rate * (t - inserter.start)).astype(jnp.int32)
-        if inserter.count is not None:
-            due = jnp.minimum(due, inserter.count)
-        behind = tries & (due > state.pool.inserted[p])
+        behind = tries & (inserter.inserted_by(t) > state.pool.inserted[p])
         go = behind & jnp.any(~state.pool.active)
         if inserter.count is not None:  # due, and nothing waiting at all (the try does not run)
             bits = bits | errors.flag(behind & ~go, errors.POOL_EMPTY)
