@@ -306,7 +306,9 @@ def _report(scene, params, result, n_steps, out, picture=True, formats=("extxyz"
     log(f"first segment (with compilation): {result['compile_s']:.2f} s")
     if result["timed_steps"]:
         rate = scene.n * result["timed_steps"] / result["timed_s"]
-        log(f"particle-steps per second: {rate:,.0f} ({result['timed_s']:.2f} s for {result['timed_steps']} steps)")
+        slots = " (every slot of the pool, waiting spheres too)" if scene.pooled else ""
+        log(f"particle-steps per second{slots}: {rate:,.0f} ({result['timed_s']:.2f} s for {result['timed_steps']} "
+            "steps)")
     else:
         log("particle-steps per second: n/a (the run fit in its first, compiling segment)")
     log(f"contacts per sphere at the end: {float(jaxrot.contacts_per_sphere(scene, final)):.2f}")

@@ -123,7 +123,8 @@ class SlowVariables:
 def energy_slow_variables(scene):
     """The default slow variables of a gas: translational and rotational kinetic energy per sphere.
 
-    Y = (sum m v^2 / 2N, sum I omega^2 / 2N) [energy]; the lift rescales every
+    Y = (sum m v^2 / 2N, sum I omega^2 / 2N) [energy], N the spheres taking part (a pool's active
+    ones, `jaxrot.pool`); the lift rescales every
     velocity by (1 + lam_0) and every angular velocity by (1 + lam_1), so
     dY/dlam = diag(2 Y) at lam = 0. A homogeneous cooling gas keeps the shape
     of its velocity distribution while it cools, so a rescaled state is a
@@ -135,8 +136,10 @@ def energy_slow_variables(scene):
 
     def measure(state):
         dtype = state.v.dtype
-        trans = 0.5 * jnp.sum(jnp.asarray(mass, dtype) * state.v**2) / n
-        rot = 0.5 * jnp.sum(jnp.asarray(inertia, dtype) * state.omega**2) / n
+        # per sphere taking part (a pool's waiting spheres are at rest)
+        count = n if state.pool is None else jnp.maximum(jnp.sum(state.pool.active), 1).astype(dtype)
+        trans = 0.5 * jnp.sum(jnp.asarray(mass, dtype) * state.v**2) / count
+        rot = 0.5 * jnp.sum(jnp.asarray(inertia, dtype) * state.omega**2) / count
         return jnp.stack([trans, rot])
 
     def lift(state, lam):
