@@ -273,6 +273,31 @@ def test_a_float32_pour_in_a_periodic_box_with_two_inserters_and_an_outlet():
             assert gap.min() > 0, f"frame {f}: a new sphere overlaps another by {-gap.min():.3g}"
 
 
+@pytest.mark.slow  # CI's budget
+def test_vmapped_members_that_try_on_other_steps_insert_only_on_their_own():
+    """Under jax.vmap a try of one member runs the insertion for all (one cond): a member five steps
+    behind (its tries on other steps) and one whose pool is full must come out as they do alone."""
+    n = 12
+    radius = np.full(n, 0.5)
+    scene = jaxrot.Scene(radius, radius**3, walls=jaxrot.box_walls([0, 0, 0], [3, 3, 30])[:-1],
+                         gravity=[0, 0, -G], dt=DT,
+                         inserters=[Inserter(Region([0, 0, 0.8], [3, 3, 3.3]), rate=500.0, velocity=[0, 0, -3],
+                                             every=20, seed=1)])
+    empty = scene.init(np.tile([1.5, 1.5, 10.0], (n, 1)), params=PARAMS, active=np.zeros(n, bool))
+    behind = empty.replace(step=jnp.asarray(5, jnp.int32))
+    lattice = np.stack(np.meshgrid([0.75, 2.25], [0.75, 2.25], 0.6 + 1.1 * np.arange(3), indexing="ij"), -1)
+    full = scene.init(lattice.reshape(-1, 3), params=PARAMS)
+    stacked = jaxrot.ensemble.stack_states(scene, [empty, behind, full])  # one grid for all
+    run = jax.jit(lambda s: jaxrot.rollout(scene, s, PARAMS, 600))
+    batched = jax.jit(jax.vmap(lambda s: jaxrot.rollout(scene, s, PARAMS, 600)))(stacked)
+    for i in range(3):
+        alone = run(jaxrot.ensemble.member(stacked, i))
+        assert np.array_equal(np.asarray(alone.pool.active), np.asarray(batched.pool.active[i])), i
+        assert int(alone.pool.inserted[0]) == int(batched.pool.inserted[i, 0]), i
+        assert np.abs(np.asarray(alone.x) - np.asarray(batched.x[i])).max() < 1e-12, i
+    assert min(int(batched.pool.inserted[k, 0]) for k in (0, 1)) > 0 and int(batched.pool.inserted[2, 0]) == 0
+
+
 def test_the_insertion_sites_are_a_lattice_clear_of_the_walls():
     """Sites 2 R + 3 a apart (a = min(R, skin) / 4), a radius plus a inside the region's faces; a still wall
     drops the sites nearer than R + a. R = 0.5, skin 0.25: a = 1/16, spacing 1.1875; a region 6 x 6 x 1.5
