@@ -298,6 +298,41 @@ def test_vmapped_members_that_try_on_other_steps_insert_only_on_their_own():
     assert min(int(batched.pool.inserted[k, 0]) for k in (0, 1)) > 0 and int(batched.pool.inserted[2, 0]) == 0
 
 
+@pytest.mark.slow  # CI's budget
+def test_a_sphere_taken_out_of_a_column_in_contact_leaves_no_contact_behind():
+    """Three spheres stacked on a floor, in contact, with a tangential spring (a history law); an outlet
+    around the middle one takes it out at the end of the first step. From then on the top sphere falls
+    freely (velocity Verlet is exact for a constant force: z to 1e-12, 2000 steps, 0.78 down), the list
+    holds no pair with the middle one, and the pair history holds nothing for it."""
+    from jaxrot import laws
+
+    law, params = laws.from_lammps("hooke 2e4 20 tangential linear_history 1e4 0.5 0.5")
+    radius = np.full(3, 0.5)
+    scene = jaxrot.Scene(radius, np.ones(3), walls=[jaxrot.Plane((0, 0, 0), (0, 0, 1))], gravity=[0, 0, -G],
+                         dt=DT, law=law, outlets=[Outlet(([-0.3, -1, 1.2], [0.3, 1, 1.8]))])
+    x = np.array([[0, 0, 0.5], [0, 0, 1.5], [0.6, 0, 2.3]])  # the top one on the middle one's shoulder
+    final, traj = jaxrot.run(scene, scene.init(x, v=[[0, 0, 0], [0, 0, 0], [0.1, 0, 0]], params=params), params,
+                             2000, record_every=1, chunk_steps=2000)
+    active = np.asarray(traj.active)
+    assert active[0].tolist() == [True, False, True] and (active[:, 1] == False).all()  # noqa: E712
+    z = np.asarray(traj.x)[:, 2, 2]
+    t = (np.asarray(traj.step) - 1) * DT  # from the first step's end
+    v1 = float(traj.v[0, 2, 2])
+    apart = np.linalg.norm(np.asarray(traj.x)[:, 2] - np.asarray(traj.x)[:, 0], axis=1)
+    falling = (apart > 1.0 + 1e-9) & (z > 0.5 + 1e-9)  # touching neither the bottom sphere nor the floor
+    landed = np.flatnonzero(~falling)
+    if landed.size:
+        falling[landed[0]:] = False
+    assert falling.sum() > 1900
+    free = z[0] + v1 * t - 0.5 * G * t**2
+    assert np.abs(z[falling] - free[falling]).max() < 1e-12
+    assert not np.any(np.asarray(final.neighbors.idx) == 1)
+    pair_history = final.history[0]
+    for leaf in jax.tree_util.tree_leaves(pair_history):
+        assert not np.any(np.asarray(leaf)[1])  # the middle sphere's own row
+    assert int(final.error) == 0
+
+
 def test_the_insertion_sites_are_a_lattice_clear_of_the_walls():
     """Sites 2 R + 3 a apart (a = min(R, skin) / 4), a radius plus a inside the region's faces; a still wall
     drops the sites nearer than R + a. R = 0.5, skin 0.25: a = 1/16, spacing 1.1875; a region 6 x 6 x 1.5
