@@ -333,6 +333,32 @@ def test_a_sphere_taken_out_of_a_column_in_contact_leaves_no_contact_behind():
     assert int(final.error) == 0
 
 
+@pytest.mark.slow  # CI's budget
+def test_an_inserter_keeps_clear_of_a_moving_wall():
+    """A floor rising at 2 through the inserter's region: each try refuses the sites the floor has reached
+    (checked in the step, where the wall is at that time), so every sphere enters at least a radius above
+    the floor, and the sites below it stay empty."""
+    n = 40
+    radius = np.full(n, 0.5)
+    floor = jaxrot.Plane((0, 0, 0), (0, 0, 1), motion=jaxrot.walls.Rigid(velocity=(0, 0, 2.0)))
+    scene = jaxrot.Scene(radius, radius**3, walls=[floor], dt=DT,
+                         inserters=[Inserter(([0, 0, 0.5], [6, 6, 6.5]), rate=20.0, velocity=[0, 0, 4], every=20)])
+    state = scene.init(np.tile([3.0, 3.0, 20.0], (n, 1)), params=PARAMS, active=np.zeros(n, bool))
+    final, traj = jaxrot.run(scene, state, PARAMS, 10000, record_every=20)
+    active, x = np.asarray(traj.active), np.asarray(traj.x)
+    t = np.asarray(traj.step) * DT
+    entries = []  # (time, height) of each sphere as it enters
+    for f in range(1, len(traj)):
+        new = active[f] & ~active[f - 1]
+        entries += [(t[f], z) for z in x[f][new][:, 2]]
+        if new.any():
+            assert (x[f][new][:, 2] - 2.0 * t[f]).min() >= 0.5, f"frame {f}: a sphere entered into the floor"
+    when, height = np.array(entries).T
+    assert len(entries) == n and int(final.error) == 0
+    # the low rows took spheres early, and the tries went on while the floor rose past them
+    assert height[when < 0.3].min() < 1.5 and when.max() > 1.5 and height[when > 1.5].min() > 3.5
+
+
 def test_the_insertion_sites_are_a_lattice_clear_of_the_walls():
     """Sites 2 R + 3 a apart (a = min(R, skin) / 4), a radius plus a inside the region's faces; a still wall
     drops the sites nearer than R + a. R = 0.5, skin 0.25: a = 1/16, spacing 1.1875; a region 6 x 6 x 1.5
