@@ -84,8 +84,9 @@ def _shared_neighbors(scene, x, extra_capacity=0, active=None):
     plus `extra_capacity` slots per sphere and per cell.
     """
     x = np.asarray(x)
-    own = [nlist.capacities(scene, xm, like=_corners(x, scene, active), active=None if active is None else am)
-           for xm, am in zip(x, active if active is not None else [None] * len(x))]
+    like = _corners(x, scene, active)
+    own = [nlist.capacities(scene, xm, like=like, active=None if active is None else active[i])
+           for i, xm in enumerate(x)]
     k = max(c[0] for c in own) + extra_capacity
     c = None if own[0][1] is None else max(c[1] for c in own) + extra_capacity
     return _lists_at(scene, x, k, c, active)

@@ -178,13 +178,18 @@ class CellGrid:
     def count(self):
         return int(np.prod(self.per_side))
 
+    def cell_of(self, x):
+        """(M, 3) int32: the cell of each point x (M, 3), floor(x / side) modulo the cells per side."""
+        per_side = jnp.asarray(self.per_side, jnp.int32)
+        return jnp.mod(jnp.floor(x / jnp.asarray(self.side, x.dtype)).astype(jnp.int32), per_side)
+
     def bin(self, x, capacity, active=None):
         """(slots (capacity, cells) of sphere ids: slots[k, c] is the k-th sphere of cell c, N where
         cell c holds k or fewer; cell (N, 3) of each sphere; overflow: a cell held more than `capacity`).
         With `active` (N,) bool, only the active spheres are binned."""
         n = x.shape[0]
         per_side = jnp.asarray(self.per_side, jnp.int32)
-        cell = jnp.mod(jnp.floor(x / jnp.asarray(self.side, x.dtype)).astype(jnp.int32), per_side)
+        cell = self.cell_of(x)
         hashes = cell[:, 0] + per_side[0] * (cell[:, 1] + per_side[1] * cell[:, 2])
         if active is not None:  # the inactive go to a cell past the last, dropped
             hashes = jnp.where(active, hashes, self.count)
@@ -341,6 +346,19 @@ def allocate(scene, x, capacity=None, cell_capacity=None, like=None, active=None
 # ---- the rebuild -----------------------------------------------------------------
 
 
+def squared_distances(points, x, present, box):
+    """|p_i - x_j|^2 (R, M) between points (R, 3) and the spheres j = present[i, m] of x (N, 3), the
+    minimum image in a periodic box (`box` (3,), or None), component by component on (R, M) arrays."""
+    d2 = 0.0
+    for k in range(3):
+        d = points[:, k, None] - x[present, k]
+        if box is not None:
+            side = jnp.asarray(box[k], x.dtype)
+            d = d - side * jnp.round(d / side)  # minimum image, as contacts.minimum_image
+        d2 = d2 + d * d
+    return d2
+
+
 def _add_block(x, box, reach, candidates, out, count, active=None):
     """Append the candidates (N, M) closer than reach to each row of out (N, K + 1), after count (N,).
 
@@ -350,14 +368,7 @@ def _add_block(x, box, reach, candidates, out, count, active=None):
     """
     n, width = out.shape[0], out.shape[1] - 1
     present = jnp.minimum(candidates, n - 1)
-    d2 = 0.0
-    for k in range(3):  # component by component on (N, M) arrays
-        x_k = x[:, k]
-        d = x_k[:, None] - x_k[present]
-        if box is not None:
-            side = jnp.asarray(box[k], x.dtype)
-            d = d - side * jnp.round(d / side)  # minimum image, as contacts.minimum_image
-        d2 = d2 + d * d
+    d2 = squared_distances(x, x, present, box)
     self_id = jnp.arange(n, dtype=candidates.dtype)[:, None]
     keep = (d2 < reach**2) & (candidates < n) & (candidates != self_id)
     if active is not None:

@@ -30,6 +30,7 @@ import numpy as np
 from jax_md import partition
 
 from jaxrot import batching, errors
+from jaxrot.neighbors import squared_distances
 from jaxrot.walls.base import vector3
 
 
@@ -263,18 +264,10 @@ def _crowded(scene, sites, x, active, neighbors, clearance):
         overflow = jnp.bool_(False)
     else:
         slots, _, overflow = grid.bin(x, neighbors.cell_list_capacity, active)
-        cells = jnp.mod(jnp.floor(sites / jnp.asarray(grid.side, x.dtype)).astype(jnp.int32),
-                        jnp.asarray(grid.per_side, jnp.int32))
-        around = grid.around(cells)
+        around = grid.around(grid.cell_of(sites))
         candidates = jnp.concatenate([slots[k][around] for k in range(slots.shape[0])], axis=1)
     present = jnp.minimum(candidates, n - 1)
-    d2 = 0.0
-    for k in range(3):
-        d = sites[:, k, None] - x[present, k]
-        if scene.box is not None:
-            side = jnp.asarray(scene.box[k], x.dtype)
-            d = d - side * jnp.round(d / side)
-        d2 = d2 + d * d
+    d2 = squared_distances(sites, x, present, scene.box)
     near = (candidates < n) & active[present] & (d2 < (radius[present] + clearance) ** 2)
     return jnp.any(near, axis=1), overflow
 
@@ -340,11 +333,10 @@ def _insert(scene, inserter, p, state, sites, t, go):
     return state, bits
 
 
-def exchange(scene, state, sites):
-    """`state` (just stepped) with the outlets' spheres removed and the inserters' due spheres inserted.
+def exchange(scene, state):
+    """`state` (just stepped) with the outlets' spheres removed and the inserters' due spheres inserted,
+    on each inserter's free sites (`Scene.insertion_sites`).
 
-    Args:
-      sites: one (S, 3) numpy array of free sites per inserter (`Scene.insertion_sites`).
     Returns:
       The state, and warning or fatal bits to OR into its error (`jaxrot.errors`).
     """
@@ -368,7 +360,7 @@ def exchange(scene, state, sites):
                           pool=Pool(active=active, inserted=pool.inserted, removed=removed, removed_mass=removed_mass))
     bits = jnp.int32(0)
     t = state.step.astype(dtype) * scene.dt
-    for p, (inserter, site) in enumerate(zip(scene.inserters, sites)):
+    for p, (inserter, site) in enumerate(zip(scene.inserters, scene.insertion_sites)):
         tries = (state.step % inserter.every == 0) & (t >= inserter.start)
         behind = tries & (inserter.inserted_by(t) > state.pool.inserted[p])
         go = behind & jnp.any(~state.pool.active)

@@ -44,6 +44,21 @@ def _species(species, n, walls):
     return a, int(max([a.max(initial=0)] + [w.species for w in walls])) + 1
 
 
+def _pool_parts(inserters, outlets):
+    """(inserters, outlets) as tuples, each a list of `jaxrot.pool.Inserter` / `Outlet` objects."""
+    from jaxrot.pool import Inserter, Outlet
+
+    for name, items, cls in (("inserters", inserters, Inserter), ("outlets", outlets, Outlet)):
+        if not isinstance(items, (list, tuple)):
+            raise ValueError(f"{name} = {items!r} must be a list of jaxrot.pool.{cls.__name__} objects "
+                             f"([] for none).")
+        for k, item in enumerate(items):
+            if not isinstance(item, cls):
+                raise ValueError(f"{name}[{k}] is of type {type(item).__name__}; give jaxrot.pool.{cls.__name__} "
+                                 "objects.")
+    return tuple(inserters), tuple(outlets)
+
+
 def _check_distinct(walls):
     """Refuse two walls that are the same (the same still plane, or equal in every number): each would push, so
     its force would count twice."""
@@ -229,13 +244,11 @@ class Scene:
             box.setflags(write=False)
         self.box = box
 
+        self.inserters, self.outlets = _pool_parts(inserters, outlets)
         walls = list(walls)
         # a mesh serves distances up to the largest radius, or to what an inserter's site check reads
-        from jaxrot.pool import Inserter
-
-        serve = float(self.radius.max())
-        if isinstance(inserters, (list, tuple)) and any(isinstance(i, Inserter) for i in inserters):
-            serve = max(i.clearance(serve, self.skin) for i in inserters if isinstance(i, Inserter))
+        r_max = float(self.radius.max())
+        serve = max([r_max] + [i.clearance(r_max, self.skin) for i in self.inserters])
         for k, w in enumerate(walls):
             if not isinstance(w, Wall):
                 raise ValueError(f"walls[{k}] is a {type(w).__name__}; give jaxrot.Plane, Cylinder, SphereWall, "
@@ -302,21 +315,10 @@ class Scene:
                                  "pair_kernel='jax'.")
             compiled.check_available()
         self.pair_kernel = pair_kernel
-        self._pool(inserters, outlets)
+        self.insertion_sites = self._insertion_sites()
 
-    def _pool(self, inserters, outlets):
-        """Validate the inserters and outlets; each inserter's sites clear of the still walls."""
-        from jaxrot.pool import Inserter, Outlet
-
-        for name, items, cls in (("inserters", inserters, Inserter), ("outlets", outlets, Outlet)):
-            if not isinstance(items, (list, tuple)):
-                raise ValueError(f"{name} = {items!r} must be a list of jaxrot.pool.{cls.__name__} objects "
-                                 f"([] for none).")
-            for k, item in enumerate(items):
-                if not isinstance(item, cls):
-                    raise ValueError(f"{name}[{k}] is of type {type(item).__name__}; give jaxrot.pool.{cls.__name__} "
-                                     "objects.")
-        self.inserters, self.outlets = tuple(inserters), tuple(outlets)
+    def _insertion_sites(self):
+        """Each inserter's sites clear of the still walls, (S, 3) read-only; refusals that say what to move."""
         r_max = float(self.radius.max())
         sites = []
         for k, inserter in enumerate(self.inserters):
@@ -344,7 +346,7 @@ class Scene:
                                  "the container, or enlarge it.")
             s.setflags(write=False)
             sites.append(s)
-        self.insertion_sites = tuple(sites)
+        return tuple(sites)
 
     @property
     def pooled(self):

@@ -113,7 +113,7 @@ def finish_step(scene, old: State, half: State, neighbors, params) -> State:
         pool=old.pool,
     )
     # spheres leave through the outlets and enter from the inserters (the next step's list sees them)
-    new, pool_flags = pool.exchange(scene, new, scene.insertion_sites)
+    new, pool_flags = pool.exchange(scene, new)
     return new.replace(error=new.error | pool_flags)
 
 

@@ -77,11 +77,14 @@ def pour():
     return scene, state, final, traj
 
 
-def _gaps(x, radius, mask):
-    """Surface gaps between every pair of masked spheres (each once)."""
-    xs, rs = x[mask], radius[mask]
-    d = np.linalg.norm(xs[:, None] - xs[None], axis=-1) - rs[:, None] - rs[None]
-    return d[np.triu_indices(len(rs), 1)]
+def _entry_gap(x, radius, new, active, box=None):
+    """The smallest surface gap between the spheres `new` (N,) bool of one frame x (N, 3) and every other
+    active sphere (minimum image in a periodic `box`); inf where nothing else is active."""
+    d = x[new][:, None] - x[active][None]
+    if box is not None:
+        d -= box * np.round(d / box)
+    r = np.linalg.norm(d, axis=-1)
+    return np.where(r == 0, np.inf, r - radius[new][:, None] - radius[active][None]).min()  # r = 0: itself
 
 
 def test_inserted_spheres_touch_nothing(pour):
@@ -96,10 +99,8 @@ def test_inserted_spheres_touch_nothing(pour):
         if not new.any():
             continue
         entered += new.sum()
-        d = np.linalg.norm(x[f][new][:, None] - x[f][active[f]][None], axis=-1)
-        gap = d - scene.radius[new][:, None] - scene.radius[active[f]][None]
-        gap[d == 0] = np.inf  # itself
-        assert gap.min() > 0, f"frame {f}: a new sphere overlaps another by {-gap.min():.3g}"
+        gap = _entry_gap(x[f], scene.radius, new, active[f])
+        assert gap > 0, f"frame {f}: a new sphere overlaps another by {-gap:.3g}"
         wall_gap = np.minimum(x[f][new] - lower, upper - x[f][new])[:, :2].min(axis=1), x[f][new][:, 2] - lower[2]
         assert min(g.min() for g in wall_gap) > scene.radius.max(), f"frame {f}: a new sphere touches a wall"
     assert entered == POUR_COUNT == int(final.pool.inserted[0])
@@ -166,17 +167,22 @@ def test_frames_hold_the_active_spheres(pour, tmp_path):
         np.testing.assert_allclose(got["radius"], scene.radius[ids], rtol=0, atol=tol, err_msg=fmt)
 
 
-def test_a_pool_under_vmap_and_grad():
-    """Two members of a small pour (their friction differs) under jax.vmap equal the members run one by
-    one; a gradient through insertions (d mean height / d k_n) matches central differences (taken by the
-    vmapped run, with the members at k_n +- h)."""
+def _small_pour():
+    """(scene, state) of 12 spheres, all waiting, poured 500 per unit time into a 3 x 3 box (the vmap tests')."""
     n = 12
     radius = np.full(n, 0.5)
     scene = jaxrot.Scene(radius, radius**3, walls=jaxrot.box_walls([0, 0, 0], [3, 3, 30])[:-1],
                          gravity=[0, 0, -G], dt=DT,
                          inserters=[Inserter(Region([0, 0, 0.8], [3, 3, 3.3]), rate=500.0, velocity=[0, 0, -3],
                                              every=20, seed=1)])
-    state = scene.init(np.tile([1.5, 1.5, 10.0], (n, 1)), params=PARAMS, active=np.zeros(n, bool))
+    return scene, scene.init(np.tile([1.5, 1.5, 10.0], (n, 1)), params=PARAMS, active=np.zeros(n, bool))
+
+
+def test_a_pool_under_vmap_and_grad():
+    """Two members of a small pour (their friction differs) under jax.vmap equal the members run one by
+    one; a gradient through insertions (d mean height / d k_n) matches central differences (taken by the
+    vmapped run, with the members at k_n +- h)."""
+    scene, state = _small_pour()
 
     def height(p):
         s = jaxrot.rollout(scene, state, p, 1500)
@@ -266,24 +272,15 @@ def test_a_float32_pour_in_a_periodic_box_with_two_inserters_and_an_outlet():
     for f in range(1, len(traj)):
         new = active[f] & ~active[f - 1]
         if new.any():
-            d = x[f][new][:, None] - x[f][active[f]][None]
-            d -= box * np.round(d / box)
-            r = np.linalg.norm(d, axis=-1)
-            gap = np.where(r == 0, np.inf, r - radius[new][:, None] - radius[active[f]][None])
-            assert gap.min() > 0, f"frame {f}: a new sphere overlaps another by {-gap.min():.3g}"
+            gap = _entry_gap(x[f], radius, new, active[f], box)
+            assert gap > 0, f"frame {f}: a new sphere overlaps another by {-gap:.3g}"
 
 
 @pytest.mark.slow  # CI's budget
 def test_vmapped_members_that_try_on_other_steps_insert_only_on_their_own():
     """Under jax.vmap a try of one member runs the insertion for all (one cond): a member five steps
     behind (its tries on other steps) and one whose pool is full must come out as they do alone."""
-    n = 12
-    radius = np.full(n, 0.5)
-    scene = jaxrot.Scene(radius, radius**3, walls=jaxrot.box_walls([0, 0, 0], [3, 3, 30])[:-1],
-                         gravity=[0, 0, -G], dt=DT,
-                         inserters=[Inserter(Region([0, 0, 0.8], [3, 3, 3.3]), rate=500.0, velocity=[0, 0, -3],
-                                             every=20, seed=1)])
-    empty = scene.init(np.tile([1.5, 1.5, 10.0], (n, 1)), params=PARAMS, active=np.zeros(n, bool))
+    scene, empty = _small_pour()
     behind = empty.replace(step=jnp.asarray(5, jnp.int32))
     lattice = np.stack(np.meshgrid([0.75, 2.25], [0.75, 2.25], 0.6 + 1.1 * np.arange(3), indexing="ij"), -1)
     full = scene.init(lattice.reshape(-1, 3), params=PARAMS)
