@@ -17,7 +17,9 @@ Inputs everywhere:
   with the forces `scene.init` stored in them (the first half kick of the
   run uses those forces; their own dependence on params, one half step, is
   not differentiated, as in `jaxrot.rollout`).
-- `params`: one `jaxrot.ContactParams` with scalar leaves, shared by all members.
+- `params`: the scene's law's parameters (`scene.law.Params`, e.g. `jaxrot.ContactParams` for
+  the lecture's law, `GranularParams` for `pair granular`'s) with scalar leaves, shared by all
+  members.
 - `observable(state) -> scalar`: a function of one member's state, e.g.
   `lambda s: jaxrot.energy(scene, s)["kinetic"] / scene.n`. Pass the same
   function object again to reuse the compiled code.
@@ -36,30 +38,41 @@ Functions:
     the derivative of the ensemble mean of the finite ensemble; its standard
     error is the members' spread / sqrt(B), which grows exponentially with
     n. Use it below the gradient horizon (`gradient_horizon`).
-  "windowed": the run is split into links of L windows (`links`, default
-    one window, W steps); each link is differentiated from its own start
-    state (exact reverse mode within the link), and the links are chained
-    through a few slow variables Y
-    (by default the translational and rotational kinetic energy per sphere,
-    `energy_slow_variables`): the part of a state perturbation that outlives
-    a link is taken to be the one along the slow variables, i.e. a
-    perturbation at a link's start is replaced by the rescaling of the
-    velocities (and of the spins) that changes the ensemble means of Y as
-    much. With ensemble means over members (bars),
-        S_0 = 0,  D_{k+1} = dF_k/dp + dF_k/dlam L_k^{-1} S_k,  S_{k+1} = D_{k+1}[Y],
-    where F_k = <(Y, O)(s_{k+1})> as a function of the parameters p and of
-    the lift lam of the link's start states s_k, L_k = d<Y(lift(s_k, lam))>/dlam;
-    the estimate is D_n[O]. The products are of ensemble-mean Jacobians of
-    short links, so the variance stays that of a link's gradient however
-    long the run. Bias: (1) whatever part of a perturbation is not captured
-    by Y at a link boundary but would still change <O> later is dropped
-    (small when a link is longer than the time the fast degrees of freedom
-    take to forget, a few collisions per sphere); (2) the mean-field
-    closure (one lift for all members); (3) each link's start forces are
-    taken as given (the first half kick of each link does not see params:
-    a relative bias of about 1/(2 L W) in the per-link direct term).
-    Longer links: less bias, more variance (the variance of an L W-step
-    gradient); one link of n steps is "ad".
+  "windowed": exact reverse mode over short spans, chained through a few
+    slow variables Y (by default the translational and rotational kinetic
+    energy per sphere, `energy_slow_variables`). The run is cut into links
+    (`links`: by default each window of W steps; or L windows each, or links
+    that lengthen). The parameters' effect born in link j (its source) is
+    followed exactly, by reverse mode, until it is A links old (`age`); then
+    only its projection onto Y is kept: the state perturbation is replaced by
+    the rescaling of the velocities (and of the spins) that changes the
+    ensemble means of Y as much, and that rescaling is carried on link by
+    link. With ensemble means over members (bars), s_k the states at the
+    k-th link boundary, G_j^a = d<f(s_{j+a})>/dp from the sources in link j
+    only (f = (Y, O)), H_k = d<f(s_{k+1})>/dlam for the lift lam of s_k and
+    L_k = d<Y(lift(s_k, lam))>/dlam:
+        D_n = H_{n-1} L_{n-1}^{-1} S_{n-1} + sum_{a=1}^{min(A, n)} G_{n-a}^a,
+        S_n = (H_{n-1} L_{n-1}^{-1} S_{n-1} + G_{n-A}^A)[Y],   S_0 = 0,
+    and the estimate is D_n[O]. Every factor is an ensemble mean over at
+    most A links, so the variance stays that of an A-link gradient however
+    long the run; A at least the number of links is "ad". Why the age: a
+    perturbation just born sits on the spheres that just collided (their
+    tangential velocities and spins), not spread over the gas as a rescaling
+    is. Projected at once (A = 1), the chain overstated the response of the
+    216-sphere cooling gas of benchmarks/results/sensitivity.md by about a
+    tenth of d<KE>/dmu over 200-1000 steps (several standard errors); adding
+    the fourth moments of the velocities and spins to Y, or starting from a
+    molten, spinning gas, did not change that; projected one link later
+    (A = 2, links of 100 steps: ages of 100-200 steps, about a collision per
+    sphere) the bias is within the noise there (the benchmark's table).
+    Bias left: (1) whatever part of an aged perturbation Y does not capture
+    but would still change <O> (give A links at least about one collision
+    time per sphere, longer links as a gas cools); (2) the mean-field closure
+    (one lift for all members); (3) each window's start forces are taken as
+    given (the first half kick of a window does not see params: about
+    1/(2W) of a window's direct term).
+    Cost: A reverse passes over each link (each link end's cotangents pulled
+    back A links give the sources of those A links), plus the forward run.
     Standard error: jackknife over members (the estimate is a smooth
     function of member means). Use it past the gradient horizon; check it
     against "ad" below the horizon and against "fd" at the horizon you need.
@@ -79,9 +92,10 @@ Functions:
   longest horizon at which the averaged gradient is still usable
   (`GradientHorizon`).
 
-Everything differentiates with respect to all four `ContactParams` leaves in
+Everything differentiates with respect to all the law's parameter leaves in
 reverse mode (their cotangents cost nothing more); "fd" computes the leaves
-named in `wrt`.
+named in `wrt`. The names come from the law's `Params` class
+(`jaxrot.laws.base.param_names`); this module names none.
 """
 
 import dataclasses
@@ -95,8 +109,8 @@ import numpy as np
 
 import jaxrot
 from jaxrot import ensemble
+from jaxrot.laws.base import is_params, param_names
 
-PARAM_NAMES = ("k_n", "gamma_n", "gamma_t", "mu")
 METHODS = ("ad", "windowed", "fd")
 
 
@@ -159,14 +173,13 @@ class SensitivityResult:
       method: "ad", "windowed" or "fd".
       n_steps, window, members: the horizon [steps], the window W [steps], B.
       value: the ensemble mean <O(s_n)> of the B members; value_se its standard error.
-      gradient: ContactParams of floats, the estimate of d<O(s_n)>/dparams (for
-        "fd", NaN for leaves not in `wrt`).
-      gradient_se: ContactParams, its standard error (the members' spread / sqrt(B)
+      gradient: the params' type (e.g. ContactParams) of floats, the estimate of
+        d<O(s_n)>/dparams (for "fd", NaN for leaves not in `wrt`).
+      gradient_se: the same type, its standard error (the members' spread / sqrt(B)
         for "ad" and "fd", the jackknife over members for "windowed").
-      per_member: for "ad" and "fd", ContactParams of (B,) arrays, each member's
+      per_member: for "ad" and "fd", the params' type of (B,) arrays, each member's
         gradient (for "fd", its paired difference quotient); None for "windowed".
-      steps: (K,) the window boundaries W, 2W, ..., n [steps] (for "windowed",
-        the links' ends).
+      steps: (K,) the window boundaries W, 2W, ..., n [steps] (for "windowed", the links' ends).
       gradient_at_steps, gradient_se_at_steps: dict leaf name -> (K,), the
         estimate at every one of `steps` ("windowed" and "fd" get them from
         the same run; "ad" only at n, so NaN before).
@@ -190,7 +203,7 @@ class SensitivityResult:
     def __str__(self):
         leaves = ", ".join(
             f"{k} {getattr(self.gradient, k):.5g} +- {getattr(self.gradient_se, k):.2g}"
-            for k in PARAM_NAMES if np.isfinite(getattr(self.gradient, k))
+            for k in param_names(self.gradient) if np.isfinite(getattr(self.gradient, k))
         )
         return (f"{self.method}: <O> = {self.value:.6g} +- {self.value_se:.2g} after {self.n_steps} steps "
                 f"({self.members} members, window {self.window}); d<O>/d: {leaves}")
@@ -274,9 +287,13 @@ def _check_inputs(scene, states, params, n_steps, window, observable):
         i = int(np.flatnonzero(flags)[0])
         raise ValueError(f"member {i} carries error flags ({jaxrot.errors.describe(int(flags[i]))}); "
                          "start from good states.")
-    if not isinstance(params, jaxrot.ContactParams):
-        raise ValueError(f"params is a {type(params).__name__}; give jaxrot.ContactParams(k_n=..., ...).")
-    for name in PARAM_NAMES:
+    law_params = scene.law.Params
+    if not (is_params(params) and isinstance(params, law_params)):
+        raise ValueError(
+            f"params is a {type(params).__name__}; this scene's law {type(scene.law).__name__} takes "
+            f"{law_params.__name__}({', '.join(f'{k}=...' for k in param_names(law_params))})."
+        )
+    for name in param_names(params):
         shape = np.shape(getattr(params, name))
         if shape:
             raise ValueError(
@@ -302,15 +319,16 @@ def _check_inputs(scene, states, params, n_steps, window, observable):
     return b, n_steps, window
 
 
-def _check_wrt(wrt):
+def _check_wrt(wrt, params):
+    every = param_names(params)
     if wrt is None:
-        return PARAM_NAMES
+        return every
     names = (wrt,) if isinstance(wrt, str) else tuple(wrt)
     for name in names:
-        if name not in PARAM_NAMES:
-            raise ValueError(f"wrt names {name!r}; choose among {PARAM_NAMES}.")
+        if name not in every:
+            raise ValueError(f"wrt names {name!r}; choose among {every} (the fields of {type(params).__name__}).")
     if not names:
-        raise ValueError(f"wrt is empty; name at least one of {PARAM_NAMES}.")
+        raise ValueError(f"wrt is empty; name at least one of {every}.")
     return names
 
 
@@ -401,11 +419,13 @@ def _mask(tree):
 
 
 def _params_array(params, dtype):
-    return jnp.stack([jnp.asarray(getattr(params, k), dtype) for k in PARAM_NAMES])
+    """The leaves of a law's parameters, in field order, as one (P,) array."""
+    return jnp.stack([jnp.asarray(getattr(params, k), dtype) for k in param_names(params)])
 
 
-def _params_of(array):
-    return jaxrot.ContactParams(**{k: array[i] for i, k in enumerate(PARAM_NAMES)})
+def _params_of(array, cls):
+    """The law's parameters (class `cls`) from a (P,) array in field order; any leading axes stay."""
+    return cls(**{k: array[..., i] for i, k in enumerate(param_names(cls))})
 
 
 def _group(b, group_size):
@@ -420,27 +440,28 @@ def _map(f, xs, group):
     return jax.vmap(f)(xs)
 
 
-def _advance_fn(scene, window, group):
-    """advance(states, p (G, 4)) -> the G members' states after W steps (p: each member's parameters)."""
+def _advance_fn(scene, window, group, cls):
+    """advance(states, p (G, P)) -> the G members' states after W steps (p: each member's parameters,
+    the P fields of the law's parameter class `cls`)."""
 
     def build():
         def one(args):
             state, p = args
-            return jaxrot.rollout(scene, state, _params_of(p), window)
+            return jaxrot.rollout(scene, state, _params_of(p, cls), window)
 
         return (scene, jax.jit(lambda states, p: _map(one, (states, p), group)))
 
-    return _cached(("advance", id(scene), window, group), build)
+    return _cached(("advance", id(scene), window, group, cls), build)
 
 
-def _pullback_fn(scene, window, group, checkpoint):
-    """pullback(states, p (G, 4), cts) -> (cotangents at the start states, cotangents of p), for a group of G.
+def _pullback_fn(scene, window, group, checkpoint, cls):
+    """pullback(states, p (G, P), cts) -> (cotangents at the start states, cotangents of p), for a group of G.
 
     cts: the float leaves of a batched state with an extra axis C after the
     member axis, (G, C, ...): C cotangents at the end of the window per member.
     Returns them pulled back through the W steps (recomputed forward, then
     reverse mode): the start states' float leaves (G, C, ...) and the
-    parameters (G, C, 4).
+    parameters (G, C, P).
     """
 
     def build():
@@ -450,7 +471,7 @@ def _pullback_fn(scene, window, group, checkpoint):
             mask = _mask(state)
 
             def run(fl, p):
-                out = jaxrot.rollout(scene, _join(fl, others, treedef, mask), _params_of(p), window,
+                out = jaxrot.rollout(scene, _join(fl, others, treedef, mask), _params_of(p, cls), window,
                                      checkpoint=checkpoint)
                 out_floats, out_others, _ = _split(out)
                 return out_floats, out_others
@@ -464,7 +485,7 @@ def _pullback_fn(scene, window, group, checkpoint):
 
         return (scene, jax.jit(pullback))
 
-    return _cached(("pullback", id(scene), window, group, checkpoint), build)
+    return _cached(("pullback", id(scene), window, group, checkpoint, cls), build)
 
 
 def _measure_fn(scene, observable, slow):
@@ -540,14 +561,15 @@ class _Runner:
         self.slow, self.m = slow, len(slow.names)
         g = self.group
         self.states = [jax.tree_util.tree_map(lambda a: a[i:i + g], states) for i in range(0, self.b, g)]
+        self.cls, self.names = type(params), param_names(params)
         self.p = _params_array(params, self.dtype)
-        self._advance = _advance_fn(scene, window, g)
-        self._pullback = _pullback_fn(scene, window, g, checkpoint)
+        self._advance = _advance_fn(scene, window, g, self.cls)
+        self._pullback = _pullback_fn(scene, window, g, checkpoint, self.cls)
         self._measure = _measure_fn(scene, observable, slow)
         self._lift = _lift_fn(scene, slow)
 
     def group_params(self, p):
-        return jnp.broadcast_to(jnp.asarray(p, self.dtype), (self.group, len(PARAM_NAMES)))
+        return jnp.broadcast_to(jnp.asarray(p, self.dtype), (self.group, len(self.names)))
 
     def measure(self, groups, which=0):
         """f (B, C), its state gradients (per group) or the lift Jacobians (B, m, m) of the members."""
@@ -569,7 +591,7 @@ class _Runner:
         return kept, np.stack(values)
 
     def ad(self, kept, n_windows):
-        """Per-member reverse-mode gradients of f(s_n), n = n_windows W, w.r.t. p: (B, C, 4)."""
+        """Per-member reverse-mode gradients of f(s_n), n = n_windows W, w.r.t. p: (B, C, P)."""
         p = self.group_params(self.p)
         grads = []
         for i in range(len(self.states)):
@@ -581,49 +603,53 @@ class _Runner:
             grads.append(grad)
         return np.concatenate(grads)
 
-    def link_jacobians(self, kept, boundaries):
-        """Per link j (from window boundary a = boundaries[j] to b = boundaries[j + 1]) and member:
-        G = df(s_b)/dp (B, C, 4), by reverse mode through the link's windows from s_a; H = df(s_b)/dlam
-        (B, C, m), lam lifting s_a; and L = dY(lift(s_a))/dlam (B, m, m); stacked over links (leading axis)."""
+    def aged_jacobians(self, kept, boundaries, age):
+        """Per link end e = 1..K (links between the window boundaries `boundaries`, K + 1 of them) and
+        member, with the A = `age` links before it: G (K, A, B, C, P): G[e-1, a-1] = df(s_e)/dp from the
+        sources in link e - a only (zero where e - a < 0), one reverse pass from s_e back through a links;
+        H (K, B, C, m) = df(s_e)/dlam, lam lifting s_{e-1}; L (K, B, m, m) = dY(lift(s_{e-1}))/dlam
+        (s_e: the states at boundaries[e])."""
         p = self.group_params(self.p)
+        n_params = self.p.shape[0]
         gs, hs, ls = [], [], []
-        for a, b in zip(boundaries[:-1], boundaries[1:]):
-            g_j, h_j = [], []
-            for i, cts in enumerate(self.measure(kept[b], which=1)):
-                grad = 0.0
-                for k in range(b - 1, a - 1, -1):
-                    cts, ct_p = self._pullback(kept[k][i], p, cts)
-                    grad = grad + np.asarray(ct_p)
-                g_j.append(grad)
-                h_j.append(np.asarray(self._lift(kept[a][i], cts)))
-            gs.append(np.concatenate(g_j))
-            hs.append(np.concatenate(h_j))
-            ls.append(self.measure(kept[a], which=2))
+        for e in range(1, len(boundaries)):
+            g_e, h_e = [], []
+            for i, cts in enumerate(self.measure(kept[boundaries[e]], which=1)):
+                g = np.zeros((age, self.group, self.m + 1, n_params))
+                for a in range(1, min(age, e) + 1):
+                    for k in range(boundaries[e - a + 1] - 1, boundaries[e - a] - 1, -1):  # link e - a's windows
+                        cts, ct_p = self._pullback(kept[k][i], p, cts)
+                        g[a - 1] += np.asarray(ct_p)
+                    if a == 1:
+                        h_e.append(np.asarray(self._lift(kept[boundaries[e - 1]][i], cts)))
+                g_e.append(g)
+            gs.append(np.concatenate(g_e, axis=1))
+            hs.append(np.concatenate(h_e))
+            ls.append(self.measure(kept[boundaries[e - 1]], which=2))
         return np.stack(gs), np.stack(hs), np.stack(ls)
 
 
-def chain_windows(g, h, lift_jac, m):
-    """The windowed estimate from ensemble-mean Jacobians of K links (a link: one or more windows).
+def chain_aged(g, h, lift_jac, m):
+    """The windowed estimate from ensemble-mean Jacobians (module docstring, "windowed").
 
     Args:
-      g: (K, C, P) d f(s_{k+1}) / dp, f = (Y_1..Y_m, O), averaged over members
-        (s_k: the states at the start of link k; the first starts at the initial states).
-      h: (K, C, m) d f(s_{k+1}) / dlam (lift of the start state s_k).
-      lift_jac: (K, m, m) dY(lift(s_k, lam)) / dlam at lam = 0.
+      g: (K, A, C, P): g[n-1, a-1] = d f(s_n) / dp from the sources in window n - a only
+        (f = (Y_1..Y_m, O), averaged over members; zero where n - a < 0); A is the age.
+      h: (K, C, m): h[n-1] = d f(s_n) / dlam, lam lifting s_{n-1}.
+      lift_jac: (K, m, m): lift_jac[n-1] = dY(lift(s_{n-1}, lam)) / dlam at lam = 0.
       m: the number of slow variables (the first m rows of f).
     Returns:
-      (K, C, P): the estimate of d<f(s_{k+1})>/dp at the end of every link.
+      (K, C, P): the estimate of d<f(s_n)>/dp at every window end n = 1..K.
     """
-    k_windows, c, p = g.shape
-    s = np.zeros((m, p))
+    k_windows, age, c, p = g.shape
+    carried = np.zeros((m, p))  # S: the projected (aged) part of the perturbation of Y
     out = np.empty((k_windows, c, p))
-    for k in range(k_windows):
-        d = g[k].copy()
-        if k > 0:  # s_0 does not depend on p; later, carry S_k along the lift
-            lam = np.linalg.lstsq(lift_jac[k], s, rcond=None)[0]
-            d = d + h[k] @ lam
-        out[k] = d
-        s = d[:m]
+    for n in range(1, k_windows + 1):
+        moved = np.zeros((c, p))
+        if n > 1:  # s_0 does not depend on p; later, carry S along the lift
+            moved = h[n - 1] @ np.linalg.lstsq(lift_jac[n - 1], carried, rcond=None)[0]
+        out[n - 1] = moved + g[n - 1, :min(age, n)].sum(axis=0)  # sources up to A windows old: exact
+        carried = moved[:m] + (g[n - 1, age - 1, :m] if n >= age else 0.0)  # those A old join S
     return out
 
 
@@ -645,13 +671,16 @@ def _mean_se(a, axis=0):
     return a.mean(axis=axis), a.std(axis=axis, ddof=1) / math.sqrt(a.shape[axis])
 
 
-def _as_params(values):
-    return jaxrot.ContactParams(**{k: float(values[i]) for i, k in enumerate(PARAM_NAMES)})
+def _as_params(values, cls):
+    """The law's parameter class `cls` with leaves values[..., i] (floats, or arrays of members)."""
+    values = np.asarray(values, float)
+    return cls(**{k: (float(values[i]) if values.ndim == 1 else values[..., i]) for i, k in enumerate(param_names(cls))})
 
 
 def sensitivity(
     scene, states, params, n_steps: int, observable, method: str = "windowed", window: int = 100,
-    wrt=None, fd_step: float = 0.05, slow: Optional[SlowVariables] = None, links=1, group_size=None,
+    wrt=None, fd_step: float = 0.05, slow: Optional[SlowVariables] = None, links=1, age: int = 2,
+    group_size=None,
     checkpoint=None,
 ):
     """The ensemble mean <O(s_n)> and an estimate of its gradient with respect to params.
@@ -659,7 +688,8 @@ def sensitivity(
     Args:
       scene: the `jaxrot.Scene`.
       states: a batched State of B >= 2 members (`jaxrot.ensemble.stack_states`).
-      params: `jaxrot.ContactParams` with scalar leaves, shared by the members.
+      params: the scene's law's parameters (`scene.law.Params`, e.g. `jaxrot.ContactParams`) with
+        scalar leaves, shared by the members.
       n_steps: the horizon n [steps], a multiple of `window`.
       observable: observable(state) -> scalar, of one member's state.
       method: "windowed" (default), "ad" or "fd"; see the module docstring for
@@ -669,12 +699,13 @@ def sensitivity(
       wrt: for "fd", the leaf name(s) to difference (default all four).
       fd_step: for "fd", the relative step h / |p| (h = fd_step where p = 0).
       slow: for "windowed", the `SlowVariables` (default `energy_slow_variables(scene)`).
-      links: for "windowed", where the chain projects onto the slow variables:
-        an int L, every L windows (links of L W steps; within a link, exact
-        reverse mode through its windows, so `window=100, links=4` equals
-        `window=400` without compiling another window), or the increasing
-        boundaries [steps], multiples of `window` ending at n_steps, e.g.
+      links: for "windowed", the spans the chain works in: an int L, links of L windows (L W
+        steps; `window=100, links=4` computes what `window=400` would without compiling another
+        window), or the increasing link ends [steps], multiples of `window` ending at n_steps, e.g.
         links that lengthen as a cooling gas's collisions slow down.
+      age: for "windowed", A [links]: how long a source is followed exactly before only its
+        projection onto the slow variables is kept (module docstring); A links should span about a
+        collision per sphere. A at least the number of links gives "ad".
       group_size: members stepped together (vmapped); default 1 on a CPU, all elsewhere.
       checkpoint: passed to `jaxrot.rollout` inside each window's reverse pass
         (None stores every step of one window of one member; "step" recomputes them).
@@ -684,8 +715,10 @@ def sensitivity(
     if method not in METHODS:
         raise ValueError(f"method = {method!r}; choose one of {METHODS}.")
     b, n_steps, window = _check_inputs(scene, states, params, n_steps, window, observable)
-    names = _check_wrt(wrt)
-    boundaries = _check_links(links, n_steps, window) if method == "windowed" else None
+    names = _check_wrt(wrt, params)
+    if method == "windowed":
+        boundaries = _check_links(links, n_steps, window)
+        age = min(_whole(age, "age", 1), len(boundaries) - 1)
     if method == "fd":
         fd_step = _check_fd_step(fd_step)
     runner = _Runner(scene, states, params, window, observable, slow, group_size, checkpoint)
@@ -697,48 +730,48 @@ def sensitivity(
     if method == "fd":
         h = _fd_steps(params, names, fd_step)
         _, values = runner.trajectory(n_windows, keep_states=False)
-        grad = np.full(len(PARAM_NAMES), np.nan)
-        grad_se = np.full(len(PARAM_NAMES), np.nan)
-        per_member = np.full((len(PARAM_NAMES), b), np.nan)
+        grad = np.full(len(runner.names), np.nan)
+        grad_se = np.full(len(runner.names), np.nan)
+        per_member = np.full((b, len(runner.names)), np.nan)
         at_steps, se_at_steps = {}, {}
         for name in names:
-            j = PARAM_NAMES.index(name)
-            e = np.zeros(len(PARAM_NAMES))
+            j = runner.names.index(name)
+            e = np.zeros(len(runner.names))
             e[j] = h[name]
             _, up = runner.trajectory(n_windows, runner.p + e, keep_states=False)
             _, down = runner.trajectory(n_windows, runner.p - e, keep_states=False)
             quotient = (up[1:, :, c - 1] - down[1:, :, c - 1]) / (2 * h[name])  # (K, B)
             mean, se = _mean_se(quotient, axis=1)
             at_steps[name], se_at_steps[name] = mean, se
-            grad[j], grad_se[j], per_member[j] = mean[-1], se[-1], quotient[-1]
-        per_member = jaxrot.ContactParams(**{k: per_member[i] for i, k in enumerate(PARAM_NAMES)})
+            grad[j], grad_se[j], per_member[:, j] = mean[-1], se[-1], quotient[-1]
+        per_member = _as_params(per_member, runner.cls)
     elif method == "ad":
         kept, values = runner.trajectory(n_windows)
-        g = runner.ad(kept, n_windows)[:, c - 1, :]  # (B, 4)
+        g = runner.ad(kept, n_windows)[:, c - 1, :]  # (B, P)
         grad, grad_se = _mean_se(g)
-        per_member = jaxrot.ContactParams(**{k: g[:, i] for i, k in enumerate(PARAM_NAMES)})
-        at_steps = {k: np.where(steps == n_steps, grad[i], np.nan) for i, k in enumerate(PARAM_NAMES)}
-        se_at_steps = {k: np.where(steps == n_steps, grad_se[i], np.nan) for i, k in enumerate(PARAM_NAMES)}
+        per_member = _as_params(g, runner.cls)
+        at_steps = {k: np.where(steps == n_steps, grad[i], np.nan) for i, k in enumerate(runner.names)}
+        se_at_steps = {k: np.where(steps == n_steps, grad_se[i], np.nan) for i, k in enumerate(runner.names)}
     else:
         kept, values = runner.trajectory(n_windows)
-        gs, hs, ls = runner.link_jacobians(kept, boundaries)  # (K links, B, ...)
+        gs, hs, ls = runner.aged_jacobians(kept, boundaries, age)  # (K links, [A,] B, ...)
         del kept
         steps = window * np.asarray(boundaries[1:])
 
         def estimate(w):
-            mean = lambda a: np.einsum("b,kb...->k...", w, a)  # noqa: E731
-            return chain_windows(mean(gs), mean(hs), mean(ls), runner.m)[:, c - 1, :]  # (K, 4)
+            mean = lambda a, axis: np.tensordot(a, w, axes=([axis], [0]))  # noqa: E731
+            return chain_aged(mean(gs, 2), mean(hs, 1), mean(ls, 1), runner.m)[:, c - 1, :]  # (K, P)
 
         full, se = _jackknife(estimate, b)
         grad, grad_se = full[-1], se[-1]
         per_member = None
-        at_steps = {k: full[:, i] for i, k in enumerate(PARAM_NAMES)}
-        se_at_steps = {k: se[:, i] for i, k in enumerate(PARAM_NAMES)}
+        at_steps = {k: full[:, i] for i, k in enumerate(runner.names)}
+        se_at_steps = {k: se[:, i] for i, k in enumerate(runner.names)}
 
     value, value_se = _mean_se(values[-1, :, c - 1])
     return SensitivityResult(
         method=method, n_steps=n_steps, window=window, members=b, value=float(value), value_se=float(value_se),
-        gradient=_as_params(grad), gradient_se=_as_params(grad_se), per_member=per_member, steps=steps,
+        gradient=_as_params(grad, runner.cls), gradient_se=_as_params(grad_se, runner.cls), per_member=per_member, steps=steps,
         gradient_at_steps=at_steps, gradient_se_at_steps=se_at_steps, seconds=time.perf_counter() - t0,
     )
 
@@ -756,7 +789,7 @@ def gradient_horizon(
     numbers (step fd_step |p|), from the same members.
 
     Args:
-      wrt: the ContactParams leaf, e.g. "mu".
+      wrt: the parameter leaf, e.g. "mu".
       horizons: horizons [steps], multiples of `window`, at most n_steps.
       spread_factor: the averaged gradient is usable while
         ad_se <= spread_factor fd_se and |ad_mean - fd| <= 2 sqrt(ad_se^2 + fd_se^2).
@@ -769,8 +802,8 @@ def gradient_horizon(
     """
     b, n_steps, window = _check_inputs(scene, states, params, n_steps, window, observable)
     if not isinstance(wrt, str):
-        raise ValueError(f"wrt = {wrt!r}; name one leaf among {PARAM_NAMES}, e.g. 'mu'.")
-    (name,) = _check_wrt(wrt)
+        raise ValueError(f"wrt = {wrt!r}; name one leaf among {param_names(params)}, e.g. 'mu'.")
+    (name,) = _check_wrt(wrt, params)
     fd_step = _check_fd_step(fd_step)
     if isinstance(spread_factor, bool) or not isinstance(spread_factor, (int, float)) or not spread_factor >= 1:
         raise ValueError(f"spread_factor = {spread_factor!r}; give a number >= 1 (e.g. 2).")
@@ -786,11 +819,11 @@ def gradient_horizon(
             raise ValueError(f"horizon {n} must be a multiple of window = {window} and at most n_steps = {n_steps}.")
     runner = _Runner(scene, states, params, window, observable, None, group_size, checkpoint)
     c = runner.m + 1
-    j = PARAM_NAMES.index(name)
+    j = runner.names.index(name)
     n_windows = n_steps // window
     kept, values = runner.trajectory(n_windows)
     h = _fd_steps(params, (name,), fd_step)[name]
-    e = np.zeros(len(PARAM_NAMES))
+    e = np.zeros(len(runner.names))
     e[j] = h
     _, up = runner.trajectory(n_windows, runner.p + e, keep_states=False)
     _, down = runner.trajectory(n_windows, runner.p - e, keep_states=False)

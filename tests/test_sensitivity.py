@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 
 import jaxrot
-from jaxrot import ensemble, sensitivity
+from jaxrot import ensemble, laws, sensitivity
+from jaxrot.laws.base import param_names
 
 SIDE, R, M, K_N = 3, 0.5, 1.0, 2e3
 N = SIDE**3
@@ -75,18 +76,21 @@ def test_ad_equals_the_ensemble_means_finite_difference_at_a_short_horizon(short
     assert ad.value == pytest.approx(fd[1e-6].value, rel=1e-14) and ad.value < 1.5
 
 
-def test_windowed_with_one_link_is_reverse_mode_and_its_jackknife_the_standard_error(short_horizon):
+def test_windowed_no_older_than_its_age_is_reverse_mode_and_its_jackknife_the_standard_error(short_horizon):
     ad = short_horizon[0]  # 200 steps
-    windowed = estimate(FIRST[8], 200, "windowed", links=[200])  # one link of both windows: exact reverse mode
-    assert list(windowed.steps) == [200]
-    for name in sensitivity.PARAM_NAMES:
+    windowed = estimate(FIRST[8], 200, "windowed", age=2)  # every source younger than 2 windows: exact
+    assert list(windowed.steps) == [100, 200]
+    for name in param_names(PARAMS):
         assert getattr(windowed.gradient, name) == pytest.approx(getattr(ad.gradient, name), rel=1e-12, abs=1e-300)
         # the jackknife of a mean is its standard error
         assert getattr(windowed.gradient_se, name) == pytest.approx(getattr(ad.gradient_se, name), rel=1e-10)
-    # two links of one window: the chain through the slow variables, close to it but not equal
-    chained = estimate(FIRST[8], 200, "windowed")
-    assert list(chained.steps) == [100, 200] and chained.gradient.mu != ad.gradient.mu
+    # projected at once (age 1): the chain through the slow variables, close to it but not equal
+    chained = estimate(FIRST[8], 200, "windowed", age=1)
+    assert chained.gradient.mu != ad.gradient.mu
     assert abs(chained.gradient.mu - ad.gradient.mu) < 0.2 * abs(ad.gradient.mu)
+    assert chained.gradient_at_steps["mu"][0] == windowed.gradient_at_steps["mu"][0]  # one window: no chain yet
+    one_link = estimate(FIRST[8], 200, "windowed", links=[200], age=1)  # a link of both windows: no chain
+    assert list(one_link.steps) == [200] and one_link.gradient.mu == pytest.approx(ad.gradient.mu, rel=1e-12)
 
 
 @pytest.fixture(scope="module")
@@ -105,6 +109,38 @@ def test_windowed_agrees_with_the_finite_difference_along_the_run(long_horizon):
         assert w < 0 and abs(w) > 4 * w_se
     assert windowed.gradient.mu == windowed.gradient_at_steps["mu"][-1]
     assert windowed.value == pytest.approx(fd.value, rel=1e-14)
+
+
+def test_any_law_s_parameters_hertz_mindlin_with_its_tangential_history():
+    """The estimators take the scene's law's own parameters: Hertz-Mindlin with a Mindlin spring (a
+    per-contact history in the state, carried through every window's reverse pass); AD = converged FD."""
+    law, params = laws.from_lammps("hertz/material 1e5 0.5 0.3 tangential mindlin NULL 1.0 0.3")
+    t_c = law.contact_duration(params, M, M, R, R)
+    scene = jaxrot.Scene(np.full(N, R), np.full(N, M), box=SIDE * SPACING, dt=float(t_c) / 50, law=law)
+    grid = np.stack(np.meshgrid(*[np.arange(SIDE)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    states = []
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        v = rng.standard_normal((N, 3))
+        states.append(scene.init((grid + 0.5) * SPACING + rng.uniform(-0.05, 0.05, (N, 3)), v - v.mean(0),
+                                 params=params))
+    states = ensemble.stack_states(scene, states)
+    kinetic = lambda s: jaxrot.energy(scene, s)["kinetic"] / N  # noqa: E731
+    run = lambda method, **kw: sensitivity.sensitivity(scene, states, params, 200, kinetic, method=method,  # noqa: E731
+                                                       window=W, **kw)
+    ad = run("ad")
+    fd = {h: run("fd", wrt=("damp", "mu"), fd_step=h) for h in (1e-5, 1e-6)}
+    assert type(ad.gradient) is type(params) and param_names(ad.gradient) == param_names(params)
+    for name in ("damp", "mu"):
+        coarse, fine = getattr(fd[1e-5].gradient, name), getattr(fd[1e-6].gradient, name)
+        assert abs(coarse - fine) < 1e-5 * abs(fine), (name, coarse, fine)  # converged, no event crossed
+        np.testing.assert_allclose(getattr(ad.gradient, name), fine, rtol=1e-5, err_msg=name)
+    assert ad.gradient.mu < 0 and ad.gradient.damp < 0  # friction and damping cool the gas
+    assert np.isnan(fd[1e-6].gradient.kn) and "kn" in str(ad) and "damp" in str(ad)
+    # the windowed sources, each window's own pulled back through the history, sum to reverse mode
+    windowed = run("windowed", age=2)
+    for name in ("damp", "kt", "mu"):
+        assert getattr(windowed.gradient, name) == pytest.approx(getattr(ad.gradient, name), rel=1e-10)
 
 
 def test_the_gradient_horizon_of_a_small_gas():
@@ -133,13 +169,18 @@ def test_standard_errors_shrink_with_the_members(long_horizon):
     assert abs(long_horizon[0].gradient_at_steps["mu"][3] - few.gradient.mu) < 3 * few.gradient_se.mu
 
 
-def test_chain_windows_reproduces_a_linear_slow_map():
-    """Y_{k+1} = a Y_k + b p per member, observable O = c Y: d<O_n>/dp = c b (1 + a + ... + a^(n-1))."""
+@pytest.mark.parametrize("age", [1, 2, 3])
+def test_the_aged_chain_reproduces_a_linear_slow_map(age):
+    """Y_{k+1} = a Y_k + b p per member, observable O = c Y: d<O_n>/dp = c b (1 + a + ... + a^(n-1)),
+    whatever the age at which a source is projected (a linear map is all slow variable)."""
     a, b, c, k = 0.7, 2.0, 3.0, 5
     lift_jac = np.full((k, 1, 1), 0.4)  # dY/dlam of the lift: the chain divides it out
-    g = np.tile(np.array([[[b], [c * b]]]), (k, 1, 1))  # (K, C = 2, P = 1): d(Y, O)/dp over one window
+    g = np.zeros((k, age, 2, 1))  # (K, A, C = 2, P = 1): the source of window n - j seen at s_n
+    for n in range(1, k + 1):
+        for j in range(1, min(age, n) + 1):
+            g[n - 1, j - 1, :, 0] = [a ** (j - 1) * b, c * a ** (j - 1) * b]
     h = np.tile(np.array([[[a * 0.4], [c * a * 0.4]]]), (k, 1, 1))  # d(Y, O)/dlam = dY_end/dY_start * dY/dlam
-    out = sensitivity.chain_windows(g, h, lift_jac, m=1)
+    out = sensitivity.chain_aged(g, h, lift_jac, m=1)
     want = [c * b * sum(a**j for j in range(n)) for n in range(1, k + 1)]
     np.testing.assert_allclose(out[:, 1, 0], want, rtol=1e-13)
 
@@ -154,12 +195,15 @@ BAD = [
     (dict(states=np.zeros((4, N, 3))), "states is a ndarray; give a batched State"),
     (dict(states=FIRST[4].replace(error=np.array([0, 0, jaxrot.errors.NEIGHBOR_OVERFLOW, 0], np.int32))),
      r"member 2 carries error flags \(.*neighbour"),
+    (dict(params=laws.from_lammps("hooke 2e3 1 tangential linear_nohistory 0 0.3")[1]),
+     r"params is a GranularParams; this scene's law SpringDashpotHaffWerner takes ContactParams\(k_n=..."),
     (dict(params=jaxrot.ContactParams(k_n=K_N, mu=np.full(4, 0.3))),
      r"params.mu has shape \(4,\); give scalars"),
     (dict(observable=lambda s: s.v), r"observable returned \(27, 3\) for one member's state; it must return a scalar"),
     (dict(method="fd", wrt="friction"), r"wrt names 'friction'; choose among \('k_n', 'gamma_n', 'gamma_t', 'mu'\)"),
     (dict(method="fd", fd_step=0.0), r"fd_step = 0.0; give the relative finite-difference step"),
     (dict(group_size=3), "group_size = 3 does not divide the 4 members"),
+    (dict(age=0), "age = 0; give a whole number >= 1"),
     (dict(links=3), "links = 3: give a whole number of windows per link that divides the 2 windows of 100 steps"),
     (dict(links=[100, 150]), r"links = \[100, 150\]: the end steps must increase, be multiples of window = 100"),
     (dict(slow=(lambda s: s.v, None)), "slow is a tuple; give a SlowVariables"),
