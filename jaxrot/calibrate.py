@@ -18,6 +18,10 @@ Small pure pieces, in the style of optax:
   parameters and what became non-finite (never a silent divergence).
 - `gauss_newton_uncertainty(residuals, result)`: standard errors from the
   curvature of the loss at the optimum, sigma^2 (J^T J)^-1.
+- `fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess)`:
+  parameters from an ensemble-mean time series <O>(t) of a chaotic flow (a
+  cooling curve), by Gauss-Newton steps whose Jacobian is the windowed
+  estimate of `jaxrot.sensitivity` (per-trajectory gradients are noise there).
 - `slip_statistics(scene, trajectory, params)`: the fraction of contact-steps
   that slide (gamma_t |v_s| > mu |F_n|) versus stick, which tells whether mu
   is identifiable from a data set at all (the gradient with respect to mu is
@@ -733,6 +737,152 @@ def gauss_newton_uncertainty(residuals, result: FitResult, noise=None):
 
 
 # ---- diagnostics ----------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class EnsembleFitResult:
+    """What `fit_ensemble_mean` found.
+
+    Attributes:
+      params: dict name -> fitted value (the guessed names).
+      full_params: the law's parameters they give.
+      loss: mean squared scaled residual there.
+      history: one dict per evaluation, in order: kind ("forward": the ensemble mean at params;
+        "jacobian": the windowed estimate there), params (dict), loss (forward) and seconds.
+      reason: why it stopped ("rtol": the last accepted step changed every value by less than
+        rtol, relative; "max_iter"; "stalled": no step lowered the loss).
+      converged: reason == "rtol".
+      forward_runs, jacobians: how many of each it took.
+      steps: the window boundaries [steps]; the residuals are taken at the link ends among them.
+      mean: the ensemble mean at every boundary, at params.
+    """
+
+    params: dict
+    full_params: Any
+    loss: float
+    history: list
+    reason: str
+    converged: bool
+    forward_runs: int
+    jacobians: int
+    steps: np.ndarray
+    mean: np.ndarray
+
+
+def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, scale=None, window=100,
+                      gradient_states=None, links=1, age=2, max_iter=12, rtol=2e-3, damping=1e-3):
+    """Fit parameters so that an ensemble mean along the run, <O(s_k)>(p), matches `target`.
+
+    Past the gradient horizon (`jaxrot.sensitivity.gradient_horizon`) a per-trajectory gradient
+    is noise, so `fit` cannot be used on a long run of a granular flow. This fits the ensemble
+    mean itself: residuals r_k = (<O(s_k)>(p) - target_k) / scale_k at the link ends k of
+    `jaxrot.sensitivity.sensitivity(..., method="windowed")`, minimised by Levenberg-Marquardt
+    steps in log p (every fitted value stays positive) with the Jacobian
+    d<O(s_k)>/dp from that windowed estimate. The Jacobian is recomputed only when a step fails
+    to lower the loss (a chord method: a Jacobian off by some per cent slows the convergence a
+    little and leaves its limit alone, which the forward means alone decide).
+
+    Args:
+      scene, states: the scene and a batched State of its members (`ensemble.stack_states`):
+        the members whose mean is fitted, held fixed (common random numbers).
+      base: the law's parameters (`scene.law.Params`, scalar leaves); fields not in `guess` keep
+        their values.
+      n_steps: the run [steps], a multiple of `window`.
+      observable: observable(state) -> a scalar, or a (q,) vector of several observables (e.g. the
+        translational and the rotational kinetic energy: one windowed estimate gives both).
+      target: (n_steps / window,) (or (n_steps / window, q)) the observed ensemble mean at steps
+        window, 2 window, ..., n_steps.
+      guess: dict name -> starting value (> 0) of the fields to fit.
+      scale: target's shape, or broadcastable to it: residual scales (default |target|: relative residuals).
+      window, links, age: as for `jaxrot.sensitivity.sensitivity` (the residuals are at the link ends).
+      gradient_states: the members of the windowed estimate (default `states`); fewer members
+        than `states` make the Jacobian cheaper (its noise only slows convergence).
+      max_iter: the most Levenberg-Marquardt steps tried.
+      rtol: stop when an accepted step changes every fitted value by less than this, relative.
+      damping: the starting Levenberg-Marquardt damping lambda (times diag J^T J).
+    Returns:
+      An `EnsembleFitResult`.
+    """
+    from jaxrot import sensitivity
+
+    if not (is_params(base) and isinstance(base, scene.law.Params)):
+        raise ValueError(f"base is a {type(base).__name__}; give this scene's law's parameters, "
+                         f"{scene.law.Params.__name__}(...), holding the values that are not fitted.")
+    names = param_names(base)
+    if not isinstance(guess, dict) or not guess:
+        raise ValueError(f"guess = {guess!r}; give a dict of starting values of the fields to fit, e.g. {{'mu': 0.4}}.")
+    for name, value in guess.items():
+        if name not in names:
+            raise ValueError(f"guess names {name!r}; choose among {names}.")
+        if not (isinstance(value, (int, float, np.floating)) and math.isfinite(value) and value > 0):
+            raise ValueError(f"guess[{name!r}] = {value!r}; give a finite value > 0 (the fit works in log p).")
+    n_windows = n_steps // window if isinstance(n_steps, (int, np.integer)) and isinstance(window, (int, np.integer)) \
+        and window > 0 else None
+    target = np.asarray(target, float)
+    out = jax.eval_shape(observable, jax.tree_util.tree_map(lambda a: a[0], states))
+    want = (n_windows,) + tuple(getattr(out, "shape", ()))
+    if n_windows is None or target.shape != want:
+        raise ValueError(f"target has shape {target.shape}; give the observed mean at every window boundary, "
+                         f"shape (n_steps / window,) + the observable's shape = {want}.")
+    scale = np.abs(target) if scale is None else np.broadcast_to(np.asarray(scale, float), target.shape)
+    if not np.all(np.isfinite(target)) or not np.all(np.isfinite(scale) & (scale > 0)):
+        raise ValueError("target and scale must be finite and the scales > 0 (a zero target needs an explicit scale).")
+    fitted = tuple(guess)
+    gradient_states = states if gradient_states is None else gradient_states
+    at = np.asarray(sensitivity._check_links(links, n_steps, window)[1:]) - 1  # the link ends among the boundaries
+    history = []
+
+    def full(values):
+        return replace_params(dict(zip(fitted, values)), base)
+
+    def forward(values):
+        t = time.perf_counter()
+        steps, mean, _ = sensitivity.ensemble_mean(scene, states, full(values), n_steps, observable, window)
+        loss = float(np.mean(((mean - target) / scale)[at] ** 2))
+        history.append({"kind": "forward", "params": dict(zip(fitted, map(float, values))), "loss": loss,
+                        "seconds": time.perf_counter() - t})
+        return mean, loss
+
+    def jacobian(values):
+        t = time.perf_counter()
+        r = sensitivity.sensitivity(scene, gradient_states, full(values), n_steps, observable, method="windowed",
+                                    window=window, links=links, age=age)
+        history.append({"kind": "jacobian", "params": dict(zip(fitted, map(float, values))),
+                        "seconds": time.perf_counter() - t})
+        # d r_k / d log p = (d<O_k>/dp) p / scale_k, rows (link end, observable)
+        jac = np.stack([np.reshape(r.gradient_at_steps[k], (len(at), -1)) for k in fitted], axis=-1)
+        return (jac * values / np.reshape(scale[at], (len(at), -1, 1))).reshape(-1, len(fitted))
+
+    values = np.array([float(guess[k]) for k in fitted])
+    mean, loss = forward(values)
+    jac = jacobian(values)
+    fresh, lam, reason = True, damping, "max_iter"
+    for _ in range(max_iter):
+        r = ((mean - target) / scale)[at].reshape(-1)
+        jtj = jac.T @ jac
+        step = np.linalg.solve(jtj + lam * np.diag(np.diag(jtj)), -jac.T @ r)
+        trial = values * np.exp(step)
+        trial_mean, trial_loss = forward(trial)
+        if trial_loss < loss:
+            values, mean, loss, fresh = trial, trial_mean, trial_loss, False
+            lam = max(lam / 10, 1e-12)
+            if np.max(np.abs(np.expm1(step))) < rtol:
+                reason = "rtol"
+                break
+        elif not fresh:  # the chord's Jacobian is from elsewhere: take it here
+            jac = jacobian(values)
+            fresh = True
+        else:
+            lam = max(lam, 1e-3) * 10
+            if lam > 1e6:
+                reason = "stalled"
+                break
+    return EnsembleFitResult(
+        params=dict(zip(fitted, map(float, values))), full_params=full(values), loss=loss, history=history,
+        reason=reason, converged=reason == "rtol", forward_runs=sum(h["kind"] == "forward" for h in history),
+        jacobians=sum(h["kind"] == "jacobian" for h in history), steps=window * np.arange(1, n_windows + 1),
+        mean=mean,
+    )
 
 
 def slip_statistics(scene, trajectory, params):

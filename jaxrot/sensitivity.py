@@ -21,7 +21,10 @@ Inputs everywhere:
   the lecture's law, `GranularParams` for `pair granular`'s) with scalar leaves, shared by all
   members.
 - `observable(state) -> scalar`: a function of one member's state, e.g.
-  `lambda s: jaxrot.energy(scene, s)["kinetic"] / scene.n`. Pass the same
+  `lambda s: jaxrot.energy(scene, s)["kinetic"] / scene.n`, or a vector of q
+  such values (`sensitivity` and `ensemble_mean` then give a q-vector per
+  leaf and step, for the cost of one); with the estimate at every window
+  boundary (every link end) that is a time series of each. Pass the same
   function object again to reuse the compiled code.
 - `window`: W steps. Every computation runs the members W steps at a time
   (one compiled program of W steps, whatever the horizon); `n_steps` must be
@@ -91,6 +94,9 @@ Functions:
   error against the central finite difference of the ensemble mean, and the
   longest horizon at which the averaged gradient is still usable
   (`GradientHorizon`).
+- `ensemble_mean(scene, states, params, n_steps, observable, window)`: the
+  ensemble mean <O> and its standard error at every window boundary (the
+  forward run alone; what `jaxrot.calibrate.fit_ensemble_mean` fits).
 
 Everything differentiates with respect to all the law's parameter leaves in
 reverse mode (their cotangents cost nothing more); "fd" computes the leaves
@@ -172,15 +178,16 @@ class SensitivityResult:
     Attributes:
       method: "ad", "windowed" or "fd".
       n_steps, window, members: the horizon [steps], the window W [steps], B.
-      value: the ensemble mean <O(s_n)> of the B members; value_se its standard error.
-      gradient: the params' type (e.g. ContactParams) of floats, the estimate of
-        d<O(s_n)>/dparams (for "fd", NaN for leaves not in `wrt`).
+      value: the ensemble mean <O(s_n)> of the B members; value_se its standard error (floats, or
+        (q,) arrays for an observable of q values).
+      gradient: the params' type (e.g. ContactParams) of floats ((q,) arrays for q observables),
+        the estimate of d<O(s_n)>/dparams (for "fd", NaN for leaves not in `wrt`).
       gradient_se: the same type, its standard error (the members' spread / sqrt(B)
         for "ad" and "fd", the jackknife over members for "windowed").
-      per_member: for "ad" and "fd", the params' type of (B,) arrays, each member's
+      per_member: for "ad" and "fd", the params' type of (B,) (or (B, q)) arrays, each member's
         gradient (for "fd", its paired difference quotient); None for "windowed".
       steps: (K,) the window boundaries W, 2W, ..., n [steps] (for "windowed", the links' ends).
-      gradient_at_steps, gradient_se_at_steps: dict leaf name -> (K,), the
+      gradient_at_steps, gradient_se_at_steps: dict leaf name -> (K,) (or (K, q)), the
         estimate at every one of `steps` ("windowed" and "fd" get them from
         the same run; "ad" only at n, so NaN before).
       seconds: wall time of the call [s] (compilation included on first use).
@@ -201,11 +208,16 @@ class SensitivityResult:
     seconds: float = float("nan")
 
     def __str__(self):
+        def fmt(a, digits):
+            a = np.atleast_1d(a)
+            text = ", ".join(f"{x:.{digits}g}" for x in a)
+            return text if a.size == 1 else f"[{text}]"
+
         leaves = ", ".join(
-            f"{k} {getattr(self.gradient, k):.5g} +- {getattr(self.gradient_se, k):.2g}"
-            for k in param_names(self.gradient) if np.isfinite(getattr(self.gradient, k))
+            f"{k} {fmt(getattr(self.gradient, k), 5)} +- {fmt(getattr(self.gradient_se, k), 2)}"
+            for k in param_names(self.gradient) if np.all(np.isfinite(getattr(self.gradient, k)))
         )
-        return (f"{self.method}: <O> = {self.value:.6g} +- {self.value_se:.2g} after {self.n_steps} steps "
+        return (f"{self.method}: <O> = {fmt(self.value, 6)} +- {fmt(self.value_se, 2)} after {self.n_steps} steps "
                 f"({self.members} members, window {self.window}); d<O>/d: {leaves}")
 
 
@@ -268,7 +280,8 @@ def _whole(n, name, minimum):
     return int(n)
 
 
-def _check_inputs(scene, states, params, n_steps, window, observable):
+def _check_inputs(scene, states, params, n_steps, window, observable, vector=True):
+    """(B, n_steps, window, q): q the observable's length, None for a scalar (vector=False: scalars only)."""
     if not isinstance(states, jaxrot.State):
         raise ValueError(
             f"states is a {type(states).__name__}; give a batched State, "
@@ -311,12 +324,14 @@ def _check_inputs(scene, states, params, n_steps, window, observable):
     if not callable(observable):
         raise ValueError(f"observable is a {type(observable).__name__}; give a function state -> scalar.")
     out = jax.eval_shape(observable, ensemble.member(states, 0))
-    if not hasattr(out, "shape") or out.shape != ():
+    shape = getattr(out, "shape", None)
+    if shape is None or len(shape) > 1 or shape == (0,) or (vector is False and shape != ()):
+        wanted = "a scalar" if vector is False else "a scalar or a vector (q,) of several observables"
         raise ValueError(
             f"observable returned {getattr(out, 'shape', type(out).__name__)} for one member's state; it must "
-            "return a scalar (e.g. jaxrot.energy(scene, state)['kinetic'] / scene.n)."
+            f"return {wanted} (e.g. jaxrot.energy(scene, state)['kinetic'] / scene.n)."
         )
-    return b, n_steps, window
+    return b, n_steps, window, (shape[0] if shape else None)
 
 
 def _check_wrt(wrt, params):
@@ -494,7 +509,7 @@ def _measure_fn(scene, observable, slow):
 
     def build():
         def f(state):
-            return jnp.concatenate([slow.measure(state), jnp.reshape(observable(state), (1,))])
+            return jnp.concatenate([slow.measure(state), jnp.reshape(observable(state), (-1,))])
 
         def one(state):
             floats, others, treedef = _split(state)
@@ -615,7 +630,7 @@ class _Runner:
         for e in range(1, len(boundaries)):
             g_e, h_e = [], []
             for i, cts in enumerate(self.measure(kept[boundaries[e]], which=1)):
-                g = np.zeros((age, self.group, self.m + 1, n_params))
+                g = np.zeros((age,) + jax.tree_util.tree_leaves(cts)[0].shape[:2] + (n_params,))  # (A, G, C, P)
                 for a in range(1, min(age, e) + 1):
                     for k in range(boundaries[e - a + 1] - 1, boundaries[e - a] - 1, -1):  # link e - a's windows
                         cts, ct_p = self._pullback(kept[k][i], p, cts)
@@ -671,10 +686,11 @@ def _mean_se(a, axis=0):
     return a.mean(axis=axis), a.std(axis=axis, ddof=1) / math.sqrt(a.shape[axis])
 
 
-def _as_params(values, cls):
-    """The law's parameter class `cls` with leaves values[..., i] (floats, or arrays of members)."""
+def _as_params(values, cls, axis=0):
+    """The law's parameter class `cls` with leaf i = values taken at i along `axis` (a float where that is 0-d)."""
     values = np.asarray(values, float)
-    return cls(**{k: (float(values[i]) if values.ndim == 1 else values[..., i]) for i, k in enumerate(param_names(cls))})
+    leaf = lambda a: float(a) if a.ndim == 0 else a  # noqa: E731
+    return cls(**{k: leaf(np.take(values, i, axis=axis)) for i, k in enumerate(param_names(cls))})
 
 
 def sensitivity(
@@ -691,7 +707,7 @@ def sensitivity(
       params: the scene's law's parameters (`scene.law.Params`, e.g. `jaxrot.ContactParams`) with
         scalar leaves, shared by the members.
       n_steps: the horizon n [steps], a multiple of `window`.
-      observable: observable(state) -> scalar, of one member's state.
+      observable: observable(state) -> a scalar or a (q,) vector, of one member's state.
       method: "windowed" (default), "ad" or "fd"; see the module docstring for
         each one's bias and variance.
       window: W [steps]: the window of "windowed", and the unit in which every
@@ -714,7 +730,7 @@ def sensitivity(
     """
     if method not in METHODS:
         raise ValueError(f"method = {method!r}; choose one of {METHODS}.")
-    b, n_steps, window = _check_inputs(scene, states, params, n_steps, window, observable)
+    b, n_steps, window, q = _check_inputs(scene, states, params, n_steps, window, observable)
     names = _check_wrt(wrt, params)
     if method == "windowed":
         boundaries = _check_links(links, n_steps, window)
@@ -724,34 +740,34 @@ def sensitivity(
     runner = _Runner(scene, states, params, window, observable, slow, group_size, checkpoint)
     n_windows = n_steps // window
     steps = window * np.arange(1, n_windows + 1)
-    c = runner.m + 1  # the observable's row in f
+    o = slice(runner.m, None)  # the observable's rows in f (after the slow variables)
+    n_params = len(runner.names)
     t0 = time.perf_counter()
+    # below, a trailing axis of the observable's q values (1 for a scalar, removed at the end)
 
     if method == "fd":
         h = _fd_steps(params, names, fd_step)
         _, values = runner.trajectory(n_windows, keep_states=False)
-        grad = np.full(len(runner.names), np.nan)
-        grad_se = np.full(len(runner.names), np.nan)
-        per_member = np.full((b, len(runner.names)), np.nan)
+        grad = np.full((n_params, values.shape[-1] - runner.m), np.nan)
+        grad_se = np.full_like(grad, np.nan)
+        per_member = np.full((b,) + grad.shape, np.nan)
         at_steps, se_at_steps = {}, {}
         for name in names:
             j = runner.names.index(name)
-            e = np.zeros(len(runner.names))
+            e = np.zeros(n_params)
             e[j] = h[name]
             _, up = runner.trajectory(n_windows, runner.p + e, keep_states=False)
             _, down = runner.trajectory(n_windows, runner.p - e, keep_states=False)
-            quotient = (up[1:, :, c - 1] - down[1:, :, c - 1]) / (2 * h[name])  # (K, B)
+            quotient = (up[1:, :, o] - down[1:, :, o]) / (2 * h[name])  # (K, B, q)
             mean, se = _mean_se(quotient, axis=1)
             at_steps[name], se_at_steps[name] = mean, se
             grad[j], grad_se[j], per_member[:, j] = mean[-1], se[-1], quotient[-1]
-        per_member = _as_params(per_member, runner.cls)
     elif method == "ad":
         kept, values = runner.trajectory(n_windows)
-        g = runner.ad(kept, n_windows)[:, c - 1, :]  # (B, P)
-        grad, grad_se = _mean_se(g)
-        per_member = _as_params(g, runner.cls)
-        at_steps = {k: np.where(steps == n_steps, grad[i], np.nan) for i, k in enumerate(runner.names)}
-        se_at_steps = {k: np.where(steps == n_steps, grad_se[i], np.nan) for i, k in enumerate(runner.names)}
+        per_member = np.swapaxes(runner.ad(kept, n_windows)[:, o, :], 1, 2)  # (B, P, q)
+        grad, grad_se = _mean_se(per_member)
+        at_steps = {k: np.where(steps[:, None] == n_steps, grad[i], np.nan) for i, k in enumerate(runner.names)}
+        se_at_steps = {k: np.where(steps[:, None] == n_steps, grad_se[i], np.nan) for i, k in enumerate(runner.names)}
     else:
         kept, values = runner.trajectory(n_windows)
         gs, hs, ls = runner.aged_jacobians(kept, boundaries, age)  # (K links, [A,] B, ...)
@@ -760,7 +776,7 @@ def sensitivity(
 
         def estimate(w):
             mean = lambda a, axis: np.tensordot(a, w, axes=([axis], [0]))  # noqa: E731
-            return chain_aged(mean(gs, 2), mean(hs, 1), mean(ls, 1), runner.m)[:, c - 1, :]  # (K, P)
+            return np.swapaxes(chain_aged(mean(gs, 2), mean(hs, 1), mean(ls, 1), runner.m)[:, o, :], 1, 2)  # (K, P, q)
 
         full, se = _jackknife(estimate, b)
         grad, grad_se = full[-1], se[-1]
@@ -768,12 +784,35 @@ def sensitivity(
         at_steps = {k: full[:, i] for i, k in enumerate(runner.names)}
         se_at_steps = {k: se[:, i] for i, k in enumerate(runner.names)}
 
-    value, value_se = _mean_se(values[-1, :, c - 1])
+    value, value_se = _mean_se(values[-1, :, o])
+    if q is None:  # a scalar observable: no trailing axis
+        value, value_se, grad, grad_se = float(value[0]), float(value_se[0]), grad[..., 0], grad_se[..., 0]
+        per_member = None if per_member is None else per_member[..., 0]
+        at_steps = {k: a[..., 0] for k, a in at_steps.items()}
+        se_at_steps = {k: a[..., 0] for k, a in se_at_steps.items()}
     return SensitivityResult(
-        method=method, n_steps=n_steps, window=window, members=b, value=float(value), value_se=float(value_se),
-        gradient=_as_params(grad, runner.cls), gradient_se=_as_params(grad_se, runner.cls), per_member=per_member, steps=steps,
+        method=method, n_steps=n_steps, window=window, members=b, value=value, value_se=value_se,
+        gradient=_as_params(grad, runner.cls), gradient_se=_as_params(grad_se, runner.cls),
+        per_member=None if per_member is None else _as_params(per_member, runner.cls, axis=1), steps=steps,
         gradient_at_steps=at_steps, gradient_se_at_steps=se_at_steps, seconds=time.perf_counter() - t0,
     )
+
+
+def ensemble_mean(scene, states, params, n_steps: int, observable, window: int = 100, group_size=None):
+    """The ensemble mean <O(s_k)> and its standard error at every window boundary k W, k = 1..n/W.
+
+    Args: as for `sensitivity` (the forward run only; same compiled programs).
+    Returns:
+      (steps (K,), mean, se): the boundaries [steps], the members' mean and its standard error
+      (spread / sqrt(B)), (K,) each, or (K, q) for an observable of q values.
+    """
+    b, n_steps, window, q = _check_inputs(scene, states, params, n_steps, window, observable)
+    runner = _Runner(scene, states, params, window, observable, None, group_size, None)
+    _, values = runner.trajectory(n_steps // window, keep_states=False)
+    mean, se = _mean_se(values[1:, :, runner.m:], axis=1)  # (K, q)
+    if q is None:
+        mean, se = mean[:, 0], se[:, 0]
+    return window * np.arange(1, n_steps // window + 1), mean, se
 
 
 def gradient_horizon(
@@ -800,7 +839,7 @@ def gradient_horizon(
     Cost: one forward run, two more for the finite difference, and one
     reverse sweep per horizon (the sum of the horizons).
     """
-    b, n_steps, window = _check_inputs(scene, states, params, n_steps, window, observable)
+    b, n_steps, window, _ = _check_inputs(scene, states, params, n_steps, window, observable, vector=False)
     if not isinstance(wrt, str):
         raise ValueError(f"wrt = {wrt!r}; name one leaf among {param_names(params)}, e.g. 'mu'.")
     (name,) = _check_wrt(wrt, params)
@@ -818,7 +857,7 @@ def gradient_horizon(
         if n % window or n > n_steps:
             raise ValueError(f"horizon {n} must be a multiple of window = {window} and at most n_steps = {n_steps}.")
     runner = _Runner(scene, states, params, window, observable, None, group_size, checkpoint)
-    c = runner.m + 1
+    c = runner.m + 1  # f = (Y, O): O's row is c - 1
     j = runner.names.index(name)
     n_windows = n_steps // window
     kept, values = runner.trajectory(n_windows)

@@ -13,6 +13,7 @@ number of members).
 import math
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -226,3 +227,40 @@ def test_gradient_horizon_refuses_bad_horizons():
         sensitivity.gradient_horizon(SCENE, FIRST[4], PARAMS, 200, kinetic_per_sphere, wrt=("mu", "k_n"), window=W)
     with pytest.raises(ValueError, match="spread_factor = 0.5; give a number >= 1"):
         sensitivity.gradient_horizon(SCENE, FIRST[4], PARAMS, 200, kinetic_per_sphere, window=W, spread_factor=0.5)
+
+
+def kinetic_energies(state):
+    """O = (translational, rotational) kinetic energy per sphere [energy]: two observables at once."""
+    return jnp.stack([0.5 * M * jnp.sum(state.v**2), 0.5 * jnp.sum(SCENE.inertia[:, None] * state.omega**2)]) / N
+
+
+def test_fit_ensemble_mean_recovers_restitution_damping_and_friction_from_cooling_curves():
+    """gamma_n and mu, each started 30 % off, from the ensemble-mean translational and rotational kinetic
+    energies along 400 steps of the 16 members at the true values (the members are the data's: common random
+    numbers, so the fit's limit is the truth; the windowed Jacobian only decides how fast it gets there)."""
+    from jaxrot import calibrate
+
+    steps, target, _ = sensitivity.ensemble_mean(SCENE, STATES, PARAMS, 400, kinetic_energies, window=W)
+    assert list(steps) == [100, 200, 300, 400] and target.shape == (4, 2)
+    assert np.all(np.diff(target[:, 0]) < 0) and np.all(target[:, 1] > 0)  # it cools, and friction spins it
+    # the vector observable's estimate is each of its components' own
+    both = estimate(FIRST[4], 200, "windowed", age=1)
+    two = sensitivity.sensitivity(SCENE, FIRST[4], PARAMS, 200, kinetic_energies, method="windowed", window=W, age=1)
+    assert two.gradient.mu.shape == (2,) and two.gradient_at_steps["mu"].shape == (2, 2)
+    np.testing.assert_allclose(two.gradient_at_steps["mu"][:, 0], both.gradient_at_steps["mu"], rtol=1e-12)
+    truth = {"gamma_n": float(PARAMS.gamma_n), "mu": float(PARAMS.mu)}
+    guess = {"gamma_n": 1.3 * truth["gamma_n"], "mu": 0.7 * truth["mu"]}
+    result = calibrate.fit_ensemble_mean(SCENE, STATES, PARAMS, 400, kinetic_energies, target, guess,
+                                         window=W, gradient_states=FIRST[8])
+    assert result.converged, result.reason
+    for name in truth:  # measured: 1.1e-4 and 1.4e-4 off
+        assert result.params[name] == pytest.approx(truth[name], rel=1e-3), (name, result.params)
+    assert result.jacobians == 1 and result.forward_runs <= 6, (result.jacobians, result.forward_runs)
+    losses = [h["loss"] for h in result.history if h["kind"] == "forward"]
+    assert losses[0] > 1e-2 and result.loss < 1e-6 * losses[0]
+    with pytest.raises(ValueError, match="guess names 'friction'; choose among"):
+        calibrate.fit_ensemble_mean(SCENE, STATES, PARAMS, 400, kinetic_energies, target, {"friction": 0.3})
+    with pytest.raises(ValueError, match=r"guess\['mu'\] = 0.0; give a finite value > 0"):
+        calibrate.fit_ensemble_mean(SCENE, STATES, PARAMS, 400, kinetic_energies, target, {"mu": 0.0})
+    with pytest.raises(ValueError, match=r"target has shape \(3, 2\); give the observed mean at every window"):
+        calibrate.fit_ensemble_mean(SCENE, STATES, PARAMS, 400, kinetic_energies, target[:3], guess)
