@@ -12,17 +12,21 @@ What it measures
     observable is the translational kinetic energy per sphere of the final
     state, O = KE / N, and the derivative is d<O>/dmu.
 
-    reference  the central finite difference of the mean of --ref-members members
-               (seeds 1000, 1001, ...), common random numbers, at two relative steps
-               (--ref-steps, h = step * mu), at every window boundary up to --steps.
+    reference  d<O>/dmu of the mean of --ref-members members (seeds 1000, 1001, ...),
+               common random numbers, from runs at mu (1 + d) for d = -2s, -s, s, 2s
+               (s = --ref-step): the central differences at h = s mu and 2 s mu, and the
+               least-squares slope through the four (each member's, then their mean: its
+               standard error is sqrt(5) below the central difference's at h = s mu
+               once the runs decorrelate), at every window boundary up to --steps.
     horizon    `gradient_horizon` on the --members estimator members (seeds 0, 1, ...):
                per-member reverse-mode gradients at 1, 2, 4, ... windows and at --steps,
                their spread, against the finite difference of the same members' mean.
     methods    `sensitivity(method=...)` with the same --members members:
                ad (the horizon's last row: the same computation), windowed for each
-               --windows, fd (relative step --fd-step). Bias = estimate - reference
-               (the reference with the first --ref-steps), in units of the combined
-               standard error and relative to the reference.
+               --windows W, --link-growth tau and --ages A (links of W steps for tau = 0,
+               else of W (1 + t / tau) steps, lengthening as the gas cools), fd (relative step --fd-step). Bias = estimate - reference
+               (the least-squares slope), in units of the combined standard error and
+               relative to the reference.
     cost       wall seconds, and as a multiple of one forward run of the --members
                members over --steps (measured after compilation; compilation excluded).
 
@@ -62,9 +66,13 @@ def parse_args(argv=None):
     ap.add_argument("--steps", type=int, default=4000)
     ap.add_argument("--members", type=int, default=32, help="members of the estimators")
     ap.add_argument("--ref-members", type=int, default=128)
-    ap.add_argument("--ref-steps", type=float, nargs="+", default=[0.05, 0.1], help="relative FD steps of the reference")
+    ap.add_argument("--ref-step", type=float, default=0.1, help="relative step s of the reference (runs at +-s, +-2s)")
     ap.add_argument("--fd-step", type=float, default=0.05, help="relative FD step of the fd estimator")
-    ap.add_argument("--windows", type=int, nargs="+", default=[100, 200, 400], help="W of the windowed estimator")
+    ap.add_argument("--windows", type=int, nargs="+", default=[100], help="W of the windowed estimator")
+    ap.add_argument("--ages", type=int, nargs="+", default=[1, 2], help="ages A [links] of the windowed estimator")
+    ap.add_argument("--link-growth", type=float, nargs="+", default=[0.0],
+                    help="tau [steps]: links of W (1 + t / tau) steps (rounded to windows), as collisions slow in a "
+                         "cooling gas; 0: links of W")
     ap.add_argument("--unit", type=int, default=100, help="the window of ad, fd and the reference")
     ap.add_argument("--no-horizon", action="store_true", help="skip the diagnostic and the ad method (long horizons)")
     ap.add_argument("--out", default=None, help="folder for the results (default benchmarks/results)")
@@ -72,6 +80,9 @@ def parse_args(argv=None):
     args = ap.parse_args(argv)
     if args.quick:
         args.side, args.steps, args.members, args.ref_members, args.windows, args.unit = 4, 400, 8, 16, [100], 100
+    for w in args.windows:
+        if w % args.unit:
+            ap.error(f"--windows {w} is not a multiple of --unit {args.unit}")
     return args
 
 
@@ -144,20 +155,34 @@ def main(argv=None):
     results["scene"] = {"spheres": n, "box": float(scene.box[0]), "dt": scene.dt, "mu": MU, "gamma_t": GAMMA_T,
                         "k_n": K_N, "gamma_n": float(params.gamma_n), "restitution": RESTITUTION,
                         "neighbour_capacity": int(ref_states.neighbors.idx.shape[-1])}
+    t = time.perf_counter()
+    runner = sensitivity._Runner(scene, ref_states, params, args.unit, obs, None, None, None)
+    c = runner.m  # the observable's row of f
+    shifts = np.array([-2, -1, 1, 2]) * args.ref_step
+    runs = {}
+    for d in shifts:
+        e = np.zeros_like(runner.p)
+        e[runner.names.index("mu")] = d * MU
+        runs[d] = runner.trajectory(args.steps // args.unit, runner.p + e, keep_states=False)[1][1:, :, c]  # (K, B)
+    h = args.ref_step * MU
+    per_member = {
+        f"FD h={args.ref_step:g} mu": (runs[shifts[2]] - runs[shifts[1]]) / (2 * h),
+        f"FD h={2 * args.ref_step:g} mu": (runs[shifts[3]] - runs[shifts[0]]) / (4 * h),
+        f"fit +-{args.ref_step:g}, +-{2 * args.ref_step:g} mu": sum(d * MU * runs[d] for d in shifts)
+        / float(np.sum((shifts * MU) ** 2)),
+    }
+    steps_k = (args.unit * np.arange(1, args.steps // args.unit + 1)).tolist()
     reference = {}
-    for rel in args.ref_steps:
-        t = time.perf_counter()
-        r = sensitivity.sensitivity(scene, ref_states, params, args.steps, obs, method="fd", window=args.unit,
-                                    wrt="mu", fd_step=rel)
-        reference[str(rel)] = {"steps": r.steps.tolist(), "fd": r.gradient_at_steps["mu"].tolist(),
-                               "fd_se": r.gradient_se_at_steps["mu"].tolist(), "value": r.value,
-                               "value_se": r.value_se, "seconds": time.perf_counter() - t}
-        print(f"reference h = {rel} mu: {r.gradient.mu:.5g} +- {r.gradient_se.mu:.2g} ({time.perf_counter() - t:.0f} s)",
-              flush=True)
-        results["reference"] = reference
-        save()
+    for label, q in reversed(list(per_member.items())):  # the fit first: the one the estimators are held to
+        reference[label] = {"steps": steps_k, "fd": q.mean(axis=1).tolist(),
+                            "fd_se": (q.std(axis=1, ddof=1) / math.sqrt(q.shape[1])).tolist()}
+        print(f"reference {label}: {reference[label]['fd'][-1]:.5g} +- {reference[label]['fd_se'][-1]:.2g}", flush=True)
+    results["reference"] = reference
+    results["reference_seconds"] = time.perf_counter() - t
+    save()
+    del runner
     del ref_states
-    ref = reference[str(args.ref_steps[0])]
+    ref = next(iter(reference.values()))
     ref_steps = np.array(ref["steps"])
 
     def ref_at(step):
@@ -223,9 +248,22 @@ def main(argv=None):
                  wrt="mu", fd_step=args.fd_step)
     record(f"fd (h = {args.fd_step} mu)", r, sec)
     for w in args.windows:
-        t = time.perf_counter()
-        r = sensitivity.sensitivity(scene, states, params, args.steps, obs, method="windowed", window=w)
-        record(f"windowed W={w}", r, time.perf_counter() - t)  # includes compiling a window of w (first use)
+        for growth in args.link_growth:
+            ends, t_end = [], 0
+            while t_end < args.steps:
+                length = w * max(1, round(1 + t_end / growth)) if growth else w
+                t_end = min(args.steps, t_end + length)
+                ends.append(t_end)
+            if len(ends) > 1 and ends[-1] - ends[-2] < w:  # keep whole windows
+                ends.pop(-2)
+            for age in args.ages:
+                t = time.perf_counter()
+                r = sensitivity.sensitivity(scene, states, params, args.steps, obs, method="windowed",
+                                            window=args.unit, links=ends, age=age)
+                label = f"windowed W={w} A={age}" + (f", links W (1 + t/{growth:g})" if growth else "")
+                record(label, r, time.perf_counter() - t)
+                methods[-1]["links"] = ends
+                save()
     write_md(results, out_dir / f"{stem}.md")
     print(f"wrote {out_dir / stem}.md", flush=True)
 
@@ -242,15 +280,17 @@ def write_md(res, path):
         f"(gamma_n = {sc['gamma_n']:.4g}), gamma_t = {sc['gamma_t']}, mu = {sc['mu']}, dt = t_c/50 = {sc['dt']:.4g}; "
         f"float64, pair_kernel = \"cpu\", neighbour capacity {sc['neighbour_capacity']}. "
         f"Observable O = KE/N (translational) of the final state; derivative d<O>/dmu.", "",
-        f"Reference: central finite difference of the mean of {a['ref_members']} members (seeds 1000..{999 + a['ref_members']}), "
-        f"common random numbers. Estimators: {a['members']} other members (seeds 0..{a['members'] - 1}).", "",
-        "## Reference (FD of the large ensemble's mean) at two steps h", "",
-        "| steps | " + " | ".join(f"FD h={h} mu" for h in res["reference"]) + " |",
+        f"Reference: d<O>/dmu of the mean of {a['ref_members']} members (seeds 1000..{999 + a['ref_members']}), common "
+        f"random numbers, from runs at mu (1 + d), d = +-{a['ref_step']:g}, +-{2 * a['ref_step']:g}: the central differences "
+        "at both steps and the least-squares slope through the four runs (each member's, then their mean); the estimators "
+        f"are held to the slope. Estimators: {a['members']} other members (seeds 0..{a['members'] - 1}).", "",
+        "## Reference (the large ensemble's mean: central differences and the least-squares slope)", "",
+        "| steps | " + " | ".join(res["reference"]) + " |",
         "|---:|" + "---:|" * len(res["reference"]),
     ]
     refs = list(res["reference"].values())
     steps = refs[0]["steps"]
-    show = [i for i, s in enumerate(steps) if s in (100, 200, 400, 800, 1000, 1600, 2000, 3200, 4000, 8000, 10000, 16000, 20000)
+    show = [i for i, s in enumerate(steps) if s <= 1000 or s in (1600, 2000, 3200, 4000, 8000, 10000, 16000, 20000)
             or i == len(steps) - 1]
     hz = res.get("horizon")
     for i in show:
@@ -270,7 +310,7 @@ def write_md(res, path):
                   "Bias = estimate - reference; 'pass' = within 10% of abs(reference) plus 2 combined standard errors "
                   "(the issue's acceptance test).", "",
                   "| method | estimate | SE | SE/abs(ref) | " + " | ".join(
-                      f"vs FD h={h} mu ({r['fd'][-1]:.4g} +- {r['fd_se'][-1]:.2g}): bias/abs(ref), bias/SE, pass"
+                      f"vs {h} ({r['fd'][-1]:.4g} +- {r['fd_se'][-1]:.2g}): bias/abs(ref), bias/SE, pass"
                       for h, r in res["reference"].items()) + " | wall s | x forward |",
                   "|---|---:|---:|---:|" + "---|" * len(refs) + "---:|---:|"]
         for m in res["methods"]:
@@ -280,13 +320,14 @@ def write_md(res, path):
                 bias, comb = m["estimate"] - rf, math.hypot(m["se"], rse)
                 ok = abs(bias) <= 0.1 * abs(rf) + 2 * comb
                 cells.append(f"{bias / abs(rf):+.3f}, {bias / comb:+.2f}, {'yes' if ok else 'no'}")
-            lines.append(f"| {m['method']} | {m['estimate']:.5g} | {m['se']:.2g} | {m['se'] / abs(refs[-1]['fd'][-1]):.3g} | "
+            lines.append(f"| {m['method']} | {m['estimate']:.5g} | {m['se']:.2g} | {m['se'] / abs(refs[0]['fd'][-1]):.3g} | "
                          + " | ".join(cells)
                          + f" | {m['seconds']:.0f} | {m['cost_x_forward']:.1f} |")
         lines += ["", f"Forward run of {a['members']} members x {a['steps']} steps: {res['forward_seconds']:.1f} s "
                   "(the unit of 'x forward'; compilation excluded, except a windowed run's first window length).", "",
                   "### Windowed and fd estimates along the run (against the references)", "",
-                  "| steps | " + " | ".join(f"ref h={h} mu" for h in res["reference"]) + " | "
+                  f"In brackets: (estimate - {next(iter(res['reference']))}) / abs(it).", "",
+                  "| steps | " + " | ".join(f"ref {h}" for h in res["reference"]) + " | "
                   + " | ".join(m["method"] for m in res["methods"] if "at_steps" in m) + " |",
                   "|---:|" + "---:|" * (len(refs) + sum("at_steps" in m for m in res["methods"]))]
         for i in show:
@@ -296,8 +337,11 @@ def write_md(res, path):
                 if "at_steps" not in m:
                     continue
                 st = m["at_steps"]["steps"]
-                cells.append(f"{m['at_steps']['estimate'][st.index(s)]:.4g} +- {m['at_steps']['se'][st.index(s)]:.2g}"
-                             if s in st else "")
+                if s in st:
+                    est, se, rf = m["at_steps"]["estimate"][st.index(s)], m["at_steps"]["se"][st.index(s)], refs[0]["fd"][i]
+                    cells.append(f"{est:.4g} +- {se:.2g} ({(est - rf) / abs(rf):+.0%})")
+                else:
+                    cells.append("")
             lines.append(f"| {s} | " + " | ".join(f"{r['fd'][i]:.4g} +- {r['fd_se'][i]:.2g}" for r in refs) + " | "
                          + " | ".join(cells) + " |")
     path.write_text("\n".join(lines) + "\n")

@@ -770,7 +770,7 @@ class EnsembleFitResult:
 
 
 def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, scale=None, window=100,
-                      gradient_states=None, links=1, age=2, max_iter=12, rtol=2e-3, damping=1e-3):
+                      gradient_states=None, links=1, age=3, max_iter=12, rtol=2e-3, damping=1e-3):
     """Fit parameters so that an ensemble mean along the run, <O(s_k)>(p), matches `target`.
 
     Past the gradient horizon (`jaxrot.sensitivity.gradient_horizon`) a per-trajectory gradient

@@ -61,21 +61,25 @@ Functions:
     long the run; A at least the number of links is "ad". Why the age: a
     perturbation just born sits on the spheres that just collided (their
     tangential velocities and spins), not spread over the gas as a rescaling
-    is. Projected at once (A = 1), the chain overstated the response of the
-    216-sphere cooling gas of benchmarks/results/sensitivity.md by about a
-    tenth of d<KE>/dmu over 200-1000 steps (several standard errors); adding
-    the fourth moments of the velocities and spins to Y, or starting from a
-    molten, spinning gas, did not change that; projected one link later
-    (A = 2, links of 100 steps: ages of 100-200 steps, about a collision per
-    sphere) the bias is within the noise there (the benchmark's table).
+    is. Measured on the 216-sphere cooling gas of
+    benchmarks/results/sensitivity.md (32 members, links of 100 steps,
+    against a 1024-member finite-difference reference with a 1 % standard
+    error, every 100 steps to 4000): projected at once (A = 1) the chain
+    overstated d<KE>/dmu by up to 17 %, growing with the run; A = 2 stayed
+    within -1..+8 %, A = 3 (the default) within -2..+7 % and +1 % at 4000
+    steps, for 1.4 times A = 2's cost (standard errors 2-6 %). Links that lengthen as the gas cools did worse
+    (-13..-28 % at 4000 steps). Richer slow variables (the fourth moments of
+    the velocities and spins) or a start from a molten, spinning gas did not
+    remove A = 1's bias (tried while building this; not in the benchmark).
     Bias left: (1) whatever part of an aged perturbation Y does not capture
     but would still change <O> (give A links at least about one collision
-    time per sphere, longer links as a gas cools); (2) the mean-field closure
+    time per sphere); (2) the mean-field closure
     (one lift for all members); (3) each window's start forces are taken as
     given (the first half kick of a window does not see params: about
     1/(2W) of a window's direct term).
     Cost: A reverse passes over each link (each link end's cotangents pulled
-    back A links give the sources of those A links), plus the forward run.
+    back A links give the sources of those A links), plus the forward run:
+    11 (A = 2) and 15 (A = 3) forward runs of the same members there.
     Standard error: jackknife over members (the estimate is a smooth
     function of member means). Use it past the gradient horizon; check it
     against "ad" below the horizon and against "fd" at the horizon you need.
@@ -695,7 +699,7 @@ def _as_params(values, cls, axis=0):
 
 def sensitivity(
     scene, states, params, n_steps: int, observable, method: str = "windowed", window: int = 100,
-    wrt=None, fd_step: float = 0.05, slow: Optional[SlowVariables] = None, links=1, age: int = 2,
+    wrt=None, fd_step: float = 0.05, slow: Optional[SlowVariables] = None, links=1, age: int = 3,
     group_size=None,
     checkpoint=None,
 ):
@@ -717,8 +721,8 @@ def sensitivity(
       slow: for "windowed", the `SlowVariables` (default `energy_slow_variables(scene)`).
       links: for "windowed", the spans the chain works in: an int L, links of L windows (L W
         steps; `window=100, links=4` computes what `window=400` would without compiling another
-        window), or the increasing link ends [steps], multiples of `window` ending at n_steps, e.g.
-        links that lengthen as a cooling gas's collisions slow down.
+        window), or the increasing link ends [steps], multiples of `window` ending at n_steps (links
+        that lengthen as a cooling gas slows did worse there than links of one window).
       age: for "windowed", A [links]: how long a source is followed exactly before only its
         projection onto the slow variables is kept (module docstring); A links should span about a
         collision per sphere. A at least the number of links gives "ad".

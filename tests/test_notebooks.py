@@ -41,5 +41,5 @@ def test_notebook_runs(path, tmp_path):
 
 def test_the_notebooks_are_there():
     assert {"quickstart.ipynb", "calibration.ipynb", "ensembles.ipynb", "speed_vs_error.ipynb",
-            "rotating_drum.ipynb", "hopper.ipynb"} <= \
+            "rotating_drum.ipynb", "hopper.ipynb", "gradient_horizon.ipynb"} <= \
         {p.name for p in NOTEBOOKS}

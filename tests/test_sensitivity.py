@@ -163,11 +163,14 @@ def test_standard_errors_shrink_with_the_members(long_horizon):
     ratio = many.gradient_se.mu / few.gradient_se.mu  # 1/sqrt(4) = 0.5 expected
     assert 0.25 < ratio < 0.8, ratio
     assert abs(many.gradient.mu - few.gradient.mu) < 3 * few.gradient_se.mu
-    # the windowed chain up to 400 steps does not depend on the windows after it: 16 members from the fixture
-    few = estimate(FIRST[4], 400, "windowed")
-    many_se = long_horizon[0].gradient_se_at_steps["mu"][3]
-    assert 0.25 < many_se / few.gradient_se.mu < 0.8, (many_se, few.gradient_se.mu)
-    assert abs(long_horizon[0].gradient_at_steps["mu"][3] - few.gradient.mu) < 3 * few.gradient_se.mu
+    # the windowed chain up to 400 steps does not depend on the windows after it (the fixture ran 800)
+    alone = estimate(STATES, 400, "windowed")
+    assert alone.gradient.mu == pytest.approx(long_horizon[0].gradient_at_steps["mu"][3], rel=1e-12)
+    assert alone.gradient_se.mu == pytest.approx(long_horizon[0].gradient_se_at_steps["mu"][3], rel=1e-10)
+    # and its jackknife shrinks with the members (age 2: links short enough for 4 members' spread to tell)
+    few, many = estimate(FIRST[4], 400, "windowed", age=2), estimate(STATES, 400, "windowed", age=2)
+    assert 0.25 < many.gradient_se.mu / few.gradient_se.mu < 0.8, (many.gradient_se.mu, few.gradient_se.mu)
+    assert abs(many.gradient.mu - few.gradient.mu) < 3 * few.gradient_se.mu
 
 
 @pytest.mark.parametrize("age", [1, 2, 3])
