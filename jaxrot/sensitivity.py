@@ -80,6 +80,9 @@ Functions:
     Cost: A reverse passes over each link (each link end's cotangents pulled
     back A links give the sources of those A links), plus the forward run:
     11 (A = 2) and 15 (A = 3) forward runs of the same members there.
+    Memory: the run streams, keeping the states of the last A links (a
+    state is about 1 kB per sphere in float64), and one window's steps per
+    reverse pass; "ad" keeps a state per window of the whole run.
     Standard error: jackknife over members (the estimate is a smooth
     function of member means). Use it past the gradient horizon; check it
     against "ad" below the horizon and against "fd" at the horizon you need.
@@ -622,16 +625,28 @@ class _Runner:
             grads.append(grad)
         return np.concatenate(grads)
 
-    def aged_jacobians(self, kept, boundaries, age):
-        """Per link end e = 1..K (links between the window boundaries `boundaries`, K + 1 of them) and
-        member, with the A = `age` links before it: G (K, A, B, C, P): G[e-1, a-1] = df(s_e)/dp from the
-        sources in link e - a only (zero where e - a < 0), one reverse pass from s_e back through a links;
-        H (K, B, C, m) = df(s_e)/dlam, lam lifting s_{e-1}; L (K, B, m, m) = dY(lift(s_{e-1}))/dlam
-        (s_e: the states at boundaries[e])."""
+    def aged_jacobians(self, boundaries, age):
+        """The forward run and, per link end e = 1..K (links between the window boundaries
+        `boundaries`, K + 1 of them) and member, with the A = `age` links before it:
+        G (K, A, B, C, P): G[e-1, a-1] = df(s_e)/dp from the sources in link e - a only (zero
+        where e - a < 0), one reverse pass from s_e back through a links; H (K, B, C, m) = df(s_e)/dlam,
+        lam lifting s_{e-1}; L (K, B, m, m) = dY(lift(s_{e-1}))/dlam (s_e: the states at boundaries[e]).
+
+        Streams: the members run forward link by link, and only the states a later pullback still
+        needs (those of the last A links) are kept, so the memory is about A links' windows of
+        states per member, whatever the horizon. Returns (f at every window boundary (n/W + 1, B, C),
+        (G, H, L)).
+        """
         p = self.group_params(self.p)
         n_params = self.p.shape[0]
+        s = self.states
+        kept, values = {0: s}, [self.measure(s)]
         gs, hs, ls = [], [], []
         for e in range(1, len(boundaries)):
+            for k in range(boundaries[e - 1], boundaries[e]):
+                s = [self._advance(group, p) for group in s]
+                kept[k + 1] = s
+                values.append(self.measure(s))
             g_e, h_e = [], []
             for i, cts in enumerate(self.measure(kept[boundaries[e]], which=1)):
                 g = np.zeros((age,) + jax.tree_util.tree_leaves(cts)[0].shape[:2] + (n_params,))  # (A, G, C, P)
@@ -645,7 +660,12 @@ class _Runner:
             gs.append(np.concatenate(g_e, axis=1))
             hs.append(np.concatenate(h_e))
             ls.append(self.measure(kept[boundaries[e - 1]], which=2))
-        return np.stack(gs), np.stack(hs), np.stack(ls)
+            first = boundaries[max(0, e + 1 - age)]  # the next end reaches back to here
+            for k in [k for k in kept if k < first]:
+                del kept[k]
+        for group in s:
+            _raise_on_flags(group, boundaries[-1] * self.window)
+        return np.stack(values), (np.stack(gs), np.stack(hs), np.stack(ls))
 
 
 def chain_aged(g, h, lift_jac, m):
@@ -773,9 +793,7 @@ def sensitivity(
         at_steps = {k: np.where(steps[:, None] == n_steps, grad[i], np.nan) for i, k in enumerate(runner.names)}
         se_at_steps = {k: np.where(steps[:, None] == n_steps, grad_se[i], np.nan) for i, k in enumerate(runner.names)}
     else:
-        kept, values = runner.trajectory(n_windows)
-        gs, hs, ls = runner.aged_jacobians(kept, boundaries, age)  # (K links, [A,] B, ...)
-        del kept
+        values, (gs, hs, ls) = runner.aged_jacobians(boundaries, age)  # (K links, [A,] B, ...)
         steps = window * np.asarray(boundaries[1:])
 
         def estimate(w):
