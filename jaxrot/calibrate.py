@@ -748,7 +748,9 @@ class EnsembleFitResult:
       full_params: the law's parameters they give.
       loss: mean squared scaled residual there.
       history: one dict per evaluation, in order: kind ("forward": the ensemble mean at params;
-        "jacobian": the windowed estimate there), params (dict), loss (forward) and seconds.
+        "jacobian": the windowed estimate there), params (dict), loss (forward; inf, with an
+        "error" message, where a trial step's run raised a flag or its values were refused: the
+        step is rejected) and seconds.
       reason: why it stopped ("rtol": the last accepted step changed every value by less than
         rtol, relative; "max_iter"; "stalled": no step lowered the loss).
       converged: reason == "rtol".
@@ -835,12 +837,18 @@ def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, s
     def full(values):
         return replace_params(dict(zip(fitted, values)), base)
 
-    def forward(values):
+    def forward(values, first=False):
         t = time.perf_counter()
-        steps, mean, _ = sensitivity.ensemble_mean(scene, states, full(values), n_steps, observable, window)
-        loss = float(np.mean(((mean - target) / scale)[at] ** 2))
-        history.append({"kind": "forward", "params": dict(zip(fitted, map(float, values))), "loss": loss,
-                        "seconds": time.perf_counter() - t})
+        entry = {"kind": "forward", "params": dict(zip(fitted, map(float, values)))}
+        try:
+            steps, mean, _ = sensitivity.ensemble_mean(scene, states, full(values), n_steps, observable, window)
+            loss = float(np.mean(((mean - target) / scale)[at] ** 2))
+        except (errors.SimulationError, ValueError) as e:  # a flag raised, or the law refused the values
+            if first:
+                raise
+            mean, loss = None, math.inf  # a rejected step: the damping grows and the step shrinks
+            entry["error"] = str(e)
+        history.append({**entry, "loss": loss, "seconds": time.perf_counter() - t})
         return mean, loss
 
     def jacobian(values):
@@ -854,7 +862,7 @@ def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, s
         return (jac * values / np.reshape(scale[at], (len(at), -1, 1))).reshape(-1, len(fitted))
 
     values = np.array([float(guess[k]) for k in fitted])
-    mean, loss = forward(values)
+    mean, loss = forward(values, first=True)
     jac = jacobian(values)
     fresh, lam, reason = True, damping, "max_iter"
     for _ in range(max_iter):

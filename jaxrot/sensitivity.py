@@ -393,15 +393,17 @@ def _fd_steps(params, names, fd_step):
     return {k: fd_step * (abs(float(getattr(params, k))) or 1.0) for k in names}
 
 
-def _raise_on_flags(states, steps):
+def _raise_on_flags(states, steps, dt=None, first=0):
+    """Raise `jaxrot.SimulationError` for the first member whose state carries a fatal flag (members
+    numbered from `first`: a group's place in the ensemble)."""
     flags = np.asarray(states.error) & jaxrot.errors.FATAL
     if np.any(flags):
         i = int(np.flatnonzero(flags)[0])
-        raise jaxrot.SimulationError(
-            f"ensemble member {i} raised a flag within the first {steps} steps: "
-            f"{jaxrot.errors.describe(int(flags[i]))}. Its state stopped changing, so its gradient is wrong; "
-            "give the members more neighbour-list head-room (stack_states(..., extra_capacity=...)) or a smaller dt."
-        )
+        err = jaxrot.SimulationError(int(flags[i]), ensemble.member(states, i), dt=dt, frozen=True)
+        err.args = (f"ensemble member {first + i} raised a flag within the first {steps} steps: {err.args[0]} Its gradient "
+                    "would be wrong; give the members more neighbour-list head-room "
+                    "(stack_states(..., extra_capacity=...)) or a smaller dt, or start them apart.",)
+        raise err
 
 
 # ---- compiled pieces ---------------------------------------------------------------------------
@@ -608,8 +610,8 @@ class _Runner:
             if keep_states:
                 kept.append(s)
             values.append(self.measure(s))
-        for group in s:
-            _raise_on_flags(group, n_windows * self.window)
+        for g, group in enumerate(s):
+            _raise_on_flags(group, n_windows * self.window, self.scene.dt, g * self.group)
         return kept, np.stack(values)
 
     def ad(self, kept, n_windows):
@@ -663,8 +665,8 @@ class _Runner:
             first = boundaries[max(0, e + 1 - age)]  # the next end reaches back to here
             for k in [k for k in kept if k < first]:
                 del kept[k]
-        for group in s:
-            _raise_on_flags(group, boundaries[-1] * self.window)
+        for g, group in enumerate(s):
+            _raise_on_flags(group, boundaries[-1] * self.window, self.scene.dt, g * self.group)
         return np.stack(values), (np.stack(gs), np.stack(hs), np.stack(ls))
 
 

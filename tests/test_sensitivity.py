@@ -267,3 +267,13 @@ def test_fit_ensemble_mean_recovers_restitution_damping_and_friction_from_coolin
         calibrate.fit_ensemble_mean(SCENE, STATES, PARAMS, 400, kinetic_energies, target, {"mu": 0.0})
     with pytest.raises(ValueError, match=r"target has shape \(3, 2\); give the observed mean at every window"):
         calibrate.fit_ensemble_mean(SCENE, STATES, PARAMS, 400, kinetic_energies, target[:3], guess)
+
+
+def test_a_member_that_raises_a_flag_stops_the_estimate_with_its_last_good_state():
+    x = np.asarray(MEMBERS[1].x).copy()
+    x[1] = x[0] + [0.02, 0.0, 0.0]  # two spheres started almost on top of each other: the overlap guard trips
+    states = ensemble.stack_states(SCENE, [MEMBERS[0], SCENE.init(x, np.asarray(MEMBERS[1].v), params=PARAMS)])
+    with pytest.raises(jaxrot.SimulationError, match=r"ensemble member 1 raised a flag within the first 100 steps: "
+                       r"simulation stopped at step \d+ .*overlapped.*start them apart") as info:
+        sensitivity.sensitivity(SCENE, states, PARAMS, W, kinetic_per_sphere, method="fd", wrt="mu", window=W)
+    assert info.value.state.x.shape == (N, 3) and info.value.error & jaxrot.errors.FATAL
