@@ -782,7 +782,10 @@ def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, s
     steps in log p (every fitted value stays positive) with the Jacobian
     d<O(s_k)>/dp from that windowed estimate. The Jacobian is recomputed only when a step fails
     to lower the loss (a chord method: a Jacobian off by some per cent slows the convergence a
-    little and leaves its limit alone, which the forward means alone decide).
+    little). The fit stops where J^T r = 0 for the Jacobian J it holds: with a residual r left
+    at the minimum (the two ensembles' noise, a model that cannot match the data) that point
+    differs from the loss's minimum by about J's relative error times the parameters' error
+    that r stands for, small next to that error; where r -> 0 both are the same point.
 
     Args:
       scene, states: the scene and a batched State of its members (`ensemble.stack_states`):
@@ -800,7 +803,8 @@ def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, s
       gradient_states: the members of the windowed estimate (default `states`); fewer members
         than `states` make the Jacobian cheaper (its noise only slows convergence).
       max_iter: the most Levenberg-Marquardt steps tried.
-      rtol: stop when an accepted step changes every fitted value by less than this, relative.
+      rtol: stop when an accepted, nearly undamped step (lam <= 1e-2) changed every fitted value by
+        less than this, relative.
       damping: the starting Levenberg-Marquardt damping lambda (times diag J^T J).
     Returns:
       An `EnsembleFitResult`.
@@ -818,12 +822,25 @@ def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, s
             raise ValueError(f"guess names {name!r}; choose among {names}.")
         if not (isinstance(value, (int, float, np.floating)) and math.isfinite(value) and value > 0):
             raise ValueError(f"guess[{name!r}] = {value!r}; give a finite value > 0 (the fit works in log p).")
-    n_windows = n_steps // window if isinstance(n_steps, (int, np.integer)) and isinstance(window, (int, np.integer)) \
-        and window > 0 else None
+    for name, value, ok, what in (
+        ("n_steps", n_steps, lambda v: v > 0, "an int > 0, a multiple of window"),
+        ("window", window, lambda v: v > 0, "an int > 0 (steps per window)"),
+        ("age", age, lambda v: v >= 1, "an int >= 1 (links a source is followed exactly)"),
+        ("max_iter", max_iter, lambda v: v >= 1, "an int >= 1"),
+    ):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not ok(value):
+            raise ValueError(f"{name} = {value!r}; give {what}.")
+    for name, value in (("rtol", rtol), ("damping", damping)):
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.floating)) or not (
+                math.isfinite(value) and value > 0):
+            raise ValueError(f"{name} = {value!r}; give a finite value > 0.")
+    if n_steps % window:
+        raise ValueError(f"n_steps = {n_steps} is not a multiple of window = {window}.")
+    n_windows = n_steps // window
     target = np.asarray(target, float)
     out = jax.eval_shape(observable, jax.tree_util.tree_map(lambda a: a[0], states))
     want = (n_windows,) + tuple(getattr(out, "shape", ()))
-    if n_windows is None or target.shape != want:
+    if target.shape != want:
         raise ValueError(f"target has shape {target.shape}; give the observed mean at every window boundary, "
                          f"shape (n_steps / window,) + the observable's shape = {want}.")
     scale = np.abs(target) if scale is None else np.broadcast_to(np.asarray(scale, float), target.shape)
@@ -861,26 +878,40 @@ def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, s
         jac = np.stack([np.reshape(r.gradient_at_steps[k], (len(at), -1)) for k in fitted], axis=-1)
         return (jac * values / np.reshape(scale[at], (len(at), -1, 1))).reshape(-1, len(fitted))
 
+    def checked(jac, values):
+        """The Jacobian, or a clear error where a fitted value does not move the residuals."""
+        bad = [k for k, col in zip(fitted, jac.T) if not (np.all(np.isfinite(col)) and np.any(col != 0))]
+        if bad:
+            raise ValueError(
+                f"the windowed Jacobian of the residuals with respect to {bad} is zero or not finite at "
+                f"{dict(zip(fitted, map(float, values)))}: the observable does not see them there (e.g. mu in a "
+                "frictionless or contact-free run); fit other fields, or an observable they change.")
+        return jac
+
+    def residuals(mean):
+        return ((mean - target) / scale)[at].reshape(-1)
+
     values = np.array([float(guess[k]) for k in fitted])
     mean, loss = forward(values, first=True)
-    jac = jacobian(values)
+    jac = checked(jacobian(values), values)
     fresh, lam, reason = True, damping, "max_iter"
     for _ in range(max_iter):
-        r = ((mean - target) / scale)[at].reshape(-1)
         jtj = jac.T @ jac
-        step = np.linalg.solve(jtj + lam * np.diag(np.diag(jtj)), -jac.T @ r)
+        step = np.linalg.solve(jtj + lam * np.diag(np.diag(jtj)), -jac.T @ residuals(mean))
         trial = values * np.exp(step)
         trial_mean, trial_loss = forward(trial)
         if trial_loss < loss:
             values, mean, loss, fresh = trial, trial_mean, trial_loss, False
-            lam = max(lam / 10, 1e-12)
-            if np.max(np.abs(np.expm1(step))) < rtol:
+            # converged when a step that was nearly undamped (lam <= 1e-2: within about 1 % of the
+            # Gauss-Newton step) is below rtol; a heavily damped step is short far from the minimum too
+            if lam <= 1e-2 and np.max(np.abs(np.expm1(step))) < rtol:
                 reason = "rtol"
                 break
-        elif not fresh:  # the chord's Jacobian is from elsewhere: take it here
-            jac = jacobian(values)
+            lam = max(lam / 10, 1e-12)
+        elif not fresh and "error" not in history[-1]:  # the chord's Jacobian is from elsewhere: take it here
+            jac = checked(jacobian(values), values)
             fresh = True
-        else:
+        else:  # a fresh Jacobian's step failed, or the trial left the law's domain or raised a flag: shorten it
             lam = max(lam, 1e-3) * 10
             if lam > 1e6:
                 reason = "stalled"

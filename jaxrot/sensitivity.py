@@ -4,9 +4,8 @@ A granular flow is chaotic: a perturbation of one sphere's velocity grows
 exponentially, collision after collision. The reverse-mode gradient of an
 observable of one trajectory's final state is exact for that trajectory, but
 it grows like exp(Lyapunov exponent x time) and changes sign from member to
-member; past a few collisions per sphere (about 800 steps, some 4 collisions per
-sphere, in the 216-sphere cooling gas of benchmarks/results/sensitivity.md) the
-per-member gradients are noise around the quantity one wants, the derivative of the *ensemble mean*
+member; past a few collisions per sphere (about 800 steps in the 216-sphere
+cooling gas of benchmarks/results/sensitivity.md) the per-member gradients are noise around the quantity one wants, the derivative of the *ensemble mean*
 <O(s_n)> with respect to the contact parameters. This module measures where
 that happens and estimates the ensemble mean's gradient beyond it.
 
@@ -63,7 +62,7 @@ Functions:
     tangential velocities and spins), not spread over the gas as a rescaling
     is. Measured on the 216-sphere cooling gas of
     benchmarks/results/sensitivity.md (32 members, links of 100 steps,
-    against a 1024-member finite-difference reference with a 1 % standard
+    against a 1024-member finite-difference reference with a 1-2.5 % standard
     error, every 100 steps to 4000): projected at once (A = 1) the chain
     overstated d<KE>/dmu by up to 17 %, growing with the run; A = 2 stayed
     within -1..+8 %, A = 3 (the default) within -2..+7 % and +1 % at 4000
@@ -122,7 +121,7 @@ import numpy as np
 
 import jaxrot
 from jaxrot import ensemble
-from jaxrot.laws.base import is_params, param_names
+from jaxrot.laws.base import DOMAINS, is_params, param_domain, param_names
 
 METHODS = ("ad", "windowed", "fd")
 
@@ -155,7 +154,11 @@ def energy_slow_variables(scene):
     velocity by (1 + lam_0) and every angular velocity by (1 + lam_1), so
     dY/dlam = diag(2 Y) at lam = 0. A homogeneous cooling gas keeps the shape
     of its velocity distribution while it cools, so a rescaled state is a
-    typical state of a slightly hotter or colder gas.
+    typical state of a slightly hotter or colder gas. They do not suit a
+    packing that comes to rest (Y -> 0, and what the parameters changed is in
+    its positions): there follow every source exactly (`age` = the number of
+    links, i.e. "ad") while that is below the gradient horizon, or pass
+    slow variables of the packing.
     """
     mass = np.asarray(scene.mass, float)[:, None]
     inertia = np.asarray(scene.inertia, float)[:, None]
@@ -345,7 +348,10 @@ def _check_wrt(wrt, params):
     every = param_names(params)
     if wrt is None:
         return every
-    names = (wrt,) if isinstance(wrt, str) else tuple(wrt)
+    try:
+        names = (wrt,) if isinstance(wrt, str) else tuple(wrt)
+    except TypeError:
+        raise ValueError(f"wrt = {wrt!r}; give a field name or a sequence of them, among {every}.") from None
     for name in names:
         if name not in every:
             raise ValueError(f"wrt names {name!r}; choose among {every} (the fields of {type(params).__name__}).")
@@ -377,6 +383,8 @@ def _check_links(links, n_steps, window):
         return list(range(0, n_windows + 1, int(links)))
     try:
         ends = [int(e) for e in links]
+        if any(e != f for e, f in zip(ends, links)):  # 200.5 is not a step
+            raise ValueError
     except (TypeError, ValueError):
         raise ValueError(f"links = {links!r}; give an int (windows per link) or a sequence of end steps.") from None
     if (not ends or ends[-1] != n_steps or any(e % window for e in ends)
@@ -389,8 +397,17 @@ def _check_links(links, n_steps, window):
 
 
 def _fd_steps(params, names, fd_step):
-    """Absolute steps h per leaf: fd_step * |p| (fd_step itself for a leaf at zero)."""
-    return {k: fd_step * (abs(float(getattr(params, k))) or 1.0) for k in names}
+    """Absolute steps h per leaf: fd_step * |p| (fd_step itself for a leaf at zero); p +- h must stay
+    in the leaf's domain (a leaf at 0 with domain >= 0, e.g. mu = 0, has no central difference)."""
+    h = {k: fd_step * (abs(float(getattr(params, k))) or 1.0) for k in names}
+    for k in names:
+        domain = param_domain(params, k)
+        p = float(getattr(params, k))
+        if not all(bool(DOMAINS[domain](np.asarray(p + s * h[k]))) for s in (-1, 1)):
+            raise ValueError(
+                f"the central difference in {k} = {p:g} steps to {p - h[k]:g} and {p + h[k]:g}, outside its domain "
+                f"({k} {domain}); differentiate at a value inside it, with a smaller fd_step, or use method='ad'.")
+    return h
 
 
 def _raise_on_flags(states, steps, dt=None, first=0):
@@ -674,7 +691,7 @@ def chain_aged(g, h, lift_jac, m):
     """The windowed estimate from ensemble-mean Jacobians (module docstring, "windowed").
 
     Args:
-      g: (K, A, C, P): g[n-1, a-1] = d f(s_n) / dp from the sources in window n - a only
+      g: (K, A, C, P): g[n-1, a-1] = d f(s_n) / dp from the sources in link n - a only
         (f = (Y_1..Y_m, O), averaged over members; zero where n - a < 0); A is the age.
       h: (K, C, m): h[n-1] = d f(s_n) / dlam, lam lifting s_{n-1}.
       lift_jac: (K, m, m): lift_jac[n-1] = dY(lift(s_{n-1}, lam)) / dlam at lam = 0.
@@ -738,7 +755,7 @@ def sensitivity(
         each one's bias and variance.
       window: W [steps]: the window of "windowed", and the unit in which every
         method runs the members (one compiled program of W steps).
-      wrt: for "fd", the leaf name(s) to difference (default all four).
+      wrt: for "fd", the leaf name(s) to difference (default every leaf of the law's Params).
       fd_step: for "fd", the relative step h / |p| (h = fd_step where p = 0).
       slow: for "windowed", the `SlowVariables` (default `energy_slow_variables(scene)`).
       links: for "windowed", the spans the chain works in: an int L, links of L windows (L W
@@ -877,6 +894,8 @@ def gradient_horizon(
             n *= 2
         horizons.append(n_steps)
     horizons = sorted({_whole(int(n) if isinstance(n, np.integer) else n, "horizon", 1) for n in horizons})
+    if not horizons:
+        raise ValueError("horizons is empty; give at least one horizon [steps], or None for window, 2 window, ...")
     for n in horizons:
         if n % window or n > n_steps:
             raise ValueError(f"horizon {n} must be a multiple of window = {window} and at most n_steps = {n_steps}.")
@@ -884,8 +903,8 @@ def gradient_horizon(
     c = runner.m + 1  # f = (Y, O): O's row is c - 1
     j = runner.names.index(name)
     n_windows = n_steps // window
-    kept, values = runner.trajectory(n_windows)
     h = _fd_steps(params, (name,), fd_step)[name]
+    kept, values = runner.trajectory(n_windows)
     e = np.zeros(len(runner.names))
     e[j] = h
     _, up = runner.trajectory(n_windows, runner.p + e, keep_states=False)

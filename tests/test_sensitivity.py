@@ -211,6 +211,10 @@ BAD = [
     (dict(links=3), "links = 3: give a whole number of windows per link that divides the 2 windows of 100 steps"),
     (dict(links=[100, 150]), r"links = \[100, 150\]: the end steps must increase, be multiples of window = 100"),
     (dict(slow=(lambda s: s.v, None)), "slow is a tuple; give a SlowVariables"),
+    (dict(links=[100.5, 200]), r"links = \[100.5, 200\]; give an int \(windows per link\) or a sequence of end steps"),
+    (dict(method="fd", wrt=3), r"wrt = 3; give a field name or a sequence of them"),
+    (dict(method="fd", wrt="mu", params=jaxrot.ContactParams(k_n=K_N, gamma_n=4.0, gamma_t=20.0, mu=0.0)),
+     r"the central difference in mu = 0 steps to -0.05 and 0.05, outside its domain \(mu >= 0\)"),
 ]
 
 
@@ -223,6 +227,19 @@ def test_bad_inputs_are_refused_with_advice(change, match):
         sensitivity.sensitivity(**kw)
 
 
+def test_windowed_is_reverse_mode_up_to_its_age_along_a_longer_run(short_horizon):
+    """Four links, age 2: the estimates at the first two link ends hold every source exactly (they
+    equal reverse mode there); later ones chain the older sources through the slow variables."""
+    ad_200 = short_horizon[0]
+    ad_100 = estimate(FIRST[8], 100, "ad")
+    windowed = estimate(FIRST[8], 400, "windowed", age=2)
+    for name in param_names(PARAMS):
+        at = windowed.gradient_at_steps[name]
+        assert at[0] == pytest.approx(getattr(ad_100.gradient, name), rel=1e-12, abs=1e-300), name
+        assert at[1] == pytest.approx(getattr(ad_200.gradient, name), rel=1e-12, abs=1e-300), name
+    assert np.all(np.isfinite(windowed.gradient_at_steps["mu"])) and windowed.gradient.mu < 0
+
+
 def test_gradient_horizon_refuses_bad_horizons():
     with pytest.raises(ValueError, match="horizon 150 must be a multiple of window = 100 and at most n_steps = 200"):
         sensitivity.gradient_horizon(SCENE, FIRST[4], PARAMS, 200, kinetic_per_sphere, window=W, horizons=(100, 150))
@@ -230,6 +247,8 @@ def test_gradient_horizon_refuses_bad_horizons():
         sensitivity.gradient_horizon(SCENE, FIRST[4], PARAMS, 200, kinetic_per_sphere, wrt=("mu", "k_n"), window=W)
     with pytest.raises(ValueError, match="spread_factor = 0.5; give a number >= 1"):
         sensitivity.gradient_horizon(SCENE, FIRST[4], PARAMS, 200, kinetic_per_sphere, window=W, spread_factor=0.5)
+    with pytest.raises(ValueError, match="horizons is empty; give at least one horizon"):
+        sensitivity.gradient_horizon(SCENE, FIRST[4], PARAMS, 200, kinetic_per_sphere, window=W, horizons=())
 
 
 def kinetic_energies(state):
@@ -267,6 +286,15 @@ def test_fit_ensemble_mean_recovers_restitution_damping_and_friction_from_coolin
         calibrate.fit_ensemble_mean(SCENE, STATES, PARAMS, 400, kinetic_energies, target, {"mu": 0.0})
     with pytest.raises(ValueError, match=r"target has shape \(3, 2\); give the observed mean at every window"):
         calibrate.fit_ensemble_mean(SCENE, STATES, PARAMS, 400, kinetic_energies, target[:3], guess)
+    for change, match in ((dict(n_steps=450), "n_steps = 450 is not a multiple of window = 100"),
+                          (dict(n_steps=400.0), r"n_steps = 400.0; give an int > 0"),
+                          (dict(max_iter=0), "max_iter = 0; give an int >= 1"),
+                          (dict(rtol=-1.0), r"rtol = -1.0; give a finite value > 0"),
+                          (dict(age=0), r"age = 0; give an int >= 1")):
+        kw = dict(n_steps=400, window=W) | change
+        with pytest.raises(ValueError, match=match):
+            calibrate.fit_ensemble_mean(SCENE, STATES, PARAMS, observable=kinetic_energies, target=target,
+                                        guess=guess, **kw)
 
 
 def test_a_member_that_raises_a_flag_stops_the_estimate_with_its_last_good_state():
