@@ -66,7 +66,10 @@ Functions:
     error, every 100 steps to 4000): projected at once (A = 1) the chain
     overstated d<KE>/dmu by up to 17 %, growing with the run; A = 2 stayed
     within -1..+8 %, A = 3 (the default) within -2..+7 % and +1 % at 4000
-    steps, for 1.4 times A = 2's cost (standard errors 2-6 %). Links that lengthen as the gas cools did worse
+    steps, for 1.4 times A = 2's cost (standard errors 2-6 %); run on to 20000
+    steps (benchmarks/results/sensitivity_20000.md, a 256-member reference) A = 3
+    stays within -6..+9 % to 10000 steps and drifts to -15..-17 % at 16000-20000.
+    Links that lengthen as the gas cools did worse
     (-13..-28 % at 4000 steps). Richer slow variables (the fourth moments of
     the velocities and spins) or a start from a molten, spinning gas did not
     remove A = 1's bias (tried while building this; not in the benchmark).
