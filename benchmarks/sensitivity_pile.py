@@ -185,7 +185,18 @@ def write_md(res, path):
               "a pass with a standard error near or above abs(reference) says little. 'windowed' carries aged "
               "sources through its default slow variables, the kinetic energies, which a pile coming to rest "
               "does not keep (what mu changed is in its positions).",
-              f"Forward run of the {a['members']} members: {res['forward_seconds']:.1f} s (the unit of 'x forward')."]
+              f"Forward run of the {a['members']} members: {res['forward_seconds']:.1f} s (the unit of 'x forward').", ""]
+    # how well the settled O can fix mu at all: fitting N members' mean to another N's observed mean
+    # leaves an error of std sqrt(2 / N) in O, i.e. std sqrt(2 / N) / |dO/dmu| in mu
+    std = res["value_se"] * math.sqrt(a["members"])
+    slope = abs(res["reference"]["mu"]["value"])
+    n_2pc = 2 * (std / (0.02 * MU * slope)) ** 2
+    lines += [f"What the settled O can tell of mu: its members spread {std:.3g} (the {a['members']} members' SE times "
+              f"sqrt({a['members']})), "
+              f"and d<O>/dmu = {slope:.3g}, so the mean of N members fitted to another N's observed mean fixes mu "
+              f"to +- {std:.3g} sqrt(2/N) / {slope:.3g}: +- {std * math.sqrt(2 / 128) / slope / MU:.0%} of mu = {MU} "
+              f"with N = 128, and 2 % needs N = {n_2pc:.0f} on each side. A 2 % recovery of mu from this pile's "
+              "height is a question of ensemble size, not of the gradient estimator."]
     path.write_text("\n".join(lines) + "\n")
 
 
