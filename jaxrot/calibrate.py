@@ -772,7 +772,8 @@ class EnsembleFitResult:
 
 
 def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, scale=None, window=100,
-                      gradient_states=None, links=1, age=3, max_iter=12, rtol=2e-3, damping=1e-3):
+                      gradient_states=None, links=1, age=3, max_iter=12, rtol=2e-3, damping=1e-3,
+                      method="windowed", fd_step=0.05):
     """Fit parameters so that an ensemble mean along the run, <O(s_k)>(p), matches `target`.
 
     Past the gradient horizon (`jaxrot.sensitivity.gradient_horizon`) a per-trajectory gradient
@@ -780,7 +781,8 @@ def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, s
     mean itself: residuals r_k = (<O(s_k)>(p) - target_k) / scale_k at the link ends k of
     `jaxrot.sensitivity.sensitivity(..., method="windowed")`, minimised by Levenberg-Marquardt
     steps in log p (every fitted value stays positive) with the Jacobian
-    d<O(s_k)>/dp from that windowed estimate. The Jacobian is recomputed only when a step fails
+    d<O(s_k)>/dp from that windowed estimate (or from another of `sensitivity`'s methods:
+    `method`). The Jacobian is recomputed only when a step fails
     to lower the loss (a chord method: a Jacobian off by some per cent slows the convergence a
     little). The fit stops where J^T r = 0 for the Jacobian J it holds: with a residual r left
     at the minimum (the two ensembles' noise, a model that cannot match the data) that point
@@ -806,6 +808,12 @@ def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, s
       rtol: stop when an accepted, nearly undamped step (lam <= 1e-2) changed every fitted value by
         less than this, relative.
       damping: the starting Levenberg-Marquardt damping lambda (times diag J^T J).
+      method: the Jacobian's estimator, as for `jaxrot.sensitivity.sensitivity`: "windowed"
+        (default; a gas past its horizon), "fd" (a central difference of the gradient members'
+        mean in each fitted value, 1 + 2 P forward runs of them: where no slow variables carry
+        the response, e.g. a pile at rest, given many members), or "ad" (within the horizon; it
+        gives the gradient at n_steps only, so window must be n_steps: one residual per observable).
+      fd_step: for "fd", the relative step h / p.
     Returns:
       An `EnsembleFitResult`.
     """
@@ -836,6 +844,11 @@ def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, s
             raise ValueError(f"{name} = {value!r}; give a finite value > 0.")
     if n_steps % window:
         raise ValueError(f"n_steps = {n_steps} is not a multiple of window = {window}.")
+    if method not in sensitivity.METHODS:
+        raise ValueError(f"method = {method!r}; choose one of {sensitivity.METHODS}.")
+    if method == "ad" and window != n_steps:
+        raise ValueError(f"method = 'ad' gives the gradient at n_steps only; set window = n_steps = {n_steps} "
+                         f"(one residual per observable), or use method = 'windowed' or 'fd' for a time series.")
     n_windows = n_steps // window
     target = np.asarray(target, float)
     out = jax.eval_shape(observable, jax.tree_util.tree_map(lambda a: a[0], states))
@@ -848,7 +861,9 @@ def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, s
         raise ValueError("target and scale must be finite and the scales > 0 (a zero target needs an explicit scale).")
     fitted = tuple(guess)
     gradient_states = states if gradient_states is None else gradient_states
-    at = np.asarray(sensitivity._check_links(links, n_steps, window)[1:]) - 1  # the link ends among the boundaries
+    # the residuals' boundaries: the windowed estimate's link ends; every boundary for "fd" (and the one for "ad")
+    at = (np.asarray(sensitivity._check_links(links, n_steps, window)[1:]) - 1 if method == "windowed"
+          else np.arange(n_windows))
     history = []
 
     def full(values):
@@ -870,8 +885,10 @@ def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, s
 
     def jacobian(values):
         t = time.perf_counter()
-        r = sensitivity.sensitivity(scene, gradient_states, full(values), n_steps, observable, method="windowed",
-                                    window=window, links=links, age=age)
+        how = dict(links=links, age=age) if method == "windowed" else dict(wrt=fitted, fd_step=fd_step) \
+            if method == "fd" else {}
+        r = sensitivity.sensitivity(scene, gradient_states, full(values), n_steps, observable, method=method,
+                                    window=window, **how)
         history.append({"kind": "jacobian", "params": dict(zip(fitted, map(float, values))),
                         "seconds": time.perf_counter() - t})
         # d r_k / d log p = (d<O_k>/dp) p / scale_k, rows (link end, observable)
@@ -883,7 +900,7 @@ def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, s
         bad = [k for k, col in zip(fitted, jac.T) if not (np.all(np.isfinite(col)) and np.any(col != 0))]
         if bad:
             raise ValueError(
-                f"the windowed Jacobian of the residuals with respect to {bad} is zero or not finite at "
+                f"the {method} Jacobian of the residuals with respect to {bad} is zero or not finite at "
                 f"{dict(zip(fitted, map(float, values)))}: the observable does not see them there (e.g. mu in a "
                 "frictionless or contact-free run); fit other fields, or an observable they change.")
         return jac

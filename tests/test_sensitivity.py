@@ -290,11 +290,29 @@ def test_fit_ensemble_mean_recovers_restitution_damping_and_friction_from_coolin
                           (dict(n_steps=400.0), r"n_steps = 400.0; give an int > 0"),
                           (dict(max_iter=0), "max_iter = 0; give an int >= 1"),
                           (dict(rtol=-1.0), r"rtol = -1.0; give a finite value > 0"),
-                          (dict(age=0), r"age = 0; give an int >= 1")):
+                          (dict(age=0), r"age = 0; give an int >= 1"),
+                          (dict(method="lss"), r"method = 'lss'; choose one of"),
+                          (dict(method="ad"), "method = 'ad' gives the gradient at n_steps only; set window = n_steps")):
         kw = dict(n_steps=400, window=W) | change
         with pytest.raises(ValueError, match=match):
             calibrate.fit_ensemble_mean(SCENE, STATES, PARAMS, observable=kinetic_energies, target=target,
                                         guess=guess, **kw)
+
+
+def test_fit_ensemble_mean_with_finite_difference_jacobians_recovers_the_same_values():
+    """method="fd" (where no slow variables carry the response): the same fit, its Jacobian a central
+    difference of the gradient members' mean; with the data's own members its limit is the truth too."""
+    from jaxrot import calibrate
+
+    _, target, _ = sensitivity.ensemble_mean(SCENE, STATES, PARAMS, 400, kinetic_energies, window=W)
+    truth = {"gamma_n": float(PARAMS.gamma_n), "mu": float(PARAMS.mu)}
+    guess = {"gamma_n": 1.3 * truth["gamma_n"], "mu": 0.7 * truth["mu"]}
+    result = calibrate.fit_ensemble_mean(SCENE, STATES, PARAMS, 400, kinetic_energies, target, guess,
+                                         window=W, gradient_states=FIRST[8], method="fd")
+    assert result.converged, result.reason
+    for name in truth:
+        assert result.params[name] == pytest.approx(truth[name], rel=1e-3), (name, result.params)
+    assert result.jacobians <= 2, result.jacobians
 
 
 def test_a_member_that_raises_a_flag_stops_the_estimate_with_its_last_good_state():
