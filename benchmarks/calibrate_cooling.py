@@ -19,14 +19,18 @@ What it measures
 
     Cost unit: one forward run of the --members members over --steps (wall time measured here,
     after compilation); a windowed estimate counts as its wall time in those units.
-    "Reached 2 %": the first evaluation after which the method's current point (the accepted
+    "Reached 2 %": the first evaluation from which on the method's current point (the accepted
     iterate; CMA-ES's best so far) has both values within 2 % of the truth. The limit of both is
     the minimiser of the noisy loss, which differs from the truth by the noise of the two
     ensembles' means: the table gives where each ended.
 
 Run:  python benchmarks/calibrate_cooling.py              (216 spheres, 4000 steps, 128 + 256 members)
       python benchmarks/calibrate_cooling.py --quick      (64 spheres, 800 steps: a smoke test)
-Writes benchmarks/results/calibrate_cooling.{md,json} (--quick: under $TMPDIR).
+      python benchmarks/calibrate_cooling.py --side 10 --steps 20000 --members 48 --gradient-members 4 \
+          --data-members 96 --max-iter 4 --budget 0 --name calibrate_cooling_1000
+                                                          (1000 spheres, 2e4 steps, CMA-ES on the gradient
+                                                           fit's budget; about an hour)
+Writes benchmarks/results/calibrate_cooling.{md,json} (--name: NAME.{md,json}; --quick: under $TMPDIR).
 """
 
 import argparse
@@ -55,6 +59,13 @@ import sensitivity as gas_bench  # noqa: E402  (the same gas)
 W = 100
 
 
+def reached(trace, key, tol=0.02):
+    """The `key` (cost, evaluation) of the first row from which every row's error is within tol, or None."""
+    out = [i for i, row in enumerate(trace) if row["error"] > tol]
+    last = out[-1] if out else -1
+    return None if last == len(trace) - 1 else trace[last + 1][key]
+
+
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
@@ -64,8 +75,11 @@ def parse_args(argv=None):
     ap.add_argument("--gradient-members", type=int, default=16)
     ap.add_argument("--data-members", type=int, default=256)
     ap.add_argument("--start", type=float, nargs=2, default=[1.3, 0.7], help="guess / truth for gamma_n and mu")
-    ap.add_argument("--budget", type=int, default=120, help="CMA-ES evaluations at most")
+    ap.add_argument("--budget", type=int, default=120, help="CMA-ES evaluations at most (0: the gradient fit's total cost, rounded up)")
+    ap.add_argument("--max-iter", type=int, default=12, help="Levenberg-Marquardt steps at most")
+    ap.add_argument("--name", default="calibrate_cooling", help="the results' file name (no suffix)")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--render", metavar="JSON", help="rewrite the .md beside a results JSON, running nothing")
     args = ap.parse_args(argv)
     if args.quick:
         args.side, args.steps, args.members, args.gradient_members, args.data_members, args.budget = 4, 800, 16, 8, 16, 30
@@ -74,6 +88,9 @@ def parse_args(argv=None):
 
 def main(argv=None):
     args = parse_args(argv)
+    if args.render:
+        path = pathlib.Path(args.render)
+        return write_md(json.loads(path.read_text()), path.with_suffix(".md"))
     out_dir = pathlib.Path(args.out) if args.out else (
         pathlib.Path(tempfile.gettempdir()) / "jaxrot-bench" if args.quick else HERE / "results")
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -107,9 +124,9 @@ def main(argv=None):
     sensitivity.sensitivity(scene, gradient_states, params, 2 * W, energies, method="windowed", window=W)  # compile
     t = time.perf_counter()
     fit = calibrate.fit_ensemble_mean(scene, states, params, args.steps, energies, target, guess, window=W,
-                                      gradient_states=gradient_states, age=age)
+                                      gradient_states=gradient_states, age=age, max_iter=args.max_iter)
     ours_seconds = time.perf_counter() - t
-    cost, reached, trace = 0.0, None, []
+    cost, trace = 0.0, []
     current = dict(guess)
     best_loss = math.inf
     for h in fit.history:
@@ -118,14 +135,12 @@ def main(argv=None):
             best_loss, current = h["loss"], h["params"]
         trace.append({"kind": h["kind"], "cost": cost, "params": h["params"], "loss": h.get("loss"),
                       "error": error(current)})
-        if reached is None and error(current) <= 0.02:
-            reached = cost
     ours = {"params": fit.params, "error": error(fit.params), "loss": fit.loss, "reason": fit.reason,
-            "forward_runs": fit.forward_runs, "jacobians": fit.jacobians, "cost": cost, "reached_2pct": reached,
+            "forward_runs": fit.forward_runs, "jacobians": fit.jacobians, "cost": cost, "reached_2pct": reached(trace, "cost"),
             "jacobian_cost": [h["seconds"] / forward for h in fit.history if h["kind"] == "jacobian"],
             "seconds": ours_seconds, "trace": trace}
     print(f"gradients: {fit.params} (error {ours['error']:.2%}), {fit.forward_runs} forward runs + "
-          f"{fit.jacobians} Jacobians = {cost:.1f} forward runs; reached 2 % after {reached}", flush=True)
+          f"{fit.jacobians} Jacobians = {cost:.1f} forward runs; reached 2 % after {ours['reached_2pct']}", flush=True)
 
     # ---- CMA-ES ----
     import cma
@@ -144,13 +159,20 @@ def main(argv=None):
         cma_trace.append({"evaluation": evals, "params": p, "loss": loss, "best": best[1], "error": error(best[1])})
         return loss
 
+    if args.budget == 0:  # the same budget as the gradient fit
+        args.budget = math.ceil(cost)
     t = time.perf_counter()
     es = cma.CMAEvolutionStrategy([math.log(guess[k]) for k in names], 0.3, {"seed": 1, "verbose": -9})
     while evals < args.budget and not es.stop():
-        xs = es.ask()
-        es.tell(xs, [loss_of(x) for x in xs])
+        xs, losses = es.ask(), []
+        for x in xs:
+            if evals == args.budget:  # the budget ends within a generation: its best so far stands
+                break
+            losses.append(loss_of(x))
+        if len(losses) == len(xs):
+            es.tell(xs, losses)
     cma_seconds = time.perf_counter() - t
-    reached_cma = next((row["evaluation"] for row in cma_trace if row["error"] <= 0.02), None)
+    reached_cma = reached(cma_trace, "evaluation")
     baseline = {"params": best[1], "error": error(best[1]), "loss": best[0], "evaluations": evals,
                 "reached_2pct": reached_cma, "seconds": cma_seconds, "cost": cma_seconds / forward,
                 "trace": cma_trace}
@@ -167,16 +189,16 @@ def main(argv=None):
         "gradients": ours, "cma": baseline,
     }
     results["age"] = age
-    (out_dir / "calibrate_cooling.json").write_text(json.dumps(results, indent=1, default=float))
-    write_md(results, out_dir / "calibrate_cooling.md")
-    print(f"wrote {out_dir / 'calibrate_cooling.md'}", flush=True)
+    (out_dir / f"{args.name}.json").write_text(json.dumps(results, indent=1, default=float))
+    write_md(results, out_dir / f"{args.name}.md")
+    print(f"wrote {out_dir / args.name}.md", flush=True)
 
 
 def write_md(res, path):
     a, g, c = res["args"], res["gradients"], res["cma"]
     names = tuple(res["truth"])
     fmt = lambda p: ", ".join(f"{k} = {v:.4g}" for k, v in p.items())  # noqa: E731
-    reached = lambda x: "not within the budget" if x is None else f"{x:.1f}"  # noqa: E731
+    within = lambda x: "not within the budget" if x is None else f"{x:.1f}"  # noqa: E731
     se = res["target_rel_se"]
     title = "Calibration from an ensemble-mean cooling curve: gradients against CMA-ES"
     scene = (f"A periodic cooling gas of {a['side'] ** 3} spheres (benchmarks/sensitivity.py's scene), {a['steps']} steps. "
@@ -197,14 +219,14 @@ def write_md(res, path):
         "| method | result | max error vs truth | cost to reach 2 % [forward runs] | total cost [forward runs] | what it ran |",
         "|---|---|---:|---:|---:|---|",
         f"| gradients (`fit_ensemble_mean`, {jacobian}) | {fmt(g['params'])} | "
-        f"{g['error']:.2%} | {reached(g['reached_2pct'])} | {g['cost']:.1f} | {g['forward_runs']} forward runs, "
+        f"{g['error']:.2%} | {within(reached(g['trace'], 'cost'))} | {g['cost']:.1f} | {g['forward_runs']} forward runs, "
         f"{g['jacobians']} Jacobian(s) of {', '.join(f'{x:.1f}' for x in g['jacobian_cost'])} forward runs each; "
         f"stopped: {g['reason']} |",
-        f"| CMA-ES (`cma`, sigma0 0.3) | {fmt(c['params'])} | {c['error']:.2%} | {reached(c['reached_2pct'])} | "
+        f"| CMA-ES (`cma`, sigma0 0.3) | {fmt(c['params'])} | {c['error']:.2%} | {within(reached(c['trace'], 'evaluation'))} | "
         f"{c['evaluations']} | {c['evaluations']} evaluations (budget {a['budget']}), {c['seconds']:.0f} s |",
         "",
         "CMA-ES's cost is its evaluations, each one forward run of the model members (counted, not timed); the "
-        "gradient fit's is timed, its Jacobians in units of the forward run measured before it. 'Reach 2 %': the first point from which the "
+        "gradient fit's is timed, its Jacobians in units of the forward run measured before it. 'Reach 2 %': the first point from which on the "
         "method's current estimate (the accepted iterate; CMA-ES's best so far) has "
         + ("both values" if len(names) > 1 else "its value") + " within 2 % of the truth.",
         "",
@@ -216,6 +238,10 @@ def write_md(res, path):
         loss = "" if t["loss"] is None else f"{t['loss']:.3g}"
         lines.append(f"| {t['kind']} | {t['cost']:.1f} | " + " | ".join(f"{t['params'][k]:.4g}" for k in names)
                      + f" | {loss} | {t['error']:.2%} |")
+    # CMA-ES by generation (its default population in 2D is 6): the max error of its best so far
+    by_generation = [row for row in c["trace"] if row["evaluation"] % 6 == 0 or row is c["trace"][-1]]
+    lines += ["", "CMA-ES's best so far, max error vs truth, after evaluation: "
+              + ", ".join(f"{row['evaluation']}: {row['error']:.1%}" for row in by_generation) + "."]
     path.write_text("\n".join(lines) + "\n")
 
 
