@@ -29,7 +29,7 @@ Run:  python benchmarks/calibrate_cooling.py              (216 spheres, 4000 ste
       python benchmarks/calibrate_cooling.py --side 10 --steps 20000 --members 48 --gradient-members 4 \
           --data-members 96 --max-iter 4 --budget 0 --name calibrate_cooling_1000
                                                           (1000 spheres, 2e4 steps, CMA-ES on the gradient
-                                                           fit's budget; about an hour)
+                                                           fit's budget; about 40 minutes)
 Writes benchmarks/results/calibrate_cooling.{md,json} (--name: NAME.{md,json}; --quick: under $TMPDIR).
 """
 
