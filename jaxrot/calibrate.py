@@ -20,8 +20,9 @@ Small pure pieces, in the style of optax:
   curvature of the loss at the optimum, sigma^2 (J^T J)^-1.
 - `fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess)`:
   parameters from an ensemble-mean time series <O>(t) of a chaotic flow (a
-  cooling curve), by Gauss-Newton steps whose Jacobian is the windowed
-  estimate of `jaxrot.sensitivity` (per-trajectory gradients are noise there).
+  cooling curve, a settled height), by Gauss-Newton steps whose Jacobian is an
+  ensemble-mean estimate of `jaxrot.sensitivity` (windowed by default;
+  per-trajectory gradients are noise there).
 - `slip_statistics(scene, trajectory, params)`: the fraction of contact-steps
   that slide (gamma_t |v_s| > mu |F_n|) versus stick, which tells whether mu
   is identifiable from a data set at all (the gradient with respect to mu is
@@ -748,14 +749,15 @@ class EnsembleFitResult:
       full_params: the law's parameters they give.
       loss: mean squared scaled residual there.
       history: one dict per evaluation, in order: kind ("forward": the ensemble mean at params;
-        "jacobian": the windowed estimate there), params (dict), loss (forward; inf, with an
+        "jacobian": the Jacobian's estimate there), params (dict), loss (forward; inf, with an
         "error" message, where a trial step's run raised a flag or its values were refused: the
         step is rejected) and seconds.
       reason: why it stopped ("rtol": the last accepted step changed every value by less than
         rtol, relative; "max_iter"; "stalled": no step lowered the loss).
       converged: reason == "rtol".
       forward_runs, jacobians: how many of each it took.
-      steps: the window boundaries [steps]; the residuals are taken at the link ends among them.
+      steps: the window boundaries [steps]; the residuals are taken at the link ends among them
+        ("windowed"), at all of them ("fd") or at the last ("ad").
       mean: the ensemble mean at every boundary, at params.
     """
 
@@ -779,7 +781,8 @@ def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, s
     Past the gradient horizon (`jaxrot.sensitivity.gradient_horizon`) a per-trajectory gradient
     is noise, so `fit` cannot be used on a long run of a granular flow. This fits the ensemble
     mean itself: residuals r_k = (<O(s_k)>(p) - target_k) / scale_k at the link ends k of
-    `jaxrot.sensitivity.sensitivity(..., method="windowed")`, minimised by Levenberg-Marquardt
+    `jaxrot.sensitivity.sensitivity(..., method="windowed")` (every window boundary for "fd",
+    the last for "ad"), minimised by Levenberg-Marquardt
     steps in log p (every fitted value stays positive) with the Jacobian
     d<O(s_k)>/dp from that windowed estimate (or from another of `sensitivity`'s methods:
     `method`). The Jacobian is recomputed only when a step fails
@@ -801,7 +804,7 @@ def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, s
         window, 2 window, ..., n_steps.
       guess: dict name -> starting value (> 0) of the fields to fit.
       scale: target's shape, or broadcastable to it: residual scales (default |target|: relative residuals).
-      window, links, age: as for `jaxrot.sensitivity.sensitivity` (the residuals are at the link ends).
+      window, links, age: as for `jaxrot.sensitivity.sensitivity` (links and age: "windowed" only).
       gradient_states: the members of the windowed estimate (default `states`); fewer members
         than `states` make the Jacobian cheaper (its noise only slows convergence).
       max_iter: the most Levenberg-Marquardt steps tried.
@@ -812,7 +815,7 @@ def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, s
         (default; a gas past its horizon), "fd" (a central difference of the gradient members'
         mean in each fitted value, 1 + 2 P forward runs of them: where no slow variables carry
         the response, e.g. a pile at rest, given many members), or "ad" (within the horizon; it
-        gives the gradient at n_steps only, so window must be n_steps: one residual per observable).
+        gives the gradient at n_steps only: one residual per observable, at n_steps).
       fd_step: for "fd", the relative step h / p.
     Returns:
       An `EnsembleFitResult`.
@@ -824,7 +827,8 @@ def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, s
                          f"{scene.law.Params.__name__}(...), holding the values that are not fitted.")
     names = param_names(base)
     if not isinstance(guess, dict) or not guess:
-        raise ValueError(f"guess = {guess!r}; give a dict of starting values of the fields to fit, e.g. {{'mu': 0.4}}.")
+        raise ValueError(f"guess = {guess!r}; give a dict of starting values of the fields to fit, e.g. "
+                         f"{{{names[-1]!r}: {float(getattr(base, names[-1]))!r}}}.")
     for name, value in guess.items():
         if name not in names:
             raise ValueError(f"guess names {name!r}; choose among {names}.")
@@ -846,9 +850,12 @@ def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, s
         raise ValueError(f"n_steps = {n_steps} is not a multiple of window = {window}.")
     if method not in sensitivity.METHODS:
         raise ValueError(f"method = {method!r}; choose one of {sensitivity.METHODS}.")
-    if method == "ad" and window != n_steps:
-        raise ValueError(f"method = 'ad' gives the gradient at n_steps only; set window = n_steps = {n_steps} "
-                         f"(one residual per observable), or use method = 'windowed' or 'fd' for a time series.")
+    # the members and the finite-difference step, before any run
+    gradient_states = states if gradient_states is None else gradient_states
+    for which in (states, gradient_states):
+        sensitivity._check_inputs(scene, which, base, n_steps, window, observable)
+    if method == "fd":
+        fd_step = sensitivity._check_fd_step(fd_step)
     n_windows = n_steps // window
     target = np.asarray(target, float)
     out = jax.eval_shape(observable, jax.tree_util.tree_map(lambda a: a[0], states))
@@ -860,10 +867,14 @@ def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, s
     if not np.all(np.isfinite(target)) or not np.all(np.isfinite(scale) & (scale > 0)):
         raise ValueError("target and scale must be finite and the scales > 0 (a zero target needs an explicit scale).")
     fitted = tuple(guess)
-    gradient_states = states if gradient_states is None else gradient_states
-    # the residuals' boundaries: the windowed estimate's link ends; every boundary for "fd" (and the one for "ad")
+    # the residuals' boundaries: the windowed estimate's link ends; every boundary for "fd", the last for "ad"
     at = (np.asarray(sensitivity._check_links(links, n_steps, window)[1:]) - 1 if method == "windowed"
-          else np.arange(n_windows))
+          else np.arange(n_windows) if method == "fd" else np.array([n_windows - 1]))
+    n_residuals = len(at) * int(np.prod(want[1:], dtype=int))
+    if n_residuals < len(fitted):
+        raise ValueError(f"{n_residuals} residual(s) for {len(fitted)} fitted values {fitted}: they cannot fix them "
+                         "all; fit fewer values, or give more observables or boundaries (method 'ad' has one per "
+                         "observable, at n_steps).")
     history = []
 
     def full(values):
@@ -887,12 +898,19 @@ def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, s
         t = time.perf_counter()
         how = dict(links=links, age=age) if method == "windowed" else dict(wrt=fitted, fd_step=fd_step) \
             if method == "fd" else {}
-        r = sensitivity.sensitivity(scene, gradient_states, full(values), n_steps, observable, method=method,
-                                    window=window, **how)
+        try:
+            r = sensitivity.sensitivity(scene, gradient_states, full(values), n_steps, observable, method=method,
+                                        window=window, **how)
+        except errors.SimulationError as e:  # the fit's record so far goes with it
+            raise CalibrationError(
+                f"the {method} Jacobian's run at {dict(zip(fitted, map(float, values)))} raised a flag: {e}",
+                iteration=sum(h["kind"] == "forward" for h in history) - 1,
+                params=dict(zip(fitted, map(float, values))), history=history) from e
         history.append({"kind": "jacobian", "params": dict(zip(fitted, map(float, values))),
                         "seconds": time.perf_counter() - t})
         # d r_k / d log p = (d<O_k>/dp) p / scale_k, rows (link end, observable)
-        jac = np.stack([np.reshape(r.gradient_at_steps[k], (len(at), -1)) for k in fitted], axis=-1)
+        rows = np.isin(np.asarray(r.steps), window * (at + 1))  # the estimate's rows at the residuals' boundaries
+        jac = np.stack([np.reshape(np.asarray(r.gradient_at_steps[k])[rows], (len(at), -1)) for k in fitted], axis=-1)
         return (jac * values / np.reshape(scale[at], (len(at), -1, 1))).reshape(-1, len(fitted))
 
     def checked(jac, values):

@@ -68,7 +68,7 @@ Functions:
     within -1..+8 %, A = 3 (the default) within -2..+7 % and +1 % at 4000
     steps, for 1.4 times A = 2's cost (standard errors 2-6 %); run on to 20000
     steps (benchmarks/results/sensitivity_20000.md, a 256-member reference) A = 3
-    stays within -6..+9 % to 10000 steps and drifts to -15..-17 % at 16000-20000.
+    stays within -7..+9 % to 10000 steps and drifts to -13..-19 % at 16000-20000.
     Links that lengthen as the gas cools did worse
     (-13..-28 % at 4000 steps). Richer slow variables (the fourth moments of
     the velocities and spins) or a start from a molten, spinning gas did not
@@ -860,7 +860,7 @@ def ensemble_mean(scene, states, params, n_steps: int, observable, window: int =
 
 
 def gradient_horizon(
-    scene, states, params, n_steps: int, observable, wrt: str = "mu", window: int = 100, horizons=None,
+    scene, states, params, n_steps: int, observable, wrt: str = None, window: int = 100, horizons=None,
     fd_step: float = 0.05, spread_factor: float = 2.0, group_size=None, checkpoint=None,
 ):
     """The diagnostic: how the per-member reverse-mode gradient's spread grows with the horizon.
@@ -872,7 +872,7 @@ def gradient_horizon(
     numbers (step fd_step |p|), from the same members.
 
     Args:
-      wrt: the parameter leaf, e.g. "mu".
+      wrt: the parameter leaf (required), a field of the law's Params.
       horizons: horizons [steps], multiples of `window`, at most n_steps.
       spread_factor: the averaged gradient is usable while
         ad_se <= spread_factor fd_se and |ad_mean - fd| <= 2 sqrt(ad_se^2 + fd_se^2).
@@ -885,7 +885,7 @@ def gradient_horizon(
     """
     b, n_steps, window, _ = _check_inputs(scene, states, params, n_steps, window, observable, vector=False)
     if not isinstance(wrt, str):
-        raise ValueError(f"wrt = {wrt!r}; name one leaf among {param_names(params)}, e.g. 'mu'.")
+        raise ValueError(f"wrt = {wrt!r}; name one leaf among {param_names(params)}.")
     (name,) = _check_wrt(wrt, params)
     fd_step = _check_fd_step(fd_step)
     if isinstance(spread_factor, bool) or not isinstance(spread_factor, (int, float)) or not spread_factor >= 1:

@@ -241,14 +241,17 @@ def test_windowed_is_reverse_mode_up_to_its_age_along_a_longer_run(short_horizon
 
 
 def test_gradient_horizon_refuses_bad_horizons():
+    kw = dict(window=W, wrt="mu")
     with pytest.raises(ValueError, match="horizon 150 must be a multiple of window = 100 and at most n_steps = 200"):
-        sensitivity.gradient_horizon(SCENE, FIRST[4], PARAMS, 200, kinetic_per_sphere, window=W, horizons=(100, 150))
+        sensitivity.gradient_horizon(SCENE, FIRST[4], PARAMS, 200, kinetic_per_sphere, horizons=(100, 150), **kw)
     with pytest.raises(ValueError, match=r"wrt = \('mu', 'k_n'\); name one leaf"):
         sensitivity.gradient_horizon(SCENE, FIRST[4], PARAMS, 200, kinetic_per_sphere, wrt=("mu", "k_n"), window=W)
+    with pytest.raises(ValueError, match=r"wrt = None; name one leaf among \("):  # no default names a law's field
+        sensitivity.gradient_horizon(SCENE, FIRST[4], PARAMS, 200, kinetic_per_sphere, window=W)
     with pytest.raises(ValueError, match="spread_factor = 0.5; give a number >= 1"):
-        sensitivity.gradient_horizon(SCENE, FIRST[4], PARAMS, 200, kinetic_per_sphere, window=W, spread_factor=0.5)
+        sensitivity.gradient_horizon(SCENE, FIRST[4], PARAMS, 200, kinetic_per_sphere, spread_factor=0.5, **kw)
     with pytest.raises(ValueError, match="horizons is empty; give at least one horizon"):
-        sensitivity.gradient_horizon(SCENE, FIRST[4], PARAMS, 200, kinetic_per_sphere, window=W, horizons=())
+        sensitivity.gradient_horizon(SCENE, FIRST[4], PARAMS, 200, kinetic_per_sphere, horizons=(), **kw)
 
 
 def kinetic_energies(state):
@@ -291,8 +294,7 @@ def test_fit_ensemble_mean_recovers_restitution_damping_and_friction_from_coolin
                           (dict(max_iter=0), "max_iter = 0; give an int >= 1"),
                           (dict(rtol=-1.0), r"rtol = -1.0; give a finite value > 0"),
                           (dict(age=0), r"age = 0; give an int >= 1"),
-                          (dict(method="lss"), r"method = 'lss'; choose one of"),
-                          (dict(method="ad"), "method = 'ad' gives the gradient at n_steps only; set window = n_steps")):
+                          (dict(method="lss"), r"method = 'lss'; choose one of")):
         kw = dict(n_steps=400, window=W) | change
         with pytest.raises(ValueError, match=match):
             calibrate.fit_ensemble_mean(SCENE, STATES, PARAMS, observable=kinetic_energies, target=target,
@@ -313,6 +315,27 @@ def test_fit_ensemble_mean_with_finite_difference_jacobians_recovers_the_same_va
     for name in truth:
         assert result.params[name] == pytest.approx(truth[name], rel=1e-3), (name, result.params)
     assert result.jacobians <= 2, result.jacobians
+
+
+def test_fit_ensemble_mean_with_reverse_mode_within_the_horizon_fits_the_final_values():
+    """method="ad" (within the horizon): one residual per observable, at n_steps, whatever the window; the
+    two kinetic energies fix gamma_n and mu; one observable cannot fix two values, and says so."""
+    from jaxrot import calibrate
+
+    _, target, _ = sensitivity.ensemble_mean(SCENE, STATES, PARAMS, 400, kinetic_energies, window=W)
+    truth = {"gamma_n": float(PARAMS.gamma_n), "mu": float(PARAMS.mu)}
+    guess = {"gamma_n": 1.3 * truth["gamma_n"], "mu": 0.7 * truth["mu"]}
+    result = calibrate.fit_ensemble_mean(SCENE, STATES, PARAMS, 400, kinetic_energies, target, guess,
+                                         window=W, gradient_states=FIRST[8], method="ad")
+    assert result.converged, result.reason
+    for name in truth:
+        assert result.params[name] == pytest.approx(truth[name], rel=1e-3), (name, result.params)
+    with pytest.raises(ValueError, match=r"1 residual\(s\) for 2 fitted values \('gamma_n', 'mu'\)"):
+        calibrate.fit_ensemble_mean(SCENE, STATES, PARAMS, 400, kinetic_per_sphere, target[:, 0], guess,
+                                    window=W, method="ad")
+    with pytest.raises(ValueError, match="fd_step = 0.0"):  # refused before any run
+        calibrate.fit_ensemble_mean(SCENE, STATES, PARAMS, 400, kinetic_energies, target, guess,
+                                    window=W, method="fd", fd_step=0.0)
 
 
 def test_a_member_that_raises_a_flag_stops_the_estimate_with_its_last_good_state():
