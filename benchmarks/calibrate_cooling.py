@@ -51,6 +51,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from jaxrot import calibrate, sensitivity  # noqa: E402
+from jaxrot.errors import SimulationError  # noqa: E402
 
 HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
@@ -64,6 +65,14 @@ def reached(trace, key, tol=0.02):
     out = [i for i, row in enumerate(trace) if row["error"] > tol]
     last = out[-1] if out else -1
     return None if last == len(trace) - 1 else trace[last + 1][key]
+
+
+def reached_text(trace, key):
+    """`reached` for a table: 'not within the budget', or the value, marked where it is the run's last row."""
+    x = reached(trace, key)
+    if x is None:
+        return "not within the budget"
+    return f"{x:.1f}" + (" (its last evaluation)" if x == trace[-1][key] else "")
 
 
 def parse_args(argv=None):
@@ -81,6 +90,8 @@ def parse_args(argv=None):
     ap.add_argument("--out", default=None)
     ap.add_argument("--render", metavar="JSON", help="rewrite the .md beside a results JSON, running nothing")
     args = ap.parse_args(argv)
+    if args.budget < 0:
+        ap.error(f"--budget {args.budget}: give a number of evaluations > 0, or 0 for the gradient fit's cost")
     if args.quick:
         args.side, args.steps, args.members, args.gradient_members, args.data_members, args.budget = 4, 800, 16, 8, 16, 30
     return args
@@ -150,13 +161,17 @@ def main(argv=None):
     def loss_of(u):
         nonlocal evals, best
         p = {k: float(math.exp(ui)) for k, ui in zip(names, u)}
-        _, mean, _ = sensitivity.ensemble_mean(scene, states, calibrate.replace_params(p, params), args.steps,
-                                               energies, W)
-        loss = float(np.mean(((mean - target) / np.abs(target)) ** 2))
+        try:
+            _, mean, _ = sensitivity.ensemble_mean(scene, states, calibrate.replace_params(p, params), args.steps,
+                                                   energies, W)
+            loss = float(np.mean(((mean - target) / np.abs(target)) ** 2))
+        except (SimulationError, ValueError):  # a flag raised, or the law refused the values: as the gradient fit
+            loss = math.inf
         evals += 1
         if loss < best[0]:
             best = (loss, p)
-        cma_trace.append({"evaluation": evals, "params": p, "loss": loss, "best": best[1], "error": error(best[1])})
+        cma_trace.append({"evaluation": evals, "params": p, "loss": loss, "best": best[1],
+                     "error": math.inf if best[1] is None else error(best[1])})
         return loss
 
     if args.budget == 0:  # the same budget as the gradient fit
@@ -198,7 +213,6 @@ def write_md(res, path):
     a, g, c = res["args"], res["gradients"], res["cma"]
     names = tuple(res["truth"])
     fmt = lambda p: ", ".join(f"{k} = {v:.4g}" for k, v in p.items())  # noqa: E731
-    within = lambda x: "not within the budget" if x is None else f"{x:.1f}"  # noqa: E731
     se = res["target_rel_se"]
     title = "Calibration from an ensemble-mean cooling curve: gradients against CMA-ES"
     scene = (f"A periodic cooling gas of {a['side'] ** 3} spheres (benchmarks/sensitivity.py's scene), {a['steps']} steps. "
@@ -206,7 +220,8 @@ def write_md(res, path):
              f"members at the truth ({fmt(res['truth'])}; their means' relative standard error at most "
              f"{se[0]:.1%} and {se[1]:.1%}). Model: the mean of {a['members']} other "
              f"members (common random numbers). Both methods fit gamma_n and mu from {fmt(res['guess'])} "
-             "(30 % off) to the same loss (mean squared relative residual).")
+             f"({max(abs(res['guess'][k] / res['truth'][k] - 1) for k in names):.0%} off) to the same loss "
+             "(mean squared relative residual).")
     jacobian = f"windowed Jacobian from {a['gradient_members']} members"
     lines = [
         f"# {title}", "",
@@ -219,10 +234,10 @@ def write_md(res, path):
         "| method | result | max error vs truth | cost to reach 2 % [forward runs] | total cost [forward runs] | what it ran |",
         "|---|---|---:|---:|---:|---|",
         f"| gradients (`fit_ensemble_mean`, {jacobian}) | {fmt(g['params'])} | "
-        f"{g['error']:.2%} | {within(reached(g['trace'], 'cost'))} | {g['cost']:.1f} | {g['forward_runs']} forward runs, "
+        f"{g['error']:.2%} | {reached_text(g['trace'], 'cost')} | {g['cost']:.1f} | {g['forward_runs']} forward runs, "
         f"{g['jacobians']} Jacobian(s) of {', '.join(f'{x:.1f}' for x in g['jacobian_cost'])} forward runs each; "
         f"stopped: {g['reason']} |",
-        f"| CMA-ES (`cma`, sigma0 0.3) | {fmt(c['params'])} | {c['error']:.2%} | {within(reached(c['trace'], 'evaluation'))} | "
+        f"| CMA-ES (`cma`, sigma0 0.3) | {fmt(c['params'])} | {c['error']:.2%} | {reached_text(c['trace'], 'evaluation')} | "
         f"{c['evaluations']} | {c['evaluations']} evaluations (budget {a['budget']}), {c['seconds']:.0f} s |",
         "",
         "CMA-ES's cost is its evaluations, each one forward run of the model members (counted, not timed); the "
