@@ -749,7 +749,10 @@ def sensitivity(
 
     Args:
       scene: the `jaxrot.Scene`.
-      states: a batched State of B >= 2 members (`jaxrot.ensemble.stack_states`).
+      states: a batched State of B >= 2 members (`jaxrot.ensemble.stack_states`). Every run starts
+        from their stored t = 0 forces (those of the parameters `scene.init` was given), whatever
+        the parameters it runs at; for members that start in contact build them at `params` (or
+        `jaxrot.calibrate.with_forces`): the first half-step is otherwise the stored parameters'.
       params: the scene's law's parameters (`scene.law.Params`, e.g. `jaxrot.ContactParams`) with
         scalar leaves, shared by the members.
       n_steps: the horizon n [steps], a multiple of `window`.
