@@ -301,41 +301,30 @@ def test_fit_ensemble_mean_recovers_restitution_damping_and_friction_from_coolin
                                         guess=guess, **kw)
 
 
-def test_fit_ensemble_mean_with_finite_difference_jacobians_recovers_the_same_values():
-    """method="fd" (where no slow variables carry the response): the same fit, its Jacobian a central
-    difference of the gradient members' mean; with the data's own members its limit is the truth too."""
+@pytest.mark.parametrize("method", ["fd", "ad"])
+def test_fit_ensemble_mean_with_other_jacobians_recovers_the_same_values(method):
+    """method="fd" (where no slow variables carry the response: a central difference of the gradient
+    members' mean) and "ad" (within the horizon: one residual per observable, at n_steps, whatever the
+    window): the same fit; with the data's own members its limit is the truth too."""
     from jaxrot import calibrate
 
     _, target, _ = sensitivity.ensemble_mean(SCENE, STATES, PARAMS, 400, kinetic_energies, window=W)
     truth = {"gamma_n": float(PARAMS.gamma_n), "mu": float(PARAMS.mu)}
     guess = {"gamma_n": 1.3 * truth["gamma_n"], "mu": 0.7 * truth["mu"]}
     result = calibrate.fit_ensemble_mean(SCENE, STATES, PARAMS, 400, kinetic_energies, target, guess,
-                                         window=W, gradient_states=FIRST[8], method="fd")
+                                         window=W, gradient_states=FIRST[8], method=method)
     assert result.converged, result.reason
     for name in truth:
         assert result.params[name] == pytest.approx(truth[name], rel=1e-3), (name, result.params)
     assert result.jacobians <= 2, result.jacobians
-
-
-def test_fit_ensemble_mean_with_reverse_mode_within_the_horizon_fits_the_final_values():
-    """method="ad" (within the horizon): one residual per observable, at n_steps, whatever the window; the
-    two kinetic energies fix gamma_n and mu; one observable cannot fix two values, and says so."""
-    from jaxrot import calibrate
-
-    _, target, _ = sensitivity.ensemble_mean(SCENE, STATES, PARAMS, 400, kinetic_energies, window=W)
-    truth = {"gamma_n": float(PARAMS.gamma_n), "mu": float(PARAMS.mu)}
-    guess = {"gamma_n": 1.3 * truth["gamma_n"], "mu": 0.7 * truth["mu"]}
-    result = calibrate.fit_ensemble_mean(SCENE, STATES, PARAMS, 400, kinetic_energies, target, guess,
-                                         window=W, gradient_states=FIRST[8], method="ad")
-    assert result.converged, result.reason
-    for name in truth:
-        assert result.params[name] == pytest.approx(truth[name], rel=1e-3), (name, result.params)
-    with pytest.raises(ValueError, match=r"1 residual\(s\) for 2 fitted values \('gamma_n', 'mu'\)"):
-        calibrate.fit_ensemble_mean(SCENE, STATES, PARAMS, 400, kinetic_per_sphere, target[:, 0], guess,
-                                    window=W, method="ad")
-    with pytest.raises(ValueError, match="fd_step = 0.0"):  # refused before any run
-        calibrate.fit_ensemble_mean(SCENE, STATES, PARAMS, 400, kinetic_energies, target, guess,
-                                    window=W, method="fd", fd_step=0.0)
+    if method == "ad":  # one observable cannot fix two values, and says so
+        with pytest.raises(ValueError, match=r"1 residual\(s\) for 2 fitted values \('gamma_n', 'mu'\)"):
+            calibrate.fit_ensemble_mean(SCENE, STATES, PARAMS, 400, kinetic_per_sphere, target[:, 0], guess,
+                                        window=W, method="ad")
+    else:  # a bad step is refused before any run
+        with pytest.raises(ValueError, match="fd_step = 0.0"):
+            calibrate.fit_ensemble_mean(SCENE, STATES, PARAMS, 400, kinetic_energies, target, guess,
+                                        window=W, method="fd", fd_step=0.0)
 
 
 def test_a_member_that_raises_a_flag_stops_the_estimate_with_its_last_good_state():
