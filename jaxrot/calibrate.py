@@ -863,7 +863,11 @@ def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, s
     if target.shape != want:
         raise ValueError(f"target has shape {target.shape}; give the observed mean at every window boundary, "
                          f"shape (n_steps / window,) + the observable's shape = {want}.")
-    scale = np.abs(target) if scale is None else np.broadcast_to(np.asarray(scale, float), target.shape)
+    try:
+        scale = np.abs(target) if scale is None else np.broadcast_to(np.asarray(scale, float), target.shape)
+    except ValueError:
+        raise ValueError(f"scale has shape {np.shape(scale)}; give target's shape {target.shape} or one that "
+                         "broadcasts to it (e.g. one scale per observable).") from None
     if not np.all(np.isfinite(target)) or not np.all(np.isfinite(scale) & (scale > 0)):
         raise ValueError("target and scale must be finite and the scales > 0 (a zero target needs an explicit scale).")
     fitted = tuple(guess)

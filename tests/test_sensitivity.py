@@ -294,7 +294,8 @@ def test_fit_ensemble_mean_recovers_restitution_damping_and_friction_from_coolin
                           (dict(max_iter=0), "max_iter = 0; give an int >= 1"),
                           (dict(rtol=-1.0), r"rtol = -1.0; give a finite value > 0"),
                           (dict(age=0), r"age = 0; give an int >= 1"),
-                          (dict(method="lss"), r"method = 'lss'; choose one of")):
+                          (dict(method="lss"), r"method = 'lss'; choose one of"),
+                          (dict(scale=np.ones(3)), r"scale has shape \(3,\); give target's shape \(4, 2\)")):
         kw = dict(n_steps=400, window=W) | change
         with pytest.raises(ValueError, match=match):
             calibrate.fit_ensemble_mean(SCENE, STATES, PARAMS, observable=kinetic_energies, target=target,
