@@ -852,14 +852,14 @@ def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, s
         raise ValueError(f"method = {method!r}; choose one of {sensitivity.METHODS}.")
     # the members and the finite-difference step, before any run
     gradient_states = states if gradient_states is None else gradient_states
-    for which in (states, gradient_states):
-        sensitivity._check_inputs(scene, which, base, n_steps, window, observable)
+    _, _, _, q = sensitivity._check_inputs(scene, states, base, n_steps, window, observable)
+    if gradient_states is not states:
+        sensitivity._check_inputs(scene, gradient_states, base, n_steps, window, observable)
     if method == "fd":
         fd_step = sensitivity._check_fd_step(fd_step)
     n_windows = n_steps // window
     target = np.asarray(target, float)
-    out = jax.eval_shape(observable, jax.tree_util.tree_map(lambda a: a[0], states))
-    want = (n_windows,) + tuple(getattr(out, "shape", ()))
+    want = (n_windows,) if q is None else (n_windows, q)
     if target.shape != want:
         raise ValueError(f"target has shape {target.shape}; give the observed mean at every window boundary, "
                          f"shape (n_steps / window,) + the observable's shape = {want}.")
@@ -872,9 +872,11 @@ def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, s
         raise ValueError("target and scale must be finite and the scales > 0 (a zero target needs an explicit scale).")
     fitted = tuple(guess)
     # the residuals' boundaries: the windowed estimate's link ends; every boundary for "fd", the last for "ad"
-    at = (np.asarray(sensitivity._check_links(links, n_steps, window)[1:]) - 1 if method == "windowed"
-          else np.arange(n_windows) if method == "fd" else np.array([n_windows - 1]))
-    n_residuals = len(at) * int(np.prod(want[1:], dtype=int))
+    if method == "windowed":
+        at = np.asarray(sensitivity._check_links(links, n_steps, window)[1:]) - 1
+    else:
+        at = np.arange(n_windows) if method == "fd" else np.array([n_windows - 1])
+    n_residuals = len(at) * (q or 1)
     if n_residuals < len(fitted):
         raise ValueError(f"{n_residuals} residual(s) for {len(fitted)} fitted values {fitted}: they cannot fix them "
                          "all; fit fewer values, or give more observables or boundaries (method 'ad' has one per "
@@ -900,8 +902,7 @@ def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, s
 
     def jacobian(values):
         t = time.perf_counter()
-        how = dict(links=links, age=age) if method == "windowed" else dict(wrt=fitted, fd_step=fd_step) \
-            if method == "fd" else {}
+        how = {"windowed": dict(links=links, age=age), "fd": dict(wrt=fitted, fd_step=fd_step), "ad": {}}[method]
         try:
             r = sensitivity.sensitivity(scene, gradient_states, full(values), n_steps, observable, method=method,
                                         window=window, **how)
