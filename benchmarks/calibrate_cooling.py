@@ -75,6 +75,19 @@ def reached_text(trace, key):
     return f"{x:.1f}" + (" (its last evaluation)" if x == trace[-1][key] else "")
 
 
+def fit_trace(fit, forward, error):
+    """The gradient fit's evaluations in units of the forward run `forward` [s]: rows (kind, cost so far,
+    params, loss, error(params) of the accepted iterate, i.e. the lowest loss so far), and the total cost."""
+    cost, trace, current, best_loss = 0.0, [], fit.history[0]["params"], math.inf
+    for h in fit.history:
+        cost += h["seconds"] / forward
+        if h["kind"] == "forward" and h["loss"] < best_loss:  # accepted (or the first)
+            best_loss, current = h["loss"], h["params"]
+        trace.append({"kind": h["kind"], "cost": cost, "params": h["params"], "loss": h.get("loss"),
+                      "error": error(current)})
+    return trace, cost
+
+
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
@@ -137,15 +150,7 @@ def main(argv=None):
     fit = calibrate.fit_ensemble_mean(scene, states, params, args.steps, energies, target, guess, window=W,
                                       gradient_states=gradient_states, age=age, max_iter=args.max_iter)
     ours_seconds = time.perf_counter() - t
-    cost, trace = 0.0, []
-    current = dict(guess)
-    best_loss = math.inf
-    for h in fit.history:
-        cost += h["seconds"] / forward
-        if h["kind"] == "forward" and h["loss"] < best_loss:  # accepted (or the first)
-            best_loss, current = h["loss"], h["params"]
-        trace.append({"kind": h["kind"], "cost": cost, "params": h["params"], "loss": h.get("loss"),
-                      "error": error(current)})
+    trace, cost = fit_trace(fit, forward, error)
     ours = {"params": fit.params, "error": error(fit.params), "loss": fit.loss, "reason": fit.reason,
             "forward_runs": fit.forward_runs, "jacobians": fit.jacobians, "cost": cost, "reached_2pct": reached(trace, "cost"),
             "jacobian_cost": [h["seconds"] / forward for h in fit.history if h["kind"] == "jacobian"],

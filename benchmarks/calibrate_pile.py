@@ -56,7 +56,7 @@ from jaxrot.errors import SimulationError  # noqa: E402
 HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 import sensitivity_pile as pile_bench  # noqa: E402  (the same pile)
-from calibrate_cooling import reached, reached_text  # noqa: E402  (the same rule)
+from calibrate_cooling import fit_trace, reached, reached_text  # noqa: E402  (the same accounting)
 
 
 def parse_args(argv=None):
@@ -131,13 +131,7 @@ def main(argv=None):
     fit = calibrate.fit_ensemble_mean(scene, states, params, n, height, target, {"mu": guess}, window=n,
                                       gradient_states=gradient_states, method="fd", max_iter=args.max_iter)
     ours_seconds = time.perf_counter() - t
-    cost, trace, current, best_loss = 0.0, [], guess, math.inf
-    for h in fit.history:
-        cost += h["seconds"] / forward
-        if h["kind"] == "forward" and h["loss"] < best_loss:  # accepted (or the first)
-            best_loss, current = h["loss"], h["params"]["mu"]
-        trace.append({"kind": h["kind"], "cost": cost, "mu": h["params"]["mu"], "loss": h.get("loss"),
-                      "error": error(current)})
+    trace, cost = fit_trace(fit, forward, lambda p: error(p["mu"]))
     ours = {"mu": fit.params["mu"], "error": error(fit.params["mu"]), "loss": fit.loss, "reason": fit.reason,
             "forward_runs": fit.forward_runs, "jacobians": fit.jacobians, "cost": cost, "reached_2pct": reached(trace, "cost"),
             "jacobian_cost": [h["seconds"] / forward for h in fit.history if h["kind"] == "jacobian"],
@@ -242,7 +236,7 @@ def write_md(res, path):
     ]
     for t in g["trace"]:
         loss = "" if t["loss"] is None else f"{t['loss']:.3g}"
-        lines.append(f"| {t['kind']} | {t['cost']:.1f} | {t['mu']:.5g} | {loss} | {t['error']:.2%} |")
+        lines.append(f"| {t['kind']} | {t['cost']:.1f} | {t['params']['mu']:.5g} | {loss} | {t['error']:.2%} |")
     lines += ["", "## Brent, evaluation by evaluation", "", "| evaluation | mu | loss | error of the best so far |",
               "|---:|---:|---:|---:|"]
     for t in b["trace"]:
