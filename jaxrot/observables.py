@@ -1,10 +1,12 @@
-"""Quantities measured on a state: energies and momenta."""
+"""Quantities measured on a state: energies, momenta, and the forces the walls take."""
 
 import dataclasses
 
 import jax.numpy as jnp
+import numpy as np
 
-from jaxrot import contacts, materials, pool
+from jaxrot import contacts, forces, materials, pool
+from jaxrot import walls as primitives
 from jaxrot.state import State
 
 
@@ -57,6 +59,30 @@ def angular_momentum(scene, state: State, origin=(0.0, 0.0, 0.0)):
     mass = jnp.asarray(scene.mass, dtype)[:, None]
     r = state.x - jnp.asarray(origin, dtype)
     return jnp.sum(mass * jnp.cross(r, state.v) + jnp.asarray(scene.inertia, dtype)[:, None] * state.omega, axis=0)
+
+
+def wall_forces(scene, state: State, params):
+    """The force each wall takes from the spheres, (n_walls, 3), in the scene's order of walls.
+
+    The law's contact forces at the state as it stands (its velocities and
+    history, no time passing: dt = 0, as `Scene.init` computes the first
+    forces), summed over the spheres touching each wall (all columns of a
+    mesh or a `Revolution`) with the sign reversed: a pile at rest on a floor
+    puts its weight sum m g on it. With moving walls: the load a wall's
+    drive must hold (a shear cell's lid: -F_x / F_z is the effective
+    friction). In a scene with a pool the active spheres only.
+    """
+    dtype = state.x.dtype
+    if not scene.walls:
+        return jnp.zeros((0, 3), dtype)
+    active = pool.active_of(state)
+    walls = contacts.scene_wall_contacts(scene, state.x, state.v, state.omega, state.x_lo,
+                                         state.step.astype(dtype) * scene.dt, state.walls, active)
+    history = primitives.carry_history(scene.walls, state.history[1], walls.mask)
+    force, *_ = forces.law_block(scene.law, walls, params.astype(dtype), history, 0.0)
+    on_spheres = jnp.stack([jnp.sum(jnp.where(walls.mask, c, 0.0), axis=0) for c in force], axis=-1)  # (W, 3)
+    first = np.cumsum([0] + [w.columns for w in scene.walls])
+    return -jnp.stack([jnp.sum(on_spheres[a:b], axis=0) for a, b in zip(first[:-1], first[1:])])
 
 
 def contacts_per_sphere(scene, state: State):

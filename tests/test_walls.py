@@ -118,6 +118,43 @@ def test_a_sphere_dropped_on_a_conveyor_rolls_at_two_sevenths_of_its_speed():
     assert abs(g - 2 / 7) < 1e-8 and abs(fd - 2 / 7) < 1e-8
 
 
+def test_the_walls_take_what_the_spheres_put_on_them():
+    """jaxrot.wall_forces: a sphere on a conveyor (the floor slides at V) puts its weight and, while it slips,
+    Coulomb's mu m g against the belt's motion on it; once it rolls, no tangential force. A sphere pressed
+    into a corner of a box by gravity along (1, 1, -1) loads each of three walls with its own component of
+    m g, the others with nothing; walls that touch nothing, and a scene without walls, take zero."""
+    m, g = 1.0, 9.81
+    belt = Plane((0, 0, 0), (0, 0, 1), motion=Rigid(velocity=(1.0, 0, 0)))
+    scene = _one_sphere([belt, Plane((0, 0, 5.0), (0, 0, -1))], (0, 0, -g))
+    state = scene.init(np.array([[0, 0, 0.5 - g / 1e5]]), params=LECTURE)
+    slipping = jaxrot.run(scene, state, LECTURE, 2000)  # slips until t = 2/7 V / (mu g) = 0.1 (4900 steps)
+    rolling = jaxrot.run(scene, slipping, LECTURE, 8000)
+    f_slip = np.asarray(jaxrot.wall_forces(scene, slipping, LECTURE))
+    f_roll = np.asarray(jaxrot.wall_forces(scene, rolling, LECTURE))
+    assert f_slip.shape == (2, 3) and np.all(f_slip[1] == 0) and np.all(f_roll[1] == 0)
+    # the sphere starts at its static overlap, so the landing is at rest
+    np.testing.assert_allclose(f_slip[0], [-LECTURE.mu * m * g, 0, -m * g], rtol=0, atol=1e-9)
+    # rolling: the viscous friction of the residual slip, gamma_t |v_t| (measured 1.6e-8: 3e-10 of slip)
+    np.testing.assert_allclose(f_roll[0], [0, 0, -m * g], rtol=0, atol=1e-7)
+    # jit and a batch of states give the same
+    np.testing.assert_allclose(np.asarray(jax.jit(jaxrot.wall_forces, static_argnums=0)(scene, slipping, LECTURE)),
+                               f_slip, rtol=1e-14, atol=1e-14)
+
+    gravity = np.array([1.0, 1.0, -1.0]) * g / math.sqrt(3)
+    box = jaxrot.box_walls((0, 0, 0), (4, 4, 4))
+    corner = _one_sphere(box, tuple(gravity), dt=1e-4)
+    start = corner.init(np.array([[3.4, 3.4, 0.6]]), params=LECTURE)  # 0.1 from each of three walls
+    settled = jaxrot.run(corner, start, LECTURE, 30000)  # it lands, bounces and rests (damping time 0.1)
+    loads = np.asarray(jaxrot.wall_forces(corner, settled, LECTURE))
+    np.testing.assert_allclose(loads.sum(axis=0), m * gravity, rtol=0, atol=1e-9)  # measured 0 and 3e-11 (at rest)
+    for wall, load in zip(box, loads):  # the normal part of m g on each wall it pushes against, nothing along it
+        n = np.asarray(wall.normal)
+        expected = m * min(n @ gravity, 0.0) * n
+        np.testing.assert_allclose(load, expected, rtol=0, atol=1e-9)
+    free = jaxrot.Scene(np.full(1, 0.5), np.ones(1), dt=2e-5)
+    assert jaxrot.wall_forces(free, free.init(np.zeros((1, 3)), params=LECTURE), LECTURE).shape == (0, 3)
+
+
 def test_a_sphere_on_a_wiggling_floor_follows_it():
     """LAMMPS' wiggle, d = A (1 - cos w t): below A w^2 = g a resting sphere rides the floor, its overlap
     the quasi-static m (g + d'') / k_n (measured 1.2e-7 off once the landing has rung down)."""
