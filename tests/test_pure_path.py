@@ -117,7 +117,9 @@ def test_a_plain_vmap_of_scans_gives_each_members_own_run_also_under_grad(monkey
         end = final(state, mu)
         return 0.5 * jnp.sum(end.v**2), end
 
-    batched = jax.jit(jax.vmap(final))(batch, mus)
+    # the batch's final states and the gradient of a loss summed over it (a calibration's), in one program
+    (_, batched), summed = jax.jit(jax.value_and_grad(
+        lambda m: (lambda k, end: (jnp.sum(k), end))(*jax.vmap(kinetic)(batch, m)), has_aux=True))(mus)
     one = jax.jit(jax.value_and_grad(kinetic, argnums=1, has_aux=True))  # each member alone, and its gradient
     each = []
     for i, (state, mu) in enumerate(zip(states, mus)):
@@ -131,8 +133,7 @@ def test_a_plain_vmap_of_scans_gives_each_members_own_run_also_under_grad(monkey
             np.asarray(batched.neighbors.reference_position[i]), np.asarray(alone.neighbors.reference_position)
         )
     assert all(np.isfinite(each)) and max(abs(g) for g in each) > 0
-    # the gradient of a loss summed over the batch (a calibration's) is each member's own
-    summed = jax.grad(lambda m: jnp.sum(jax.vmap(kinetic)(batch, m)[0]))(mus)
+    # the summed loss's gradient is each member's own
     np.testing.assert_allclose(np.asarray(summed), each, rtol=1e-12)
 
 
