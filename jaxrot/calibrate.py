@@ -54,12 +54,11 @@ import optax
 
 from jaxrot import errors, materials
 from jaxrot.contacts import pair_contacts, pair_offsets_now, scene_wall_contacts
-from jaxrot.forces import total_forces
+from jaxrot.initial import with_forces
 from jaxrot.neighbors import rebuild_now
 from jaxrot.laws.base import is_params, param_domain, param_names
 from jaxrot.laws.lecture import restitution_params  # noqa: F401  (the lecture's law's; kept importable here)
 from jaxrot.simulate import Trajectory, grow_neighbors, rollout
-from jaxrot.state import State
 
 
 class CalibrationError(RuntimeError):
@@ -168,22 +167,6 @@ def replace_params(values, base):
 
 
 # ---- residuals ----------------------------------------------------------------------
-
-
-def with_forces(scene, state: State, params) -> State:
-    """`state` with force and torque re-evaluated for `params` (traceable).
-
-    `scene.init(params=...)` evaluates the t = 0 forces for the parameters it
-    was given; a fit changes the parameters, so every simulated run starts by
-    recomputing them (as `scene.init` would have) for the current values.
-    """
-    params = params.astype(state.x.dtype)
-    force, torque, history, _ = total_forces(
-        scene, state.x, state.v, state.omega, state.neighbors, state.history, params, state.x_lo, dt=0.0,
-        t=state.step.astype(state.x.dtype) * scene.dt, wall_args=state.walls,
-        active=None if state.pool is None else state.pool.active,
-    )
-    return state.replace(force=force, torque=torque, history=history)
 
 
 _OBSERVABLE_FIELDS = ("x", "v", "omega", "q")

@@ -45,3 +45,19 @@ def init(scene, x, v=None, omega=None, q=None, params=None, active=None) -> Stat
     force, torque, history, _ = forces(x, v, omega, neighbors, history, params, x_lo, wall_args=state.walls,
                                        active=pool.active_of(state))
     return state.replace(force=force, torque=torque, history=history)
+
+
+def with_forces(scene, state: State, params) -> State:
+    """`state` with force and torque re-evaluated for `params` (traceable, differentiable in both).
+
+    `scene.init(params=...)` evaluates the t = 0 forces for the parameters it
+    was given, and the first half-kick of a run uses them; a run at other
+    parameters (a fit, a finite difference, a gradient by params) starts by
+    recomputing them, as `scene.init` would have, for its own values.
+    """
+    params = params.astype(state.x.dtype)
+    force, torque, history, _ = total_forces(
+        scene, state.x, state.v, state.omega, state.neighbors, state.history, params, state.x_lo, dt=0.0,
+        t=state.step.astype(state.x.dtype) * scene.dt, wall_args=state.walls, active=pool.active_of(state),
+    )
+    return state.replace(force=force, torque=torque, history=history)

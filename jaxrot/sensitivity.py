@@ -12,10 +12,11 @@ that happens and estimates the ensemble mean's gradient beyond it.
 Inputs everywhere:
 
 - `states`: a batched `State` of B >= 2 members (`jaxrot.ensemble.stack_states`):
-  draws of the initial conditions. They are held fixed when params change,
-  with the forces `scene.init` stored in them (the first half kick of the
-  run uses those forces; their own dependence on params, one half step, is
-  not differentiated, as in `jaxrot.rollout`).
+  draws of the initial conditions. They are held fixed when params change;
+  their t = 0 forces are not: every run starts from the forces of the
+  parameters it runs at (`jaxrot.initial.with_forces`, as `scene.init` would
+  have computed them), and the gradients include that dependence (members
+  that start in contact, a pile, feel it in the first half kick).
 - `params`: the scene's law's parameters (`scene.law.Params`, e.g. `jaxrot.ContactParams` for
   the lecture's law, `GranularParams` for `pair granular`'s) with scalar leaves, shared by all
   members.
@@ -124,6 +125,7 @@ import numpy as np
 
 import jaxrot
 from jaxrot import ensemble
+from jaxrot.initial import with_forces
 from jaxrot.laws.base import DOMAINS, is_params, param_domain, param_names
 
 METHODS = ("ad", "windowed", "fd")
@@ -484,47 +486,55 @@ def _map(f, xs, group):
     return jax.vmap(f)(xs)
 
 
+def _window(scene, state, params, window, fresh, checkpoint=None):
+    """W steps of one member. fresh (a bool scalar, true for the run's first window): start from the
+    forces of `params` (`with_forces`), not those stored by `scene.init` for its own parameters."""
+    state = jax.lax.cond(fresh, lambda s: with_forces(scene, s, params), lambda s: s, state)
+    return jaxrot.rollout(scene, state, params, window, checkpoint=checkpoint)
+
+
 def _advance_fn(scene, window, group, cls):
-    """advance(states, p (G, P)) -> the G members' states after W steps (p: each member's parameters,
-    the P fields of the law's parameter class `cls`)."""
+    """advance(states, p (G, P), fresh) -> the G members' states after W steps (p: each member's
+    parameters, the P fields of the law's parameter class `cls`; fresh: as for `_window`)."""
 
     def build():
-        def one(args):
-            state, p = args
-            return jaxrot.rollout(scene, state, _params_of(p, cls), window)
+        def advance(states, p, fresh):
+            return _map(lambda args: _window(scene, args[0], _params_of(args[1], cls), window, fresh),
+                        (states, p), group)
 
-        return (scene, jax.jit(lambda states, p: _map(one, (states, p), group)))
+        return (scene, jax.jit(advance))
 
     return _cached(("advance", id(scene), window, group, cls), build)
 
 
 def _pullback_fn(scene, window, group, checkpoint, cls):
-    """pullback(states, p (G, P), cts) -> (cotangents at the start states, cotangents of p), for a group of G.
+    """pullback(states, p (G, P), cts, fresh) -> (cotangents at the start states, cotangents of p), for a
+    group of G.
 
     cts: the float leaves of a batched state with an extra axis C after the
     member axis, (G, C, ...): C cotangents at the end of the window per member.
     Returns them pulled back through the W steps (recomputed forward, then
     reverse mode): the start states' float leaves (G, C, ...) and the
-    parameters (G, C, P).
+    parameters (G, C, P). fresh: as for `_window`.
     """
 
     def build():
-        def one(args):
-            state, p, cts = args
-            floats, others, treedef = _split(state)
-            mask = _mask(state)
+        def pullback(states, p, cts, fresh):
+            def one(args):
+                state, p, cts = args
+                floats, others, treedef = _split(state)
+                mask = _mask(state)
 
-            def run(fl, p):
-                out = jaxrot.rollout(scene, _join(fl, others, treedef, mask), _params_of(p, cls), window,
-                                     checkpoint=checkpoint)
-                out_floats, out_others, _ = _split(out)
-                return out_floats, out_others
+                def run(fl, p):
+                    out = _window(scene, _join(fl, others, treedef, mask), _params_of(p, cls), window, fresh,
+                                  checkpoint)
+                    out_floats, out_others, _ = _split(out)
+                    return out_floats, out_others
 
-            _, vjp, _ = jax.vjp(run, floats, p, has_aux=True)
-            ct_floats, ct_p = jax.vmap(vjp)(cts)
-            return ct_floats, ct_p
+                _, vjp, _ = jax.vjp(run, floats, p, has_aux=True)
+                ct_floats, ct_p = jax.vmap(vjp)(cts)
+                return ct_floats, ct_p
 
-        def pullback(states, p, cts):
             return _map(one, (states, p, cts), group)
 
         return (scene, jax.jit(pullback))
@@ -612,6 +622,15 @@ class _Runner:
         self._measure = _measure_fn(scene, observable, slow)
         self._lift = _lift_fn(scene, slow)
 
+    # window k = 0, the run's first, starts from the forces of the run's parameters p
+    def advance(self, group, p, k):
+        """A group's states after window k."""
+        return self._advance(group, p, jnp.asarray(k == 0))
+
+    def pullback(self, group, p, cts, k):
+        """Cotangents at the start of window k and of p (`_pullback_fn`)."""
+        return self._pullback(group, p, cts, jnp.asarray(k == 0))
+
     def group_params(self, p):
         return jnp.broadcast_to(jnp.asarray(p, self.dtype), (self.group, len(self.names)))
 
@@ -625,8 +644,8 @@ class _Runner:
         p = self.group_params(self.p if p is None else p)
         s = self.states
         kept, values = [s], [self.measure(s)]
-        for _ in range(n_windows):
-            s = [self._advance(group, p) for group in s]
+        for k in range(n_windows):
+            s = [self.advance(group, p, k) for group in s]
             if keep_states:
                 kept.append(s)
             values.append(self.measure(s))
@@ -642,7 +661,7 @@ class _Runner:
             (cts,) = self.measure([kept[n_windows][i]], which=1)
             grad = 0.0
             for k in range(n_windows - 1, -1, -1):
-                cts, ct_p = self._pullback(kept[k][i], p, cts)
+                cts, ct_p = self.pullback(kept[k][i], p, cts, k)
                 grad = grad + np.asarray(ct_p)
             grads.append(grad)
         return np.concatenate(grads)
@@ -666,7 +685,7 @@ class _Runner:
         gs, hs, ls = [], [], []
         for e in range(1, len(boundaries)):
             for k in range(boundaries[e - 1], boundaries[e]):
-                s = [self._advance(group, p) for group in s]
+                s = [self.advance(group, p, k) for group in s]
                 kept[k + 1] = s
                 values.append(self.measure(s))
             g_e, h_e = [], []
@@ -674,7 +693,7 @@ class _Runner:
                 g = np.zeros((age,) + jax.tree_util.tree_leaves(cts)[0].shape[:2] + (n_params,))  # (A, G, C, P)
                 for a in range(1, min(age, e) + 1):
                     for k in range(boundaries[e - a + 1] - 1, boundaries[e - a] - 1, -1):  # link e - a's windows
-                        cts, ct_p = self._pullback(kept[k][i], p, cts)
+                        cts, ct_p = self.pullback(kept[k][i], p, cts, k)
                         g[a - 1] += np.asarray(ct_p)
                     if a == 1:
                         h_e.append(np.asarray(self._lift(kept[boundaries[e - 1]][i], cts)))
@@ -750,9 +769,7 @@ def sensitivity(
     Args:
       scene: the `jaxrot.Scene`.
       states: a batched State of B >= 2 members (`jaxrot.ensemble.stack_states`). Every run starts
-        from their stored t = 0 forces (those of the parameters `scene.init` was given), whatever
-        the parameters it runs at; for members that start in contact build them at `params` (or
-        `jaxrot.calibrate.with_forces`): the first half-step is otherwise the stored parameters'.
+        from the forces of the parameters it runs at (recomputed at t = 0, and differentiated).
       params: the scene's law's parameters (`scene.law.Params`, e.g. `jaxrot.ContactParams`) with
         scalar leaves, shared by the members.
       n_steps: the horizon n [steps], a multiple of `window`.

@@ -10,6 +10,7 @@ steps, so the whole file compiles one forward window and one reverse window
 number of members).
 """
 
+import dataclasses
 import math
 
 import jax
@@ -336,3 +337,73 @@ def test_a_member_that_raises_a_flag_stops_the_estimate_with_its_last_good_state
                        r"simulation stopped at step \d+ .*overlapped.*start them apart") as info:
         sensitivity.sensitivity(SCENE, states, PARAMS, W, kinetic_per_sphere, method="fd", wrt="mu", window=W)
     assert info.value.state.x.shape == (N, 3) and info.value.error & jaxrot.errors.FATAL
+
+
+def test_members_that_start_in_contact_run_from_their_own_parameters_forces():
+    """Eight spheres pressed into a floor at t = 0 (each starts 2 % of R into it): their first forces are
+    k_n's. Every run starts from the forces of the parameters it runs at (`jaxrot.initial.with_forces`), so
+    the estimate's difference equals members built by scene.init at k_n +- h (to roundoff), and reverse
+    mode includes d F(t = 0) / d k_n: AD equals the converged central difference."""
+    floor = jaxrot.Plane((0, 0, 0), (0, 0, 1))
+    scene = jaxrot.Scene(np.full(8, R), np.full(8, M), walls=[floor], gravity=(0, 0, -1.0), dt=T_C / 50)
+    grid = np.stack(np.meshgrid(np.arange(4), np.arange(2), indexing="ij"), -1).reshape(-1, 2) * 1.2
+
+    def members(params):
+        out = []
+        for seed in range(4):
+            rng = np.random.default_rng(seed)
+            x = np.column_stack([grid + rng.uniform(-0.05, 0.05, grid.shape), np.full(8, 0.98 * R)])
+            out.append(scene.init(x, params=params))
+        return ensemble.stack_states(scene, out)
+
+    height = lambda s: jnp.mean(s.x[:, 2])  # noqa: E731
+    states, h = members(PARAMS), 1e-3 * float(PARAMS.k_n)
+    ad = sensitivity.sensitivity(scene, states, PARAMS, W, height, method="ad", window=W)
+    fd = sensitivity.sensitivity(scene, states, PARAMS, W, height, method="fd", wrt="k_n", fd_step=1e-3, window=W)
+    rebuilt = [sensitivity.ensemble_mean(scene, members(p), p, W, height, window=W)[1][-1]
+               for p in (dataclasses.replace(PARAMS, k_n=PARAMS.k_n + s * h) for s in (1, -1))]
+    np.testing.assert_allclose(fd.gradient.k_n, (rebuilt[0] - rebuilt[1]) / (2 * h), rtol=1e-9)
+    assert abs(fd.gradient.k_n) > 1e-7
+    np.testing.assert_allclose(ad.gradient.k_n, fd.gradient.k_n, rtol=1e-4)
+
+
+def test_fit_ensemble_mean_shortens_a_step_whose_run_fails_and_stalls_when_every_one_does(monkeypatch):
+    """A trial whose run fails (a flag, or values the law refuses: here a stand-in that raises) scores an
+    infinite loss, is kept in the history with its error, and the next trial is a shorter step from the same
+    values; the fit still reaches the truth. If every trial fails the fit stops 'stalled', not converged,
+    at its guess."""
+    from jaxrot import calibrate
+
+    real = sensitivity.ensemble_mean
+    _, target, _ = real(SCENE, FIRST[4], PARAMS, 2 * W, kinetic_energies, window=W)
+    truth = {"gamma_n": float(PARAMS.gamma_n), "mu": float(PARAMS.mu)}
+    guess = {"gamma_n": 1.3 * truth["gamma_n"], "mu": 0.7 * truth["mu"]}
+
+    def failing(calls):  # the forward runs numbered in `calls` (0: the guess's own) raise
+        count = []
+
+        def run(scene, states, params, *a, **kw):
+            count.append(None)
+            if len(count) - 1 in calls:
+                raise ValueError("these values are refused (a stand-in for a flag or the law's domain)")
+            return real(scene, states, params, *a, **kw)
+
+        return run
+
+    fit = lambda: calibrate.fit_ensemble_mean(SCENE, FIRST[4], PARAMS, 2 * W, kinetic_energies,  # noqa: E731
+                                              target, guess, window=W)
+    monkeypatch.setattr(sensitivity, "ensemble_mean", failing({1}))
+    result = fit()
+    trials = [h for h in result.history if h["kind"] == "forward"]
+    assert "error" in trials[1] and trials[1]["loss"] == math.inf and "refused" in trials[1]["error"]
+    assert all("error" not in h for h in trials[2:])
+    step = lambda h: max(abs(math.log(h["params"][k] / guess[k])) for k in guess)  # noqa: E731
+    assert step(trials[2]) < step(trials[1])  # the same direction, damped: shorter
+    assert result.converged, result.reason
+    for name in truth:
+        assert result.params[name] == pytest.approx(truth[name], rel=1e-3), (name, result.params)
+
+    monkeypatch.setattr(sensitivity, "ensemble_mean", failing(set(range(1, 100))))
+    result = fit()
+    assert result.reason == "stalled" and not result.converged and result.params == guess
+    assert result.jacobians == 1 and all("error" in h for h in result.history[2:])
