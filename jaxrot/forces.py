@@ -9,6 +9,8 @@ The list's capacity is a bound no configuration within the overlap guard can
 exceed (`jaxrot.neighbors`); this keeps the work that of the slots in use.
 """
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 
@@ -47,12 +49,23 @@ def overlap_flags(scene, block):
     return errors.flag(deep, errors.LARGE_OVERLAP) | errors.flag(fast, errors.UNRESOLVED_CONTACT)
 
 
+def law_contacts(law, block, params, history):
+    """The block with the law's contacts as its mask (`ContactLaw.touching`: a cohesive neck holds on past
+    touching); the block itself for a law without `beyond_contact`. params: gathered per contact."""
+    if not law.beyond_contact:
+        return block
+    return dataclasses.replace(block, mask=law.touching(block, params, history))
+
+
 def law_block(law, block, params, history, dt):
-    """(force, f_t, history, torque) of `law.block`, with species tables gathered to the block's contacts
-    (`jaxrot.materials`); torque (the law's own torque on i beyond -arm x_hat x F_t: rolling,
-    twisting) is None for a law whose block returns three values."""
-    out = law.block(block, materials.per_contact(params, block), history, dt)
-    return tuple(out) if len(out) == 4 else (*out, None)
+    """(block, force, f_t, history, torque) of `law.block`, with species tables gathered to the block's
+    contacts (`jaxrot.materials`); the block returned has the law's mask (`law_contacts`); torque (the
+    law's own torque on i beyond -arm x_hat x F_t: rolling, twisting) is None for a law whose block
+    returns three values."""
+    p = materials.per_contact(params, block)
+    block = law_contacts(law, block, p, history)
+    out = law.block(block, p, history, dt)
+    return (block, *out) if len(out) == 4 else (block, *out, None)
 
 
 def _block_sums(scene, block, force, f_t, extra=None):
@@ -102,7 +115,7 @@ def pair_sums(scene, d, v, omega, idx, offset, params, history=(), blocks=True, 
             block = contacts.pair_contacts(
                 d, v, omega, radius, idx[:, k0:k1], offset[:, :, k0:k1], scene.contact_arm, mass, species
             )
-            f, f_t, h, extra = law_block(law, block, params, hist, dt)
+            block, f, f_t, h, extra = law_block(law, block, params, hist, dt)
             h = law.forget(h, block.mask)
             f, t, block_flags = _block_sums(scene, block, f, f_t, extra)
             return (force + f, torque if t is None else torque + t, flags | block_flags), h
@@ -169,7 +182,7 @@ def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None, dt=N
     pair_history, wall_history = history
     walls = contacts.scene_wall_contacts(scene, x, v, omega, x_lo, t, wall_args, active)
     wall_history = primitives.carry_history(scene.walls, wall_history, walls.mask)
-    wall_force, wall_f_t, wall_history, wall_extra = law_block(scene.law, walls, params, wall_history, dt)
+    walls, wall_force, wall_f_t, wall_history, wall_extra = law_block(scene.law, walls, params, wall_history, dt)
     wall_history = scene.law.forget(wall_history, walls.mask)
     wall = _block_sums(scene, walls, wall_force, wall_f_t, wall_extra)
     d = contacts.displacements(x, x_lo, neighbors.reference_position, scene.box)

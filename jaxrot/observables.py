@@ -40,8 +40,11 @@ def energy(scene, state: State, params=None):
                                              state.step.astype(dtype) * scene.dt, state.walls, active)
         p = params.astype(dtype)
         pair_history, wall_history = state.history
-        stored = lambda c, h: jnp.sum(jnp.where(  # noqa: E731
-            c.mask, scene.law.elastic_energy(c, materials.per_contact(p, c), h), 0.0))
+        def stored(c, h):
+            per = materials.per_contact(p, c)
+            c = forces.law_contacts(scene.law, c, per, h)
+            return jnp.sum(jnp.where(c.mask, scene.law.elastic_energy(c, per, h), 0.0))
+
         # every pair sits in both of its spheres' rows
         out["elastic"] = 0.5 * stored(pairs, pair_history) + stored(walls, wall_history)
     out["total"] = sum(out.values())
@@ -79,7 +82,7 @@ def wall_forces(scene, state: State, params):
     walls = contacts.scene_wall_contacts(scene, state.x, state.v, state.omega, state.x_lo,
                                          state.step.astype(dtype) * scene.dt, state.walls, active)
     history = primitives.carry_history(scene.walls, state.history[1], walls.mask)
-    force, *_ = forces.law_block(scene.law, walls, params.astype(dtype), history, 0.0)
+    walls, force, *_ = forces.law_block(scene.law, walls, params.astype(dtype), history, 0.0)
     on_spheres = jnp.stack([jnp.sum(jnp.where(walls.mask, c, 0.0), axis=0) for c in force], axis=-1)  # (W, 3)
     first = np.cumsum([0] + [w.columns for w in scene.walls])
     return -jnp.stack([jnp.sum(on_spheres[a:b], axis=0) for a, b in zip(first[:-1], first[1:])])

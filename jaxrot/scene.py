@@ -227,7 +227,17 @@ class Scene:
         if not (np.isfinite(skin) and skin > 0):
             raise ValueError(f"skin = {skin} must be finite and > 0.")
         self.skin = float(skin)
-        self.cutoff = 2.0 * float(self.radius.max())
+        if law is None:
+            law = laws.SpringDashpotHaffWerner(clamp_normal=bool(clamp_normal), friction=bool(friction))
+        elif clamp_normal or not friction:
+            raise ValueError(
+                f"clamp_normal and friction switch the lecture's default law; with law = {law!r} give the law's "
+                "own switches (e.g. SpringDashpotHaffWerner(friction=False))."
+            )
+        self.law = laws.check_law(law)
+        # contacts up to touching (2 max radius); a law whose contacts hold on past touching (a JKR neck,
+        # `ContactLaw.beyond_contact`) up to half the skin beyond it (`check_params` holds its reach to that)
+        self.cutoff = 2.0 * float(self.radius.max()) + (0.5 * self.skin if self.law.beyond_contact else 0.0)
 
         if box is not None:
             box = np.asarray(box, dtype=float)
@@ -248,7 +258,8 @@ class Scene:
         walls = list(walls)
         # a mesh serves distances up to the largest radius, or to what an inserter's site check reads
         r_max = float(self.radius.max())
-        serve = max([r_max] + [i.clearance(r_max, self.skin) for i in self.inserters])
+        serve = max([r_max + (0.5 * self.skin if self.law.beyond_contact else 0.0)]
+                    + [i.clearance(r_max, self.skin) for i in self.inserters])
         for k, w in enumerate(walls):
             if not isinstance(w, Wall):
                 raise ValueError(f"walls[{k}] is a {type(w).__name__}; give jaxrot.Plane, Cylinder, SphereWall, "
@@ -294,14 +305,6 @@ class Scene:
         self.capacity = None if capacity is None else int(capacity)
         self.capacity_multiplier = None if capacity_multiplier is None else float(capacity_multiplier)
         self.max_overlap = float(max_overlap)
-        if law is None:
-            law = laws.SpringDashpotHaffWerner(clamp_normal=bool(clamp_normal), friction=bool(friction))
-        elif clamp_normal or not friction:
-            raise ValueError(
-                f"clamp_normal and friction switch the lecture's default law; with law = {law!r} give the law's "
-                "own switches (e.g. SpringDashpotHaffWerner(friction=False))."
-            )
-        self.law = laws.check_law(law)
         if pair_kernel not in PAIR_KERNEL_CHOICES:
             raise ValueError(f"pair_kernel = {pair_kernel!r}; choose one of {PAIR_KERNEL_CHOICES}.")
         if pair_kernel == "cpu":
@@ -411,6 +414,14 @@ class Scene:
         materials.check_tables(self, params)
         if not is_concrete(params):
             return
+        if self.law.beyond_contact:  # the lists and the meshes serve contacts to half the skin past touching
+            reach = max(self.law.reach(materials.pair_params(params, a, b), float(self.radius.max()))
+                        for a, b in materials.species_pairs(self))
+            if reach > 0.5 * self.skin:
+                raise ValueError(
+                    f"the law's contacts hold on up to {reach:.4g} past touching (its pull-off distance, for the "
+                    f"largest sphere against a wall), more than half the skin ({self.skin:g}): the neighbour lists "
+                    f"could miss them. Give Scene(skin=...) >= {2 * reach:.4g}.")
         t_c = self.shortest_contact_duration(params)
         if self.dt > MAX_DT_FRACTION * t_c:
             raise ValueError(

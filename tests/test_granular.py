@@ -27,7 +27,7 @@ def test_from_lammps_reads_a_pair_granular_coefficient_text():
     assert (law.damping, law.limit_damping, p.kn, p.kt) == ("viscoelastic", True, 1e4, 2e3)
     for text, message in [
         ("hooke 1e4 5", "needs a tangential model"),
-        ("jkr 1e5 0.3 0.3 1 tangential mindlin NULL 1 0.5", "jkr and mdr are not implemented"),
+        ("mdr 1e5 0.3 1 1 1 1 tangential mindlin NULL 1 0.5", "mdr is not implemented"),
         ("hooke 1e4 5 tangential linear_history 2e3 0.5", "takes 3 coefficients"),
         ("hooke 1e4 x tangential linear_nohistory 0.5 0.5", "coefficient 2 of hooke = 'x'"),
         ("hooke 1e4 5 tangential linear_history NULL 0.5 0.5", "coefficient 1 of linear_history = 'NULL'"),

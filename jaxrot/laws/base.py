@@ -140,6 +140,9 @@ class ContactLaw(abc.ABC):
 
     Params = None  # the class of the parameter pytree
     friction = True  # whether the law has a tangential force (and so torques)
+    # a law whose contacts hold on past touching (JKR's neck, to a pull-off distance): its `touching`
+    # says which candidates are in contact, and the scene lists pairs up to 2 max(radius) + skin / 2
+    beyond_contact = False
 
     @abc.abstractmethod
     def block(self, c, params, history, dt):
@@ -155,6 +158,16 @@ class ContactLaw(abc.ABC):
 
     def init_history(self, shape, dtype):
         return ()
+
+    def touching(self, c, params, history):
+        """Which candidates are in contact, shape S: those that overlap (c.mask), for a law without
+        `beyond_contact`; such a law says which others still are (from its history)."""
+        return c.mask
+
+    def reach(self, params, radius_eff):
+        """How far past touching (-overlap [length]) a contact of effective radius radius_eff can hold on,
+        host-side, for `beyond_contact` laws (0 for the others)."""
+        return 0.0
 
     def remap_history(self, history, old_idx, new_idx):
         if not jax.tree_util.tree_leaves(history):

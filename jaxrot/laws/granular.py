@@ -3,18 +3,25 @@
 One contact of overlap delta, normal n = x_hat_ij, effective radius R and mass
 m (a wall: R_i, m_i), relative velocity v_ij and spin omega_ij = omega_i - omega_j:
 
-- contact radius a = sqrt(delta R);
+- contact radius a = sqrt(delta R) (`jkr`: the root of delta = a^2 / R -
+  2 sqrt(pi gamma a / E*), LAMMPS' closed form);
 - normal, elastic part F_ne: `hooke` kn delta; `hertz` kn a delta;
   `hertz/material` and `dmt` (4/3) E* a delta with E* = E / (2 (1 - nu^2))
   (two spheres of one material, or a sphere and a wall of it); `dmt` less the
-  pull-off force 4 pi gamma R (gamma = `cohesion`, a surface energy);
+  pull-off force 4 pi gamma R (gamma = `cohesion`, a surface energy); `jkr`
+  (4/3) E* a^3 / R - 4 sqrt(pi gamma E*) a^(3/2), whose least value is the
+  pull-off force -3 pi gamma R: a JKR contact forms at touching and its neck
+  holds on past it (`ContactLaw.beyond_contact`, a "touch" history) until
+  delta < -d_po, d_po = cbrt(3 pi^2 / 16) (R gamma^2 / E*^2)^(1/3), where that
+  force is reached (the scene lists pairs to half the skin past touching and
+  refuses parameters whose d_po exceeds it);
 - damping F_d = -eta v_n, v_n = n . v_ij, with eta: `velocity` damp;
   `mass_velocity` damp m; `viscoelastic` damp m a; `tsuji`
   alpha(e) sqrt(m F_ne / delta), where damp is the restitution e and alpha the
   sixth-order fit of Marshall (2009, eq. 53) (LAMMPS 22 Jul 2025; later
   versions multiply alpha by sqrt(2));
 - F_n = F_ne + F_d (clamped at 0 with `limit_damping`); the Coulomb limits use
-  F_crit = |F_n| (`dmt`: |F_ne + 2 F_pulloff|);
+  F_crit = |F_n| (`dmt`, `jkr`: |F_ne + 2 F_pulloff|);
 - tangential, with v_t the surface velocity (`Contacts.surface_velocity`) and
   its damping eta_t = xt eta: `linear_nohistory` F_t = -min(mu F_crit,
   eta_t |v_t|) v_t / |v_t|; `linear_history` and `mindlin` a displacement xi
@@ -56,7 +63,9 @@ import numpy as np
 from jaxrot.laws.base import ContactLaw, effective_mass, is_concrete, param, param_names, params_dataclass
 from jaxrot.vector import Vec3, cross, dot, safe_norm, safe_sqrt
 
-NORMAL = {"hooke": 2, "hertz": 2, "hertz/material": 3, "dmt": 4}  # model -> number of coefficients
+NORMAL = {"hooke": 2, "hertz": 2, "hertz/material": 3, "dmt": 4, "jkr": 4}  # model -> number of coefficients
+COHESIVE = ("dmt", "jkr")
+JKR_PREFIX = 1.2277228507842888  # cbrt(3 pi^2 / 16): the pull-off distance's
 DAMPING = ("velocity", "mass_velocity", "viscoelastic", "tsuji")
 TANGENTIAL = {"linear_nohistory": 2, "linear_history": 3, "mindlin": 3, "mindlin_rescale": 3}
 # model -> the GranularParams it reads, in LAMMPS' coefficient order (constant and epsd2 are not LAMMPS')
@@ -70,9 +79,9 @@ class GranularParams:
     """Coefficients of LAMMPS' pair granular; the law's options say which it uses (the rest stay 0)."""
 
     kn: Any = param(0.0, doc="normal stiffness: hooke [force / length], hertz [force / area]")
-    E: Any = param(0.0, doc="Young's modulus [pressure] (hertz/material, dmt)")
-    nu: Any = param(0.0, doc="Poisson's ratio [dimensionless] (hertz/material, dmt)")
-    cohesion: Any = param(0.0, doc="surface energy [energy / area] (dmt)")
+    E: Any = param(0.0, doc="Young's modulus [pressure] (hertz/material, dmt, jkr)")
+    nu: Any = param(0.0, doc="Poisson's ratio [dimensionless] (hertz/material, dmt, jkr)")
+    cohesion: Any = param(0.0, doc="surface energy [energy / area] (dmt, jkr)")
     damp: Any = param(0.0, doc="normal damping eta_n0 (units by the damping model); tsuji: the restitution")
     kt: Any = param(0.0, doc="tangential stiffness: linear_history [force / length], mindlin [force / area]")
     xt: Any = param(0.0, doc="tangential damping as a multiple of the normal damping [dimensionless]")
@@ -143,7 +152,7 @@ class Granular(ContactLaw):
     """LAMMPS pair granular with the sub-models named by the options (module docstring).
 
     Attributes:
-      normal: "hooke", "hertz", "hertz/material" or "dmt".
+      normal: "hooke", "hertz", "hertz/material", "dmt" or "jkr".
       damping: "velocity", "mass_velocity", "viscoelastic" (LAMMPS' default) or "tsuji".
       tangential: "linear_nohistory", "linear_history", "mindlin" or "mindlin_rescale".
       kt_from_material: mindlin's kt = 8 G* from E and nu (LAMMPS' NULL kt).
@@ -177,11 +186,13 @@ class Granular(ContactLaw):
                 raise ValueError(f"{name} = {getattr(self, name)!r}; choose one of {tuple(choices)}.")
         if self.kt_from_material and not (self.tangential.startswith("mindlin") and self.material):
             raise ValueError("kt_from_material needs a mindlin tangential model and a material normal model "
-                             "(hertz/material or dmt), whose E and nu give kt.")
-        if self.damping == "tsuji" and self.normal == "dmt":
-            raise ValueError("tsuji damping cannot be used with the cohesive dmt normal model (as in LAMMPS).")
-        if self.limit_damping and self.normal == "dmt":
-            raise ValueError("limit_damping cannot be used with the cohesive dmt normal model (as in LAMMPS).")
+                             "(hertz/material, dmt or jkr), whose E and nu give kt.")
+        if self.damping == "tsuji" and self.normal in COHESIVE:
+            raise ValueError(f"tsuji damping cannot be used with the cohesive {self.normal} normal model (as in "
+                             "LAMMPS).")
+        if self.limit_damping and self.normal in COHESIVE:
+            raise ValueError(f"limit_damping cannot be used with the cohesive {self.normal} normal model (as in "
+                             "LAMMPS).")
         smoothing = self.smoothing
         if isinstance(smoothing, bool) or not (isinstance(smoothing, (int, float)) and 0 <= smoothing < 1):
             raise ValueError(f"smoothing = {self.smoothing!r} must be a number in [0, 1) (0: the exact law).")
@@ -193,7 +204,11 @@ class Granular(ContactLaw):
 
     @property
     def material(self):
-        return self.normal in ("hertz/material", "dmt")
+        return self.normal in ("hertz/material", "dmt", "jkr")
+
+    @property
+    def beyond_contact(self):  # a JKR neck holds on past touching, to the pull-off distance
+        return self.normal == "jkr"
 
     # -- which parameters the options use ---------------------------------
 
@@ -201,7 +216,7 @@ class Granular(ContactLaw):
         """The names of the parameters these options read."""
         used = {"damp", "mu", "xt"}
         used |= {"E", "nu"} if self.material else {"kn"}
-        if self.normal == "dmt":
+        if self.normal in COHESIVE:
             used.add("cohesion")
         if self.tangential != "linear_nohistory" and not self.kt_from_material:
             used.add("kt")
@@ -239,7 +254,7 @@ class Granular(ContactLaw):
     # -- the physics -------------------------------------------------------
 
     def stiffness(self, p):
-        """kn (hooke, hertz), or (4/3) E* of one material (hertz/material, dmt)."""
+        """kn (hooke, hertz), or (4/3) E* of one material (hertz/material, dmt, jkr)."""
         if self.material:
             return 4.0 / 3.0 * p.E / (2.0 * (1.0 - p.nu**2))
         return p.kn
@@ -260,7 +275,7 @@ class Granular(ContactLaw):
 
     def init_history(self, shape, dtype):
         z = jnp.zeros(shape, dtype)
-        history = {}
+        history = {"touch": z} if self.beyond_contact else {}  # 1 while a JKR contact holds
         if self.tangential != "linear_nohistory":
             history["shear"] = Vec3(z, z, z)
         if self.tangential == "mindlin_rescale":
@@ -271,15 +286,59 @@ class Granular(ContactLaw):
             history["twist"] = z
         return history
 
+    # -- JKR (Johnson, Kendall & Roberts 1971), in LAMMPS' form: E* = E / (2 (1 - nu^2)), gamma = cohesion;
+    # the contact radius a solves delta = a^2 / R - 2 sqrt(pi gamma a / E*), F_ne = (4/3) E* a^3 / R
+    # - 4 sqrt(pi gamma E*) a^(3/2); a contact forms at touching and holds until delta < -pull-off distance
+
+    def pulloff_distance(self, p, r_eff):
+        """JKR's pull-off distance [length]: cbrt(3 pi^2 / 16) (R gamma^2 / E*^2)^(1/3)."""
+        e_star = 0.75 * self.stiffness(p)
+        return JKR_PREFIX * jnp.cbrt(r_eff * p.cohesion**2 / e_star**2)
+
+    def touching(self, c, p, history):
+        if not self.beyond_contact:
+            return c.mask
+        held = (history["touch"] > 0) & (c.overlap > -self.pulloff_distance(p, c.radius_eff))
+        return c.mask | held
+
+    def reach(self, params, radius_eff):
+        if not self.beyond_contact:
+            return 0.0
+        # numpy: concrete values, also where a user's trace closed over them
+        e, nu, gamma = (np.asarray(getattr(params, k), float) for k in ("E", "nu", "cohesion"))
+        e_star = e / (2.0 * (1.0 - nu**2))
+        return float(np.max(JKR_PREFIX * np.cbrt(radius_eff * gamma**2 / e_star**2)))
+
+    def _jkr_radius(self, p, r_eff, delta, mask):
+        """LAMMPS' closed-form root a of the JKR relation (gran_normal_jkr_contact_radius); the
+        candidates not in contact get the radius at touching (finite values, finite gradients)."""
+        e_star = 0.75 * self.stiffness(p)
+        gamma = p.cohesion
+        d_r = jnp.where(mask, delta, 0.0) * r_eff
+        r2, d_r2 = r_eff * r_eff, d_r * d_r
+        t0 = gamma * gamma * r2 * r2 * e_star
+        t1 = 27.0 * math.pi**2 * t0
+        t2 = 8.0 * d_r * d_r2 * e_star**3
+        t4 = jnp.cbrt(t1 + t2 + 3.0 * math.sqrt(3.0) * math.pi * safe_sqrt(jnp.maximum(t0 * (t1 + 2.0 * t2), 0.0)))
+        t5 = 4.0 * d_r2 * e_star / t4 + t4 / e_star
+        t6 = safe_sqrt(jnp.maximum(2.0 * d_r + t5, 0.0))
+        rest = 4.0 * d_r - t5 + 6.0 * math.sqrt(6.0) * gamma * math.pi * r2 / (e_star * t6)
+        return (t6 + safe_sqrt(jnp.maximum(rest, 0.0))) / math.sqrt(6.0)
+
     def _normal(self, c, p):
-        """(contact radius a, elastic F_ne, damping prefactor eta, F_n, F_crit, pull-off force), S each."""
+        """(contact radius a, elastic F_ne, damping prefactor eta, F_n, F_crit), S each."""
         if c.mass_eff is None:
             raise ValueError("Granular needs the contacts' effective masses (pair_contacts(..., mass=...)).")
         delta, r_eff, m = c.overlap, c.radius_eff, c.mass_eff
-        a = safe_sqrt(jnp.maximum(delta, 0.0) * r_eff)
         k = self.stiffness(p)
-        f_e = k * delta if self.normal == "hooke" else k * a * delta
         pulloff = 0.0
+        if self.normal == "jkr":
+            a = self._jkr_radius(p, r_eff, delta, c.mask)
+            f_e = k * a**3 / r_eff - 4.0 * jnp.sqrt(math.pi * p.cohesion * 0.75 * k) * a**1.5
+            pulloff = 3.0 * math.pi * p.cohesion * r_eff
+        else:
+            a = safe_sqrt(jnp.maximum(delta, 0.0) * r_eff)
+            f_e = k * delta if self.normal == "hooke" else k * a * delta
         if self.normal == "dmt":
             pulloff = 4.0 * math.pi * p.cohesion * r_eff
             f_e = f_e - pulloff
@@ -297,7 +356,7 @@ class Granular(ContactLaw):
         f_n = f_e - eta * c.normal_velocity()
         if self.limit_damping:
             f_n = jnp.maximum(f_n, 0.0)
-        crit = jnp.abs(f_e + 2.0 * pulloff) if self.normal == "dmt" else jnp.abs(f_n)
+        crit = jnp.abs(f_e + 2.0 * pulloff) if self.normal in COHESIVE else jnp.abs(f_n)
         return a, f_e, eta, f_n, crit
 
     def block(self, c, p, history, dt):
@@ -308,6 +367,8 @@ class Granular(ContactLaw):
         eta_t = p.xt * eta
         cap = p.mu * crit
         new = dict(history)
+        if self.beyond_contact:  # in contact now (the mask is the law's, `touching`), at setup too (LAMMPS')
+            new["touch"] = jnp.where(c.mask, jnp.ones_like(c.overlap), 0.0)
 
         # tangential
         if self.tangential == "linear_nohistory":
@@ -376,16 +437,29 @@ class Granular(ContactLaw):
 
     def elastic_energy(self, c, p, history=()):
         """The springs' energy: normal (1/2 kn delta^2, or (2/5) k sqrt(R) delta^(5/2), dmt less the
-        pull-off's F delta), tangential 1/2 k |xi|^2, rolling 1/2 k_roll |xi_r|^2, twisting 1/2 k angle^2."""
+        pull-off's F delta; jkr the integral of F_ne d delta from touching, delta = 0: U(a) - U(a_0) with
+        U(a) = (8/15) E* a^5 / R^2 - (8/3) sqrt(pi gamma E*) a^(7/2) / R + 2 pi gamma a^2, a_0^3 =
+        4 pi gamma R^2 / E*, positive past touching, and lost when the neck breaks), tangential
+        1/2 k |xi|^2, rolling 1/2 k_roll |xi_r|^2, twisting 1/2 k angle^2."""
         delta = jnp.maximum(c.overlap, 0.0)
         k = self.stiffness(p)
-        if self.normal == "hooke":
+        if self.normal == "jkr":
+            r, gamma, e_star = c.radius_eff, p.cohesion, 0.75 * k
+            a = self._jkr_radius(p, r, c.overlap, c.mask)
+
+            def u(a):
+                return (8.0 / 15.0 * e_star * a**5 / r**2 - 8.0 / 3.0 * jnp.sqrt(math.pi * gamma * e_star) * a**3.5 / r
+                        + 2.0 * math.pi * gamma * a**2)
+
+            energy = u(a) - u(jnp.cbrt(4.0 * math.pi * gamma * r**2 / e_star))
+        elif self.normal == "hooke":
             energy = 0.5 * k * delta**2
         else:
             energy = 0.4 * k * safe_sqrt(c.radius_eff) * delta**2.5
         if self.normal == "dmt":
             energy = energy - 4.0 * math.pi * p.cohesion * c.radius_eff * delta
-        a = safe_sqrt(delta * c.radius_eff)
+        if self.normal != "jkr":
+            a = safe_sqrt(delta * c.radius_eff)
         if "shear" in history:
             k_t = self.tangential_stiffness(p) * (1.0 if self.tangential == "linear_history" else a)
             energy = energy + 0.5 * k_t * dot(history["shear"], history["shear"])
@@ -419,7 +493,7 @@ def from_lammps(text):
     twisting marshall", with LAMMPS' defaults (damping viscoelastic, no rolling or twisting)."""
     words = text.split()
     if not words or words[0] not in NORMAL:
-        hint = " (jkr and mdr are not implemented)" if words and words[0] in ("jkr", "mdr") else ""
+        hint = " (mdr is not implemented)" if words and words[0] == "mdr" else ""
         raise ValueError(f"{text!r}: a pair granular coefficient text starts with a normal model, one of "
                          f"{sorted(NORMAL)}{hint}.")
 
@@ -444,7 +518,7 @@ def from_lammps(text):
         values.update(kn=coeffs[0], damp=coeffs[1])
     else:
         values.update(E=coeffs[0], damp=coeffs[1], nu=coeffs[2])
-        if words[0] == "dmt":
+        if words[0] in COHESIVE:
             values["cohesion"] = coeffs[3]
     while i < len(words):
         key = words[i]
