@@ -325,6 +325,31 @@ def test_oblique_impacts_in_gross_sliding_follow_coulomb_s_impulse():
         assert spin == pytest.approx(5 * mu * sliding, abs=1e-6), (tan_theta, spin)
 
 
+def test_oblique_impacts_that_stick_reverse_the_contact_point_s_velocity():
+    """The no-slip end of Thornton et al.'s oblique impacts (mu large), in closed form: an elastic Hertz
+    sphere (m delta'' = -(4/3) E* a delta) with a Mindlin spring (m_t x'' = -kt a x, m_t = 2/7 m for the
+    contact point of a solid sphere) whose kt = (2/7) (4/3) E* makes the two equations one, so x_t =
+    (v_t / v_n) delta throughout: the sphere leaves with the contact point's tangential velocity reversed,
+    v_t' = 3/7 v_t and R omega' = 10/7 v_t (angular momentum about the contact point kept). Started at
+    touching (a contact that opens mid-step adds its first step's fraction to the spring: an O(dt) error),
+    the error is the scheme's and shrinks as dt^2."""
+    e_star = 1e6 / (2 * (1 - 0.3**2))
+    law, params = laws.from_lammps(f"hertz/material 1e6 0 0.3 tangential mindlin {8 / 21 * e_star} 0 1000")
+    overlap = (15 * M / (16 * e_star * math.sqrt(R))) ** 0.4  # a sphere on a wall at v_n = 1
+    t_c = 2 * math.sqrt(math.pi) * math.gamma(1.4) / math.gamma(0.9) * overlap
+    errors = {}
+    for fraction in (100, 200):
+        scene = jaxrot.Scene([R], [M], walls=[jaxrot.Plane((0, 0, 0), (0, 0, 1))], dt=t_c / fraction, law=law,
+                             orientation=None, damping_velocity="half_step")
+        state = scene.init(np.array([[0.0, 0.0, R]]), np.array([[0.5, 0.0, -1.0]]), params=params)
+        end = jaxrot.run(scene, state, params, n_steps=int(1.2 * fraction))
+        assert float(end.x[0, 2]) > R  # it has left the wall
+        v_t, v_n, spin = float(end.v[0, 0]), float(end.v[0, 2]), float(end.omega[0, 1]) * R
+        errors[fraction] = max(abs(v_n - 1.0), abs(v_t - 3 / 7 * 0.5), abs(spin - 10 / 7 * 0.5))
+    # measured 3.0e-7 at t_c/100, 2.6e-8 at t_c/200 (the normal rebound; the tangential 1.1e-7, 9.4e-9)
+    assert errors[200] < 6e-8 and errors[100] / errors[200] > 4, errors
+
+
 @pytest.mark.slow  # CI's budget (four compiles, ~20 s)
 def test_a_smooth_cap_gives_a_sticking_contact_a_gradient_in_mu():
     """The three-sphere stack sticks at mu = 0.5: with LAMMPS' exact cap its motion does not depend on mu
