@@ -58,6 +58,8 @@ STYLES = [
     "twisting marshall",
     "hertz 2e6 50 tangential mindlin 5e5 0.5 0.4 damping mass_velocity rolling sds 1000 5 0.2 twisting sds 100 1 0.1",
     "dmt 1e6 50 0.3 0.5 tangential mindlin NULL 0.5 0.5 damping mass_velocity",
+    # JKR cohesion strong enough that necks form, stretch past touching (pull-off distance ~3e-4) and break
+    "jkr 1e6 50 0.3 5.0 tangential mindlin NULL 0.5 0.5 damping mass_velocity rolling sds 500 5 0.2",
 ]
 
 
@@ -68,7 +70,7 @@ NUDGE = 1e-15
 # Not the classic styles: LAMMPS 22Jul2025's classic fix wall/gran hooke/history differs from its own granular wall
 # with the same coefficients from the first step (the wall's tangential force lacks most of the spring's kt v_s dt),
 # while jaxrot agrees with the granular wall to roundoff
-BED_STYLES = [STYLES[i] for i in (5, 7, 8, 9, 10)]
+BED_STYLES = [STYLES[i] for i in (5, 7, 8, 9, 10, 11)]
 
 
 def peer_law(style):
@@ -261,7 +263,11 @@ def main():
     ap.add_argument("--quick", action="store_true", help="32 spheres, 1000 steps, nothing written")
     ap.add_argument("--only", type=int, nargs="*", help="the indices of STYLES to run (default all)")
     ap.add_argument("--out", default=RESULTS)
+    ap.add_argument("--render", action="store_true", help="rewrite the .md from the committed .json, run nothing")
     args = ap.parse_args()
+    if args.render:
+        with open(os.path.join(args.out, "lammps_laws.json")) as f:
+            return render(json.load(f), args.out)
     styles = STYLES if args.only is None else [STYLES[i] for i in args.only]
     n, steps = (32, (1000,)) if args.quick else (128, (1000, 2000, 4000))
     rows = []
@@ -274,8 +280,16 @@ def main():
         beds += settle(style, (2000, 3000, 4000), n, seed=0)
     held = held_pair((1000, 2000, 4000))
     mixed = species_gas((1000, 2000, 4000), n, seed=0)
+    data = {"gas": rows, "bed": beds, "held_pair": held, "species": mixed}
     with open(os.path.join(args.out, "lammps_laws.json"), "w") as f:
-        json.dump({"gas": rows, "bed": beds, "held_pair": held, "species": mixed}, f, indent=1)
+        json.dump(data, f, indent=1)
+    render(data, args.out)
+
+
+def render(data, out):
+    """Write lammps_laws.md from the rows of lammps_laws.json."""
+    rows, beds, held, mixed = data["gas"], data["bed"], data["held_pair"], data["species"]
+    n = rows[0]["n"]
     columns = ("| LAMMPS law (a pair_style line, or a pair_style granular pair_coeff) | steps | contacts/sphere | x "
                "| LAMMPS vs nudged LAMMPS, x | v | omega | kinetic | {} |")
 
@@ -304,6 +318,19 @@ def main():
         "",
     ] + table(rows, "rotational", lambda r: f"{r['rotational']:.1e}") + [
         "",
+        "Two of the gas's three laws with `rolling sds` agree to roundoff until a step at which a few spins "
+        "jump apart. At that step both codes rebuild their lists, and negating the rolling displacement and "
+        "twist angle of one "
+        "contact in jaxrot's state one step before brings jaxrot's step back to LAMMPS' (the JKR gas from "
+        "2e-4 to 7.5e-13): LAMMPS 22 Jul 2025's fix neigh/history hands a contact's history to its other atom "
+        "negated when the owning atom changes, right for the tangential displacement and wrong for the rolling "
+        "and twisting ones, which are the same seen from either sphere (LAMMPS' later sources hand them over "
+        "unnegated; jaxrot keeps them as they are): `benchmarks/peer/rolling_transfer.py`, "
+        "`results/lammps_rolling_transfer.md`. The `hertz ... twisting sds` gas parts smoothly instead, with "
+        "the scene's chaos (its nudged column). The bed's and the two species' rolling rows may part the same "
+        "way; they are not traced step by step. In the JKR gas necks form, stretch past touching and break "
+        "within the first 1000 steps.",
+        "",
         f"## A bed of {n} spheres settling onto a floor (`fix wall/gran`)",
         "",
         "The same spheres on a loose lattice just above a floor at z = 0 (the pair's law, LAMMPS' `fix wall/gran "
@@ -331,7 +358,7 @@ def main():
         "| steps | x | omega |",
         "|---:|---:|---:|",
     ] + [f"| {r['steps']} | {r['x']:.1e} | {r['omega']:.1e} |" for r in held]
-    with open(os.path.join(args.out, "lammps_laws.md"), "w") as f:
+    with open(os.path.join(out, "lammps_laws.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
 
 
