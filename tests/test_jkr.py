@@ -120,7 +120,8 @@ def test_an_undamped_collision_keeps_its_energy_while_touching_and_loses_the_nec
         total = kinetic[inside] + elastic[inside]
         variation[fraction] = np.ptp(total) / k0
         entering = abs(overlap[first] - overlap[first - 1])
-        assert abs(total[0] - k0) <= 8 / 3 * math.pi * GAMMA * r * entering  # measured 0.3 (t_c/100), 0.1 (t_c/200) of it
+        # measured 0.3 (t_c/100) and 0.1 (t_c/200) of the bound
+        assert abs(total[0] - k0) <= 8 / 3 * math.pi * GAMMA * r * entering
         leaving = abs(overlap[last + 1] - overlap[last])
         assert abs(total[-1] - kinetic[-1] - neck) <= 3 * math.pi * GAMMA * r * leaving  # measured 0.21, 0.24
     # second order: halving dt divides the variation by 4 (measured 2.3e-4 at t_c/100, 5.7e-5 at t_c/200)
@@ -174,8 +175,8 @@ def test_gradients_through_a_held_neck_equal_finite_differences():
     g = jax.jit(jax.grad(gap))(PARAMS)  # measured: AD = fd(h = 1e-6) to 1e-7 (cohesion), 4e-7 (E), 2e-6 (damp)
     for name in ("cohesion", "E", "damp"):
         base = float(getattr(PARAMS, name))
-        fd = [(float(gap(dataclasses.replace(PARAMS, **{name: base * (1 + h)})))
-               - float(gap(dataclasses.replace(PARAMS, **{name: base * (1 - h)})))) / (2 * h * base) for h in (1e-5, 1e-6)]
+        at = lambda value: float(gap(dataclasses.replace(PARAMS, **{name: value})))  # noqa: E731
+        fd = [(at(base * (1 + h)) - at(base * (1 - h))) / (2 * h * base) for h in (1e-5, 1e-6)]
         assert abs(fd[0] - fd[1]) < 1e-4 * abs(fd[1]), (name, fd)
         assert np.isfinite(float(getattr(g, name)))
         np.testing.assert_allclose(float(getattr(g, name)), fd[1], rtol=1e-4, err_msg=name)
