@@ -49,21 +49,24 @@ def overlap_flags(scene, block):
     return errors.flag(deep, errors.LARGE_OVERLAP) | errors.flag(fast, errors.UNRESOLVED_CONTACT)
 
 
-def law_contacts(law, block, params, history):
+def law_contacts(law, block, params, history, eligible=None):
     """The block with the law's contacts as its mask (`ContactLaw.touching`: a cohesive neck holds on past
-    touching); the block itself for a law without `beyond_contact`. params: gathered per contact."""
+    touching), within `eligible` (S bool: the candidates that may be in contact at all, e.g. a pool's
+    active spheres; None: all); the block itself for a law without `beyond_contact`. params: gathered per
+    contact."""
     if not law.beyond_contact:
         return block
-    return dataclasses.replace(block, mask=law.touching(block, params, history))
+    mask = law.touching(block, params, history)
+    return dataclasses.replace(block, mask=mask if eligible is None else mask & eligible)
 
 
-def law_block(law, block, params, history, dt):
+def law_block(law, block, params, history, dt, eligible=None):
     """(block, force, f_t, history, torque) of `law.block`, with species tables gathered to the block's
-    contacts (`jaxrot.materials`); the block returned has the law's mask (`law_contacts`); torque (the
-    law's own torque on i beyond -arm x_hat x F_t: rolling, twisting) is None for a law whose block
-    returns three values."""
+    contacts (`jaxrot.materials`); the block returned has the law's mask (`law_contacts`, within
+    `eligible`); torque (the law's own torque on i beyond -arm x_hat x F_t: rolling, twisting) is None
+    for a law whose block returns three values."""
     p = materials.per_contact(params, block)
-    block = law_contacts(law, block, p, history)
+    block = law_contacts(law, block, p, history, eligible)
     out = law.block(block, p, history, dt)
     return (block, *out) if len(out) == 4 else (block, *out, None)
 
@@ -182,7 +185,9 @@ def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None, dt=N
     pair_history, wall_history = history
     walls = contacts.scene_wall_contacts(scene, x, v, omega, x_lo, t, wall_args, active)
     wall_history = primitives.carry_history(scene.walls, wall_history, walls.mask)
-    walls, wall_force, wall_f_t, wall_history, wall_extra = law_block(scene.law, walls, params, wall_history, dt)
+    eligible = None if active is None else jnp.broadcast_to(active[:, None], walls.mask.shape)
+    walls, wall_force, wall_f_t, wall_history, wall_extra = law_block(scene.law, walls, params, wall_history, dt,
+                                                                      eligible)
     wall_history = scene.law.forget(wall_history, walls.mask)
     wall = _block_sums(scene, walls, wall_force, wall_f_t, wall_extra)
     d = contacts.displacements(x, x_lo, neighbors.reference_position, scene.box)

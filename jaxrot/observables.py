@@ -35,18 +35,19 @@ def energy(scene, state: State, params=None):
         else -jnp.sum(mass * (state.x @ jnp.asarray(scene.gravity, dtype))),
     }
     if params is not None:
-        pairs = _pairs(scene, state)
+        pairs, both = _pairs(scene, state)
         walls = contacts.scene_wall_contacts(scene, state.x, state.v, state.omega, state.x_lo,
                                              state.step.astype(dtype) * scene.dt, state.walls, active)
         p = params.astype(dtype)
         pair_history, wall_history = state.history
-        def stored(c, h):
+
+        def stored(c, h, eligible):
             per = materials.per_contact(p, c)
-            c = forces.law_contacts(scene.law, c, per, h)
+            c = forces.law_contacts(scene.law, c, per, h, eligible)
             return jnp.sum(jnp.where(c.mask, scene.law.elastic_energy(c, per, h), 0.0))
 
         # every pair sits in both of its spheres' rows
-        out["elastic"] = 0.5 * stored(pairs, pair_history) + stored(walls, wall_history)
+        out["elastic"] = 0.5 * stored(pairs, pair_history, both) + stored(walls, wall_history, _eligible(walls, active))
     out["total"] = sum(out.values())
     return out
 
@@ -82,7 +83,7 @@ def wall_forces(scene, state: State, params):
     walls = contacts.scene_wall_contacts(scene, state.x, state.v, state.omega, state.x_lo,
                                          state.step.astype(dtype) * scene.dt, state.walls, active)
     history = primitives.carry_history(scene.walls, state.history[1], walls.mask)
-    walls, force, *_ = forces.law_block(scene.law, walls, params.astype(dtype), history, 0.0)
+    walls, force, *_ = forces.law_block(scene.law, walls, params.astype(dtype), history, 0.0, _eligible(walls, active))
     on_spheres = jnp.stack([jnp.sum(jnp.where(walls.mask, c, 0.0), axis=0) for c in force], axis=-1)  # (W, 3)
     first = np.cumsum([0] + [w.columns for w in scene.walls])
     return -jnp.stack([jnp.sum(on_spheres[a:b], axis=0) for a, b in zip(first[:-1], first[1:])])
@@ -92,11 +93,17 @@ def contacts_per_sphere(scene, state: State):
     """Average number of overlapping sphere-sphere pairs per (active) sphere (each pair counted for both)."""
     active = pool.active_of(state)
     count = scene.n if active is None else jnp.maximum(jnp.sum(active), 1)
-    return jnp.sum(_pairs(scene, state).mask) / count
+    return jnp.sum(_pairs(scene, state)[0].mask) / count
+
+
+def _eligible(walls, active):
+    """(N, W) bool: the wall candidates that may touch (a pool's active spheres), None without a pool."""
+    return None if active is None else jnp.broadcast_to(active[:, None], walls.mask.shape)
 
 
 def _pairs(scene, state):
-    """The sphere-sphere candidates of `state`'s neighbour list."""
+    """(the sphere-sphere candidates of `state`'s neighbour list, the candidates between active spheres
+    (N, K) bool, or None without a pool)."""
     nb = state.neighbors
     d = contacts.displacements(state.x, state.x_lo, nb.reference_position, scene.box)
     radius = jnp.asarray(scene.radius, state.x.dtype)
@@ -105,7 +112,7 @@ def _pairs(scene, state):
     pairs = contacts.pair_contacts(d, state.v, state.omega, radius, nb.idx, nb.offset, scene.contact_arm, mass, species)
     active = pool.active_of(state)
     if active is None:
-        return pairs
+        return pairs, None
     # the list may still hold a sphere the last step took out (the next step's list drops it)
     both = active[:, None] & active[jnp.minimum(nb.idx, scene.n - 1)]
-    return dataclasses.replace(pairs, mask=pairs.mask & both)
+    return dataclasses.replace(pairs, mask=pairs.mask & both), both

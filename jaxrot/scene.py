@@ -258,12 +258,16 @@ class Scene:
         walls = list(walls)
         # a mesh serves distances up to the largest radius, or to what an inserter's site check reads
         r_max = float(self.radius.max())
-        serve = max([r_max + (0.5 * self.skin if self.law.beyond_contact else 0.0)]
-                    + [i.clearance(r_max, self.skin) for i in self.inserters])
+        serve = max([r_max] + [i.clearance(r_max, self.skin) for i in self.inserters])
         for k, w in enumerate(walls):
             if not isinstance(w, Wall):
                 raise ValueError(f"walls[{k}] is a {type(w).__name__}; give jaxrot.Plane, Cylinder, SphereWall, "
                                  "Revolution or TriangleMesh objects (jaxrot.walls).")
+            if self.law.beyond_contact and (w.adjacent_columns or w.moving_columns):
+                raise ValueError(
+                    f"walls[{k}] is a {type(w).__name__}, whose contacts move between columns (a Revolution's "
+                    f"bands, a mesh's facets); a contact of {self.law!r} holds on past touching (a JKR neck) and "
+                    "is not carried across them. Use Plane, Cylinder or SphereWall walls with this law.")
             try:  # sized for these spheres (a mesh's candidate grid)
                 walls[k] = w.for_spheres(serve)
             except ValueError as e:
@@ -414,14 +418,18 @@ class Scene:
         materials.check_tables(self, params)
         if not is_concrete(params):
             return
-        if self.law.beyond_contact:  # the lists and the meshes serve contacts to half the skin past touching
-            reach = max(self.law.reach(materials.pair_params(params, a, b), float(self.radius.max()))
+        if self.law.beyond_contact:  # the lists serve contacts to half the skin past touching
+            # the largest effective radius: the largest sphere on a flat wall, or inside the most concave one
+            r = float(self.radius.max())
+            r_eff = max([r] + [r / (1.0 + r / w.curvature_radius) for w in self.walls
+                               if w.curvature_radius is not None and -w.curvature_radius > r])
+            reach = max(self.law.reach(materials.pair_params(params, a, b), r_eff)
                         for a, b in materials.species_pairs(self))
             if reach > 0.5 * self.skin:
                 raise ValueError(
-                    f"the law's contacts hold on up to {reach:.4g} past touching (its pull-off distance, for the "
-                    f"largest sphere against a wall), more than half the skin ({self.skin:g}): the neighbour lists "
-                    f"could miss them. Give Scene(skin=...) >= {2 * reach:.4g}.")
+                    f"the law's contacts hold on up to {reach:.4g} past touching (its pull-off distance at the "
+                    f"largest effective radius, {r_eff:.4g}), more than half the skin ({self.skin:g}): the "
+                    f"neighbour lists could miss them. Give Scene(skin=...) >= {2 * reach:.4g}.")
         t_c = self.shortest_contact_duration(params)
         if self.dt > MAX_DT_FRACTION * t_c:
             raise ValueError(

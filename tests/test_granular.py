@@ -332,7 +332,7 @@ def test_oblique_impacts_that_stick_reverse_the_contact_point_s_velocity():
     (v_t / v_n) delta throughout: the sphere leaves with the contact point's tangential velocity reversed,
     v_t' = 3/7 v_t and R omega' = 10/7 v_t (angular momentum about the contact point kept). Started at
     touching (a contact that opens mid-step adds its first step's fraction to the spring: an O(dt) error),
-    the error is the scheme's and shrinks as dt^2."""
+    the error is the scheme's and shrinks at least as dt^2."""
     e_star = 1e6 / (2 * (1 - 0.3**2))
     law, params = laws.from_lammps(f"hertz/material 1e6 0 0.3 tangential mindlin {8 / 21 * e_star} 0 1000")
     overlap = (15 * M / (16 * e_star * math.sqrt(R))) ** 0.4  # a sphere on a wall at v_n = 1

@@ -53,8 +53,8 @@ def separations(scene, state, params, n):
 
 def test_a_pair_touches_settles_at_zero_load_and_its_neck_breaks_at_the_pull_off_distance():
     """Two spheres coming together slowly feel nothing until they touch, then snap into a neck that settles
-    (damped) at the zero-load overlap delta(a_0) (closed form to 1e-12); pulled apart at a constant speed
-    the neck holds past touching and breaks within one step's travel of delta = -d_po."""
+    (damped) at the zero-load overlap delta(a_0) (closed form to 1e-12); set moving apart at 0.2 each,
+    undamped, the neck holds past touching and breaks within one step's travel of delta = -d_po."""
     scene = pair()
     r_eff = R / 2
     start = scene.init(np.array([[0, 0, 0], [2 * R + 1e-4, 0, 0]]), np.array([[0.01, 0, 0], [-0.01, 0, 0]]),
@@ -124,6 +124,9 @@ def test_an_undamped_collision_keeps_its_energy_while_touching_and_loses_the_nec
         assert abs(total[0] - k0) <= 8 / 3 * math.pi * GAMMA * r * entering
         leaving = abs(overlap[last + 1] - overlap[last])
         assert abs(total[-1] - kinetic[-1] - neck) <= 3 * math.pi * GAMMA * r * leaving  # measured 0.21, 0.24
+        # and from the velocities alone: what the spheres leave with is what they came with less the neck's
+        # closed form, within the two jumps' bounds
+        assert abs(k0 - kinetic[-1] - neck) <= math.pi * GAMMA * r * (8 / 3 * entering + 3 * leaving)
     # second order: halving dt divides the variation by 4 (measured 2.3e-4 at t_c/100, 5.7e-5 at t_c/200)
     assert variation[200] < 1e-4 and variation[100] / variation[200] > 3.5, variation
 
@@ -161,11 +164,16 @@ def test_a_sphere_hangs_from_a_ceiling_below_the_pull_off_force_and_falls_above(
 
 
 def test_gradients_through_a_held_neck_equal_finite_differences():
-    """d (final separation) / d cohesion, E and damp through 2000 steps of a damped neck that keeps its contact:
-    reverse mode against converged central differences (h = 1e-5 and 1e-6 relative agree), finite everywhere."""
+    """d (final separation) / d cohesion, E and damp through 2000 steps of a damped neck that starts stretched
+    past touching (overlap -d_po / 2, held) and pulls itself in, keeping its contact: reverse mode against
+    converged central differences (h = 1e-5 and 1e-6 relative agree), finite everywhere."""
     scene = pair()
-    start = scene.init(np.array([[0, 0, 0], [2 * R - 1e-3, 0, 0]]), np.array([[0.02, 0, 0], [-0.02, 0, 0]]),
-                       params=PARAMS)
+    stretched = -0.5 * pulloff_distance(R / 2)
+    start = scene.init(np.array([[0, 0, 0], [2 * R - stretched, 0, 0]]), params=PARAMS)
+    held = {**start.history[0], "touch": jnp.where(start.neighbors.idx < 2, 1.0, 0.0)}
+    start = jaxrot.initial.with_forces(scene, start.replace(history=(held, start.history[1])), PARAMS)
+    _, overlap, touch = separations(scene, start, PARAMS, 2000)
+    assert overlap[0] < 0 and overlap.max() > 0 and touch.min() == 1  # past touching, then pressed; never open
 
     @jax.jit
     def gap(p):
@@ -197,3 +205,73 @@ def test_refusals():
     scene = jaxrot.Scene([R, R], [M, M], dt=1e-4, law=LAW, orientation=None, skin=0.01)
     with pytest.raises(ValueError, match=r"more than half the skin \(0.01\).*Give Scene\(skin=\.\.\.\) >= "):
         scene.init(np.array([[0, 0, 0], [1.5, 0, 0]]), params=sticky)
+    # inside a concave wall the effective radius, and so the reach, is larger than the sphere's
+    # in a cylinder of radius 1 (curvature radius -2), R_eff = R / (1 - R / 2) = 0.667; the skin covers R's reach
+    tube = jaxrot.Cylinder((0, 0, 0), (0, 0, 1), 1.0, inside=True)
+    scene = jaxrot.Scene([R], [M], dt=1e-4, law=LAW, orientation=None, skin=2.1 * LAW.reach(PARAMS, R),
+                         walls=[tube])
+    with pytest.raises(ValueError, match="largest effective radius, 0.6667"):
+        scene.init(np.array([[0, 0, 0]]), params=PARAMS)
+    # walls whose contacts move between columns do not carry a neck: refused
+    for wall in (jaxrot.walls.Revolution((0, 0, 0), (0, 0, 1), [(-1.0, 2.0), (0.0, 2.5), (1.0, 2.0)]),):
+        with pytest.raises(ValueError, match="is not carried across them. Use Plane, Cylinder or SphereWall"):
+            jaxrot.Scene([R], [M], dt=1e-4, law=LAW, walls=[wall])
+
+
+def test_no_cohesion_is_hertz_with_finite_gradients():
+    """cohesion = 0 (e.g. a species pair with one cohesionless material) is hertz/material: undamped (with
+    damping JKR's Coulomb limit takes the elastic force, as LAMMPS', Hertz's the total), an oblique collision
+    runs the same to roundoff; and damped, the gradients with respect to every parameter are finite
+    (d/d cohesion is taken as 0 there, where the one-sided derivative is infinite)."""
+    jkr, params = laws.from_lammps("jkr 1e5 0 0.3 0.0 tangential mindlin NULL 0.5 0.5 damping mass_velocity")
+    hertz, hertz_params = laws.from_lammps("hertz/material 1e5 0 0.3 tangential mindlin NULL 0.5 0.5 "
+                                           "damping mass_velocity")
+    x, v = np.array([[0, 0, 0], [2 * R + 1e-3, 0, 0]]), np.array([[0.1, 0.02, 0], [-0.1, 0, 0]])
+    t_c = hertz.contact_duration(hertz_params, M, M, R, R)
+    ends = []
+    for law, p in ((jkr, params), (hertz, hertz_params)):
+        scene = jaxrot.Scene([R, R], [M, M], dt=t_c / 50, law=law)
+        start = scene.init(x, v, params=p)
+        ends.append(jaxrot.rollout(scene, start, p, 300))
+    np.testing.assert_allclose(np.asarray(ends[0].v), np.asarray(ends[1].v), rtol=0, atol=1e-13)
+    assert float(ends[0].v[1, 0]) > 0  # they collided and parted
+
+    params = dataclasses.replace(params, damp=5.0)
+    scene = jaxrot.Scene([R, R], [M, M], dt=t_c / 50, law=jkr)
+    start = scene.init(x, v, params=params)
+    g = jax.grad(lambda p: jnp.sum(jaxrot.rollout(scene, start, p, 300).v[:, 0] ** 2))(params)
+    assert all(np.isfinite(float(leaf)) for leaf in jax.tree_util.tree_leaves(g)), g
+
+
+def test_float32_holds_micron_grains():
+    """Glass-like grains of radius 1e-5 m (E = 7e10 Pa, gamma = 0.05 J/m^2) pressed to 1e-3 of their radius:
+    the pair force in float32 equals float64's to 1e-4 (measured 1.6e-5: float32's spacing of positions 2e-5
+    apart holds their overlap of 2e-8 to about 6e-5). The law works in JKR's own units: LAMMPS' form builds
+    (delta R)^3 ~ 1e-39, which XLA flushes to zero in float32."""
+    law, params = laws.from_lammps("jkr 7e10 0 0.25 0.05 tangential mindlin NULL 0.5 0.5 damping mass_velocity")
+    r, m = 1e-5, 2500 * 4 / 3 * math.pi * 1e-15
+    forces = {}
+    for dtype in (np.float32, np.float64):
+        scene = jaxrot.Scene([r, r], [m, m], dt=1e-9, law=law, orientation=None, skin=1e-6)
+        x = np.array([[0, 0, 0], [2 * r * (1 - 1e-3), 0, 0]], dtype)
+        forces[dtype] = float(scene.init(x, params=params).force[1, 0])
+    assert forces[np.float64] > 0  # pressed: repelled
+    assert abs(forces[np.float32] / forces[np.float64] - 1) < 1e-4, forces
+
+
+def test_a_sphere_taken_out_keeps_no_neck():
+    """A sphere held to a floor by its neck (stretched past touching), inside an outlet: once taken out it
+    feels nothing (its neck is not held for a sphere that is not active), and its contact history is
+    cleared."""
+    floor = jaxrot.Plane((0, 0, 0), (0, 0, 1))
+    t_c = LAW.contact_duration(PARAMS, M, math.inf, R)
+    outlet = jaxrot.pool.Outlet(([-1, -1, -1], [1, 1, 1]))
+    scene = jaxrot.Scene([R, R], [M, M], walls=[floor], dt=t_c / 50, law=LAW, orientation=None, outlets=[outlet])
+    x = np.array([[0, 0, R + 0.5 * pulloff_distance(R)], [5.0, 0, 2 * R]])  # sphere 1: away from both
+    start = scene.init(x, params=PARAMS)
+    walls = {**start.history[1], "touch": start.history[1]["touch"].at[0, 0].set(1.0)}
+    start = jaxrot.initial.with_forces(scene, start.replace(history=(start.history[0], walls)), PARAMS)
+    assert float(start.force[0, 2]) < 0  # the neck pulls it down
+    end = jaxrot.run(scene, start, PARAMS, 50)
+    assert not bool(jaxrot.pool.active_of(end)[0]) and bool(jaxrot.pool.active_of(end)[1])
+    assert float(jnp.abs(end.force[0]).max()) == 0 and float(end.history[1]["touch"][0, 0]) == 0

@@ -322,14 +322,14 @@ def render(data, out):
         "jump apart. At that step both codes rebuild their lists, and negating the rolling displacement and "
         "twist angle of one "
         "contact in jaxrot's state one step before brings jaxrot's step back to LAMMPS' (the JKR gas from "
-        "2e-4 to 7.5e-13): LAMMPS 22 Jul 2025's fix neigh/history hands a contact's history to its other atom "
-        "negated when the owning atom changes, right for the tangential displacement and wrong for the rolling "
-        "and twisting ones, which are the same seen from either sphere (LAMMPS' later sources hand them over "
-        "unnegated; jaxrot keeps them as they are): `benchmarks/peer/rolling_transfer.py`, "
-        "`results/lammps_rolling_transfer.md`. The `hertz ... twisting sds` gas parts smoothly instead, with "
+        "2e-4 to 7.5e-13). That is what LAMMPS 22 Jul 2025's fix neigh/history does when it hands a "
+        "contact's history to its other atom (where the owning atom changes): it negates it, right for the "
+        "tangential displacement and wrong for the rolling and twisting ones, which are the same seen from "
+        "either sphere; jaxrot keeps them as they are (`benchmarks/peer/rolling_transfer.py`, "
+        "`results/lammps_rolling_transfer.md`). The `hertz ... twisting sds` gas parts smoothly instead, with "
         "the scene's chaos (its nudged column). The bed's and the two species' rolling rows may part the same "
-        "way; they are not traced step by step. In the JKR gas necks form, stretch past touching and break "
-        "within the first 1000 steps.",
+        "way; they are not traced step by step (the JKR bed's departure at 3000 steps could also involve its "
+        "wall necks).",
         "",
         f"## A bed of {n} spheres settling onto a floor (`fix wall/gran`)",
         "",

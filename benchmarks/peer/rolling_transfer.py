@@ -9,11 +9,11 @@ background: a jump, or the chaos's own growth), takes jaxrot's state one step be
 rolling displacement xi_r and the twist angle of sets of the contacts around the spheres that differ
 (every subset of the contacts of those spheres, up to 2^12): if one set's negation, and nothing else,
 brings jaxrot's next step back to the background, then at that step LAMMPS negated those contacts'
-histories. They are contacts whose owning atom changed in LAMMPS' rebuilt list: fix neigh/history hands a
-contact's history to the other atom negated, right for the tangential displacement (xi_ji = -xi_ij) and
-wrong for the rolling and twisting ones (v_r = R_eff (omega_i - omega_j) x n_ij and (omega_i - omega_j) . n_ij
-are the same seen from either sphere); LAMMPS' later sources transfer those unnegated. jaxrot carries every
-contact's history across rebuilds as it is. Writes results/lammps_rolling_transfer.{json,md} (--render:
+histories. That is what fix neigh/history does where a contact's owning atom changes in a rebuilt list
+(ownership itself is not inspected here): it hands the history to the other atom negated, right for the
+tangential displacement (xi_ji = -xi_ij) and wrong for the rolling and twisting ones (v_r = R_eff
+(omega_i - omega_j) x n_ij and (omega_i - omega_j) . n_ij are the same seen from either sphere). jaxrot
+carries every contact's history across rebuilds as it is. Writes results/lammps_rolling_transfer.{json,md} (--render:
 the .md from the committed .json).
 """
 
@@ -161,14 +161,16 @@ def render(rows, out):
     lines += [
         "",
         "Where the negated set brings the step back to the difference of the step before, LAMMPS has negated "
-        "those contacts' rolling displacement (and twist angle) at that step, a step at which it rebuilt its "
-        "neighbour list: fix neigh/history hands a contact's history to its other atom negated when the atom "
-        "that owns the contact changes. That is right for the tangential displacement and wrong for the "
-        "rolling and twisting ones, which are the same seen from either sphere (LAMMPS' later sources hand them "
-        "over unnegated). jaxrot keeps them as they are, so these rows of `lammps_laws.md` agree with LAMMPS up "
-        "to LAMMPS' first such rebuild and not after. Where no set helps and the step before differs about as "
-        "much, the difference grew smoothly: the scene's chaos (compare the nudged-LAMMPS column of "
-        "`lammps_laws.md`), not an event.",
+        "those contacts' rolling displacement (and twist angle) at that step, a step at which the lists were "
+        "rebuilt. That is what its fix neigh/history does when it hands a contact's history to the other atom "
+        "(where the atom that owns the contact changes; ownership is not inspected here): right for the "
+        "tangential displacement, wrong for the rolling and twisting ones, which are the same seen from either "
+        "sphere. jaxrot keeps them as they are, so these rows of `lammps_laws.md` agree with LAMMPS up to the "
+        "first such rebuild and not after. In both rows here one contact was searched and negated; the twist "
+        "angle's negation is not tested apart from the rolling displacement's (the tsuji row negates both, the "
+        "JKR row has no twisting). Where no set helps and the step before differs about as much, the "
+        "difference grew smoothly: the scene's chaos (compare the nudged-LAMMPS column of `lammps_laws.md`), "
+        "not an event.",
     ]
     with open(os.path.join(out, "lammps_rolling_transfer.md"), "w") as f:
         f.write("\n".join(lines) + "\n")

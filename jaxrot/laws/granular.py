@@ -14,7 +14,10 @@ m (a wall: R_i, m_i), relative velocity v_ij and spin omega_ij = omega_i - omega
   holds on past it (`ContactLaw.beyond_contact`, a "touch" history) until
   delta < -d_po, d_po = cbrt(3 pi^2 / 16) (R gamma^2 / E*^2)^(1/3), where that
   force is reached (the scene lists pairs to half the skin past touching and
-  refuses parameters whose d_po exceeds it);
+  refuses parameters whose d_po exceeds it; a neck is not carried across the
+  columns of a Revolution or a mesh, so those walls are refused with jkr);
+  worked in JKR's own units (float32 holds micron grains), cohesion = 0 is
+  Hertz's force;
 - damping F_d = -eta v_n, v_n = n . v_ij, with eta: `velocity` damp;
   `mass_velocity` damp m; `viscoelastic` damp m a; `tsuji`
   alpha(e) sqrt(m F_ne / delta), where damp is the restitution e and alpha the
@@ -309,21 +312,41 @@ class Granular(ContactLaw):
         e_star = e / (2.0 * (1.0 - nu**2))
         return float(np.max(JKR_PREFIX * np.cbrt(radius_eff * gamma**2 / e_star**2)))
 
-    def _jkr_radius(self, p, r_eff, delta, mask):
-        """LAMMPS' closed-form root a of the JKR relation (gran_normal_jkr_contact_radius); the
-        candidates not in contact get the radius at touching (finite values, finite gradients)."""
+    def _jkr(self, p, r_eff, delta, mask):
+        """(contact radius a, F_ne, the neck's energy U(a) - U(a_touch)), S each, for JKR.
+
+        Worked in the units a_c = (pi gamma R^2 / E*)^(1/3), delta_c = a_c^2 / R and pi gamma R, where
+        the numbers stay of order one for any grain size (float32 too): with alpha = a / a_c the relation
+        is delta / delta_c = alpha^2 - 2 sqrt(alpha), solved by LAMMPS' closed form
+        (gran_normal_jkr_contact_radius at R = E* = 1, gamma = 1 / pi); F_ne = pi gamma R ((4/3) alpha^3
+        - 4 alpha^(3/2)); U = pi gamma a_c^2 u(alpha), u = (8/15) alpha^5 - (8/3) alpha^(7/2) + 2 alpha^2,
+        less u at touching (alpha^3 = 4). gamma = 0 is Hertz (its branch is taken, the other evaluated at a
+        stand-in gamma so that no gradient is NaN); candidates not in contact get alpha at touching.
+        """
         e_star = 0.75 * self.stiffness(p)
-        gamma = p.cohesion
-        d_r = jnp.where(mask, delta, 0.0) * r_eff
-        r2, d_r2 = r_eff * r_eff, d_r * d_r
-        t0 = gamma * gamma * r2 * r2 * e_star
-        t1 = 27.0 * math.pi**2 * t0
-        t2 = 8.0 * d_r * d_r2 * e_star**3
-        t4 = jnp.cbrt(t1 + t2 + 3.0 * math.sqrt(3.0) * math.pi * safe_sqrt(jnp.maximum(t0 * (t1 + 2.0 * t2), 0.0)))
-        t5 = 4.0 * d_r2 * e_star / t4 + t4 / e_star
-        t6 = safe_sqrt(jnp.maximum(2.0 * d_r + t5, 0.0))
-        rest = 4.0 * d_r - t5 + 6.0 * math.sqrt(6.0) * gamma * math.pi * r2 / (e_star * t6)
-        return (t6 + safe_sqrt(jnp.maximum(rest, 0.0))) / math.sqrt(6.0)
+        cohesive = p.cohesion > 0
+        gamma = jnp.where(cohesive, p.cohesion, 1.0)
+        a_c = jnp.cbrt(math.pi * gamma * r_eff**2 / e_star)
+        x = jnp.where(mask, delta, 0.0) * r_eff / (a_c * a_c)  # delta / delta_c
+        x3 = x * x * x
+        t4 = jnp.cbrt(27.0 + 8.0 * x3 + 3.0 * math.sqrt(3.0) * safe_sqrt(jnp.maximum(27.0 + 16.0 * x3, 0.0)))
+        t5 = 4.0 * x * x / t4 + t4
+        t6 = safe_sqrt(jnp.maximum(2.0 * x + t5, 0.0))
+        alpha = (t6 + safe_sqrt(jnp.maximum(4.0 * x - t5 + 6.0 * math.sqrt(6.0) / t6, 0.0))) / math.sqrt(6.0)
+        root = jnp.sqrt(alpha)
+
+        def u(alpha, root):
+            return 8.0 / 15.0 * alpha**5 - 8.0 / 3.0 * alpha**3 * root + 2.0 * alpha**2
+
+        touch = 4.0 ** (1.0 / 3.0)
+        force = math.pi * gamma * r_eff * (4.0 / 3.0 * alpha**3 - 4.0 * alpha * root)
+        energy = math.pi * gamma * a_c * a_c * (u(alpha, root) - u(touch, math.sqrt(touch)))
+        hertz_a = safe_sqrt(jnp.maximum(delta, 0.0) * r_eff)
+        hertz_delta = jnp.maximum(delta, 0.0)
+        k = self.stiffness(p)
+        return (jnp.where(cohesive, a_c * alpha, hertz_a),
+                jnp.where(cohesive, force, k * hertz_a * delta),
+                jnp.where(cohesive, energy, 0.4 * k * safe_sqrt(r_eff) * hertz_delta**2.5))
 
     def _normal(self, c, p):
         """(contact radius a, elastic F_ne, damping prefactor eta, F_n, F_crit), S each."""
@@ -333,8 +356,7 @@ class Granular(ContactLaw):
         k = self.stiffness(p)
         pulloff = 0.0
         if self.normal == "jkr":
-            a = self._jkr_radius(p, r_eff, delta, c.mask)
-            f_e = k * a**3 / r_eff - 4.0 * jnp.sqrt(math.pi * p.cohesion * 0.75 * k) * a**1.5
+            a, f_e, _ = self._jkr(p, r_eff, delta, c.mask)
             pulloff = 3.0 * math.pi * p.cohesion * r_eff
         else:
             a = safe_sqrt(jnp.maximum(delta, 0.0) * r_eff)
@@ -444,14 +466,7 @@ class Granular(ContactLaw):
         delta = jnp.maximum(c.overlap, 0.0)
         k = self.stiffness(p)
         if self.normal == "jkr":
-            r, gamma, e_star = c.radius_eff, p.cohesion, 0.75 * k
-            a = self._jkr_radius(p, r, c.overlap, c.mask)
-
-            def u(a):
-                return (8.0 / 15.0 * e_star * a**5 / r**2 - 8.0 / 3.0 * jnp.sqrt(math.pi * gamma * e_star) * a**3.5 / r
-                        + 2.0 * math.pi * gamma * a**2)
-
-            energy = u(a) - u(jnp.cbrt(4.0 * math.pi * gamma * r**2 / e_star))
+            a, _, energy = self._jkr(p, c.radius_eff, c.overlap, c.mask)
         elif self.normal == "hooke":
             energy = 0.5 * k * delta**2
         else:
