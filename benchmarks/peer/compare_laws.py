@@ -327,9 +327,9 @@ def render(data, out):
         "tangential displacement and wrong for the rolling and twisting ones, which are the same seen from "
         "either sphere; jaxrot keeps them as they are (`benchmarks/peer/rolling_transfer.py`, "
         "`results/lammps_rolling_transfer.md`). The `hertz ... twisting sds` gas parts smoothly instead, with "
-        "the scene's chaos (its nudged column). The bed's and the two species' rolling rows may part the same "
-        "way; they are not traced step by step (the JKR bed's departure at 3000 steps could also involve its "
-        "wall necks).",
+        "the scene's chaos (its nudged column). The bed's rolling rows part the same way (traced in the same "
+        "file: the tsuji bed at step 1971, the JKR bed at 2219, each back to its background when one contact's "
+        "rolling history is negated); the two species' rows are not traced.",
         "",
         f"## A bed of {n} spheres settling onto a floor (`fix wall/gran`)",
         "",

@@ -42,15 +42,22 @@ def spin_difference(state, peer):
     return np.abs(np.asarray(state.omega) - peer["omega"]).max(1) / np.abs(peer["omega"]).max()
 
 
-def first_departure(k, n_steps, n=128, skin=0.2):
-    """A dict for STYLES[k] on compare_laws' gas: the first step whose spins differ by THRESHOLD, and the set
-    of contacts whose negated rolling displacement reproduces LAMMPS' step (None if none within 2^12)."""
+def first_departure(k, n_steps, n=128, skin=0.2, where="gas"):
+    """A dict for STYLES[k] on compare_laws' gas (or its bed settling onto a floor, where="bed"): the first
+    step whose spins differ by THRESHOLD, and the set of contacts whose negated rolling displacement and
+    twist angle bring jaxrot's step closest to LAMMPS' (searched if at most 12 contacts)."""
     style = cl.STYLES[k]
     law, params = cl.jaxrot.laws.from_lammps(style)
-    x, v, omega, radius, mass, box = cl.gas(n, 0.3, 0)
+    if where == "gas":
+        x, v, omega, radius, mass, box = cl.gas(n, 0.3, 0)
+        extra, peer_extra = {}, {}
+    else:  # compare_laws.settle's bed: a floor (fix wall/gran) and gravity 50
+        x, v, omega, radius, mass, box = cl.bed(n, 0)
+        extra = {"walls": [cl.jaxrot.Plane((0, 0, 0), (0, 0, 1))], "gravity": (0, 0, -50.0)}
+        peer_extra = {"gravity": (0, 0, -50.0), "floor": 0.0}
     dt = cl.lightest_dt(law, params, mass, radius)
     scene = cl.jaxrot.Scene(radius, mass, box=box, dt=dt, law=law, damping_velocity="half_step", skin=skin,
-                            orientation=None)
+                            orientation=None, **extra)
     step = jax.jit(cl.jaxrot.make_step(scene))
     state = scene.init(x, v, omega, params=params)
     kept = {0: state}
@@ -66,9 +73,10 @@ def first_departure(k, n_steps, n=128, skin=0.2):
         return state
 
     def peer(s):
-        return cl.run_lammps(x, v, omega, radius, mass, box, 0, 0, 0, 0, dt, skin, s, **cl.peer_law(style))
+        return cl.run_lammps(x, v, omega, radius, mass, box, 0, 0, 0, 0, dt, skin, s, **cl.peer_law(style),
+                             **peer_extra)
 
-    out = {"style": style, "n": n, "skin": skin, "steps_searched": n_steps}
+    out = {"style": style, "scene": where, "n": n, "skin": skin, "steps_searched": n_steps}
     if spin_difference(ours(n_steps), peer(n_steps)).max() < THRESHOLD:
         return {**out, "first_step": None}
     lo, hi = 0, n_steps
@@ -122,9 +130,10 @@ def main():
         with open(os.path.join(args.out, "lammps_rolling_transfer.json")) as f:
             return render(json.load(f), args.out)
     rows = []
-    for k in ROLLING if args.only is None else args.only:
-        rows.append(first_departure(k, args.steps))
-        print(json.dumps(rows[-1]), flush=True)
+    for where in ("gas", "bed"):
+        for k in ROLLING if args.only is None else args.only:
+            rows.append(first_departure(k, args.steps, where=where))
+            print(json.dumps(rows[-1]), flush=True)
     if args.only is not None:
         return
     with open(os.path.join(args.out, "lammps_rolling_transfer.json"), "w") as f:
@@ -138,7 +147,7 @@ def render(rows, out):
     lines = [
         "# Where the rolling laws part from LAMMPS: the rolling and twisting histories at its re-neighbourings",
         "",
-        f"`python benchmarks/peer/rolling_transfer.py`, LAMMPS {version}, the gas of `lammps_laws.md` "
+        f"`python benchmarks/peer/rolling_transfer.py`, LAMMPS {version}, the gas and the bed of `lammps_laws.md` "
         f"({rows[0]['n']} spheres, skin {rows[0]['skin']}). *First step*: the first whose spins differ by more "
         f"than {THRESHOLD:g} of the largest (bisection). *Negated*: the set of contacts (sphere indices) whose "
         "rolling displacement and twist angle, negated in jaxrot's state one step before, bring jaxrot's step "
@@ -146,16 +155,17 @@ def render(rows, out):
         "of the step with that negation. *Rebuilt*: whether the lists were rebuilt at that step (both codes "
         "rebuild on the same rule).",
         "",
-        "| LAMMPS law | first step | rebuilt | spin difference: the step before | at the step | negated contacts | "
-        "at the step, negated |",
-        "|---|---:|---|---:|---:|---|---:|",
+        "| LAMMPS law | scene | first step | rebuilt | spin difference: the step before | at the step | "
+        "negated contacts | at the step, negated |",
+        "|---|---|---:|---|---:|---:|---|---:|",
     ]
     for r in rows:
         if r["first_step"] is None:
-            lines.append(f"| `{r['style']}` | none in {r['steps_searched']} | | | | | |")
+            lines.append(f"| `{r['style']}` | {r.get('scene', 'gas')} | none in {r['steps_searched']} | | | | | |")
         else:
             pairs = ", ".join(f"{a}-{b}" for a, b in r["negated"]) or "none helps"
-            lines.append(f"| `{r['style']}` | {r['first_step']} | {'yes' if r['rebuilt'] else 'no'} | "
+            lines.append(f"| `{r['style']}` | {r.get('scene', 'gas')} | {r['first_step']} | "
+                         f"{'yes' if r['rebuilt'] else 'no'} | "
                          f"{r['spin_difference_before']:.1e} | "
                          f"{r['spin_difference']:.1e} | {pairs} | {r['spin_difference_negated']:.1e} |")
     lines += [
@@ -166,9 +176,9 @@ def render(rows, out):
         "(where the atom that owns the contact changes; ownership is not inspected here): right for the "
         "tangential displacement, wrong for the rolling and twisting ones, which are the same seen from either "
         "sphere. jaxrot keeps them as they are, so these rows of `lammps_laws.md` agree with LAMMPS up to the "
-        "first such rebuild and not after. In both rows here one contact was searched and negated; the twist "
-        "angle's negation is not tested apart from the rolling displacement's (the tsuji row negates both, the "
-        "JKR row has no twisting). Where no set helps and the step before differs about as much, the "
+        "first such rebuild and not after. One to three contacts were searched and one negated in each row; the "
+        "twist angle's negation is not tested apart from the rolling displacement's (the tsuji rows negate "
+        "both, the JKR rows have no twisting). Where no set helps and the step before differs about as much, the "
         "difference grew smoothly: the scene's chaos (compare the nudged-LAMMPS column of `lammps_laws.md`), "
         "not an event.",
     ]
