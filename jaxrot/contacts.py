@@ -231,7 +231,13 @@ def scene_wall_contacts(scene, x, v, omega, x_lo=None, t=0.0, wall_args=None, ac
         scene.walls, x, v, omega, jnp.asarray(scene.radius, dtype), scene.contact_arm, x_lo,
         jnp.asarray(scene.mass, dtype), *materials.species_arrays(scene), t=t, wall_args=wall_args,
     )
-    return block if active is None else dataclasses.replace(block, mask=block.mask & active[:, None])
+    return block if active is None else dataclasses.replace(block, mask=block.mask & active_rows(active))
+
+
+def active_rows(active):
+    """(N, 1) bool: the rows of a pool's active spheres (`active` (N,)), which alone may touch a wall; None
+    without a pool."""
+    return None if active is None else active[:, None]
 
 
 def remap_pair_history(history, old_idx, new_idx):

@@ -51,8 +51,8 @@ def overlap_flags(scene, block):
 
 def law_contacts(law, block, params, history, eligible=None):
     """The block with the law's contacts as its mask (`ContactLaw.touching`: a cohesive neck holds on past
-    touching), within `eligible` (S bool: the candidates that may be in contact at all, e.g. a pool's
-    active spheres; None: all); the block itself for a law without `beyond_contact`. params: gathered per
+    touching), within `eligible` (bool, broadcast to S: the candidates that may be in contact at all, e.g. a
+    pool's active spheres; None: all); the block itself for a law without `beyond_contact`. params: gathered per
     contact."""
     if not law.beyond_contact:
         return block
@@ -185,9 +185,8 @@ def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None, dt=N
     pair_history, wall_history = history
     walls = contacts.scene_wall_contacts(scene, x, v, omega, x_lo, t, wall_args, active)
     wall_history = primitives.carry_history(scene.walls, wall_history, walls.mask)
-    eligible = None if active is None else jnp.broadcast_to(active[:, None], walls.mask.shape)
     walls, wall_force, wall_f_t, wall_history, wall_extra = law_block(scene.law, walls, params, wall_history, dt,
-                                                                      eligible)
+                                                                      contacts.active_rows(active))
     wall_history = scene.law.forget(wall_history, walls.mask)
     wall = _block_sums(scene, walls, wall_force, wall_f_t, wall_extra)
     d = contacts.displacements(x, x_lo, neighbors.reference_position, scene.box)

@@ -47,7 +47,7 @@ def energy(scene, state: State, params=None):
             return jnp.sum(jnp.where(c.mask, scene.law.elastic_energy(c, per, h), 0.0))
 
         # every pair sits in both of its spheres' rows
-        out["elastic"] = 0.5 * stored(pairs, pair_history, both) + stored(walls, wall_history, _eligible(walls, active))
+        out["elastic"] = 0.5 * stored(pairs, pair_history, both) + stored(walls, wall_history, contacts.active_rows(active))
     out["total"] = sum(out.values())
     return out
 
@@ -83,7 +83,8 @@ def wall_forces(scene, state: State, params):
     walls = contacts.scene_wall_contacts(scene, state.x, state.v, state.omega, state.x_lo,
                                          state.step.astype(dtype) * scene.dt, state.walls, active)
     history = primitives.carry_history(scene.walls, state.history[1], walls.mask)
-    walls, force, *_ = forces.law_block(scene.law, walls, params.astype(dtype), history, 0.0, _eligible(walls, active))
+    walls, force, *_ = forces.law_block(scene.law, walls, params.astype(dtype), history, 0.0,
+                                        contacts.active_rows(active))
     on_spheres = jnp.stack([jnp.sum(jnp.where(walls.mask, c, 0.0), axis=0) for c in force], axis=-1)  # (W, 3)
     first = np.cumsum([0] + [w.columns for w in scene.walls])
     return -jnp.stack([jnp.sum(on_spheres[a:b], axis=0) for a, b in zip(first[:-1], first[1:])])
@@ -94,11 +95,6 @@ def contacts_per_sphere(scene, state: State):
     active = pool.active_of(state)
     count = scene.n if active is None else jnp.maximum(jnp.sum(active), 1)
     return jnp.sum(_pairs(scene, state)[0].mask) / count
-
-
-def _eligible(walls, active):
-    """(N, W) bool: the wall candidates that may touch (a pool's active spheres), None without a pool."""
-    return None if active is None else jnp.broadcast_to(active[:, None], walls.mask.shape)
 
 
 def _pairs(scene, state):

@@ -400,15 +400,20 @@ class Scene:
             p = materials.pair_params(params, a, b)
             if j is None:  # a wall: the one of the largest R_eff (most concave) is the stiffest for Hertz
                 r_i = float(self.radius[i])
-                curved = [w.curvature_radius for w in self.walls if w.curvature_radius is not None
-                          and abs(w.curvature_radius) > r_i and (self.species is None or w.species in (a, b))]
-                concave = [r_w for r_w in curved if r_w < 0]
-                r_j = max(concave) if concave else None  # r_w closest to -R_i: the largest R_i r_w / (R_i + r_w)
+                r_j = self._most_concave(r_i, (a, b))
                 durations.append(self.law.contact_duration(p, self.mass[i], math.inf, r_i, r_j))
             else:
                 durations.append(self.law.contact_duration(p, self.mass[i], self.mass[j], self.radius[i],
                                                            self.radius[j]))
         return float(min(durations)) if durations else math.inf
+
+    def _most_concave(self, r_i, species=None):
+        """The curvature radius r_w < 0 of the most concave wall (of `species`, a tuple; None: any) that a
+        sphere of radius r_i fits inside, the one whose R_eff = r_i r_w / (r_i + r_w) is the largest; None
+        if there is none."""
+        concave = [w.curvature_radius for w in self.walls if w.curvature_radius is not None
+                   and -w.curvature_radius > r_i and (species is None or self.species is None or w.species in species)]
+        return max(concave) if concave else None  # r_w closest to -r_i
 
     def check_params(self, params) -> None:
         """Validate concrete parameters (the law's checks) and refuse a dt above a tenth of the contact duration."""
@@ -421,8 +426,8 @@ class Scene:
         if self.law.beyond_contact:  # the lists serve contacts to half the skin past touching
             # the largest effective radius: the largest sphere on a flat wall, or inside the most concave one
             r = float(self.radius.max())
-            r_eff = max([r] + [r / (1.0 + r / w.curvature_radius) for w in self.walls
-                               if w.curvature_radius is not None and -w.curvature_radius > r])
+            r_w = self._most_concave(r)
+            r_eff = r if r_w is None else r * r_w / (r + r_w)
             reach = max(self.law.reach(materials.pair_params(params, a, b), r_eff)
                         for a, b in materials.species_pairs(self))
             if reach > 0.5 * self.skin:

@@ -60,6 +60,7 @@ import dataclasses
 import math
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -293,35 +294,37 @@ class Granular(ContactLaw):
     # the contact radius a solves delta = a^2 / R - 2 sqrt(pi gamma a / E*), F_ne = (4/3) E* a^3 / R
     # - 4 sqrt(pi gamma E*) a^(3/2); a contact forms at touching and holds until delta < -pull-off distance
 
-    def pulloff_distance(self, p, r_eff):
-        """JKR's pull-off distance [length]: cbrt(3 pi^2 / 16) (R gamma^2 / E*^2)^(1/3)."""
+    def pulloff_distance(self, p, r_eff, xp=jnp):
+        """JKR's pull-off distance [length]: cbrt(3 pi^2 / 16) (R gamma^2 / E*^2)^(1/3) (xp: jnp, or np for
+        concrete values)."""
         e_star = 0.75 * self.stiffness(p)
-        return JKR_PREFIX * jnp.cbrt(r_eff * p.cohesion**2 / e_star**2)
+        return JKR_PREFIX * xp.cbrt(r_eff * p.cohesion**2 / e_star**2)
 
     def touching(self, c, p, history):
         if not self.beyond_contact:
-            return c.mask
+            return super().touching(c, p, history)
         held = (history["touch"] > 0) & (c.overlap > -self.pulloff_distance(p, c.radius_eff))
         return c.mask | held
 
     def reach(self, params, radius_eff):
         if not self.beyond_contact:
-            return 0.0
+            return super().reach(params, radius_eff)
         # numpy: concrete values, also where a user's trace closed over them
-        e, nu, gamma = (np.asarray(getattr(params, k), float) for k in ("E", "nu", "cohesion"))
-        e_star = e / (2.0 * (1.0 - nu**2))
-        return float(np.max(JKR_PREFIX * np.cbrt(radius_eff * gamma**2 / e_star**2)))
+        concrete = jax.tree_util.tree_map(lambda leaf: np.asarray(leaf, float), params)
+        return float(np.max(self.pulloff_distance(concrete, radius_eff, np)))
 
     def _jkr(self, p, r_eff, delta, mask):
-        """(contact radius a, F_ne, the neck's energy U(a) - U(a_touch)), S each, for JKR.
+        """(cohesive, contact radius a, F_ne, the neck's energy U(a) - U(a_touch)), S each, for JKR;
+        where cohesion = 0 (cohesive False) the callers take Hertz's values instead.
 
         Worked in the units a_c = (pi gamma R^2 / E*)^(1/3), delta_c = a_c^2 / R and pi gamma R, where
         the numbers stay of order one for any grain size (float32 too): with alpha = a / a_c the relation
         is delta / delta_c = alpha^2 - 2 sqrt(alpha), solved by LAMMPS' closed form
         (gran_normal_jkr_contact_radius at R = E* = 1, gamma = 1 / pi); F_ne = pi gamma R ((4/3) alpha^3
         - 4 alpha^(3/2)); U = pi gamma a_c^2 u(alpha), u = (8/15) alpha^5 - (8/3) alpha^(7/2) + 2 alpha^2,
-        less u at touching (alpha^3 = 4). gamma = 0 is Hertz (its branch is taken, the other evaluated at a
-        stand-in gamma so that no gradient is NaN); candidates not in contact get alpha at touching.
+        less u at touching (alpha^3 = 4). Where gamma = 0 the values are those of a stand-in gamma (finite,
+        so that no gradient is NaN where the callers select Hertz's); candidates not in contact get alpha
+        at touching.
         """
         e_star = 0.75 * self.stiffness(p)
         cohesive = p.cohesion > 0
@@ -341,12 +344,7 @@ class Granular(ContactLaw):
         touch = 4.0 ** (1.0 / 3.0)
         force = math.pi * gamma * r_eff * (4.0 / 3.0 * alpha**3 - 4.0 * alpha * root)
         energy = math.pi * gamma * a_c * a_c * (u(alpha, root) - u(touch, math.sqrt(touch)))
-        hertz_a = safe_sqrt(jnp.maximum(delta, 0.0) * r_eff)
-        hertz_delta = jnp.maximum(delta, 0.0)
-        k = self.stiffness(p)
-        return (jnp.where(cohesive, a_c * alpha, hertz_a),
-                jnp.where(cohesive, force, k * hertz_a * delta),
-                jnp.where(cohesive, energy, 0.4 * k * safe_sqrt(r_eff) * hertz_delta**2.5))
+        return cohesive, a_c * alpha, force, energy
 
     def _normal(self, c, p):
         """(contact radius a, elastic F_ne, damping prefactor eta, F_n, F_crit), S each."""
@@ -354,13 +352,13 @@ class Granular(ContactLaw):
             raise ValueError("Granular needs the contacts' effective masses (pair_contacts(..., mass=...)).")
         delta, r_eff, m = c.overlap, c.radius_eff, c.mass_eff
         k = self.stiffness(p)
+        a = safe_sqrt(jnp.maximum(delta, 0.0) * r_eff)
+        f_e = k * delta if self.normal == "hooke" else k * a * delta
         pulloff = 0.0
-        if self.normal == "jkr":
-            a, f_e, _ = self._jkr(p, r_eff, delta, c.mask)
+        if self.normal == "jkr":  # Hertz's a and f_e where cohesion = 0
+            cohesive, a_jkr, f_jkr, _ = self._jkr(p, r_eff, delta, c.mask)
+            a, f_e = jnp.where(cohesive, a_jkr, a), jnp.where(cohesive, f_jkr, f_e)
             pulloff = 3.0 * math.pi * p.cohesion * r_eff
-        else:
-            a = safe_sqrt(jnp.maximum(delta, 0.0) * r_eff)
-            f_e = k * delta if self.normal == "hooke" else k * a * delta
         if self.normal == "dmt":
             pulloff = 4.0 * math.pi * p.cohesion * r_eff
             f_e = f_e - pulloff
@@ -465,16 +463,16 @@ class Granular(ContactLaw):
         1/2 k |xi|^2, rolling 1/2 k_roll |xi_r|^2, twisting 1/2 k angle^2."""
         delta = jnp.maximum(c.overlap, 0.0)
         k = self.stiffness(p)
-        if self.normal == "jkr":
-            a, _, energy = self._jkr(p, c.radius_eff, c.overlap, c.mask)
-        elif self.normal == "hooke":
+        a = safe_sqrt(delta * c.radius_eff)
+        if self.normal == "hooke":
             energy = 0.5 * k * delta**2
         else:
             energy = 0.4 * k * safe_sqrt(c.radius_eff) * delta**2.5
         if self.normal == "dmt":
             energy = energy - 4.0 * math.pi * p.cohesion * c.radius_eff * delta
-        if self.normal != "jkr":
-            a = safe_sqrt(delta * c.radius_eff)
+        if self.normal == "jkr":  # Hertz's where cohesion = 0
+            cohesive, a_jkr, _, e_jkr = self._jkr(p, c.radius_eff, c.overlap, c.mask)
+            a, energy = jnp.where(cohesive, a_jkr, a), jnp.where(cohesive, e_jkr, energy)
         if "shear" in history:
             k_t = self.tangential_stiffness(p) * (1.0 if self.tangential == "linear_history" else a)
             energy = energy + 0.5 * k_t * dot(history["shear"], history["shear"])
