@@ -39,7 +39,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import jaxrot  # noqa: E402
-from lammps_peer import run_lammps  # noqa: E402
+from lammps_peer import add_results_arguments, render_committed, run_lammps, write_results  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "..", "results")
@@ -262,12 +262,10 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="32 spheres, 1000 steps, nothing written")
     ap.add_argument("--only", type=int, nargs="*", help="the indices of STYLES to run (default all)")
-    ap.add_argument("--out", default=RESULTS)
-    ap.add_argument("--render", action="store_true", help="rewrite the .md from the committed .json, run nothing")
+    add_results_arguments(ap, RESULTS)
     args = ap.parse_args()
-    if args.render:
-        with open(os.path.join(args.out, "lammps_laws.json")) as f:
-            return render(json.load(f), args.out)
+    if render_committed(args, "lammps_laws", render):
+        return
     styles = STYLES if args.only is None else [STYLES[i] for i in args.only]
     n, steps = (32, (1000,)) if args.quick else (128, (1000, 2000, 4000))
     rows = []
@@ -281,9 +279,7 @@ def main():
     held = held_pair((1000, 2000, 4000))
     mixed = species_gas((1000, 2000, 4000), n, seed=0)
     data = {"gas": rows, "bed": beds, "held_pair": held, "species": mixed}
-    with open(os.path.join(args.out, "lammps_laws.json"), "w") as f:
-        json.dump(data, f, indent=1)
-    render(data, args.out)
+    write_results(args.out, "lammps_laws", data, render)
 
 
 def render(data, out):

@@ -53,6 +53,7 @@ Contact model, read from the docs and the source of LAMMPS 22Jul2025
 """
 
 import ctypes
+import json
 import os
 import subprocess
 import sys
@@ -175,6 +176,29 @@ def run_lammps(x, v, omega, radius, mass, box, k_n, gamma_n, gamma_t, mu, dt, sk
     out["threads"] = int(threads)
     out["lammps_params"] = params
     return out
+
+
+def add_results_arguments(ap, results):
+    """--out (the results folder, default `results`) and --render, for a comparison script that writes
+    <stem>.json and renders <stem>.md from it."""
+    ap.add_argument("--out", default=results)
+    ap.add_argument("--render", action="store_true", help="rewrite the .md from the committed .json, run nothing")
+
+
+def render_committed(args, stem, render):
+    """With --render: render(the committed <stem>.json, out) and True; else False."""
+    if not args.render:
+        return False
+    with open(os.path.join(args.out, stem + ".json")) as f:
+        render(json.load(f), args.out)
+    return True
+
+
+def write_results(out, stem, data, render):
+    """<stem>.json from data, then render(data, out) (its .md)."""
+    with open(os.path.join(out, stem + ".json"), "w") as f:
+        json.dump(data, f, indent=1)
+    render(data, out)
 
 
 def _import_lammps():

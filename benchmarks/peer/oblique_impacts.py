@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import jaxrot  # noqa: E402
-from lammps_peer import run_lammps  # noqa: E402
+from lammps_peer import add_results_arguments, render_committed, run_lammps, write_results  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "..", "results")
@@ -112,18 +112,14 @@ def render(rows, out):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="every fourth angle, nothing written")
-    ap.add_argument("--out", default=RESULTS)
-    ap.add_argument("--render", action="store_true", help="rewrite the .md from the committed .json, run nothing")
+    add_results_arguments(ap, RESULTS)
     args = ap.parse_args()
-    if args.render:
-        with open(os.path.join(args.out, "lammps_oblique.json")) as f:
-            return render(json.load(f), args.out)
+    if render_committed(args, "lammps_oblique", render):
+        return
     rows = run(args.quick)
     if args.quick:
         return
-    with open(os.path.join(args.out, "lammps_oblique.json"), "w") as f:
-        json.dump(rows, f, indent=1)
-    render(rows, args.out)
+    write_results(args.out, "lammps_oblique", rows, render)
 
 
 if __name__ == "__main__":

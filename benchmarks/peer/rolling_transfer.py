@@ -30,6 +30,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import compare_laws as cl  # noqa: E402
+from lammps_peer import add_results_arguments, render_committed, write_results  # noqa: E402
 from jaxrot.vector import Vec3  # noqa: E402
 
 ROLLING = [i for i, s in enumerate(cl.STYLES) if " rolling sds" in s]
@@ -123,12 +124,10 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--only", type=int, nargs="*", help=f"indices of compare_laws.STYLES (default {ROLLING})")
     ap.add_argument("--steps", type=int, default=4000)
-    ap.add_argument("--out", default=cl.RESULTS)
-    ap.add_argument("--render", action="store_true", help="rewrite the .md from the committed .json, run nothing")
+    add_results_arguments(ap, cl.RESULTS)
     args = ap.parse_args()
-    if args.render:
-        with open(os.path.join(args.out, "lammps_rolling_transfer.json")) as f:
-            return render(json.load(f), args.out)
+    if render_committed(args, "lammps_rolling_transfer", render):
+        return
     rows = []
     for where in ("gas", "bed"):
         for k in ROLLING if args.only is None else args.only:
@@ -136,9 +135,7 @@ def main():
             print(json.dumps(rows[-1]), flush=True)
     if args.only is not None:
         return
-    with open(os.path.join(args.out, "lammps_rolling_transfer.json"), "w") as f:
-        json.dump(rows, f, indent=1)
-    render(rows, args.out)
+    write_results(args.out, "lammps_rolling_transfer", rows, render)
 
 
 def render(rows, out):
