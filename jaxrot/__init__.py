@@ -6,7 +6,7 @@ Data flow: Scene -> State -> contacts -> law -> forces -> integrate.
 from jaxrot import ensemble, laws, materials, pool, quaternion, stability, walls
 from jaxrot.errors import SimulationError
 from jaxrot.laws import SpringDashpotHaffWerner
-from jaxrot.observables import angular_momentum, contacts_per_sphere, energy, momentum, wall_forces
+from jaxrot.observables import angular_momentum, contacts_per_sphere, energy, heap_angle, momentum, wall_forces
 from jaxrot.scene import Scene, box_walls
 from jaxrot.walls import Cylinder, Plane, SphereWall, TriangleMesh
 from jaxrot.simulate import Trajectory, make_step, rollout, run
@@ -17,6 +17,7 @@ __all__ = [
     "ContactParams", "Cylinder", "Plane", "SphereWall", "Scene", "TriangleMesh", "SimulationError",
     "SpringDashpotHaffWerner", "State", "Trajectory",
     "angular_momentum", "box_walls", "contact_duration", "contacts_per_sphere", "effective_mass", "energy",
+    "heap_angle",
     "ensemble", "laws", "make_step", "materials", "momentum", "params_from_restitution", "pool", "quaternion", "rollout", "run",
     "stability",
     "wall_forces", "walls",

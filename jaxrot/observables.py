@@ -112,3 +112,60 @@ def _pairs(scene, state):
     # the list may still hold a sphere the last step took out (the next step's list drops it)
     both = active[:, None] & active[jnp.minimum(nb.idx, scene.n - 1)]
     return dataclasses.replace(pairs, mask=pairs.mask & both), both
+
+
+def heap_angle(x, radius, center=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0), sectors=8, bin_width=None,
+               band=(0.2, 0.8)):
+    """The angle of repose of a heap on a floor, from its surface: (angle, standard error, per sector), degrees.
+
+    The heap stands on the floor through `center` with `up` its normal
+    (against gravity). Each sphere's top is h = (x - c) . up + R above the
+    floor, at r from the heap's axis. The plane around the axis is cut into
+    `sectors` equal sectors and each sector into rings of `bin_width`
+    (default: the mean diameter); the surface of a ring is its highest top.
+    In each sector a straight line h = a - r tan(theta) is fitted to the
+    rings whose surface lies within `band` of the heap's peak height (the
+    flank: above the foot's spread layer, below the rounded top), and theta
+    is the sector's angle. The angle is the sectors' mean and the standard
+    error their spread / sqrt(sectors).
+
+    Args:
+      x: (N, 3) centres (numpy or jax; of a float32 state, state.x + state.x_lo),
+        radius: (N,) or a number.
+    Raises:
+      ValueError if a sector has fewer than two rings in the band (a heap too
+      small or too flat for the bins: fewer sectors or a narrower bin_width).
+    """
+    x = np.asarray(x, dtype=float)
+    if x.ndim != 2 or x.shape[1] != 3:
+        raise ValueError(f"heap_angle: x must be (N, 3) centres, got shape {x.shape}.")
+    radius = np.broadcast_to(np.asarray(radius, dtype=float), x.shape[:1])
+    up = np.asarray(up, dtype=float)
+    up = up / np.linalg.norm(up)
+    lo, hi = band
+    if not (0 <= lo < hi <= 1) or int(sectors) != sectors or sectors < 1:
+        raise ValueError(f"heap_angle: band = {band!r} must be 0 <= lo < hi <= 1 and sectors = {sectors!r} a whole "
+                         "number >= 1.")
+    w = 2.0 * radius.mean() if bin_width is None else float(bin_width)
+    d = x - np.asarray(center, dtype=float)
+    top = d @ up + radius
+    e1 = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    r = np.hypot(d @ e1, d @ e2)
+    sector = np.minimum((np.arctan2(d @ e2, d @ e1) + np.pi) / (2 * np.pi) * sectors, sectors - 1).astype(int)
+    ring = (r // w).astype(int)
+    peak = top.max()
+    angles = []
+    for s in range(int(sectors)):
+        rings = [(k + 0.5) * w for k in np.unique(ring[sector == s])]
+        surface = np.array([top[(sector == s) & (ring == k)].max() for k in np.unique(ring[sector == s])])
+        flank = (surface >= lo * peak) & (surface <= hi * peak)
+        if flank.sum() < 2:
+            raise ValueError(f"heap_angle: sector {s} has {int(flank.sum())} rings of width {w:g} whose surface lies "
+                             f"within {band} of the peak height {peak:g}; give fewer sectors or a smaller bin_width.")
+        slope = np.polyfit(np.asarray(rings)[flank], surface[flank], 1)[0]
+        angles.append(np.degrees(np.arctan(-slope)))
+    angles = np.array(angles)
+    error = angles.std(ddof=1) / np.sqrt(len(angles)) if len(angles) > 1 else np.nan
+    return float(angles.mean()), float(error), angles

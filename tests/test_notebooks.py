@@ -14,9 +14,10 @@ NOTEBOOKS = sorted((pathlib.Path(__file__).parent.parent / "notebooks").glob("*.
 
 
 # speed_vs_error times the schemes (a benchmark, not a check); rotating_drum turns four drums for 33500 steps
-# (90 s), hopper empties a silo of 2000 spheres through three orifices (3 x 10000 steps, about 4 minutes):
-# outside CI's budget, with the slow checks
-SLOW_NOTEBOOKS = {"speed_vs_error.ipynb", "rotating_drum.ipynb", "hopper.ipynb"}
+# (90 s), hopper empties a silo of 2000 spheres through three orifices (3 x 10000 steps, about 4 minutes),
+# lifted_cylinder lifts a tube off four beds of 600 (26000 steps, about 3-5 minutes): outside CI's budget,
+# with the slow checks (their scene files are built and checked in CI by tests/test_scenes.py)
+SLOW_NOTEBOOKS = {"speed_vs_error.ipynb", "rotating_drum.ipynb", "hopper.ipynb", "lifted_cylinder.ipynb"}
 
 
 @pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.name in SLOW_NOTEBOOKS else p
@@ -41,5 +42,6 @@ def test_notebook_runs(path, tmp_path):
 
 def test_the_notebooks_are_there():
     assert {"quickstart.ipynb", "calibration.ipynb", "ensembles.ipynb", "speed_vs_error.ipynb",
-            "rotating_drum.ipynb", "hopper.ipynb", "gradient_horizon.ipynb"} <= \
+            "rotating_drum.ipynb", "hopper.ipynb", "gradient_horizon.ipynb",
+            "lifted_cylinder.ipynb"} <= \
         {p.name for p in NOTEBOOKS}

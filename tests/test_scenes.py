@@ -1,10 +1,13 @@
-"""Whole scenes: a closed box, float32 runs, energy bookkeeping."""
+"""Whole scenes: a closed box, float32 runs, energy bookkeeping, the scene files, the heap angle."""
+
+import pathlib
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import jaxrot
+from jaxrot import config
 
 PARAMS = jaxrot.ContactParams(k_n=1e4, gamma_n=5.0, gamma_t=2.0, mu=0.4)
 DT = jaxrot.contact_duration(PARAMS, 0.5, 0.5) / 50
@@ -58,3 +61,36 @@ def test_energy_budget_of_an_undamped_frictionless_gas_is_conserved():
     e1 = jaxrot.energy(scene, state, params)
     assert float(e1["total"]) == pytest.approx(float(e0["total"]), rel=2e-4)
     assert e0["rotational"] == pytest.approx(float(e1["rotational"]), rel=1e-12)  # no torques
+
+
+SCENE_FILES = sorted((pathlib.Path(jaxrot.__file__).parent / "scenes").glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", SCENE_FILES, ids=[p.name for p in SCENE_FILES])
+def test_every_scene_file_builds_a_valid_start(path):
+    # the scene files the notebooks and the command line run (their notebooks are slow checks): each builds,
+    # its start passes the scene's checks (no sphere through a wall, inside its box), and its law's dt holds
+    scene, x, v, params = config.build(config.load(path), path.parent, path)
+    scene.check_params(params)
+    scene.validated_start(x, v, active=config.start_active(config.load(path), scene.n))
+    assert scene.dt > 0 and np.all(np.isfinite(np.asarray(x)))
+
+
+@pytest.mark.parametrize("theta", [20.0, 30.0, 40.0])
+def test_heap_angle_of_a_cone_of_spheres(theta):
+    # spheres whose tops lie on a cone of slope theta (half of them buried below the surface), around an axis
+    # through (3, -2, 5) along y: the fitted flank is the cone's. The ring's highest top sits up to a ring's
+    # width times tan(theta) above its mid-ring surface, the same in every ring, so the slope is unbiased up
+    # to the sampling of the rings: measured 0.62, 0.14, 1.48 deg off at 20, 30, 40 deg (bound 2.5)
+    rng = np.random.default_rng(0)
+    slope, peak, n = np.tan(np.radians(theta)), 8.0, 6000
+    r, phi = peak / slope * np.sqrt(rng.uniform(size=n)), rng.uniform(0, 2 * np.pi, n)
+    radius = rng.uniform(0.45, 0.5, n)
+    top = peak - r * slope
+    depth = rng.uniform(0, 3, n) * (rng.uniform(size=n) < 0.5)
+    keep = top > 2 * radius
+    x = np.stack([r * np.cos(phi), top - radius - depth, -r * np.sin(phi)], axis=1)[keep] + np.array([3.0, -2.0, 5.0])
+    angle, error, sectors = jaxrot.heap_angle(x, radius[keep], center=(3.0, -2.0, 5.0), up=(0.0, 1.0, 0.0))
+    assert abs(angle - theta) < 2.5 and sectors.shape == (8,) and 0 < error < 2.0
+    with pytest.raises(ValueError, match="sector 0 has 0 rings"):  # a flat layer has no flank
+        jaxrot.heap_angle(np.c_[rng.uniform(-5, 5, (200, 2)), np.full(200, 0.5)], 0.5)
