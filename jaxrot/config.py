@@ -66,7 +66,8 @@ A complete file (every table but [spheres], [contact] and [time] is optional)::
     # upper = [inf, inf, -1.0]
 
     [contact]                       # law = "lecture" (default; jaxrot.laws.REGISTRY) and its parameters,
-                                    # or lammps = "<LAMMPS text>" alone (jaxrot.laws.from_lammps):
+                                    # or lammps = "<LAMMPS text>" alone (jaxrot.laws.from_lammps),
+                                    # with walls = "<LAMMPS text>" for the sphere-wall contacts:
                                     # restitution + contact_time (lightest pair) ...
     restitution = 0.5
     contact_time = 0.01
@@ -179,9 +180,17 @@ class RigidSpec(_Strict):
     center: Optional[Vec3] = Field(None, description="the point [x, y, z] the rotation turns about (default: the "
                                    "wall's own point: a cylinder's axis point, a sphere's centre)")
     start: float = Field(0.0, ge=0, description="the time >= 0 the motion begins (still before it)")
+    stop: Optional[float] = Field(None, description="the time > start the motion ends (still after it, where it got "
+                                  "to); default: never")
+
+    @model_validator(mode="after")
+    def _stop_after_start(self):
+        if self.stop is not None and not (math.isfinite(self.stop) and self.stop > self.start):
+            raise ValueError(f"stop = {self.stop} must be a finite time after start = {self.start}")
+        return self
 
     def build(self):
-        return _walls_module().Rigid(self.velocity, self.angular_velocity, self.center, self.start)
+        return _walls_module().Rigid(self.velocity, self.angular_velocity, self.center, self.start, self.stop)
 
 
 class WiggleSpec(_Strict):
@@ -326,6 +335,10 @@ class LammpsContact(_Strict):
     lammps: str = Field(
         description="a classic pair_style line (\"gran/hooke/history kn kt gamman gammat xmu dampflag\") or a pair "
         "granular pair_coeff after the type numbers (\"hertz/material E damp nu tangential mindlin NULL xt mu ...\")"
+    )
+    walls: Optional[str] = Field(
+        None, description="the sphere-wall contacts' coefficients, LAMMPS text with the same models as lammps (only "
+        "the numbers differ: rough walls of a higher friction); the walls are then species 1, the spheres 0"
     )
 
 
@@ -583,6 +596,10 @@ def load_calibration(path) -> CalibrationConfig:
     if not scene.exists():
         raise ConfigError(f"{path}: 'scene' = {job.scene!r}: {scene} does not exist; give the path of a scene file.")
     config = load(scene)
+    if isinstance(config.contact, LammpsContact) and config.contact.walls is not None:
+        raise ConfigError(f"{path}: the scene {job.scene!r} gives the walls their own coefficients ('contact.walls'); "
+                          "the command line fits one material: remove 'contact.walls' from the scene, or fit the "
+                          "(2, 2) tables with jaxrot.calibrate in Python")
     if isinstance(config.contact, LammpsContact):
         try:
             law = laws.from_lammps(config.contact.lammps)[0]
@@ -633,6 +650,25 @@ def _law_and_params(config, light):
         return law, law.params_from_table(table, light[0], light[1] if light.size > 1 else math.inf)
     except ValueError as e:
         raise ValueError(f"'contact': {e}") from None
+
+
+def _wall_material(contact, law, params, walls, n):
+    """(walls as species 1, the spheres' species (N,) zeros, params as (2, 2) tables) for 'contact.walls': the
+    spheres' coefficients between spheres, the walls' between a sphere and a wall."""
+    import jaxrot.laws
+    import jaxrot.materials
+
+    try:
+        wall_law, wall_params = jaxrot.laws.from_lammps(contact.walls)
+    except ValueError as e:
+        raise ValueError(f"'contact.walls': {e}") from None
+    if wall_law != law:
+        raise ValueError(f"'contact.walls' = {contact.walls!r} gives other models than 'contact.lammps' ({wall_law} "
+                         f"against {law}); give the same models, only their numbers may differ")
+    if not walls:
+        raise ValueError("'contact.walls' gives the walls' coefficients, but the scene has no walls; remove it")
+    walls = [dataclasses.replace(w, species=1) for w in walls]
+    return walls, np.zeros(n, int), jaxrot.materials.table(law, [params, wall_params], {(0, 1): wall_params})
 
 
 def _read_sphere_file(file, base):
@@ -803,16 +839,21 @@ def _build(config, base_dir):
     order = np.argsort(mass, kind="stable")
     light, light_radius = mass[order], radius[order]
     law, params = _law_and_params(config, light)
+    species = None
+    if isinstance(config.contact, LammpsContact) and config.contact.walls is not None:
+        walls, species, params = _wall_material(config.contact, law, params, walls, radius.shape[0])
 
     t = config.time
     if t.dt is not None:
         dt = t.dt
     else:
         durations = []
+        grains, wall = (params, params) if species is None else (jaxrot.materials.pair_params(params, 0, 0),
+                                                                 jaxrot.materials.pair_params(params, 0, 1))
         if light.size > 1:
-            durations.append(float(law.contact_duration(params, light[0], light[1], light_radius[0], light_radius[1])))
+            durations.append(float(law.contact_duration(grains, light[0], light[1], light_radius[0], light_radius[1])))
         if walls:
-            durations.append(float(law.contact_duration(params, light[0], math.inf, light_radius[0], None)))
+            durations.append(float(law.contact_duration(wall, light[0], math.inf, light_radius[0], None)))
         if not durations:
             raise ValueError("'time.dt_fraction': a single sphere without walls has no contact; give time.dt")
         dt = t.dt_fraction * min(durations)
@@ -824,7 +865,7 @@ def _build(config, base_dir):
         gravity=config.gravity, dt=dt, law=law, orientation=orientation,
         damping_velocity=config.physics.damping_velocity, pair_kernel=config.physics.pair_kernel,
         inserters=[spec.build(config.seed + k) for k, spec in enumerate(config.inserters)],
-        outlets=[spec.build() for spec in config.outlets],
+        outlets=[spec.build() for spec in config.outlets], species=species,
     )
     scene.check_params(params)
     return scene, x.astype(config.dtype), v.astype(config.dtype), params

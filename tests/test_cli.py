@@ -8,6 +8,7 @@ import subprocess
 import sys
 import threading
 import time
+import tomllib
 
 import numpy as np
 import pytest
@@ -73,6 +74,36 @@ def test_each_mistake_is_reported_with_file_and_key(tmp_path, capsys, edit, mess
 
     assert re.search(message, err), err
     assert not (tmp_path / "out").exists()  # nothing ran
+
+
+WALLS_TOML = SCENE_TOML.format(steps=3000).replace(
+    "restitution = 0.5\ncontact_time = 0.01\ngamma_t = 0.5\nmu = 0.5\n",
+    'lammps = "hooke 1e5 20 tangential linear_history 5e4 0.5 0.5 rolling sds 1e4 0 0"\n'
+    'walls = "hooke 1e5 20 tangential linear_history 5e4 0.5 1.0 rolling sds 1e4 0 1.0"\n')
+
+
+def test_walls_of_their_own_material(tmp_path, capsys):
+    """[contact] walls = "<LAMMPS text>": the walls are species 1 with those coefficients against the spheres."""
+    scene, x, v, params = config.build(config.validate(tomllib.loads(WALLS_TOML)))
+    assert scene.n_species == 2 and np.all(scene.species == 0) and all(w.species == 1 for w in scene.walls)
+    assert params.mu.tolist() == [[0.5, 1.0], [1.0, 1.0]] and params.mu_roll.tolist() == [[0.0, 1.0], [1.0, 1.0]]
+    assert params.kn.tolist() == [[1e5, 1e5], [1e5, 1e5]]
+    for edit, message in (
+            (("rolling sds 1e4 0 1.0", "rolling sds 1e4 0 1.0 twisting marshall"), "other models than 'contact.lammps'"),
+            (("walls = \"hooke", "walls = \"hertz"), "other models than 'contact.lammps'"),
+            (("walls = \"hooke 1e5 20", "walls = \"hooke -1e5 20"), "'contact.walls'")):
+        with pytest.raises(config.ConfigError, match=message):
+            config.build(config.validate(tomllib.loads(WALLS_TOML.replace(*edit))))
+    free = WALLS_TOML.replace("[box]\nlower = [0.0, 0.0, 0.0]\nupper = [3.5, 3.5, 12.0]\n", "").replace(
+        "seed = 1\n", "seed = 1\nperiodic = [4.0, 4.0, 12.0]\n")
+    with pytest.raises(config.ConfigError, match="the scene has no walls; remove it"):
+        config.build(config.validate(tomllib.loads(free)))
+    # the command line's calibration fits one material: it refuses such a scene rather than drop the walls' values
+    write_scene(tmp_path, text=WALLS_TOML)
+    cal = tmp_path / "cal.toml"
+    cal.write_text('scene = "scene.toml"\nobserved = "run/trajectory"\n[guess]\nmu = 0.3\n')
+    rc, _, err = run_cli(capsys, "calibrate", str(cal))
+    assert rc == 2 and "gives the walls their own coefficients ('contact.walls')" in err, err
 
 
 def test_missing_scene_file_and_bad_sphere_file(tmp_path, capsys):

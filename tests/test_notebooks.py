@@ -15,9 +15,11 @@ NOTEBOOKS = sorted((pathlib.Path(__file__).parent.parent / "notebooks").glob("*.
 
 # speed_vs_error times the schemes (a benchmark, not a check); rotating_drum turns four drums for 33500 steps
 # (90 s), hopper empties a silo of 2000 spheres through three orifices (3 x 10000 steps, about 4 minutes),
-# lifted_cylinder lifts a tube off four beds of 600 (26000 steps, about 3-5 minutes): outside CI's budget,
-# with the slow checks (their scene files are built and checked in CI by tests/test_scenes.py)
-SLOW_NOTEBOOKS = {"speed_vs_error.ipynb", "rotating_drum.ipynb", "hopper.ipynb", "lifted_cylinder.ipynb"}
+# lifted_cylinder lifts a tube off four beds of 600 (26000 steps, about 3-5 minutes), plane_shear shears four
+# cells of 490 (24000 steps, about 5-7 minutes): outside CI's budget, with the slow checks (their scene files
+# are built and checked in CI by tests/test_scenes.py)
+SLOW_NOTEBOOKS = {"speed_vs_error.ipynb", "rotating_drum.ipynb", "hopper.ipynb", "lifted_cylinder.ipynb",
+                  "plane_shear.ipynb"}
 
 
 @pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.name in SLOW_NOTEBOOKS else p
@@ -33,7 +35,9 @@ def test_notebook_runs(path, tmp_path):
         f"{path.name}: declare the number of figures it draws in its metadata, \"jaxrot\": {{\"figures\": n}} (n >= 1)"
     t0 = time.perf_counter()
     # a generous per-cell limit: the machine running CI is shared; each runs in under 60 s when it is not busy
-    NotebookClient(nb, timeout=180, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}).execute()
+    # (a slow notebook whose run is one cell declares its own: "jaxrot": {"cell_timeout": seconds})
+    timeout = nb.metadata.get("jaxrot", {}).get("cell_timeout", 180)
+    NotebookClient(nb, timeout=timeout, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}).execute()
     elapsed = time.perf_counter() - t0
     images = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs if "image/png" in o.get("data", {})]
     assert len(images) == figures, f"{path.name}: drew {len(images)} figures, its metadata declares {figures}"
@@ -43,5 +47,5 @@ def test_notebook_runs(path, tmp_path):
 def test_the_notebooks_are_there():
     assert {"quickstart.ipynb", "calibration.ipynb", "ensembles.ipynb", "speed_vs_error.ipynb",
             "rotating_drum.ipynb", "hopper.ipynb", "gradient_horizon.ipynb",
-            "lifted_cylinder.ipynb"} <= \
+            "lifted_cylinder.ipynb", "plane_shear.ipynb"} <= \
         {p.name for p in NOTEBOOKS}

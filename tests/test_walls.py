@@ -87,8 +87,17 @@ def test_each_primitive_s_distance_normal_and_moved_pose():
         d, rot, v, omega = (np.asarray(q) for q in late.frame(jnp.asarray(when), late.args))
         assert np.allclose(d, V * tau, atol=1e-15) and np.allclose(rot, _rotation_matrix(W * tau), atol=1e-15)
         assert np.allclose(v, V * (tau > 0), atol=1e-15) and np.allclose(omega, W * (tau > 0), atol=1e-14)
+    # and one that stops: carried by V (t - start) until stop, then still where it got to
+    closing = Rigid(V, W, c, start=0.5, stop=1.0)
+    for when, tau in ((0.3, 0.0), (0.8, 0.3), (1.4, 0.5)):
+        d, rot, v, omega = (np.asarray(q) for q in closing.frame(jnp.asarray(when), closing.args))
+        moving = 0.5 < when < 1.0
+        assert np.allclose(d, V * tau, atol=1e-15) and np.allclose(rot, _rotation_matrix(W * tau), atol=1e-15)
+        assert np.allclose(v, V * moving, atol=1e-15) and np.allclose(omega, W * moving, atol=1e-14)
     with pytest.raises(ValueError, match="Rigid start"):
         Rigid(V, start=-1.0)
+    with pytest.raises(ValueError, match="Rigid stop"):
+        Rigid(V, start=1.0, stop=0.5)
 
 
 def _one_sphere(walls_, gravity, params=LECTURE, dt=2e-5, law=None, **kw):

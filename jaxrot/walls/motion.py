@@ -74,13 +74,16 @@ class Rigid(Motion):
 
     `start` (static, >= 0): the wall stays still until t = start and moves
     from there, d = V (t - start) (a cylinder lifted off a settled heap, a lid
-    set going once the bed has settled).
+    set going once the bed has settled). `stop` (static, > start, or None:
+    never): it stops at t = stop and stays where it got to, d = V (stop -
+    start) (a floor raised to close a shear cell to its gap).
     """
 
     velocity: np.ndarray = (0.0, 0.0, 0.0)
     angular_velocity: np.ndarray = (0.0, 0.0, 0.0)
     center: np.ndarray = None
     start: float = 0.0
+    stop: float = None
 
     def __post_init__(self):
         if self.center is not None:
@@ -89,6 +92,12 @@ class Rigid(Motion):
                                                 and np.isfinite(self.start) and self.start >= 0):
             raise ValueError(f"Rigid start = {self.start!r} must be a finite time >= 0 (when the motion begins).")
         object.__setattr__(self, "start", float(self.start))
+        if self.stop is not None:
+            if isinstance(self.stop, bool) or not (isinstance(self.stop, (int, float, np.floating, np.integer))
+                                                   and np.isfinite(self.stop) and self.stop > self.start):
+                raise ValueError(f"Rigid stop = {self.stop!r} must be a finite time after start = {self.start!r} "
+                                 "(when the motion ends), or None (it never ends).")
+            object.__setattr__(self, "stop", float(self.stop))
         args = _arg_vectors(velocity=self.velocity, angular_velocity=self.angular_velocity)
         object.__setattr__(self, "velocity", args["velocity"])
         object.__setattr__(self, "angular_velocity", args["angular_velocity"])
@@ -98,12 +107,15 @@ class Rigid(Motion):
         return {"velocity": self.velocity, "angular_velocity": self.angular_velocity}
 
     def pose(self, t, args):
+        if self.stop is not None:
+            t = jnp.minimum(t, self.stop)
         if self.start:
             t = jnp.maximum(t - self.start, 0.0)
         return args["velocity"] * t, rotation(args["angular_velocity"] * t)
 
     def describe(self):
-        return super().describe() + (f" from t = {self.start!r}" if self.start else "")
+        return (super().describe() + (f" from t = {self.start!r}" if self.start else "")
+                + (f" until t = {self.stop!r}" if self.stop is not None else ""))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
