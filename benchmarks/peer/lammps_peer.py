@@ -66,7 +66,7 @@ import numpy as np
 def run_lammps(x, v, omega, radius, mass, box, k_n, gamma_n, gamma_t, mu, dt, skin, n_steps,
                threads=1, gravity=None, walls=(), dimension=3, seed=0, warmup_steps=0,
                limit_damping=False, python=None, pair_style=None, pair_coeff=None, sort=True, floor=None,
-               types=None, box_lo=None, boundary=None, variables=()):
+               types=None, box_lo=None, boundary=None, variables=(), snapshots=()):
     """Run the scene in LAMMPS gran/hooke and return timings and observables.
 
     Parameters follow jaxrot's conventions (see module docstring): ``gamma_n``,
@@ -98,6 +98,11 @@ def run_lammps(x, v, omega, radius, mass, box, k_n, gamma_n, gamma_t, mu, dt, sk
     axis is x = y = 0); ``boundary``: LAMMPS' boundary line (default periodic,
     ``p p f`` with a floor); ``variables``: LAMMPS ``variable`` lines (e.g.
     ``"theta equal 0.5*step*dt"``) for the walls' motion.
+    ``snapshots``: step counts (increasing, each in (0, ``n_steps``]) after which the positions
+    are also kept: the run is split there into consecutive ``run k pre no post no`` segments
+    (the same trajectory as one run, bit for bit: checked on a bed settling in a lifted region,
+    whose motion variable is written with ``step*dt``; with LAMMPS' ``time``, which each run
+    restarts from its own atime, the segments part from one run at roundoff).
     ``sort``: False switches off LAMMPS' spatial sorting of atoms.
     ``types``: (N,) 0-based species of the spheres (LAMMPS atom types 1..S);
     ``pair_coeff`` is then a dict ``{(i, j): text}`` (0-based, i <= j) and
@@ -112,7 +117,9 @@ def run_lammps(x, v, omega, radius, mass, box, k_n, gamma_n, gamma_t, mu, dt, sk
     sorted by atom id (= input order), ``force`` and ``torque`` from the last force
     evaluation (with ``n_steps = warmup_steps = 0``: the contact forces at the
     input state), ``lammps_version``, ``threads``, and
-    ``lammps_params`` (the converted pair_style numbers).
+    ``lammps_params`` (the converted pair_style numbers); with ``snapshots``,
+    ``snapshots``: {step: (N, 3) positions sorted by atom id} (``wall_s``/``cpu_s`` then span
+    every segment, the copies included).
     """
     if walls and pair_coeff is None:
         raise ValueError("walls= needs the law as pair_coeff= (fix wall/gran granular takes its text)")
@@ -129,6 +136,9 @@ def run_lammps(x, v, omega, radius, mass, box, k_n, gamma_n, gamma_t, mu, dt, sk
         raise ValueError("dimension=2 needs z = 0 for every sphere")
     if not 0.0 <= mu <= 1e4:
         raise ValueError("LAMMPS accepts xmu in [0, 1e4]")
+    snapshots = [int(k) for k in snapshots]
+    if snapshots and not (all(a < b for a, b in zip([0] + snapshots, snapshots)) and snapshots[-1] <= n_steps):
+        raise ValueError(f"snapshots = {snapshots} must increase within (0, n_steps = {n_steps}]")
 
     # Exact damping conversion needs a single m_eff, i.e. one particle mass.
     if pair_coeff is not None:
@@ -155,7 +165,7 @@ def run_lammps(x, v, omega, radius, mass, box, k_n, gamma_n, gamma_t, mu, dt, sk
         floor=np.nan if floor is None else float(floor), **params,
         walls=np.array(list(walls), dtype=str), variables=np.array(list(variables), dtype=str),
         box_lo=np.zeros(3) if box_lo is None else np.asarray(box_lo, dtype=float).reshape(3),
-        boundary=boundary or "",
+        boundary=boundary or "", snapshots=np.array(snapshots, dtype=np.int64),
     )
 
     python = python or os.environ.get("LAMMPS_PEER_PYTHON") or sys.executable
@@ -175,6 +185,8 @@ def run_lammps(x, v, omega, radius, mass, box, k_n, gamma_n, gamma_t, mu, dt, sk
     out["lammps_version"] = int(out["lammps_version"])
     out["threads"] = int(threads)
     out["lammps_params"] = params
+    if snapshots:
+        out["snapshots"] = {k: out.pop(f"snapshot_{k}") for k in snapshots}
     return out
 
 
@@ -330,13 +342,18 @@ def _run_here(job):
     # Setup (neighbor build etc.) and warm-up stay outside the timed region;
     # "pre no" then skips a redundant re-setup for the timed run.
     lmp.command(f"run {int(job['warmup_steps'])} post no")
+    get = lambda name: np.array(lmp.numpy.extract_atom(name)[:n])[np.argsort(lmp.numpy.extract_atom("id")[:n])]
+    kept, done = {}, 0
     c0, t0 = time.process_time(), time.perf_counter()
-    lmp.command(f"run {int(job['n_steps'])} pre no post no")
+    for k in [int(s) for s in job.get("snapshots", ())]:  # consecutive segments, the positions after each
+        lmp.command(f"run {k - done} pre no post no")
+        kept[f"snapshot_{k}"], done = get("x"), k
+    if int(job["n_steps"]) > done or not kept:
+        lmp.command(f"run {int(job['n_steps']) - done} pre no post no")
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
 
     ids = lmp.numpy.extract_atom("id")[:n]
     order = np.argsort(ids)
-    get = lambda name: np.array(lmp.numpy.extract_atom(name)[:n])[order]
     xf, vf, wf, rad, m = get("x"), get("v"), get("omega"), get("radius"), get("rmass")
     force, torque = get("f"), get("torque")
     # Image flags are packed IMGBITS per dimension with offset IMGMAX (build dependent).
@@ -354,7 +371,7 @@ def _run_here(job):
         contacts_per_sphere=contacts.sum() / n,
         kinetic_energy=0.5 * np.sum(m * np.sum(vf**2, axis=1)),
         rotational_energy=0.5 * np.sum(0.4 * m * rad**2 * np.sum(wf**2, axis=1)),
-        x=xf, v=vf, omega=wf, image=image, force=force, torque=torque, lammps_version=version,
+        x=xf, v=vf, omega=wf, image=image, force=force, torque=torque, lammps_version=version, **kept,
     )
 
 
