@@ -137,8 +137,8 @@ def heap_angle(x, radius, center=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0), sectors=8,
       small or too flat for the bins: fewer sectors or a narrower bin_width).
     """
     x = np.asarray(x, dtype=float)
-    if x.ndim != 2 or x.shape[1] != 3:
-        raise ValueError(f"heap_angle: x must be (N, 3) centres, got shape {x.shape}.")
+    if x.ndim != 2 or x.shape[1] != 3 or x.shape[0] == 0 or not np.all(np.isfinite(x)):
+        raise ValueError(f"heap_angle: x must be (N, 3) finite centres, N >= 1, got shape {x.shape}.")
     radius = np.broadcast_to(np.asarray(radius, dtype=float), x.shape[:1])
     up = np.asarray(up, dtype=float)
     up = up / np.linalg.norm(up)
@@ -147,6 +147,8 @@ def heap_angle(x, radius, center=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0), sectors=8,
         raise ValueError(f"heap_angle: band = {band!r} must be 0 <= lo < hi <= 1 and sectors = {sectors!r} a whole "
                          "number >= 1.")
     w = 2.0 * radius.mean() if bin_width is None else float(bin_width)
+    if not (np.isfinite(w) and w > 0):
+        raise ValueError(f"heap_angle: bin_width = {bin_width!r} must be > 0.")
     d = x - np.asarray(center, dtype=float)
     top = d @ up + radius
     e1 = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])

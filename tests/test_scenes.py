@@ -94,3 +94,5 @@ def test_heap_angle_of_a_cone_of_spheres(theta):
     assert abs(angle - theta) < 2.5 and sectors.shape == (8,) and 0 < error < 2.0
     with pytest.raises(ValueError, match="sector 0 has 0 rings"):  # a flat layer has no flank
         jaxrot.heap_angle(np.c_[rng.uniform(-5, 5, (200, 2)), np.full(200, 0.5)], 0.5)
+    with pytest.raises(ValueError, match="bin_width = 0.0 must be > 0"):
+        jaxrot.heap_angle(x, radius[keep], bin_width=0.0)
