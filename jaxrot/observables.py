@@ -160,13 +160,15 @@ def heap_angle(x, radius, center=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0), sectors=8,
     peak = top.max()
     angles = []
     for s in range(int(sectors)):
-        rings = [(k + 0.5) * w for k in np.unique(ring[sector == s])]
-        surface = np.array([top[(sector == s) & (ring == k)].max() for k in np.unique(ring[sector == s])])
+        inside = sector == s
+        k = np.unique(ring[inside])
+        rings = (k + 0.5) * w
+        surface = np.array([top[inside & (ring == j)].max() for j in k])
         flank = (surface >= lo * peak) & (surface <= hi * peak)
         if flank.sum() < 2:
             raise ValueError(f"heap_angle: sector {s} has {int(flank.sum())} rings of width {w:g} whose surface lies "
                              f"within {band} of the peak height {peak:g}; give fewer sectors or a smaller bin_width.")
-        slope = np.polyfit(np.asarray(rings)[flank], surface[flank], 1)[0]
+        slope = np.polyfit(rings[flank], surface[flank], 1)[0]
         angles.append(np.degrees(np.arctan(-slope)))
     angles = np.array(angles)
     error = angles.std(ddof=1) / np.sqrt(len(angles)) if len(angles) > 1 else np.nan

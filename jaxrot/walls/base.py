@@ -68,9 +68,14 @@ def radial_gap(radial: Vec3, radius, inside):
     return (-outward, radius - rho) if inside else (outward, rho - radius)
 
 
+def finite_number(value):
+    """True for a finite real number (a Python or numpy int or float; not a bool)."""
+    return (not isinstance(value, bool) and isinstance(value, (int, float, np.floating, np.integer))
+            and bool(np.isfinite(value)))
+
+
 def positive(value, name):
-    if isinstance(value, bool) or not (isinstance(value, (int, float, np.floating, np.integer))
-                                       and np.isfinite(value) and value > 0):
+    if not (finite_number(value) and value > 0):
         raise ValueError(f"{name} = {value!r} must be a finite number > 0.")
     return float(value)
 

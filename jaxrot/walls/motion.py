@@ -23,7 +23,7 @@ import numpy as np
 
 from jaxrot import quaternion
 from jaxrot.vector import safe_norm
-from jaxrot.walls.base import positive, vector3
+from jaxrot.walls.base import finite_number, positive, vector3
 
 
 def rotation(phi):
@@ -88,13 +88,11 @@ class Rigid(Motion):
     def __post_init__(self):
         if self.center is not None:
             object.__setattr__(self, "center", vector3(self.center, "Rigid center"))
-        if isinstance(self.start, bool) or not (isinstance(self.start, (int, float, np.floating, np.integer))
-                                                and np.isfinite(self.start) and self.start >= 0):
+        if not (finite_number(self.start) and self.start >= 0):
             raise ValueError(f"Rigid start = {self.start!r} must be a finite time >= 0 (when the motion begins).")
         object.__setattr__(self, "start", float(self.start))
         if self.stop is not None:
-            if isinstance(self.stop, bool) or not (isinstance(self.stop, (int, float, np.floating, np.integer))
-                                                   and np.isfinite(self.stop) and self.stop > self.start):
+            if not (finite_number(self.stop) and self.stop > self.start):
                 raise ValueError(f"Rigid stop = {self.stop!r} must be a finite time after start = {self.start!r} "
                                  "(when the motion ends), or None (it never ends).")
             object.__setattr__(self, "stop", float(self.stop))
