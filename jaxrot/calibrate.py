@@ -52,8 +52,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxrot import errors, materials
-from jaxrot.contacts import pair_contacts, pair_offsets_now, scene_wall_contacts
+from jaxrot import errors, lees_edwards, materials
+from jaxrot.contacts import pair_contacts, scene_wall_contacts
 from jaxrot.initial import with_forces
 from jaxrot.neighbors import rebuild_now
 from jaxrot.laws.base import is_params, param_domain, param_names
@@ -313,6 +313,10 @@ def window_states(scene, observed, window, params_dtype=None):
     if scene.pooled:
         raise ValueError("windows of a scene with inserters or outlets (jaxrot.pool) would restart its inserters' "
                          "clocks and counts at every window; fit the whole run from one state instead (trajectory_residuals, observable_residuals).")
+    if scene.lees_edwards is not None:
+        raise ValueError("windows of a scene with Lees-Edwards boundaries would start each window's images unslid "
+                         "(at step 0); fit the whole run from one state instead (trajectory_residuals, "
+                         "observable_residuals).")
     x = _check_array(observed.x, "observed.x")
     n_frames = x.shape[0]
     n_windows = (n_frames - 1) // window
@@ -989,9 +993,10 @@ def slip_statistics(scene, trajectory, params):
     def frame(x, v, omega, force, torque, step, active):
         v_seen = v - 0.5 * scene.dt * force / mass
         w_seen = omega - 0.5 * scene.dt * torque / inertia
-        d, offset = pair_offsets_now(x, idx, scene.box)
+        d, offset, image_velocity = lees_edwards.pair_terms_now(scene, x, jnp.asarray(idx), step)
         species = materials.species_arrays(scene)[0]
-        pairs = pair_contacts(d, v_seen, w_seen, radius, idx, offset, scene.contact_arm, mass[:, 0], species)
+        pairs = pair_contacts(d, v_seen, w_seen, radius, idx, offset, scene.contact_arm, mass[:, 0], species,
+                              image_velocity)
         upper = idx > jnp.arange(n)[:, None]  # each pair once
         if active is not None:  # a pool's waiting spheres touch nothing
             upper = upper & active[:, None] & active[jnp.minimum(idx, n - 1)]

@@ -111,11 +111,12 @@ def _energy_fn(scene, state):
     key = (id(scene), state.neighbors.idx.shape)
     if key not in _ENERGY_FNS:
 
-        def fn(s, x, v, omega, params, active):
-            nb = rebuild_now(scene, s.neighbors, x, active)
+        def fn(s, x, v, omega, params, active, step):
+            nb = rebuild_now(scene, s.neighbors, x, active, step)
             lo = None if s.x_lo is None else jnp.zeros_like(x)  # a frame holds x rounded to its dtype
             pool = None if s.pool is None else dataclasses.replace(s.pool, active=active)
-            e = jaxrot.energy(scene, s.replace(x=x, v=v, omega=omega, neighbors=nb, x_lo=lo, pool=pool), params)
+            e = jaxrot.energy(scene, s.replace(x=x, v=v, omega=omega, neighbors=nb, x_lo=lo, pool=pool, step=step),
+                              params)
             return e, nb.did_buffer_overflow
 
         _ENERGY_FNS.clear()  # one scene at a time: keep the cache small
@@ -129,6 +130,8 @@ def frame_energies(scene, state, trajectory, params):
     `state` supplies a neighbour list of the right capacity; a frame whose
     neighbours do not fit gets a freshly allocated list.
     """
+    import jax.numpy as jnp
+
     import jaxrot
     from jaxrot import neighbors as nlist
 
@@ -137,13 +140,14 @@ def frame_energies(scene, state, trajectory, params):
     for i in range(len(trajectory)):
         x, v, omega = trajectory.x[i], trajectory.v[i], trajectory.omega[i]
         active = None if trajectory.active is None else trajectory.active[i]
-        e, overflow = fn(state, x, v, omega, params, active)
+        step = int(trajectory.step[i])
+        e, overflow = fn(state, x, v, omega, params, active, jnp.asarray(step, jnp.int32))
         if bool(overflow):
             pool = None if state.pool is None else dataclasses.replace(state.pool, active=active)
-            s = state.replace(x=x, v=v, omega=omega, neighbors=nlist.allocate(scene, x, active=active),
-                              x_lo=None if state.x_lo is None else np.zeros_like(x), pool=pool)
+            s = state.replace(x=x, v=v, omega=omega, neighbors=nlist.allocate(scene, x, active=active, step=step),
+                              x_lo=None if state.x_lo is None else np.zeros_like(x), pool=pool,
+                              step=jnp.asarray(step, jnp.int32))
             e = jaxrot.energy(scene, s, params)
-        step = int(trajectory.step[i])
         rows.append({"step": step, "time": step * scene.dt, **{k: float(e[k]) for k in ENERGY_COLUMNS[2:]}})
     return rows
 

@@ -13,6 +13,8 @@ A complete file (every table but [spheres], [contact] and [time] is optional)::
     gravity = [0.0, 0.0, -9.81]     # length / time^2; omit for none
     # floor = 0.0                   # height z of a floor plane (normal +z), without [box] (a box has its floor)
     # periodic = [20.0, 20.0, 20.0] # edges of a periodic box with its corner at the origin
+    # lees_edwards = { rate = 0.5, flow = "x", gradient = "z" }  # its images slide: simple shear (jaxrot.LeesEdwards);
+                                    # the spheres start on the shear's velocity profile (profile = false: they don't)
 
     [spheres]                       # either count + radius + density ...
     count = 200
@@ -304,6 +306,18 @@ class InserterSpec(_Strict):
                              self.every, seed)
 
 
+class LeesEdwardsSpec(_Strict):
+    rate: float = Field(description="the shear rate du_flow/dx_gradient [1 / time], a finite number", allow_inf_nan=False)
+    flow: Literal["x", "y", "z"] = "x"
+    gradient: Literal["x", "y", "z"] = "z"
+    profile: bool = Field(True, description="true: the spheres start on the shear's velocity profile; false: as given")
+
+    def build(self):
+        import jaxrot
+
+        return jaxrot.LeesEdwards(self.rate, self.flow, self.gradient)
+
+
 class OutletSpec(_Strict):
     lower: Vec3 = Field(description="corner [x, y, z] of the region (-inf allowed)")
     upper: Vec3 = Field(description="opposite corner, above lower on every axis (inf allowed)")
@@ -386,6 +400,7 @@ class SceneConfig(_Strict):
     gravity: Optional[Vec3] = Field(None, description="acceleration [x, y, z]")
     floor: Optional[float] = Field(None, description="height z of a floor plane")
     periodic: Optional[Vec3] = Field(None, description="edges of a periodic box, each > 0")
+    lees_edwards: Optional[LeesEdwardsSpec] = None
     spheres: Spheres = Field(description="a [spheres] table: count, radius, density, or file")
     box: Optional[Box] = None
     planes: list[PlaneSpec] = []
@@ -407,6 +422,12 @@ class SceneConfig(_Strict):
     def _consistent(self):
         if self.periodic is not None and not all(e > 0 for e in self.periodic):
             raise ValueError(f"periodic = {self.periodic} must be three edge lengths > 0")
+        if self.lees_edwards is not None:
+            if self.periodic is None:
+                raise ValueError("'lees_edwards' slides the images of a periodic box: give 'periodic' = [...] too")
+            if self.lees_edwards.flow == self.lees_edwards.gradient:
+                raise ValueError(f"'lees_edwards': flow and gradient are both {self.lees_edwards.flow!r}; give two "
+                                 "different axes")
         if self.spheres.active is not None and not (self.inserters or self.outlets):
             raise ValueError("'spheres.active' needs [[inserters]] or [[outlets]]: without them every sphere takes "
                              "part; remove 'active'")
@@ -834,6 +855,9 @@ def _build(config, base_dir):
     if sp.speed > 0:
         d = rng.normal(size=x.shape)
         v = v + sp.speed * d / np.linalg.norm(d, axis=1, keepdims=True)
+    lees_edwards = None if config.lees_edwards is None else config.lees_edwards.build()
+    if lees_edwards is not None and config.lees_edwards.profile:
+        v = v + lees_edwards.profile(x, config.periodic)
     mass = sp.density * 4 / 3 * math.pi * radius**3
 
     order = np.argsort(mass, kind="stable")
@@ -865,7 +889,7 @@ def _build(config, base_dir):
         gravity=config.gravity, dt=dt, law=law, orientation=orientation,
         damping_velocity=config.physics.damping_velocity, pair_kernel=config.physics.pair_kernel,
         inserters=[spec.build(config.seed + k) for k, spec in enumerate(config.inserters)],
-        outlets=[spec.build() for spec in config.outlets], species=species,
+        outlets=[spec.build() for spec in config.outlets], species=species, lees_edwards=lees_edwards,
     )
     scene.check_params(params)
     return scene, x.astype(config.dtype), v.astype(config.dtype), params

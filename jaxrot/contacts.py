@@ -23,14 +23,21 @@ from jaxrot import walls as primitives
 from jaxrot.vector import Vec3, cross, dot, safe_sqrt
 
 
-def minimum_image(d, box, axis=-1):
+def minimum_image(d, box, axis=-1, slide=None):
     """The periodic image of displacements d nearest to zero; box None is free space.
 
     Written with round() so that the image of -d is exactly minus the image of
-    d, which keeps pair forces antisymmetric to the last bit.
+    d, which keeps pair forces antisymmetric to the last bit. With `slide` (a
+    `jaxrot.lees_edwards.Slide`) the images across the gradient faces are the
+    slid ones.
     """
     if box is None:
         return d
+    if slide is not None:
+        from jaxrot import lees_edwards
+
+        parts, _ = lees_edwards.unslide([jnp.take(d, k, axis=axis) for k in range(3)], box, slide)
+        d = jnp.stack(parts, axis=axis)
     shape = [1] * d.ndim
     shape[axis] = 3
     side = jnp.asarray(box, d.dtype).reshape(shape)
@@ -103,20 +110,23 @@ def _unit(d: Vec3):
 ARM_CHOICES = ("radius", "contact_point")
 
 
-def displacements(x, x_lo, reference, box):
+def displacements(x, x_lo, reference, box, slide=None):
     """d (N, 3): how far each sphere has moved since the neighbour list was built at `reference`.
 
     With the list's pair offsets (`jaxrot.neighbors.NeighborList.offset`), the
     separation of a listed pair is offset + d_i - d_j: x + x_lo (the position,
     `State.x_lo` in float32, None in float64) less the rebuild's position,
-    minimum image in a periodic box. |d| stays below about skin/2, so float32
-    holds it to ~1e-9 wherever the spheres are; x_lo carries no derivative.
+    minimum image in a periodic box (with `slide`, Lees-Edwards boundaries at
+    this instant: a sphere that crossed a gradient face counts the slid image
+    it moved into). |d| stays below about skin/2, so float32 holds it to ~1e-9
+    wherever the spheres are; x_lo carries no derivative.
     """
-    d = minimum_image(x - reference, box)
+    d = minimum_image(x - reference, box, slide=slide)
     return d if x_lo is None else d + jax.lax.stop_gradient(x_lo)
 
 
-def pair_contacts(d, v, omega, radius, idx, offset, arm="radius", mass=None, species=None) -> Contacts:
+def pair_contacts(d, v, omega, radius, idx, offset, arm="radius", mass=None, species=None,
+                  image_velocity=None) -> Contacts:
     """Sphere-sphere candidates from a dense neighbour index (N, K); N marks an empty slot.
 
     Args:
@@ -134,6 +144,8 @@ def pair_contacts(d, v, omega, radius, idx, offset, arm="radius", mass=None, spe
         whose arms add up to |x_ij| so that total angular momentum is conserved.
       mass: (N,) or None: the masses, for `Contacts.mass_eff`.
       species: (N,) int or None: the spheres' species, for `Contacts.species_i`, `species_j`.
+      image_velocity: (3, N, K) or None: the velocity of each partner's periodic image relative to the
+        partner (Lees-Edwards boundaries, `jaxrot.lees_edwards.pair_images`), added to its velocity.
     """
     n = d.shape[0]
     valid = idx < n
@@ -153,10 +165,13 @@ def pair_contacts(d, v, omega, radius, idx, offset, arm="radius", mass=None, spe
     mass_eff = None if mass is None else mass[:, None] * mass[j] / (mass[:, None] + mass[j])
     if arm == "contact_point":
         r_i, r_j = r_i - 0.5 * overlap, r_j - 0.5 * overlap
+    v_ij = vs.map(own) - vs.map(partner)
+    if image_velocity is not None:
+        v_ij = v_ij - Vec3(*image_velocity)
     return Contacts(
         normal=normal,
         overlap=overlap,
-        v_ij=vs.map(own) - vs.map(partner),
+        v_ij=v_ij,
         spin=ws.map(own) * r_i + ws.map(partner) * r_j,
         arm=jnp.broadcast_to(r_i, overlap.shape),
         size=size,
@@ -170,12 +185,12 @@ def pair_contacts(d, v, omega, radius, idx, offset, arm="radius", mass=None, spe
     )
 
 
-def pair_offsets_now(x, idx, box=None):
+def pair_offsets_now(x, idx, box=None, slide=None):
     """(zero displacements (N, 3), offsets (3, N, K)) of positions x for any dense index idx (N, K):
-    the arguments of `pair_contacts` for a list built at x."""
+    the arguments of `pair_contacts` for a list built at x (with `slide`, between Lees-Edwards images)."""
     n = x.shape[0]
     j = jnp.where(idx < n, idx, jnp.arange(n, dtype=idx.dtype)[:, None])
-    offset = jnp.stack([minimum_image(x[:, None] - x[j], box)[..., k] for k in range(3)])
+    offset = jnp.stack([minimum_image(x[:, None] - x[j], box, slide=slide)[..., k] for k in range(3)])
     return jnp.zeros_like(x), offset
 
 

@@ -75,7 +75,7 @@ def member(tree, i):
 # ---- shared neighbour lists ---------------------------------------------------
 
 
-def _shared_neighbors(scene, x, extra_capacity=0, active=None):
+def _shared_neighbors(scene, x, extra_capacity=0, active=None, steps=None):
     """Neighbour lists for the members' positions x (B, N, 3), all with one capacity and one domain.
 
     In free space the cell grid is fitted to the positions of all members (so
@@ -89,7 +89,7 @@ def _shared_neighbors(scene, x, extra_capacity=0, active=None):
            for i, xm in enumerate(x)]
     k = max(c[0] for c in own) + extra_capacity
     c = None if own[0][1] is None else max(c[1] for c in own) + extra_capacity
-    return _lists_at(scene, x, k, c, active)
+    return _lists_at(scene, x, k, c, active, steps)
 
 
 def _corners(x, scene=None, active=None):
@@ -100,15 +100,18 @@ def _corners(x, scene=None, active=None):
     return np.stack([x.min(axis=(0, 1)), x.max(axis=(0, 1))])
 
 
-def _lists_at(scene, x, capacity, cell_capacity, active=None):
+def _lists_at(scene, x, capacity, cell_capacity, active=None, steps=None):
     """The members' lists built at x (B, N, 3), with these capacities, on one grid for all members; with
-    `active` (B, N) (a scene's pool), of each member's active spheres."""
+    `active` (B, N) (a scene's pool), of each member's active spheres; with `steps` (B,), each at its step
+    (Lees-Edwards images slide with it; default 0)."""
     first = None if active is None else active[0]
     template = nlist.allocate(scene, x[0], capacity=capacity, cell_capacity=cell_capacity,
                               like=_corners(x, scene, active), active=first)
+    steps = jnp.zeros(len(x), jnp.int32) if steps is None else jnp.asarray(steps, jnp.int32)
     if active is None:
-        return jax.vmap(lambda xm: nlist.rebuild_now(scene, template, xm))(jnp.asarray(x))
-    return jax.vmap(lambda xm, am: nlist.rebuild_now(scene, template, xm, am))(jnp.asarray(x), jnp.asarray(active))
+        return jax.vmap(lambda xm, sm: nlist.rebuild_now(scene, template, xm, step=sm))(jnp.asarray(x), steps)
+    return jax.vmap(lambda xm, am, sm: nlist.rebuild_now(scene, template, xm, am, sm))(jnp.asarray(x),
+                                                                                       jnp.asarray(active), steps)
 
 
 def _with_neighbors(scene, states, neighbors):
@@ -137,7 +140,8 @@ def stack_states(scene, states, extra_capacity=0):
                 f"shape ({scene.n}, 3) and dtype {states[0].x.dtype} (use scene.init on this scene)."
             )
     active = None if states[0].pool is None else np.stack([np.asarray(s.pool.active) for s in states])
-    neighbors = _shared_neighbors(scene, np.stack([np.asarray(s.x) for s in states]), extra_capacity, active)
+    neighbors = _shared_neighbors(scene, np.stack([np.asarray(s.x) for s in states]), extra_capacity, active,
+                                  np.stack([np.asarray(s.step) for s in states]))
     members = [
         s.replace(
             neighbors=None,
@@ -371,7 +375,7 @@ def _grow(states, scene, extra_capacity, cells=True):
     k = nb.max_occupancy + extra_capacity
     c = nb.cell_list_capacity if nb.cell_list_capacity is None or not cells else nb.cell_list_capacity + extra_capacity
     active = None if states.pool is None else _to_host(states.pool.active)
-    neighbors = _lists_at(scene, _to_host(states.x), k, c, active)
+    neighbors = _lists_at(scene, _to_host(states.x), k, c, active, _to_host(states.step))
     sharding = states.x.sharding
     if isinstance(sharding, NamedSharding):  # keep the members on their devices
         neighbors = jax.device_put(neighbors, NamedSharding(sharding.mesh, PartitionSpec(sharding.spec[0])))

@@ -14,7 +14,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from jaxrot import batching, compiled, contacts, errors, materials
+from jaxrot import batching, compiled, contacts, errors, lees_edwards, materials
 from jaxrot import walls as primitives
 from jaxrot.vector import cross
 
@@ -88,7 +88,7 @@ def _block_sums(scene, block, force, f_t, extra=None):
     return _sum_over_candidates(block.mask, force), torque, overlap_flags(scene, block)
 
 
-def pair_sums(scene, d, v, omega, idx, offset, params, history=(), blocks=True, dt=None):
+def pair_sums(scene, d, v, omega, idx, offset, params, history=(), blocks=True, dt=None, image_velocity=None):
     """Force and torque (N, 3) on each sphere from its pairs, the overlap flags, and the pair history.
 
     Pure JAX, the law's `block` on blocks of slot columns (module docstring) of
@@ -97,7 +97,8 @@ def pair_sums(scene, d, v, omega, idx, offset, params, history=(), blocks=True, 
     was built and the pair offsets then (`jaxrot.contacts.pair_contacts`).
     history: the law's pair history, leaves (N, K, ...); blocks: False
     evaluates all K slots at once, without the skipping conds; dt: the step
-    the history advances by (default scene.dt).
+    the history advances by (default scene.dt); image_velocity: (3, N, K) the
+    partners' image velocities (Lees-Edwards boundaries), or None.
     """
     dt = scene.dt if dt is None else dt
     n, width = idx.shape
@@ -116,7 +117,8 @@ def pair_sums(scene, d, v, omega, idx, offset, params, history=(), blocks=True, 
         def add(sums, hist, k0=k0, k1=k1):
             force, torque, flags = sums
             block = contacts.pair_contacts(
-                d, v, omega, radius, idx[:, k0:k1], offset[:, :, k0:k1], scene.contact_arm, mass, species
+                d, v, omega, radius, idx[:, k0:k1], offset[:, :, k0:k1], scene.contact_arm, mass, species,
+                None if image_velocity is None else image_velocity[:, :, k0:k1],
             )
             block, f, f_t, h, extra = law_block(law, block, params, hist, dt)
             h = law.forget(h, block.mask)
@@ -150,8 +152,20 @@ def lecture_pair_sums(scene, d, v, omega, idx, offset, params):
     return pair_sums(scene, d, v, omega, idx, offset, params, blocks=False)[:3]
 
 
+def pair_geometry(scene, x, x_lo, neighbors, step=None):
+    """(displacements d (N, 3), pair offsets (3, N, K), image velocities (3, N, K) or None): what
+    `pair_contacts` takes for the list's pairs at x, at `step` with Lees-Edwards boundaries
+    (`jaxrot.lees_edwards.pair_images`)."""
+    le = scene.lees_edwards
+    if le is not None and step is None:
+        raise ValueError("the pair forces in a box with Lees-Edwards boundaries need the step x is at (step=...).")
+    slide = None if le is None else le.at(scene.box, scene.dt, step, x.dtype)
+    d = contacts.displacements(x, x_lo, neighbors.reference_position, scene.box, slide)
+    return (d, *lees_edwards.pair_images(scene, neighbors, step, x.dtype))
+
+
 def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None, dt=None, t=0.0, wall_args=None,
-                 active=None):
+                 active=None, step=None):
     """Force and torque on every sphere at positions x, with the velocities the damping sees.
 
     Args:
@@ -167,6 +181,7 @@ def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None, dt=N
         where moving walls are (`jaxrot.walls.motion`).
       active: (N,) bool, the spheres taking part (`State.pool`), or None for all:
         the others feel no gravity and touch no wall (and are in no list row).
+      step: the step x is at (int32 scalar), required with Lees-Edwards boundaries.
     Returns:
       force (N, 3), torque (N, 3), the law's new history, and the overlap
       guard's bits (`overlap_flags`).
@@ -189,11 +204,12 @@ def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None, dt=N
                                                                       contacts.active_rows(active))
     wall_history = scene.law.forget(wall_history, walls.mask)
     wall = _block_sums(scene, walls, wall_force, wall_f_t, wall_extra)
-    d = contacts.displacements(x, x_lo, neighbors.reference_position, scene.box)
+    d, offset, image_velocity = pair_geometry(scene, x, x_lo, neighbors, step)
     if scene.pair_kernel == "cpu":  # the pairs by the compiled kernel (the lecture's law, history-free)
-        pair = compiled.pair_sums(lecture_pair_sums, scene, d, v, omega, neighbors.idx, neighbors.offset, params)
+        pair = compiled.pair_sums(lecture_pair_sums, scene, d, v, omega, neighbors.idx, offset, params)
     else:
-        *pair, pair_history = pair_sums(scene, d, v, omega, neighbors.idx, neighbors.offset, params, pair_history, dt=dt)
+        *pair, pair_history = pair_sums(scene, d, v, omega, neighbors.idx, offset, params, pair_history, dt=dt,
+                                        image_velocity=image_velocity)
 
     force = force + pair[0] + wall[0]
     for block_torque in (pair[1], wall[1]):

@@ -43,7 +43,7 @@ def init(scene, x, v=None, omega=None, q=None, params=None, active=None) -> Stat
     forces = cache.per_scene(scene, "init_forces", lambda: jax.jit(cache.bind(total_forces, scene, dt=0.0)))
     # dt = 0: at t = 0 no time has passed, so the law's history (a shear displacement) does not advance
     force, torque, history, _ = forces(x, v, omega, neighbors, history, params, x_lo, wall_args=state.walls,
-                                       active=pool.active_of(state))
+                                       active=pool.active_of(state), step=state.step)
     return state.replace(force=force, torque=torque, history=history)
 
 
@@ -59,5 +59,6 @@ def with_forces(scene, state: State, params) -> State:
     force, torque, history, _ = total_forces(
         scene, state.x, state.v, state.omega, state.neighbors, state.history, params, state.x_lo, dt=0.0,
         t=state.step.astype(state.x.dtype) * scene.dt, wall_args=state.walls, active=pool.active_of(state),
+        step=state.step,
     )
     return state.replace(force=force, torque=torque, history=history)

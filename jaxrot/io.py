@@ -314,6 +314,8 @@ def scene_fingerprint(scene, dtype) -> str:
         add("wall_species", scene.wall_species)
     if scene.pooled:
         add("pool", "; ".join(item.describe() for item in scene.inserters + scene.outlets))
+    if scene.lees_edwards is not None:
+        add("lees_edwards", scene.lees_edwards.describe())
     return h.hexdigest()
 
 
@@ -378,6 +380,8 @@ def save_checkpoint(path, scene, state, params=None, **metadata):
     if state.pool is not None:  # the pool (jaxrot.pool) and the spheres the list was built for
         arrays.update({f"pool_{name}": getattr(state.pool, name) for name in POOL_FIELDS})
         arrays["neighbors_active"] = nb.active
+    if nb.built_at is not None:  # Lees-Edwards boundaries: the images' slide the offsets were taken at
+        arrays["neighbors_built_at"] = nb.built_at
     for k, args in enumerate(state.walls):  # moving walls' motion parameters (State.walls)
         for name, value in (args or {}).items():
             arrays[f"wall_{k}_{name}"] = value
@@ -477,10 +481,19 @@ def _restore(path, scene, params, z):
     # the capacities and the recorded indices and reference positions decide
     # the next rebuild and its outcome: restore them exactly
     idx, reference = jnp.asarray(z["neighbors_idx"]), jnp.asarray(z["neighbors_reference_position"])
+    images = {}
+    if scene.lees_edwards is not None:  # the offsets between the images as they had slid at the rebuild
+        built_at = jnp.asarray(z["neighbors_built_at"], jnp.int32)
+        slide = scene.lees_edwards.at(scene.box, scene.dt, built_at, x.dtype)
+        offset, image = nlist.pair_offsets(reference, idx, scene.box, slide)
+        images = dict(image=image, built_at=built_at)
+    else:
+        offset = nlist.pair_offsets(reference, idx, scene.box)
     nb = dataclasses.replace(
         nb,
         idx=idx,
-        offset=nlist.pair_offsets(reference, idx, scene.box),  # a function of the two: recomputed, bit for bit
+        offset=offset,  # a function of the two (and the slide): recomputed, bit for bit
+        **images,
         reference_position=reference,
         error=dataclasses.replace(nb.error, code=jnp.asarray(z["neighbors_error"])),
         max_occupancy=int(z["neighbors_max_occupancy"]),

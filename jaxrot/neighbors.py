@@ -42,7 +42,7 @@ import numpy as np
 from jax_md import dataclasses as jax_md_dataclasses
 from jax_md import partition
 
-from jaxrot import batching, cache
+from jaxrot import batching, cache, lees_edwards
 from jaxrot.contacts import minimum_image, pair_offsets_now
 
 # the rebuild gathers the cells' slots CELL_BLOCK layers at a time (layer k: every cell's k-th
@@ -143,15 +143,29 @@ class NeighborList(partition.NeighborList):
     active: (N,) bool, the spheres the list was built for (`jaxrot.pool`), or
       None in a scene without a pool (every sphere): inactive spheres are in
       no cell and no row, and a change of the mask rebuilds the list.
+    image: (N, K) int8, with Lees-Edwards boundaries (`jaxrot.lees_edwards`):
+      the boxes k up the gradient axis of the image of j that `offset`
+      measures to (-1, 0, 1); None otherwise.
+    built_at: int32 scalar, with Lees-Edwards boundaries: the step the list was
+      built at (how far the images have slid since); None otherwise.
     """
 
     offset: jax.Array = None
     active: jax.Array = None
+    image: jax.Array = None
+    built_at: jax.Array = None
 
 
-def pair_offsets(x, idx, box):
-    """x_i - x_j (3, N, K) for the partners j = idx (N, K) of each i (minimum image; 0 for empty slots)."""
-    return pair_offsets_now(x, idx, box)[1]
+def pair_offsets(x, idx, box, slide=None):
+    """x_i - x_j (3, N, K) for the partners j = idx (N, K) of each i (minimum image; 0 for empty slots);
+    with `slide` (Lees-Edwards images, `jaxrot.lees_edwards.Slide`), (offsets, image counts (N, K) int8)."""
+    offset = pair_offsets_now(x, idx, box)[1] if slide is None else pair_offsets_now(x, idx, box, slide)[1]
+    if slide is None:
+        return offset
+    n = x.shape[0]
+    j = jnp.where(idx < n, idx, jnp.arange(n, dtype=idx.dtype)[:, None])
+    _, k = lees_edwards.unslide([x[:, None, c] - x[j, c] for c in range(3)], box, slide)
+    return offset, jnp.where(idx < n, k, 0).astype(jnp.int8)
 
 
 # ---- the cell grid ---------------------------------------------------------------
@@ -207,13 +221,27 @@ class CellGrid:
         overflow = jnp.any((rank >= capacity) & (sorted_hash < self.count))
         return slots[:-1].reshape(capacity, self.count), cell, overflow
 
-    def around(self, cell):
-        """Flat indices (N, 27) of the 27 cells around each sphere's cell."""
+    def around(self, cell, x=None, slide=None):
+        """Flat indices (N, 27) of the 27 cells around each sphere's cell (N, 3).
+
+        With `slide` (Lees-Edwards images) and the spheres' positions x, the
+        cells of the rows across a gradient face are those of the slid image:
+        around x_f - s along the flow in the row above the top, x_f + s below
+        the bottom.
+        """
         per_side = jnp.asarray(self.per_side, jnp.int32)
         shifts = jnp.stack(
             [jax.lax.broadcasted_iota(jnp.int32, (3, 3, 3), d) - 1 for d in range(3)], axis=-1
         ).reshape(27, 3)
-        c = jnp.mod(cell[:, None, :] + shifts[None], per_side)
+        c = cell[:, None, :] + shifts[None]
+        if slide is not None:
+            f, g = slide.flow, slide.gradient
+            side = jnp.asarray(self.side[f], x.dtype)
+            slid = lambda sign: jnp.floor((x[:, f] - sign * slide.shift) / side).astype(jnp.int32)[:, None]  # noqa: E731
+            c_f = jnp.where(c[..., g] >= self.per_side[g], slid(1) + shifts[None, :, f],
+                            jnp.where(c[..., g] < 0, slid(-1) + shifts[None, :, f], c[..., f]))
+            c = c.at[..., f].set(c_f)
+        c = jnp.mod(c, per_side)
         return c[..., 0] + per_side[0] * (c[..., 1] + per_side[1] * c[..., 2])
 
 
@@ -310,10 +338,13 @@ def _measure(scene, x, grid):
 def _empty(scene, x, k, c, like=None, active=None):
     grid, update_fn = _static(scene, x if like is None else like)
     n = x.shape[0]
+    sheared = scene.lees_edwards is not None
     return NeighborList(
         idx=jnp.full((n, k), n, jnp.int32),
         offset=jnp.zeros((3, n, k), x.dtype),
         active=None if active is None else jnp.asarray(active),
+        image=jnp.zeros((n, k), jnp.int8) if sheared else None,
+        built_at=jnp.int32(0) if sheared else None,
         reference_position=x,
         error=partition.PartitionError(jnp.zeros((), jnp.uint8)),
         cell_list_capacity=c if grid is not None else None,
@@ -325,10 +356,10 @@ def _empty(scene, x, k, c, like=None, active=None):
     )
 
 
-def allocate(scene, x, capacity=None, cell_capacity=None, like=None, active=None):
+def allocate(scene, x, capacity=None, cell_capacity=None, like=None, active=None, step=0):
     """A new list of `scene` built at x (N, 3): K = `capacity` slots per sphere and C =
     `cell_capacity` per cell, by default `capacities(scene, x)`; with `active` (N,) bool (a scene's pool,
-    `jaxrot.pool`), of the active spheres.
+    `jaxrot.pool`), of the active spheres; with Lees-Edwards boundaries, for the images at `step`.
 
     Lists allocated for the same domain share their static parts, so states
     of one scene reuse compiled code. In free space the domain is fitted to
@@ -340,26 +371,29 @@ def allocate(scene, x, capacity=None, cell_capacity=None, like=None, active=None
     k = k if capacity is None else min(max(scene.n - 1, 0), int(capacity))
     grid, _ = _static(scene, x if like is None else like)
     c = (c if cell_capacity is None else min(scene.n, int(cell_capacity))) if grid is not None else None
-    return rebuild_now(scene, _empty(scene, x, k, c, like, active), x, active)
+    return rebuild_now(scene, _empty(scene, x, k, c, like, active), x, active, step)
 
 
 # ---- the rebuild -----------------------------------------------------------------
 
 
-def squared_distances(points, x, present, box):
+def squared_distances(points, x, present, box, slide=None):
     """|p_i - x_j|^2 (R, M) between points (R, 3) and the spheres j = present[i, m] of x (N, 3), the
-    minimum image in a periodic box (`box` (3,), or None), component by component on (R, M) arrays."""
+    minimum image in a periodic box (`box` (3,), or None; with `slide`, Lees-Edwards images), component
+    by component on (R, M) arrays."""
+    d = [points[:, k, None] - x[present, k] for k in range(3)]
+    if slide is not None:
+        d, _ = lees_edwards.unslide(d, box, slide)
     d2 = 0.0
     for k in range(3):
-        d = points[:, k, None] - x[present, k]
         if box is not None:
             side = jnp.asarray(box[k], x.dtype)
-            d = d - side * jnp.round(d / side)  # minimum image, as contacts.minimum_image
-        d2 = d2 + d * d
+            d[k] = d[k] - side * jnp.round(d[k] / side)  # minimum image, as contacts.minimum_image
+        d2 = d2 + d[k] * d[k]
     return d2
 
 
-def _add_block(x, box, reach, candidates, out, count, active=None):
+def _add_block(x, box, reach, candidates, out, count, active=None, slide=None):
     """Append the candidates (N, M) closer than reach to each row of out (N, K + 1), after count (N,).
 
     A running count gives each kept candidate its slot, one scatter writes
@@ -368,7 +402,7 @@ def _add_block(x, box, reach, candidates, out, count, active=None):
     """
     n, width = out.shape[0], out.shape[1] - 1
     present = jnp.minimum(candidates, n - 1)
-    d2 = squared_distances(x, x, present, box)
+    d2 = squared_distances(x, x, present, box, slide)
     self_id = jnp.arange(n, dtype=candidates.dtype)[:, None]
     keep = (d2 < reach**2) & (candidates < n) & (candidates != self_id)
     if active is not None:
@@ -379,7 +413,7 @@ def _add_block(x, box, reach, candidates, out, count, active=None):
     return out, count + jnp.sum(keep, axis=1, dtype=jnp.int32)
 
 
-def _rows(neighbors, x, box, reach, active=None):
+def _rows(neighbors, x, box, reach, active=None, slide=None):
     """The list's rows rebuilt at x: idx (N, K + 1) (last column spare), neighbours per row (N,),
     and whether a cell held more spheres than its slots."""
     n, k = x.shape[0], neighbors.max_occupancy
@@ -388,14 +422,14 @@ def _rows(neighbors, x, box, reach, active=None):
     grid = neighbors.cell_list_fn
     if grid is None:  # a small domain: every sphere is a candidate
         everyone = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[None], (n, n))
-        return (*_add_block(x, box, reach, everyone, out, count, active), jnp.bool_(False))
+        return (*_add_block(x, box, reach, everyone, out, count, active, slide), jnp.bool_(False))
     slots, cell, cell_overflow = grid.bin(x, neighbors.cell_list_capacity, active)
-    around = grid.around(cell)
+    around = grid.around(cell, x, slide)
     for b, (c0, c1) in enumerate(batching.block_bounds(slots.shape[0], CELL_BLOCK)):
 
         def add(carry, c0=c0, c1=c1):
             candidates = jnp.concatenate([slots[k][around] for k in range(c0, c1)], axis=1)  # (N, 27 (c1 - c0))
-            return _add_block(x, box, reach, candidates, *carry, active)
+            return _add_block(x, box, reach, candidates, *carry, active, slide)
 
         if b == 0:
             out, count = add((out, count))
@@ -405,7 +439,7 @@ def _rows(neighbors, x, box, reach, active=None):
     return out, count, cell_overflow
 
 
-def rebuild(neighbors, x, box, reach, active=None):
+def rebuild(neighbors, x, box, reach, active=None, shear=None, step=None):
     """`neighbors` rebuilt at positions x (N, 3), same capacities; overflows flagged in its error.
 
     Args:
@@ -413,13 +447,20 @@ def rebuild(neighbors, x, box, reach, active=None):
       box: (3,) periodic box lengths, or None for free space.
       reach: pairs closer than this (cutoff + skin) are listed.
       active: (N,) bool, the spheres to list (a scene's pool), or None for all.
+      shear: (`jaxrot.lees_edwards.LeesEdwards`, dt) of a box with Lees-Edwards
+        boundaries, or None; step: the step x is at (int32 scalar), with it.
     """
-    out, count, cell_overflow = _rows(neighbors, x, box, reach, active)
+    slide = None if shear is None else shear[0].at(box, shear[1], step, x.dtype)
+    out, count, cell_overflow = _rows(neighbors, x, box, reach, active, slide)
     error = neighbors.error.update(partition.PEC.NEIGHBOR_LIST_OVERFLOW, jnp.max(count) > neighbors.max_occupancy)
     error = error.update(partition.PEC.CELL_LIST_OVERFLOW, cell_overflow)
     idx = out[:, :-1]
-    return dataclasses.replace(neighbors, idx=idx, offset=pair_offsets(x, idx, box), reference_position=x, error=error,
-                               active=active)
+    if slide is None:
+        return dataclasses.replace(neighbors, idx=idx, offset=pair_offsets(x, idx, box), reference_position=x,
+                                   error=error, active=active)
+    offset, image = pair_offsets(x, idx, box, slide)
+    return dataclasses.replace(neighbors, idx=idx, offset=offset, image=image, built_at=jnp.asarray(step, jnp.int32),
+                               reference_position=x, error=error, active=active)
 
 
 def cells_overflowed(neighbors):
@@ -431,15 +472,27 @@ def cells_overflowed(neighbors):
 # ---- the policy ------------------------------------------------------------------
 
 
-def needs_rebuild(scene, neighbors, x, active=None):
+def needs_rebuild(scene, neighbors, x, active=None, step=None):
     """True (a bool scalar) when a sphere has moved more than skin/2 since the list was built, or the
-    active spheres (`active`, a scene's pool) are not those it was built for."""
-    return _moved_too_far(scene.box, scene.skin, neighbors, x, active)
+    active spheres (`active`, a scene's pool) are not those it was built for. With Lees-Edwards
+    boundaries (at `step`), when twice the largest move plus the images' slide since passes the skin."""
+    return _moved_too_far(scene.box, scene.skin, _shear(scene), neighbors, x, active, step)
 
 
-def _moved_too_far(box, skin, neighbors, x, active=None):
-    d = minimum_image(x - neighbors.reference_position, box)
-    moved = jnp.max(jnp.sum(d * d, axis=-1)) > (0.5 * skin) ** 2
+def _shear(scene):
+    """(the scene's `LeesEdwards`, dt), or None without Lees-Edwards boundaries: what a rebuild needs."""
+    return None if scene.lees_edwards is None else (scene.lees_edwards, scene.dt)
+
+
+def _moved_too_far(box, skin, shear, neighbors, x, active=None, step=None):
+    if shear is None:
+        d = minimum_image(x - neighbors.reference_position, box)
+        moved = jnp.max(jnp.sum(d * d, axis=-1)) > (0.5 * skin) ** 2
+    else:  # a pair's separation changes by at most |d_i| + |d_j| + |slid| (its image count k is -1, 0 or 1)
+        le, dt = shear
+        d = minimum_image(x - neighbors.reference_position, box, slide=le.at(box, dt, step, x.dtype))
+        slid = le.slid(box, dt, step - neighbors.built_at, x.dtype)
+        moved = 2 * jnp.sqrt(jnp.max(jnp.sum(d * d, axis=-1))) + jnp.abs(slid) > skin
     if active is not None:
         moved = moved | jnp.any(active != neighbors.active)
     return moved
@@ -449,38 +502,39 @@ def _updater(scene):
     """update(neighbors, x) for `scene`: rebuild if needed, one decision per member under vmap.
 
     It keeps only the scene's geometry (not the scene: it lives in the scene's cache)."""
-    box, skin, reach = scene.box, scene.skin, scene.cutoff + scene.skin
-    needs_rebuild = functools.partial(_moved_too_far, box, skin)
+    box, skin, reach, shear = scene.box, scene.skin, scene.cutoff + scene.skin, _shear(scene)
+    needs_rebuild = functools.partial(_moved_too_far, box, skin, shear)
 
-    def rebuilt(neighbors, x, active):
+    def rebuilt(neighbors, x, active, step):
         """The list rebuilt at x; if it no longer fits, the list as it was with the overflow flagged:
         the step that needed it is then flagged fatal, and the state it freezes at keeps a list
         that is complete for its positions."""
-        new = rebuild(neighbors, x, box, reach, active)
+        new = rebuild(neighbors, x, box, reach, active, shear, step)
         fits = ~new.did_buffer_overflow
         keep = jax.tree_util.tree_map(lambda a, b: jnp.where(fits, a, b), new, neighbors)
         return dataclasses.replace(keep, error=new.error)
 
-    def one(neighbors, x, active):
-        return jax.lax.cond(needs_rebuild(neighbors, x, active), lambda: rebuilt(neighbors, x, active),
+    def one(neighbors, x, active, step):
+        return jax.lax.cond(needs_rebuild(neighbors, x, active, step), lambda: rebuilt(neighbors, x, active, step),
                             lambda: neighbors)
 
-    def batched(neighbors, x, active):  # off the CPU: rebuild all members when any needs it, keep the others' lists
-        need = jax.vmap(needs_rebuild)(neighbors, x, active)
+    def batched(neighbors, x, active, step):  # off the CPU: rebuild all members when any needs it, keep the others'
+        need = jax.vmap(needs_rebuild)(neighbors, x, active, step)
 
         def rebuild_needy():
-            new = jax.vmap(rebuilt)(neighbors, x, active)
+            new = jax.vmap(rebuilt)(neighbors, x, active, step)
             pick = lambda a, b: jnp.where(need.reshape(need.shape + (1,) * (a.ndim - 1)), a, b)
             return jax.tree_util.tree_map(pick, new, neighbors)
 
         return jax.lax.cond(jnp.any(need), rebuild_needy, lambda: neighbors)
 
-    return batching.per_member(one, batched, needed=needs_rebuild, unchanged=lambda nb, x, active: nb)
+    return batching.per_member(one, batched, needed=needs_rebuild, unchanged=lambda nb, x, active, step: nb)
 
 
-def update(scene, neighbors, x, active=None):
+def update(scene, neighbors, x, active=None, step=None):
     """The list for positions x: rebuilt if a sphere has moved more than skin/2 since it was built, or
-    if the active spheres (`active` (N,) bool, a scene's pool; None: all) changed.
+    if the active spheres (`active` (N,) bool, a scene's pool; None: all) changed. With Lees-Edwards
+    boundaries `step` (int32 scalar, the step x is at) is required: the images slide with it.
 
     Neither x nor the list carries a derivative here (`stop_gradient`): the
     list is integers and the positions it was built at, which only enter
@@ -490,20 +544,26 @@ def update(scene, neighbors, x, active=None):
     nothing that reaches it may carry one, also when a user differentiates
     with respect to a whole `State`.
     """
+    if scene.lees_edwards is not None and step is None:
+        raise ValueError("neighbors.update needs the step x is at in a box with Lees-Edwards boundaries "
+                         "(update(scene, neighbors, x, active, step=...)).")
+    step = None if scene.lees_edwards is None else jnp.asarray(step, jnp.int32)
     updater = cache.per_scene(scene, "neighbors_update", lambda: _updater(scene))
-    return updater(jax.tree_util.tree_map(jax.lax.stop_gradient, neighbors), jax.lax.stop_gradient(x), active)
+    return updater(jax.tree_util.tree_map(jax.lax.stop_gradient, neighbors), jax.lax.stop_gradient(x), active, step)
 
 
-def rebuild_now(scene, neighbors, x, active=None):
-    """The list rebuilt at x unconditionally, same capacities (and overflow flags if it no longer fits).
-    Jitted when called from the host (compiled once per list shape)."""
+def rebuild_now(scene, neighbors, x, active=None, step=0):
+    """The list rebuilt at x unconditionally, same capacities (and overflow flags if it no longer fits);
+    with Lees-Edwards boundaries, for the images at `step`. Jitted when called from the host (compiled
+    once per list shape)."""
     return _jitted_rebuild(neighbors, x, _static_box(scene.box), scene.cutoff + scene.skin,
-                           None if active is None else jnp.asarray(active))
+                           None if active is None else jnp.asarray(active), _shear(scene),
+                           None if scene.lees_edwards is None else jnp.asarray(step, jnp.int32))
 
 
 def _static_box(box):
     return None if box is None else tuple(float(b) for b in box)
 
 
-_jitted_rebuild = jax.jit(rebuild, static_argnums=(2, 3))
+_jitted_rebuild = jax.jit(rebuild, static_argnums=(2, 3, 5))
 

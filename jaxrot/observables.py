@@ -90,6 +90,44 @@ def wall_forces(scene, state: State, params):
     return -jnp.stack([jnp.sum(on_spheres[a:b], axis=0) for a, b in zip(first[:-1], first[1:])])
 
 
+def stress(scene, state: State, params):
+    """The mean stress tensor of the spheres in a periodic box, (3, 3), positive in compression.
+
+    sigma_ab = (1/V) [sum_i m_i v'_ia v'_ib + 1/2 sum_i sum_j (x_i - x_j)_a F_ij,b]:
+    the kinetic part with the velocities v' relative to the box's mean flow
+    (rate (x_g - L_g / 2) along the flow with Lees-Edwards boundaries, none
+    without), and the contact part with each pair's force on i from j (the
+    law's, at the state as it stands: dt = 0, as `wall_forces`) and the
+    branch vector between the centres (Love-Weber; each pair is in both rows,
+    hence 1/2): sigma_ab is the flux of b-momentum across planes normal to a,
+    the traction n_a sigma_ab. V is the box's volume; forces from walls are
+    not in it. In simple shear mu = -sigma_gf / sigma_gg (g the gradient, f
+    the flow axis) is the effective friction, and the pressure is the trace /
+    3. In a scene with a pool the active spheres only.
+    """
+    if scene.box is None:
+        raise ValueError("stress is the mean over a periodic box's volume; give Scene(box=...).")
+    dtype = state.x.dtype
+    box = np.asarray(scene.box, float)
+    v = state.v
+    le = scene.lees_edwards
+    if le is not None:
+        v = v.at[:, le.flow].add(-le.rate * (state.x[:, le.gradient] - 0.5 * box[le.gradient]))
+    mass = jnp.asarray(scene.mass, dtype)
+    active = pool.active_of(state)
+    if active is not None:
+        mass = jnp.where(active, mass, 0.0)
+    kinetic = jnp.einsum("i,ia,ib->ab", mass, v, v)
+    pairs, both = _pairs(scene, state)
+    block, force, *_ = forces.law_block(scene.law, pairs, params.astype(dtype), state.history[0], 0.0, both)
+    radius = jnp.asarray(scene.radius, dtype)
+    j = jnp.minimum(state.neighbors.idx, scene.n - 1)
+    distance = radius[:, None] + radius[j] - block.overlap  # |x_i - x_j|
+    branch = [c * distance for c in block.normal]
+    contact = 0.5 * jnp.stack([jnp.stack([jnp.sum(jnp.where(block.mask, a * f, 0.0)) for f in force]) for a in branch])
+    return (kinetic + contact) / float(np.prod(box))
+
+
 def contacts_per_sphere(scene, state: State):
     """Average number of overlapping sphere-sphere pairs per (active) sphere (each pair counted for both)."""
     active = pool.active_of(state)
@@ -101,11 +139,12 @@ def _pairs(scene, state):
     """(the sphere-sphere candidates of `state`'s neighbour list, the candidates between active spheres
     (N, K) bool, or None without a pool)."""
     nb = state.neighbors
-    d = contacts.displacements(state.x, state.x_lo, nb.reference_position, scene.box)
+    d, offset, image_velocity = forces.pair_geometry(scene, state.x, state.x_lo, nb, state.step)
     radius = jnp.asarray(scene.radius, state.x.dtype)
     mass = jnp.asarray(scene.mass, state.x.dtype)
     species = materials.species_arrays(scene)[0]
-    pairs = contacts.pair_contacts(d, state.v, state.omega, radius, nb.idx, nb.offset, scene.contact_arm, mass, species)
+    pairs = contacts.pair_contacts(d, state.v, state.omega, radius, nb.idx, offset, scene.contact_arm, mass, species,
+                                   image_velocity)
     active = pool.active_of(state)
     if active is None:
         return pairs, None

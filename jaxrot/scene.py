@@ -182,6 +182,11 @@ class Scene:
         pool in (the N spheres are the pool; `Scene.init(..., active=...)`
         says which take part at the start).
       outlets: `jaxrot.pool.Outlet`s that take the spheres entering them out.
+      lees_edwards: a `jaxrot.LeesEdwards(rate, flow, gradient)`: the periodic
+        box's images across the gradient faces slide along the flow at
+        rate x L_gradient (Lees-Edwards boundaries), so that a bed without
+        walls shears steadily at `rate` (`jaxrot.lees_edwards`). Needs a box;
+        the "jax" pair kernel.
     """
 
     def __init__(
@@ -208,6 +213,7 @@ class Scene:
         species=None,
         inserters=(),
         outlets=(),
+        lees_edwards=None,
     ):
         self.radius = _positive_per_sphere(radius, "radius")
         self.n = n = self.radius.shape[0]
@@ -322,7 +328,25 @@ class Scene:
                                  "pair_kernel='jax'.")
             compiled.check_available()
         self.pair_kernel = pair_kernel
+        self.lees_edwards = self._checked_lees_edwards(lees_edwards)
         self.insertion_sites = self._insertion_sites()
+
+    def _checked_lees_edwards(self, le):
+        from jaxrot.lees_edwards import LeesEdwards
+
+        if le is None:
+            return None
+        if not isinstance(le, LeesEdwards):
+            raise ValueError(f"lees_edwards = {le!r}; give jaxrot.LeesEdwards(rate, flow, gradient), or None.")
+        if self.box is None:
+            raise ValueError("Lees-Edwards boundaries slide the images of a periodic box: give Scene(box=...).")
+        if self.pair_kernel != "jax":
+            raise ValueError("pair_kernel='cpu' does not take Lees-Edwards boundaries (the pairs' image "
+                             "velocities); use pair_kernel='jax'.")
+        if self.inserters:
+            raise ValueError("inserters are not supported with Lees-Edwards boundaries (their site checks use "
+                             "the still images); fill the box at the start, or use a box without them.")
+        return le
 
     def _insertion_sites(self):
         """Each inserter's sites clear of the still walls, (S, 3) read-only; refusals that say what to move."""
@@ -368,6 +392,8 @@ class Scene:
 
     def __repr__(self):
         space = "free space" if self.box is None else f"periodic box {self.box.tolist()}"
+        if self.lees_edwards is not None:
+            space += f" ({self.lees_edwards.describe()})"
         pool = f", inserters={len(self.inserters)}, outlets={len(self.outlets)}" if self.pooled else ""
         return (
             f"Scene(N={self.n}, {space}, walls={len(self.walls)}{pool}, dt={self.dt:g}, "

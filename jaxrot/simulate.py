@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrot import batching, cache, errors, pool, walls
+from jaxrot import batching, cache, errors, lees_edwards, pool, walls
 from jaxrot import neighbors as nlist
 from jaxrot.errors import SimulationError
 from jaxrot.forces import total_forces
@@ -59,10 +59,16 @@ def kick_drift(scene, state: State) -> State:
     )
     if not scene.law.friction:  # without friction no torque ever acts
         omega = state.omega
+    le = scene.lees_edwards
+    box = scene.box if le is None else None  # Lees-Edwards boundaries wrap with the images' slide
     if state.x_lo is None:
-        x, q = drift(state.x, state.q, v, omega, dt, scene.box, scene.orientation)
-        return state.replace(x=x, q=q, v=v, omega=omega)
-    x, q, x_lo = drift(state.x, state.q, v, omega, dt, scene.box, scene.orientation, state.x_lo)
+        x, q = drift(state.x, state.q, v, omega, dt, box, scene.orientation)
+        x_lo = None
+    else:
+        x, q, x_lo = drift(state.x, state.q, v, omega, dt, box, scene.orientation, state.x_lo)
+    if le is not None:
+        x, v, x_lo = lees_edwards.wrap(x, v, scene.box, le.at(scene.box, dt, state.step + 1, dtype),
+                                       le.velocity(scene.box, dt, dtype), x_lo)
     return state.replace(x=x, q=q, v=v, omega=omega, x_lo=x_lo)
 
 
@@ -94,7 +100,7 @@ def finish_step(scene, old: State, half: State, neighbors, params) -> State:
         v_seen, omega_seen = half_kick(v, omega, old.force, old.torque, mass, inertia, dt)
     force, torque, history, overlap_flags = total_forces(
         scene, x, v_seen, omega_seen, neighbors, history, params, half.x_lo,
-        t=step.astype(dtype) * dt, wall_args=old.walls, active=pool.active_of(old),
+        t=step.astype(dtype) * dt, wall_args=old.walls, active=pool.active_of(old), step=step,
     )
 
     v, new_omega = half_kick(v, omega, force, torque, mass, inertia, dt)
@@ -119,7 +125,8 @@ def finish_step(scene, old: State, half: State, neighbors, params) -> State:
 
 def _step(scene, state: State, params) -> State:
     half = kick_drift(scene, state)
-    return finish_step(scene, state, half, nlist.update(scene, state.neighbors, half.x, pool.active_of(state)), params)
+    return finish_step(scene, state, half, nlist.update(scene, state.neighbors, half.x, pool.active_of(state),
+                                                        state.step + 1), params)
 
 
 def _guarded_step(scene, state: State, params) -> State:
@@ -262,7 +269,7 @@ def _differentiable_step(scene, params, remat):
 
     def step(state, _):
         half = kick_drift(scene, state)
-        neighbors = nlist.update(scene, state.neighbors, half.x, pool.active_of(state))
+        neighbors = nlist.update(scene, state.neighbors, half.x, pool.active_of(state), state.step + 1)
         return keep_if_flagged(scene, physics(state, half, neighbors), state), None
 
     return step
@@ -456,7 +463,7 @@ def grow_neighbors(scene, state: State, extra_capacity: int, cells=True) -> Stat
     active = pool.active_of(state)
     like = None if active is None else jnp.asarray(pool.span(scene, state.x, active), state.x.dtype)
     new = nlist.allocate(scene, state.x, capacity=nb.max_occupancy + extra, cell_capacity=cells, like=like,
-                         active=active)
+                         active=active, step=state.step)
     return state.replace(neighbors=new, history=_remap_history(scene, state.history, nb.idx, new.idx))
 
 
