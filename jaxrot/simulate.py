@@ -389,7 +389,11 @@ def rollout(scene, state: State, params, n_steps: int, record_every=None, checkp
         if n_steps == 0:
             return state
         every = n_steps
-    state, frames = _scan(scene, state, params, n_steps // every, every, record, mode)
+    # one compiled scan per (scene, length, recording, checkpointing), with the state and the parameters as its
+    # arguments: called again (a notebook's loop, a test's chunks) it runs without tracing or compiling anew
+    scan = cache.per_scene(scene, ("rollout_scan", n_steps // every, every, record, mode), lambda: jax.jit(
+        cache.bind(_scan, scene, n_frames=n_steps // every, every=every, record=record, checkpoint=mode)))
+    state, frames = scan(state, params)
     return (state, frames) if record else state
 
 
