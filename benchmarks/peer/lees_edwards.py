@@ -359,7 +359,6 @@ def gas_start(side, n_side, rate, speed, seed):
     """tests/test_lees_edwards.py's _sheared_gas start: (x, v) on the shear's profile, the mean velocity (the
     total momentum) removed before the profile is added."""
     rng = np.random.default_rng(seed)
-    n = n_side**3
     box = np.full(3, side)
     g = (np.arange(n_side) + 0.5) * side / n_side
     x = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
