@@ -206,6 +206,19 @@ def render_committed(args, stem, render):
     return True
 
 
+def git_commit(root):
+    """The short hash of HEAD in the repository at `root`, with "+uncommitted" if tracked files changed; "?"
+    without git."""
+    try:
+        head = subprocess.run(["git", "-C", root, "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", root, "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True).stdout.strip()
+        return head + ("+uncommitted" if dirty else "")
+    except OSError:
+        return "?"
+
+
 def write_results(out, stem, data, render):
     """<stem>.json from data, then render(data, out) (its .md)."""
     with open(os.path.join(out, stem + ".json"), "w") as f:

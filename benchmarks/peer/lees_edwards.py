@@ -87,7 +87,8 @@ STEM = "lammps_lees_edwards"
 NUDGE = 1e-15  # compare_laws.NUDGE: LAMMPS against itself from x (1 + NUDGE)
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.join(HERE, ".."))
-from lammps_peer import _import_lammps, _num, add_results_arguments, render_committed, write_results  # noqa: E402
+from lammps_peer import (_import_lammps, _num, add_results_arguments, git_commit, render_committed,  # noqa: E402
+                         write_results)
 
 # the two spheres: tests/test_lees_edwards.py (_two_spheres, SHEARED); the law's coefficients as LAMMPS reads them
 PAIR = dict(box=[6.0, 5.0, 6.0], rate=0.4, dt=2e-4, steps=3000, every=100,
@@ -702,17 +703,6 @@ def render(data, out):
         f.write("\n".join(lines) + "\n")
 
 
-def commit():
-    try:
-        head = subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", ROOT, "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True).stdout.strip()
-        return head + ("+uncommitted" if dirty else "")
-    except OSError:
-        return "?"
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="the two spheres at one dt, the gas for 1000 steps, "
@@ -724,7 +714,7 @@ def main():
     from machine import cpu_model
 
     t0 = time.perf_counter()
-    data = {"date": datetime.date.today().isoformat(), "commit": commit(), "machine": cpu_model(), "cases": []}
+    data = {"date": datetime.date.today().isoformat(), "commit": git_commit(ROOT), "machine": cpu_model(), "cases": []}
     if args.quick:
         data["cases"] += [pair_case(PAIR["dt"]), gas_case(1, steps=1000)]
         print(f"total {time.perf_counter() - t0:.0f} s")

@@ -73,7 +73,6 @@ import math
 import os
 import pathlib
 import re
-import subprocess
 import sys
 import time
 
@@ -87,7 +86,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 import jaxrot  # noqa: E402
 import jaxrot.config  # noqa: E402
-from lammps_peer import add_results_arguments, render_committed, run_lammps, write_results  # noqa: E402
+from lammps_peer import add_results_arguments, git_commit, render_committed, run_lammps, write_results  # noqa: E402
 from machine import cpu_model  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -722,17 +721,6 @@ def render(data, out):
         f.write("\n".join(lines) + "\n")
 
 
-def commit():
-    try:
-        head = subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", ROOT, "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True).stdout.strip()
-        return head + ("+uncommitted" if dirty else "")
-    except OSError:
-        return "?"
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--mu-roll", type=float, nargs="+", default=[0.1, 0.4], help="rolling friction values")
@@ -750,7 +738,7 @@ def main():
         mu_rolls, seeds, steps = args.mu_roll, args.seeds, args.steps
     cfg = config()
     scene = build(cfg)[0]
-    data = {"date": datetime.date.today().isoformat(), "commit": commit(), "machine": cpu_model()}
+    data = {"date": datetime.date.today().isoformat(), "commit": git_commit(ROOT), "machine": cpu_model()}
     data["probes"] = probes(cfg, tube_of(cfg), ("in",) if args.quick else ("in", "out"))
     data["wall_runs"] = [] if args.quick else wall_runs(cfg, tube_of(cfg), scene.dt)
     data["early"] = early(EARLY[:2] if args.quick else EARLY, args.quick)
