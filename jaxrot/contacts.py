@@ -185,12 +185,13 @@ def pair_contacts(d, v, omega, radius, idx, offset, arm="radius", mass=None, spe
     )
 
 
-def pair_offsets_now(x, idx, box=None, slide=None):
+def pair_offsets_now(x, idx, box=None):
     """(zero displacements (N, 3), offsets (3, N, K)) of positions x for any dense index idx (N, K):
-    the arguments of `pair_contacts` for a list built at x (with `slide`, between Lees-Edwards images)."""
+    the arguments of `pair_contacts` for a list built at x (between Lees-Edwards images:
+    `jaxrot.lees_edwards.pair_terms_now`)."""
     n = x.shape[0]
     j = jnp.where(idx < n, idx, jnp.arange(n, dtype=idx.dtype)[:, None])
-    offset = jnp.stack([minimum_image(x[:, None] - x[j], box, slide=slide)[..., k] for k in range(3)])
+    offset = jnp.stack([minimum_image(x[:, None] - x[j], box)[..., k] for k in range(3)])
     return jnp.zeros_like(x), offset
 
 

@@ -37,6 +37,15 @@ def compensated_add(x, x_lo, dx):
     return hi.reshape(shape), jax.lax.stop_gradient(lo - (hi - s)).reshape(shape)
 
 
+def periodic_wrap(x, box, x_lo=None):
+    """(x, x_lo) moved by whole boxes into [0, L) on every axis (box (3,)); with x_lo (float32), by a
+    compensated sum (`compensated_add`); x_lo None stays None."""
+    side = jnp.asarray(box, x.dtype)
+    if x_lo is None:
+        return jnp.mod(x, side), None
+    return compensated_add(x, x_lo, -side * jax.lax.stop_gradient(jnp.floor(x / side)))
+
+
 def drift(x, q, v, omega, dt, box=None, orientation="lecture", x_lo=None):
     """x += dt v, wrapped into a periodic box; q advanced by omega with the chosen update.
 
@@ -47,13 +56,10 @@ def drift(x, q, v, omega, dt, box=None, orientation="lecture", x_lo=None):
     """
     if x_lo is None:
         x = x + dt * v
-        if box is not None:
-            x = jnp.mod(x, jnp.asarray(box, x.dtype))
     else:
         x, x_lo = compensated_add(x, x_lo, dt * v)
-        if box is not None:  # move by whole boxes into [0, L), compensated too
-            side = jnp.asarray(box, x.dtype)
-            x, x_lo = compensated_add(x, x_lo, -side * jax.lax.stop_gradient(jnp.floor(x / side)))
+    if box is not None:
+        x, x_lo = periodic_wrap(x, box, x_lo)
     if orientation is not None:
         q = quaternion.ORIENTATION_UPDATES[orientation](q, omega, dt)
     return (x, q) if x_lo is None else (x, q, x_lo)

@@ -76,8 +76,12 @@ class LeesEdwards:
         (N, 3) numpy; add it to a start's velocities for a bed already in steady shear."""
         x = np.asarray(x, float)
         v = np.zeros_like(x)
-        v[:, self.flow] = self.rate * (x[:, self.gradient] - 0.5 * float(np.asarray(box, float)[self.gradient]))
+        v[:, self.flow] = self.flow_speed(x, box)
         return v
+
+    def flow_speed(self, x, box):
+        """rate (x_g - L_g / 2), (N,), of positions x (N, 3) (numpy or JAX): the mean flow's speed."""
+        return self.rate * (x[:, self.gradient] - 0.5 * float(np.asarray(box, float)[self.gradient]))
 
     def describe(self):
         return f"Lees-Edwards rate {self.rate:g}, flow {'xyz'[self.flow]}, gradient {'xyz'[self.gradient]}"
@@ -149,25 +153,22 @@ def unslide(components, box, slide):
 
 
 def wrap(x, v, box, slide, velocity, x_lo=None):
-    """(x, v, x_lo) with the spheres outside the box brought back, x_lo None in float64.
+    """(x, x_lo, v) with the spheres outside the box brought back, x_lo None in float64.
 
     Across a gradient face a sphere moves by -k (s, L_g) and its flow velocity
     by -k U (k the boxes it passed, `floor`), then every axis is wrapped
     periodically; with x_lo (float32) the moves are compensated sums, as the
     plain wrap's (`jaxrot.integrate.drift`).
     """
-    from jaxrot.integrate import compensated_add
+    from jaxrot.integrate import compensated_add, periodic_wrap
 
     side = jnp.asarray(box, x.dtype)
     k = jax.lax.stop_gradient(jnp.floor(x[:, slide.gradient] / side[slide.gradient]))
     move = jnp.zeros_like(x).at[:, slide.gradient].set(-k * side[slide.gradient]).at[:, slide.flow].set(
         -k * jax.lax.stop_gradient(slide.shift))
     v = v.at[:, slide.flow].add(-k * jnp.asarray(velocity, v.dtype))
-    if x_lo is None:
-        return jnp.mod(x + move, side), v, None
-    x, x_lo = compensated_add(x, x_lo, move)
-    x, x_lo = compensated_add(x, x_lo, -side * jax.lax.stop_gradient(jnp.floor(x / side)))
-    return x, v, x_lo
+    x, x_lo = (x + move, None) if x_lo is None else compensated_add(x, x_lo, move)
+    return (*periodic_wrap(x, box, x_lo), v)
 
 
 def pair_images(scene, neighbors, step, dtype):
@@ -180,10 +181,14 @@ def pair_images(scene, neighbors, step, dtype):
         return neighbors.offset, None
     k = neighbors.image.astype(dtype)
     slid = le.slid(scene.box, scene.dt, step - neighbors.built_at, dtype)
-    offset = neighbors.offset.at[le.flow].add(-k * slid)
-    velocity = jnp.zeros_like(neighbors.offset).at[le.flow].set(k * jnp.asarray(le.velocity(scene.box, scene.dt, dtype),
-                                                                                   dtype))
-    return offset, velocity
+    return neighbors.offset.at[le.flow].add(-k * slid), _image_velocity(scene, k, dtype)
+
+
+def _image_velocity(scene, k, dtype):
+    """(3, N, K): k U along the flow, the velocity of the image k boxes up relative to the box."""
+    le = scene.lees_edwards
+    u = jnp.asarray(le.velocity(scene.box, scene.dt, dtype), dtype)
+    return jnp.zeros((3,) + k.shape, dtype).at[le.flow].set(k * u)
 
 
 def pair_terms_now(scene, x, idx, step):
@@ -191,14 +196,10 @@ def pair_terms_now(scene, x, idx, step):
     `step` for any dense index idx (N, K): what `jaxrot.contacts.pair_contacts` takes for a list built
     there (image velocities None without Lees-Edwards boundaries)."""
     from jaxrot.contacts import pair_offsets_now
+    from jaxrot.neighbors import pair_offsets
 
     le = scene.lees_edwards
     if le is None:
         return (*pair_offsets_now(x, idx, scene.box), None)
-    slide = le.at(scene.box, scene.dt, step, x.dtype)
-    d, offset = pair_offsets_now(x, idx, scene.box, slide)
-    j = jnp.where(idx < x.shape[0], idx, 0)
-    _, k = unslide([x[:, None, c] - x[j, c] for c in range(3)], scene.box, slide)
-    velocity = jnp.zeros_like(offset).at[le.flow].set(k * jnp.asarray(le.velocity(scene.box, scene.dt, x.dtype),
-                                                                          x.dtype))
-    return d, offset, velocity
+    offset, k = pair_offsets(x, idx, scene.box, le.at(scene.box, scene.dt, step, x.dtype))
+    return jnp.zeros_like(x), offset, _image_velocity(scene, k.astype(x.dtype), x.dtype)

@@ -159,13 +159,12 @@ class NeighborList(partition.NeighborList):
 def pair_offsets(x, idx, box, slide=None):
     """x_i - x_j (3, N, K) for the partners j = idx (N, K) of each i (minimum image; 0 for empty slots);
     with `slide` (Lees-Edwards images, `jaxrot.lees_edwards.Slide`), (offsets, image counts (N, K) int8)."""
-    offset = pair_offsets_now(x, idx, box)[1] if slide is None else pair_offsets_now(x, idx, box, slide)[1]
     if slide is None:
-        return offset
+        return pair_offsets_now(x, idx, box)[1]
     n = x.shape[0]
     j = jnp.where(idx < n, idx, jnp.arange(n, dtype=idx.dtype)[:, None])
-    _, k = lees_edwards.unslide([x[:, None, c] - x[j, c] for c in range(3)], box, slide)
-    return offset, jnp.where(idx < n, k, 0).astype(jnp.int8)
+    d, k = lees_edwards.unslide([x[:, None, c] - x[j, c] for c in range(3)], box, slide)  # the image counts once
+    return minimum_image(jnp.stack(d), box, axis=0), jnp.where(idx < n, k, 0).astype(jnp.int8)
 
 
 # ---- the cell grid ---------------------------------------------------------------

@@ -112,7 +112,7 @@ def stress(scene, state: State, params):
     v = state.v
     le = scene.lees_edwards
     if le is not None:
-        v = v.at[:, le.flow].add(-le.rate * (state.x[:, le.gradient] - 0.5 * box[le.gradient]))
+        v = v.at[:, le.flow].add(-le.flow_speed(state.x, box))
     mass = jnp.asarray(scene.mass, dtype)
     active = pool.active_of(state)
     if active is not None:

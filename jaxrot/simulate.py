@@ -67,7 +67,7 @@ def kick_drift(scene, state: State) -> State:
     else:
         x, q, x_lo = drift(state.x, state.q, v, omega, dt, box, scene.orientation, state.x_lo)
     if le is not None:
-        x, v, x_lo = lees_edwards.wrap(x, v, scene.box, le.at(scene.box, dt, state.step + 1, dtype),
+        x, x_lo, v = lees_edwards.wrap(x, v, scene.box, le.at(scene.box, dt, state.step + 1, dtype),
                                        le.velocity(scene.box, dt, dtype), x_lo)
     return state.replace(x=x, q=q, v=v, omega=omega, x_lo=x_lo)
 
