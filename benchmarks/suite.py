@@ -19,8 +19,9 @@ Sizes: 1k, 4k, 32k, 108k (S1: fcc n_cells 6, 10, 20, 30 = 864, 4000, 32000,
 108000 spheres; S2, S3: 10^3, 16^3, 32^3, 48^3 = 1000, 4096, 32768, 110592).
 
 Codes: jaxrot twice, with the pure-JAX pair forces (`Scene(pair_kernel="jax")`,
-the default; configurations jaxrot-<dtype>) and with the compiled pair kernel
-(`pair_kernel="cpu"`, jaxrot.compiled; jaxrot_cpu-<dtype>); `--kernels` picks.
+the GPU's path; configurations jaxrot-<dtype>) and with the compiled pair kernel
+(`pair_kernel="cpu"`, jaxrot.compiled; jaxrot_cpu-<dtype>), which the default
+`pair_kernel="auto"` takes for these scenes on a CPU; `--kernels` picks.
 
 How it measures
     * One fresh child process per (scene, size, code, dtype): jaxrot runs in a
@@ -576,7 +577,7 @@ def write_report(path_md, path_json, data):
     kernels = [k for k in ("jax", "cpu") if any(jaxrot_config(k, "float32") in r["configs"] for r in results)]
     for kernel in kernels:
         config = jaxrot_config(kernel, "float32")
-        who = f"jaxrot float32 (pair_kernel='{kernel}')"
+        who = f"jaxrot float32 (pair_kernel='{kernel}'{', the CPU default' if kernel == 'cpu' else ''})"
         for scene in ("S1", "S2"):
             r = next((r for r in results if r["scene"] == scene and r["size"] == "32k"), None)
             key = f"{config}/lammps-2t"

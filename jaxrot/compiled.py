@@ -21,6 +21,15 @@ reference's `jax.vjp` to roundoff (tests/test_compiled.py). Forward mode
 evaluates the reference's JVP; second derivatives go through the reference
 too. Walls, gravity and everything else stay in JAX.
 
+The same library rebuilds such a scene's neighbour list (`neighbor_rows`,
+`neighbor_rows.cc`): the spheres counting-sorted into the list's cell grid,
+each row searching the 27 cells around its sphere, in parts over XLA's
+threads; the pairs and offsets of `jaxrot.neighbors.rebuild` to the last bit,
+about 10x faster at 32k spheres.
+
+`Scene(pair_kernel="auto")` (the default) takes this kernel where
+`unsupported` finds nothing against it.
+
 The kernel is built on first use with the C++ compiler ($CXX, else g++ or
 c++) against the FFI headers shipped with jaxlib, into a cache folder
 ($JAXROT_CACHE, else ~/.cache/jaxrot), keyed by the source and the compiler.
@@ -41,17 +50,20 @@ import numpy as np
 from jax.extend.core import Primitive
 from jax.interpreters import ad, batching, mlir
 
-from jaxrot import errors
+from jaxrot import cache, errors
 from jaxrot.laws.lecture import ContactParams
 
 
-SOURCE = pathlib.Path(__file__).with_name("pair_forces.cc")
+SOURCES = (pathlib.Path(__file__).with_name("pair_forces.cc"), pathlib.Path(__file__).with_name("neighbor_rows.cc"))
+HEADERS = (pathlib.Path(__file__).with_name("ffi_parts.h"),)  # included by the sources (part of the build's key)
 TARGETS = {np.dtype(np.float32): "jaxrot_pair_forces_f32", np.dtype(np.float64): "jaxrot_pair_forces_f64"}
 VJP_TARGETS = {np.dtype(np.float32): "jaxrot_pair_forces_vjp_f32", np.dtype(np.float64): "jaxrot_pair_forces_vjp_f64"}
 _SYMBOLS = {
     "jaxrot_pair_forces_f32": "JaxrotPairForcesF32", "jaxrot_pair_forces_f64": "JaxrotPairForcesF64",
     "jaxrot_pair_forces_vjp_f32": "JaxrotPairForcesVjpF32", "jaxrot_pair_forces_vjp_f64": "JaxrotPairForcesVjpF64",
+    "jaxrot_neighbor_rows_f32": "JaxrotNeighborRowsF32", "jaxrot_neighbor_rows_f64": "JaxrotNeighborRowsF64",
 }
+ROWS_TARGETS = {np.dtype(np.float32): "jaxrot_neighbor_rows_f32", np.dtype(np.float64): "jaxrot_neighbor_rows_f64"}
 
 
 class KernelBuildError(RuntimeError):
@@ -72,20 +84,22 @@ def _cache_dir():
     return pathlib.Path(os.environ.get("JAXROT_CACHE") or pathlib.Path.home() / ".cache" / "jaxrot")
 
 
-def build(source=SOURCE, cache_dir=None):
-    """The kernel library compiled from `source` (cached by source and compiler); its path."""
+def build(sources=SOURCES, cache_dir=None):
+    """The kernel library compiled from `sources` (a path or several; cached by their text and the
+    compiler); its path."""
     cxx = _compiler()
     include = jax.ffi.include_dir()
     flags = ["-O3", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC", "-pthread", f"-I{include}"]
     version = subprocess.run([cxx, "--version"], capture_output=True, text=True).stdout
-    text = pathlib.Path(source).read_text()
-    key = hashlib.sha256("\0".join([text, cxx, version, include, *flags]).encode()).hexdigest()[:16]
+    sources = [sources] if isinstance(sources, (str, os.PathLike)) else list(sources)
+    texts = [pathlib.Path(source).read_text() for source in (*sources, *HEADERS)]
+    key = hashlib.sha256("\0".join([*texts, cxx, version, include, *flags]).encode()).hexdigest()[:16]
     library = pathlib.Path(cache_dir or _cache_dir()) / f"pair_forces-{key}.so"
     if not library.exists():
         library.parent.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=library.parent) as tmp:
             out = pathlib.Path(tmp) / library.name
-            result = subprocess.run([cxx, *flags, str(source), "-o", str(out)], capture_output=True, text=True)
+            result = subprocess.run([cxx, *flags, *map(str, sources), "-o", str(out)], capture_output=True, text=True)
             if result.returncode != 0:
                 raise KernelBuildError(
                     f"building the pair kernel failed ({cxx} exited with {result.returncode}); use "
@@ -105,14 +119,25 @@ def load():
     return library
 
 
-def check_available():
-    """Raise a clear error on the host if Scene(pair_kernel='cpu') cannot run here."""
+def unsupported(law, species, lees_edwards):
+    """Why this kernel cannot compute a scene with this law, species table and
+    Lees-Edwards boundaries (a sentence), or None if it can."""
+    from jaxrot.laws import SpringDashpotHaffWerner
+
+    if type(law) is not SpringDashpotHaffWerner:
+        return f"pair_kernel='cpu' implements the lecture's law (SpringDashpotHaffWerner) only, not {law!r}"
+    if species is not None:
+        return "pair_kernel='cpu' takes one material (scalar parameters), not species"
+    if lees_edwards is not None:
+        return "pair_kernel='cpu' does not take Lees-Edwards boundaries (the pairs' image velocities)"
     backend = jax.default_backend()
     if backend != "cpu":
-        raise ValueError(
-            f"pair_kernel='cpu' runs on the CPU only, and this JAX computes on {backend!r}; "
-            "use pair_kernel='jax' (the pure-JAX forces run on every backend)."
-        )
+        return f"pair_kernel='cpu' runs on the CPU only, and this JAX computes on {backend!r}"
+    return None
+
+
+def check_available():
+    """Raise a clear error on the host if the kernel cannot be built and loaded here."""
     load()
 
 
@@ -146,6 +171,26 @@ def _kernel(scene, x, v, omega, idx, offset, params):
     return force, torque, flags.astype(jnp.int32)
 
 
+def neighbor_rows(grid, x, active, box, reach, capacity):
+    """The rows of a dense neighbour list rebuilt at x (N, 3) on the cell grid `grid`
+    (`jaxrot.neighbors.CellGrid`) by the compiled loop (`neighbor_rows.cc`), for
+    `jaxrot.neighbors.rebuild`: idx (N, capacity) int32 (N: empty), the pairs'
+    offsets x_i - x_j (3, N, capacity) (0 where empty) and the most neighbours of a
+    row (int32; above capacity the list overflowed). active: (N,) bool or None.
+    The list carries no derivative (x is taken as a constant)."""
+    n = x.shape[0]
+    call = jax.ffi.ffi_call(
+        ROWS_TARGETS[np.dtype(x.dtype)],
+        (jax.ShapeDtypeStruct((n, capacity), jnp.int32), jax.ShapeDtypeStruct((3, n, capacity), x.dtype),
+         jax.ShapeDtypeStruct((), jnp.int32)),
+        vmap_method="sequential",
+    )
+    on = jnp.ones((n,), jnp.int32) if active is None else jnp.asarray(active).astype(jnp.int32)
+    return call(jax.lax.stop_gradient(x), on, per_side=np.asarray(grid.per_side, np.int64),
+                side=np.asarray(grid.side, np.float64), box=np.zeros(3) if box is None else np.asarray(box, np.float64),
+                reach=np.float64(reach))
+
+
 def pair_sums(reference, scene, d, v, omega, idx, offset, params):
     """`reference(scene, d, v, omega, idx, offset, params)` computed by the compiled kernel.
 
@@ -155,12 +200,13 @@ def pair_sums(reference, scene, d, v, omega, idx, offset, params):
     was built, offset: the list's pair offsets (`jaxrot.contacts.pair_contacts`);
     the offsets carry no derivative. Derivatives are the reference's.
     """
-    return _pair_sums(reference, scene, d, v, omega, idx, jax.lax.stop_gradient(offset), params)
+    # the scene goes in as a weak handle: JAX's caches keep static arguments and primitive parameters
+    return _pair_sums(reference, cache.scene_ref(scene), d, v, omega, idx, jax.lax.stop_gradient(offset), params)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
 def _pair_sums(reference, scene, x, v, omega, idx, offset, params):
-    return _kernel(scene, x, v, omega, idx, offset, params)
+    return _kernel(scene(), x, v, omega, idx, offset, params)
 
 
 @_pair_sums.defjvp
@@ -182,7 +228,8 @@ def _pair_sums_jvp(reference, scene, primals, tangents):
 # each linear in what follows the primals and the transpose of the other. The
 # first is evaluated by the reference's JVP, the second by the compiled reverse
 # loop; derivatives of either (second order) are the reference's. Under vmap
-# both run once per member, like the kernel.
+# both run once per member, like the kernel. Their `scene` parameter is the
+# scene's weak handle (`jaxrot.cache.SceneRef`; call it for the scene).
 _N_PRIMALS = 9
 _FIXED = (3, 4)  # idx, offset
 pair_tangents_p = Primitive("jaxrot_pair_tangents")
@@ -194,7 +241,7 @@ def _reference_of(reference, scene, idx, offset):
     """The reference's (force, torque) as a function of the differentiable primals."""
 
     def f(x, v, omega, *params):
-        return tuple(reference(scene, x, v, omega, idx, offset, ContactParams(*params))[:2])
+        return tuple(reference(scene(), x, v, omega, idx, offset, ContactParams(*params))[:2])
 
     return f
 
@@ -215,6 +262,7 @@ def _cotangents_by_reference(*args, scene, reference):
 def _cotangents_by_kernel(*args, scene, reference):
     x, v, omega, idx, offset, *params = args[:_N_PRIMALS]
     g_force, g_torque = args[_N_PRIMALS:]
+    scene = scene()
     dtype = x.dtype
     shape = jax.ShapeDtypeStruct(x.shape, dtype)
     call = jax.ffi.ffi_call(VJP_TARGETS[np.dtype(dtype)], (shape, shape, shape, jax.ShapeDtypeStruct((4,), dtype)))

@@ -88,7 +88,7 @@ A complete file (every table but [spheres], [contact] and [time] is optional)::
     clamp_normal = false
     orientation = "exponential"     # "exponential", "lecture" or "none"
     damping_velocity = "predicted"  # "predicted" or "half_step" (LAMMPS' choice)
-    pair_kernel = "jax"             # "jax" (pure JAX) or "cpu" (compiled, faster; needs a C++ compiler)
+    pair_kernel = "auto"            # "auto" (compiled where it can), "jax" (pure JAX) or "cpu" (compiled C++)
 
     [output]
     every = 100                     # steps between trajectory frames
@@ -376,7 +376,7 @@ class Physics(_Strict):
     # the same defaults as jaxrot.Scene
     orientation: Literal["exponential", "lecture", "none"] = "exponential"
     damping_velocity: Literal["predicted", "half_step"] = "predicted"
-    pair_kernel: Literal["jax", "cpu"] = "jax"
+    pair_kernel: Literal["auto", "jax", "cpu"] = "auto"
 
 
 class Output(_Strict):

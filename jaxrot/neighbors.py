@@ -42,7 +42,7 @@ import numpy as np
 from jax_md import dataclasses as jax_md_dataclasses
 from jax_md import partition
 
-from jaxrot import batching, cache, lees_edwards
+from jaxrot import batching, cache, compiled, lees_edwards
 from jaxrot.contacts import minimum_image, pair_offsets_now
 
 # the rebuild gathers the cells' slots CELL_BLOCK layers at a time (layer k: every cell's k-th
@@ -438,7 +438,7 @@ def _rows(neighbors, x, box, reach, active=None, slide=None):
     return out, count, cell_overflow
 
 
-def rebuild(neighbors, x, box, reach, active=None, shear=None, step=None):
+def rebuild(neighbors, x, box, reach, active=None, shear=None, step=None, kernel="jax"):
     """`neighbors` rebuilt at positions x (N, 3), same capacities; overflows flagged in its error.
 
     Args:
@@ -448,7 +448,15 @@ def rebuild(neighbors, x, box, reach, active=None, shear=None, step=None):
       active: (N,) bool, the spheres to list (a scene's pool), or None for all.
       shear: (`jaxrot.lees_edwards.LeesEdwards`, dt) of a box with Lees-Edwards
         boundaries, or None; step: the step x is at (int32 scalar), with it.
+      kernel: the scene's `pair_kernel`: with "cpu" a list on a cell grid is
+        rebuilt by the compiled loop (`jaxrot.compiled.neighbor_rows`: the same
+        pairs and offsets, rows in another order, cells without a capacity).
     """
+    grid = neighbors.cell_list_fn
+    if kernel == "cpu" and grid is not None and shear is None:
+        idx, offset, most = compiled.neighbor_rows(grid, x, active, box, reach, neighbors.max_occupancy)
+        error = neighbors.error.update(partition.PEC.NEIGHBOR_LIST_OVERFLOW, most > neighbors.max_occupancy)
+        return dataclasses.replace(neighbors, idx=idx, offset=offset, reference_position=x, error=error, active=active)
     slide = None if shear is None else shear[0].at(box, shear[1], step, x.dtype)
     out, count, cell_overflow = _rows(neighbors, x, box, reach, active, slide)
     error = neighbors.error.update(partition.PEC.NEIGHBOR_LIST_OVERFLOW, jnp.max(count) > neighbors.max_occupancy)
@@ -501,14 +509,14 @@ def _updater(scene):
     """update(neighbors, x) for `scene`: rebuild if needed, one decision per member under vmap.
 
     It keeps only the scene's geometry (not the scene: it lives in the scene's cache)."""
-    box, skin, reach, shear = scene.box, scene.skin, scene.cutoff + scene.skin, _shear(scene)
+    box, skin, reach, shear, kernel = scene.box, scene.skin, scene.cutoff + scene.skin, _shear(scene), scene.pair_kernel
     needs_rebuild = functools.partial(_moved_too_far, box, skin, shear)
 
     def rebuilt(neighbors, x, active, step):
         """The list rebuilt at x; if it no longer fits, the list as it was with the overflow flagged:
         the step that needed it is then flagged fatal, and the state it freezes at keeps a list
         that is complete for its positions."""
-        new = rebuild(neighbors, x, box, reach, active, shear, step)
+        new = rebuild(neighbors, x, box, reach, active, shear, step, kernel)
         fits = ~new.did_buffer_overflow
         keep = jax.tree_util.tree_map(lambda a, b: jnp.where(fits, a, b), new, neighbors)
         return dataclasses.replace(keep, error=new.error)
@@ -557,12 +565,12 @@ def rebuild_now(scene, neighbors, x, active=None, step=0):
     once per list shape)."""
     return _jitted_rebuild(neighbors, x, _static_box(scene.box), scene.cutoff + scene.skin,
                            None if active is None else jnp.asarray(active), _shear(scene),
-                           None if scene.lees_edwards is None else jnp.asarray(step, jnp.int32))
+                           None if scene.lees_edwards is None else jnp.asarray(step, jnp.int32), scene.pair_kernel)
 
 
 def _static_box(box):
     return None if box is None else tuple(float(b) for b in box)
 
 
-_jitted_rebuild = jax.jit(rebuild, static_argnums=(2, 3, 5))
+_jitted_rebuild = jax.jit(rebuild, static_argnums=(2, 3, 5, 7))
 

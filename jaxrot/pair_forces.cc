@@ -30,6 +30,7 @@
 #include <limits>
 #include <thread>
 
+#include "ffi_parts.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
@@ -267,47 +268,28 @@ void rows_vjp(const Pairs<T>& in, int64_t begin, int64_t end, const T* g_force, 
   g_p[3] += T(g_mu);
 }
 
-// Work split into parts that the calling thread and XLA's intra-op thread pool claim one by one.
-// The caller claims parts too and returns once every claimed part is done, so it never waits for a
-// task that has not started (a busy or one-thread pool cannot deadlock it); a task that starts late
-// finds no part left and touches nothing but this shared counter.
-struct Parts {
-  explicit Parts(int64_t count) : count(count) {}
-  const int64_t count;
-  std::atomic<int64_t> next{0}, done{0};
-  std::atomic<int> flags{0};
-};
-
 // Runs body(begin, end, sums) over the rows in parts on the calling thread and XLA's intra-op
-// pool. Each worker adds into its own zeroed `width` sums (a pair adds to both of its spheres,
-// which other workers' rows may hold); returns the workers' sums added up, and the OR of what the
-// body calls returned. Parallel only beyond a few tens of thousands of slots: a task hand-over
-// costs microseconds.
+// pool (ffi_parts.h). Each worker adds into its own zeroed `width` sums (a pair adds to both of its
+// spheres, which other workers' rows may hold); returns the workers' sums added up, and the OR of
+// what the body calls returned. Parallel only beyond a few tens of thousands of slots: a task
+// hand-over costs microseconds.
 template <typename T, typename Body>
 int over_rows(ffi::ThreadPool& pool, int64_t n, int64_t K, int64_t width, std::vector<T>& total, Body body) {
-  const int64_t threads = std::max<int64_t>(1, pool.num_threads());
-  const int64_t count = std::max<int64_t>(1, std::min<int64_t>(4 * threads, n * K / 16384));
-  const int64_t workers = std::min(threads, count);
+  const int64_t count = std::max<int64_t>(1, std::min<int64_t>(4 * std::max<int64_t>(1, pool.num_threads()),
+                                                               n * K / 16384));
+  const int64_t workers = jaxrot::workers_for(pool, count);
   total.assign(static_cast<size_t>(width), T(0));
   auto scratch = std::make_shared<std::vector<T>>(static_cast<size_t>(width * (workers - 1)), T(0));
-  auto parts = std::make_shared<Parts>(count);
-  auto claim = [=](Parts& p, T* sums) {
-    for (int64_t part; (part = p.next.fetch_add(1)) < p.count;) {
-      p.flags.fetch_or(body(n * part / p.count, n * (part + 1) / p.count, sums));
-      p.done.fetch_add(1);
-    }
-  };
-  for (int64_t t = 1; t < workers; ++t) {
-    T* mine = scratch->data() + width * (t - 1);
-    pool.Schedule([parts, scratch, claim, mine] { claim(*parts, mine); });
-  }
-  claim(*parts, total.data());
-  while (parts->done.load() < count) std::this_thread::yield();
+  T* first = total.data();
+  const int flags = jaxrot::in_parts(pool, count, workers, [=](int64_t part, int64_t worker) {
+    T* sums = worker == 0 ? first : scratch->data() + width * (worker - 1);
+    return body(n * part / count, n * (part + 1) / count, sums);
+  });
   for (int64_t t = 1; t < workers; ++t) {
     const T* mine = scratch->data() + width * (t - 1);
     for (int64_t a = 0; a < width; ++a) total[a] += mine[a];
   }
-  return parts->flags.load();
+  return flags;
 }
 
 // The shared inputs of a call, or false if x is not (N, 3) or idx not (N, K).

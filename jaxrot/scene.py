@@ -25,7 +25,7 @@ MAX_DT_FRACTION = 0.1
 
 ORIENTATION_CHOICES = ("lecture", "exponential", None)
 DAMPING_VELOCITY_CHOICES = ("half_step", "predicted")
-PAIR_KERNEL_CHOICES = ("jax", "cpu")
+PAIR_KERNEL_CHOICES = ("auto", "jax", "cpu")
 
 
 def _species(species, n, walls):
@@ -171,13 +171,17 @@ class Scene:
         [a, b] for a contact of species a and b (walls have their own
         species, `Plane(species=...)`); `jaxrot.materials` builds tables from
         per-species parameters with the law's mixing rule.
-      pair_kernel: who computes the sphere-sphere forces: "jax" (default),
-        pure JAX, every backend, any law; or "cpu", a compiled C++ loop
-        called through XLA's FFI (`jaxrot.compiled`), for the lecture's law on
-        the CPU: the same forces to roundoff, several times faster on dense
-        scenes; derivatives (grad, jacfwd) are those of the "jax" path, and
-        reverse mode runs a compiled reverse loop too (gradients several
-        times faster). It is built on first use and needs a C++ compiler.
+      pair_kernel: who computes the sphere-sphere forces: "auto" (default)
+        takes "cpu" where it computes the scene (the lecture's law, one
+        material, no Lees-Edwards boundaries, JAX on the CPU) and can be built,
+        else "jax" (with a warning if only the build failed); the choice is
+        `scene.pair_kernel`. "jax": pure JAX, every backend, any law. "cpu": a
+        compiled C++ loop called through XLA's FFI (`jaxrot.compiled`): the
+        same forces to roundoff, several times faster on the CPU;
+        derivatives (grad, jacfwd) are those of the "jax" path, and reverse
+        mode runs a compiled reverse loop too; under `vmap` it runs once per
+        member. It is built on first use (seconds, cached on disk) and needs
+        a C++ compiler.
       inserters: `jaxrot.pool.Inserter`s that bring waiting spheres of the
         pool in (the N spheres are the pool; `Scene.init(..., active=...)`
         says which take part at the start).
@@ -209,7 +213,7 @@ class Scene:
         max_overlap: float = 0.3,
         contact_arm: str = "radius",
         law=None,
-        pair_kernel: str = "jax",
+        pair_kernel: str = "auto",
         species=None,
         inserters=(),
         outlets=(),
@@ -317,19 +321,31 @@ class Scene:
         self.max_overlap = float(max_overlap)
         if pair_kernel not in PAIR_KERNEL_CHOICES:
             raise ValueError(f"pair_kernel = {pair_kernel!r}; choose one of {PAIR_KERNEL_CHOICES}.")
-        if pair_kernel == "cpu":
-            if type(law) is not laws.SpringDashpotHaffWerner:
-                raise ValueError(
-                    f"pair_kernel='cpu' implements the lecture's law (SpringDashpotHaffWerner) only, not "
-                    f"{law!r}; use pair_kernel='jax' for other laws."
-                )
-            if self.species is not None:
-                raise ValueError("pair_kernel='cpu' takes one material (scalar parameters); with species use "
-                                 "pair_kernel='jax'.")
-            compiled.check_available()
-        self.pair_kernel = pair_kernel
         self.lees_edwards = self._checked_lees_edwards(lees_edwards)
+        self.pair_kernel = self._chosen_pair_kernel(pair_kernel)
         self.insertion_sites = self._insertion_sites()
+
+    def _chosen_pair_kernel(self, choice):
+        """"jax" or "cpu" for Scene(pair_kernel=choice): "auto" takes the compiled
+        kernel where it computes this scene and can be built here, else pure JAX."""
+        if choice == "jax":
+            return "jax"
+        why_not = compiled.unsupported(self.law, self.species, self.lees_edwards)
+        if choice == "cpu":
+            if why_not is not None:
+                raise ValueError(f"{why_not}; use pair_kernel='jax' (or 'auto', which chooses).")
+            compiled.check_available()
+            return "cpu"
+        if why_not is not None:
+            return "jax"
+        try:
+            compiled.check_available()
+        except compiled.KernelBuildError as error:
+            warnings.warn(f"pair_kernel='auto' uses the pure-JAX pair forces, slower on the CPU, because the "
+                          f"compiled kernel is not available: {error} (pair_kernel='jax' silences this).",
+                          RuntimeWarning, stacklevel=3)
+            return "jax"
+        return "cpu"
 
     def _checked_lees_edwards(self, le):
         from jaxrot.lees_edwards import LeesEdwards
@@ -340,9 +356,6 @@ class Scene:
             raise ValueError(f"lees_edwards = {le!r}; give jaxrot.LeesEdwards(rate, flow, gradient), or None.")
         if self.box is None:
             raise ValueError("Lees-Edwards boundaries slide the images of a periodic box: give Scene(box=...).")
-        if self.pair_kernel != "jax":
-            raise ValueError("pair_kernel='cpu' does not take Lees-Edwards boundaries (the pairs' image "
-                             "velocities); use pair_kernel='jax'.")
         if self.inserters:
             raise ValueError("inserters are not supported with Lees-Edwards boundaries (their site checks use "
                              "the still images); fill the box at the start, or use a box without them.")

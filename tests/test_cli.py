@@ -53,7 +53,7 @@ MISTAKES = [
     (("[output]", "[physics]\ndamping_velocity = 'full'\n[output]"),
      r"'physics.damping_velocity' = 'full' \(str\): Input should be 'predicted' or 'half_step'"),
     (("[output]", "[physics]\npair_kernel = 'gpu'\n[output]"),
-     r"'physics.pair_kernel' = 'gpu' \(str\): Input should be 'jax' or 'cpu'"),
+     r"'physics.pair_kernel' = 'gpu' \(str\): Input should be 'auto', 'jax' or 'cpu'"),
     (("checkpoint_every = 600", "checkpoint_every = 300"), r"checkpoint_every = 300 must be a multiple of every = 200"),
     (("count = 30", "count = 3000"), r"'spheres.count' = 3000: at most \d+ spheres .* fit in the box"),
     (("seed = 1", "seed = = 1"), r"is not valid TOML"),

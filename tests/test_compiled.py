@@ -257,6 +257,56 @@ def test_bad_pair_kernel_choices_say_what_to_use():
         jaxrot.Scene([0.5], [1.0], dt=1e-3, pair_kernel="cpu", law=Other())
 
 
+@needs_compiler
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+@pytest.mark.parametrize("box", [True, False])
+def test_compiled_rebuild_lists_the_reference_pairs_and_offsets(dtype, box):
+    rng = np.random.default_rng(3)
+    n = 400
+    x = jnp.asarray(rng.uniform(0.0, 8.0, (n, 3)), dtype)  # a gas (packing 0.4), some pairs in contact
+    side = [8.0, 8.5, 9.0] if box else None
+    active = jnp.asarray(rng.uniform(size=n) < 0.85)
+    scenes = {k: jaxrot.Scene(np.full(n, 0.5), np.ones(n), box=side, dt=1e-3, pair_kernel=k) for k in ("jax", "cpu")}
+    template = scenes["jax"].init(x).neighbors
+    assert template.cell_list_fn is not None  # the compiled rows serve lists on a cell grid
+    for mask in (None, active):
+        ref, new = (jaxrot.neighbors.rebuild_now(scenes[k], template, x, mask) for k in ("jax", "cpu"))
+        ref_idx, new_idx = np.asarray(ref.idx), np.asarray(new.idx)
+        for i in range(n):
+            assert sorted(ref_idx[i][ref_idx[i] < n]) == sorted(new_idx[i][new_idx[i] < n])
+            listed = new_idx[i] < n
+            assert listed[: listed.sum()].all()  # each row's neighbours first
+            order = {j: k for k, j in enumerate(ref_idx[i]) if j < n}
+            for k in np.flatnonzero(listed):  # the same offsets to the last bit
+                np.testing.assert_array_equal(np.asarray(new.offset)[:, i, k],
+                                              np.asarray(ref.offset)[:, i, order[new_idx[i, k]]])
+            assert (np.asarray(new.offset)[:, i, ~listed] == 0).all()
+        assert not new.did_buffer_overflow
+    assert (ref_idx < n).sum() > 3 * n  # a real test: 3.9 neighbours a listed sphere (measured)
+    small = jaxrot.Scene(np.full(n, 0.5), np.ones(n), box=side, dt=1e-3, capacity=3, pair_kernel="cpu")
+    assert jaxrot.neighbors.rebuild_now(small, small.init(x).neighbors, x).did_buffer_overflow
+
+
+@needs_compiler
+def test_auto_takes_the_kernel_where_it_computes_the_scene(monkeypatch):
+    def kernel(**kw):
+        return jaxrot.Scene([0.5, 0.5], [1.0, 1.0], dt=1e-3, box=[4.0, 4.0, 4.0], **kw).pair_kernel
+
+    assert kernel() == "cpu" and kernel(pair_kernel="auto") == "cpu" and kernel(pair_kernel="jax") == "jax"
+    assert kernel(law=jaxrot.laws.REGISTRY["gran_history"]()) == "jax"  # no kernel for that law
+    assert kernel(species=[0, 1]) == "jax"
+    assert kernel(lees_edwards=jaxrot.LeesEdwards(1.0)) == "jax"
+
+    def no_compiler():
+        raise compiled.KernelBuildError("no compiler here")
+
+    monkeypatch.setattr(compiled, "check_available", no_compiler)
+    with pytest.warns(RuntimeWarning, match="pure-JAX pair forces.*no compiler here.*pair_kernel='jax' silences"):
+        assert kernel() == "jax"
+    with pytest.raises(compiled.KernelBuildError, match="no compiler here"):
+        kernel(pair_kernel="cpu")
+
+
 def test_a_missing_compiler_is_named_with_the_way_out(monkeypatch):
     monkeypatch.setenv("CXX", "")
     monkeypatch.setattr(compiled.shutil, "which", lambda name: None)

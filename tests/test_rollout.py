@@ -21,9 +21,15 @@ def test_rollout_equals_run():
     np.testing.assert_array_equal(np.asarray(traj_a.omega), np.asarray(traj_b.omega))
 
 
-def _loss(gamma_n, checkpoint):
+# The pure-JAX pair forces: the memory account below is of their stored intermediates (the default
+# compiled kernel's reverse loop stores none per pair, so checkpointing has little to save there).
+JAX_SCENE = jaxrot.Scene(np.full(2, 0.5), np.ones(2), dt=2e-4, pair_kernel="jax")
+JAX_STATE = JAX_SCENE.init(X, V, params=PARAMS)
+
+
+def _loss(gamma_n, checkpoint, scene=JAX_SCENE, state=JAX_STATE):
     params = jaxrot.ContactParams(k_n=1e4, gamma_n=gamma_n, gamma_t=3.0, mu=0.3)
-    final = jaxrot.rollout(SCENE, STATE, params, 400, checkpoint=checkpoint)
+    final = jaxrot.rollout(scene, state, params, 400, checkpoint=checkpoint)
     return jnp.sum(final.v**2) + jnp.sum(final.omega**2)
 
 
@@ -38,6 +44,10 @@ def test_checkpointing_gives_the_same_gradient_and_less_memory():
     h = 1e-5
     fd = (_loss(10.0 + h, None) - _loss(10.0 - h, None)) / (2 * h)
     assert grads[0] == pytest.approx(float(fd), rel=1e-6)
+    # the default scene (the compiled kernel) gives the same gradient with and without checkpoints
+    kernel = [float(jax.grad(lambda g, c=c: _loss(g, c, SCENE, STATE))(10.0)) for c in (None, (100, 10, 1))]
+    assert SCENE.pair_kernel == "cpu"
+    np.testing.assert_allclose(kernel, grads[0], rtol=1e-10)
     # XLA's own account of the scratch memory of each compiled gradient (bytes): keeping
     # every step's intermediates > one state per step > blocks of 20 > nested blocks, per-step recompute.
     # A stored state includes its neighbour list (slots and pair offsets, at the bound capacity), so

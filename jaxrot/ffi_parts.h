@@ -1,0 +1,49 @@
+// Work split into parts that the calling thread and XLA's intra-op thread pool claim one by one,
+// for the compiled CPU kernels (pair_forces.cc, neighbor_rows.cc).
+//
+// The caller claims parts too and returns once every claimed part is done, so it never waits for a
+// task that has not started (a busy or one-thread pool cannot deadlock it); a task that starts late
+// finds no part left and touches nothing but the shared counter.
+
+#pragma once
+
+#include <algorithm>
+#include <atomic>
+#include <cstdint>
+#include <memory>
+#include <thread>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace jaxrot {
+
+struct Parts {
+  explicit Parts(int64_t count) : count(count) {}
+  const int64_t count;
+  std::atomic<int64_t> next{0}, done{0};
+  std::atomic<int> flags{0};
+};
+
+// How many workers (the caller and pool tasks) share `count` parts: at most the pool's threads.
+inline int64_t workers_for(xla::ffi::ThreadPool& pool, int64_t count) {
+  return std::min<int64_t>(std::max<int64_t>(1, pool.num_threads()), count);
+}
+
+// Runs body(part, worker) for every part in [0, count): worker 0 is the calling thread, workers
+// 1 .. workers - 1 are pool tasks. Returns the OR of what the calls returned.
+template <typename Body>
+int in_parts(xla::ffi::ThreadPool& pool, int64_t count, int64_t workers, Body body) {
+  auto parts = std::make_shared<Parts>(count);
+  auto claim = [=](Parts& p, int64_t worker) {
+    for (int64_t part; (part = p.next.fetch_add(1)) < p.count;) {
+      p.flags.fetch_or(body(part, worker));
+      p.done.fetch_add(1);
+    }
+  };
+  for (int64_t t = 1; t < workers; ++t) pool.Schedule([parts, claim, t] { claim(*parts, t); });
+  claim(*parts, 0);
+  while (parts->done.load() < count) std::this_thread::yield();
+  return parts->flags.load();
+}
+
+}  // namespace jaxrot

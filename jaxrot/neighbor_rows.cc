@@ -1,0 +1,178 @@
+// The neighbour list's rows rebuilt as one compiled loop: an XLA FFI handler for the CPU.
+//
+// It computes what jaxrot.neighbors.rebuild computes on a cell grid (the pure-JAX reference):
+// for every active sphere i, the active spheres j != i closer than `reach` (minimum image in a
+// periodic box), and each pair's offset x_i - x_j. The spheres are counting-sorted into the grid's
+// cells (no cell capacity: a crowded cell never overflows here) and each row searches the 27 cells
+// around its sphere's cell, reading the positions in cell order; rows are split over XLA's
+// intra-op threads (ffi_parts.h). A row's neighbours come first, in another order than the
+// reference's (which order is immaterial: the lists hold the same pairs).
+//
+// Inputs:  x (N, 3); active (N,) int32, 0 = not listed (in no cell and no row).
+// Attrs:   per_side (3 cells, each >= 3), side (3 cell edges), box (3 periodic lengths; 0 in free
+//          space), reach: as jaxrot.neighbors.CellGrid and rebuild.
+// Outputs: idx (N, K) int32, N = empty slot; offset (3, N, K), x_i - x_j for j = idx[i, k] (0 in an
+//          empty slot); most: 0-d int32, the most neighbours of any row (> K: the list overflowed,
+//          its rows then hold their first K).
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <limits>
+#include <vector>
+
+#include "ffi_parts.h"
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+// floor(x / side) modulo the cells per side, as CellGrid.cell_of (jnp.mod: non-negative).
+template <typename T>
+int64_t cell_index(T x, T side, int64_t per_side) {
+  const int64_t c = static_cast<int64_t>(std::floor(x / side)) % per_side;
+  return c < 0 ? c + per_side : c;
+}
+
+// v rounded to the nearest integer, half to even (jnp.round), for |v| < 2^22: adding and
+// subtracting 1.5 2^(mantissa bits) rounds in the FPU's default mode, as nearbyint does, but
+// inline (without SSE4.1 nearbyint is a library call, which was the loop's main cost).
+template <typename T>
+inline T round_even(T v) {
+  constexpr T magic = T(1.5) * T(1LL << (std::numeric_limits<T>::digits - 1));
+  return (v + magic) - magic;  // IEEE arithmetic (no -ffast-math): not folded to v
+}
+
+// d's nearest periodic image, as jaxrot.contacts.minimum_image, to the last bit: within half a
+// box round(d / box) is 0 (half to even at 0.5) and the formula gives d, so only the rest divide.
+template <typename T>
+inline T nearest(T d, T box, T half_box) {
+  return box > T(0) && std::abs(d) > half_box ? d - box * round_even(d / box) : d;
+}
+
+template <ffi::DataType DT>
+ffi::Error NeighborRows(ffi::ThreadPool pool, ffi::Buffer<DT> x_buffer, ffi::Buffer<ffi::S32> active, ffi::ResultBuffer<ffi::S32> idx,
+                        ffi::ResultBuffer<DT> offset, ffi::ResultBuffer<ffi::S32> most,
+                        ffi::Span<const int64_t> per_side, ffi::Span<const double> side_attr,
+                        ffi::Span<const double> box_attr, double reach) {
+  using T = ffi::NativeType<DT>;
+  const auto xd = x_buffer.dimensions(), id = idx->dimensions();
+  if (!(xd.size() == 2 && xd[1] == 3 && id.size() == 2 && id[0] == xd[0] && per_side.size() == 3 &&
+        side_attr.size() == 3 && box_attr.size() == 3)) {
+    return ffi::Error::InvalidArgument("jaxrot neighbour rows: expected x (N, 3), idx (N, K), 3 cells per side");
+  }
+  const int64_t n = xd[0], K = id[1];
+  const T* x = x_buffer.typed_data();
+  const int32_t* on = active.typed_data();
+  const T side[3] = {T(side_attr[0]), T(side_attr[1]), T(side_attr[2])};
+  const T box[3] = {T(box_attr[0]), T(box_attr[1]), T(box_attr[2])};
+  const int64_t P[3] = {per_side[0], per_side[1], per_side[2]};
+  const int64_t cells = P[0] * P[1] * P[2];
+  const T reach2 = T(reach * reach);
+
+  // counting sort of the active spheres by cell: members of cell c are order[start[c] .. start[c + 1])
+  std::vector<int64_t> cell(n, -1), start(cells + 1, 0), order;
+  for (int64_t i = 0; i < n; ++i) {
+    if (!on[i]) continue;
+    const T* p = x + 3 * i;
+    cell[i] = cell_index(p[0], side[0], P[0]) +
+              P[0] * (cell_index(p[1], side[1], P[1]) + P[1] * cell_index(p[2], side[2], P[2]));
+    ++start[cell[i] + 1];
+  }
+  for (int64_t c = 0; c < cells; ++c) start[c + 1] += start[c];
+  order.resize(start[cells]);
+  {
+    std::vector<int64_t> fill(start.begin(), start.end() - 1);
+    for (int64_t i = 0; i < n; ++i)
+      if (cell[i] >= 0) order[fill[cell[i]]++] = i;
+  }
+
+  // the positions in cell order, so that a cell's members are read one after another; rank: each
+  // sphere's place in that order
+  std::vector<T> sorted(3 * order.size());
+  std::vector<int64_t> rank(n, -1);
+  for (size_t m = 0; m < order.size(); ++m) {
+    rank[order[m]] = static_cast<int64_t>(m);
+    for (int a = 0; a < 3; ++a) sorted[3 * m + a] = x[3 * order[m] + a];
+  }
+
+  int32_t* row = idx->typed_data();
+  T* off = offset->typed_data();
+  const T half[3] = {box[0] / 2, box[1] / 2, box[2] / 2};
+  // rows in index order (each part writes its own rows, one after another), in parts over XLA's pool
+  const int64_t count = std::max<int64_t>(1, std::min<int64_t>(4 * std::max<int64_t>(1, pool.num_threads()), n / 4096));
+  std::vector<int64_t> most_of(count, 0);
+  jaxrot::in_parts(pool, count, jaxrot::workers_for(pool, count), [&](int64_t part, int64_t) {
+    int64_t most_here = 0;
+    for (int64_t i = n * part / count; i < n * (part + 1) / count; ++i) {
+      std::fill(row + i * K, row + (i + 1) * K, static_cast<int32_t>(n));
+      for (int a = 0; a < 3; ++a) std::fill(off + a * n * K + i * K, off + a * n * K + (i + 1) * K, T(0));
+      const int64_t mi = rank[i];
+      if (mi < 0) continue;  // not listed
+      // the three cells along each axis around i's (wrapped once here: divisions in the loop cost
+      // more than the distance tests)
+      int64_t around[3][3];
+      for (int64_t axis = 0, rest = cell[i]; axis < 3; rest /= P[axis], ++axis) {
+        const int64_t c = rest % P[axis];
+        around[axis][0] = c == 0 ? P[axis] - 1 : c - 1;
+        around[axis][1] = c;
+        around[axis][2] = c == P[axis] - 1 ? 0 : c + 1;
+      }
+      const T* p = sorted.data() + 3 * mi;
+      int64_t found = 0;
+      for (int64_t a = 0; a < 3; ++a)
+        for (int64_t b = 0; b < 3; ++b) {
+          // a row of three cells along x: one run of the sorted order unless it wraps
+          const int64_t base = P[0] * (around[1][b] + P[1] * around[2][a]), cx = around[0][1];
+          int64_t runs[3][2], n_runs = 0;
+          if (cx > 0 && cx < P[0] - 1) {
+            runs[n_runs][0] = start[base + cx - 1], runs[n_runs][1] = start[base + cx + 2], ++n_runs;
+          } else {
+            for (int64_t e = 0; e < 3; ++e)
+              runs[n_runs][0] = start[base + around[0][e]], runs[n_runs][1] = start[base + around[0][e] + 1], ++n_runs;
+          }
+          for (int64_t r = 0; r < n_runs; ++r)
+            for (int64_t m = runs[r][0]; m < runs[r][1]; ++m) {
+              if (m == mi) continue;
+              const T* q = sorted.data() + 3 * m;
+              const T d0 = nearest(p[0] - q[0], box[0], half[0]), d1 = nearest(p[1] - q[1], box[1], half[1]),
+                      d2 = nearest(p[2] - q[2], box[2], half[2]);
+              if (d0 * d0 + d1 * d1 + d2 * d2 < reach2) {
+                if (found < K) {
+                  row[i * K + found] = static_cast<int32_t>(order[m]);
+                  off[i * K + found] = d0;
+                  off[n * K + i * K + found] = d1;
+                  off[2 * n * K + i * K + found] = d2;
+                }
+                ++found;
+              }
+            }
+        }
+      most_here = std::max(most_here, found);
+    }
+    most_of[part] = most_here;
+    return 0;
+  });
+  const int64_t most_found = *std::max_element(most_of.begin(), most_of.end());
+  most->typed_data()[0] = static_cast<int32_t>(std::min<int64_t>(most_found, INT32_MAX));
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+#define JAXROT_NEIGHBOR_ROWS_BINDING(DT)             \
+  ffi::Ffi::Bind()                                   \
+      .Ctx<ffi::ThreadPool>()                        \
+      .Arg<ffi::Buffer<DT>>()         /* x */        \
+      .Arg<ffi::Buffer<ffi::S32>>()   /* active */   \
+      .Ret<ffi::Buffer<ffi::S32>>()   /* idx */      \
+      .Ret<ffi::Buffer<DT>>()         /* offset */   \
+      .Ret<ffi::Buffer<ffi::S32>>()   /* most */     \
+      .Attr<ffi::Span<const int64_t>>("per_side")    \
+      .Attr<ffi::Span<const double>>("side")         \
+      .Attr<ffi::Span<const double>>("box")          \
+      .Attr<double>("reach")
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxrotNeighborRowsF32, NeighborRows<ffi::F32>, JAXROT_NEIGHBOR_ROWS_BINDING(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxrotNeighborRowsF64, NeighborRows<ffi::F64>, JAXROT_NEIGHBOR_ROWS_BINDING(ffi::F64));
