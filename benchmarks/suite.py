@@ -55,6 +55,7 @@ import argparse
 import datetime
 import hashlib
 import json
+import re
 import math
 import os
 import pathlib
@@ -764,6 +765,8 @@ def main():
         keep = [r for r in old["results"] if (r["scene"], r["size"]) not in planned]
         data["earlier_runs"] = old.get("earlier_runs", []) + [
             {k: old.get(k) for k in ("command", "started", "finished", "load_start", "load_end")}]
+        for e in data["earlier_runs"]:  # commands as a user types them, no interpreter path
+            e["command"] = re.sub(r"^\S*python[0-9.]*(?=\s)", "python", e["command"] or "")
         data["agreement"] = old.get("agreement", [])
         data["code_versions"] = old.get("code_versions", [])
         data["lammps_version"] = old.get("lammps_version")
