@@ -158,7 +158,9 @@ def test_rebuild_flags_overflow_of_the_list_and_of_the_cells():
 
     x, _ = _cluster()
     clumped = jnp.asarray(x.mean(0) + 0.3 * (x - x.mean(0)))  # far more neighbours per sphere, and per cell
-    scene = jaxrot.Scene(np.full(len(x), 0.5), np.ones(len(x)), dt=1e-3, capacity=4)
+    # the pure-JAX rebuild: its cells have slots (the compiled one, the default's on the CPU, sorts
+    # into cells without a capacity; its list overflow: tests/test_compiled.py)
+    scene = jaxrot.Scene(np.full(len(x), 0.5), np.ones(len(x)), dt=1e-3, capacity=4, pair_kernel="jax")
     state = scene.init(x)
     assert not bool(state.neighbors.did_buffer_overflow)
     tight = neighbors.rebuild_now(scene, state.neighbors, clumped)
@@ -176,7 +178,8 @@ def test_rebuild_has_no_loop_so_the_steps_cond_costs_nothing_while_it_is_not_tak
     from jaxrot import neighbors
 
     x = np.random.default_rng(0).uniform(0, 8.0, (100, 3))
-    scene = jaxrot.Scene(np.full(100, 0.5), np.ones(100), box=np.full(3, 8.0), dt=1e-3, skin=0.2)
+    scene = jaxrot.Scene(np.full(100, 0.5), np.ones(100), box=np.full(3, 8.0), dt=1e-3, skin=0.2,
+                         pair_kernel="jax")  # the pure-JAX rebuild (every backend's)
     nb = scene.init(x).neighbors
     text = jax.jit(lambda nb, x: neighbors.rebuild_now(scene, nb, x)).lower(nb, jnp.asarray(x)).as_text()
     assert "stablehlo.while" not in text
