@@ -69,6 +69,9 @@ def main(argv=None):
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--quick", action="store_true", help="4 members, 216 spheres, 200 steps, 2 rounds")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--pair-kernel", default="auto", choices=("auto", "jax", "cpu"),
+                    help="Scene(pair_kernel=...): the default auto (the compiled kernel on a CPU), or jax; "
+                         "results of a named one go to vmap_step_<kernel>.{md,json}")
     a = ap.parse_args(argv)
     if a.quick:
         a.members, a.spheres, a.steps, a.rounds = 4, 216, 200, 2
@@ -81,7 +84,7 @@ def main(argv=None):
     n = len(x)
     base = jaxrot.ContactParams(k_n=1e5, gamma_n=5.0, gamma_t=5.0, mu=0.3)
     dt = float(jaxrot.contact_duration(base, 1.0, 1.0)) / 50
-    scene = jaxrot.Scene(np.full(n, 0.5), np.ones(n), box=box, dt=dt, skin=0.1)
+    scene = jaxrot.Scene(np.full(n, 0.5), np.ones(n), box=box, dt=dt, skin=0.1, pair_kernel=a.pair_kernel)
     state = scene.init(x.astype(np.float32), v, omega, params=base)
     step = jaxrot.make_step(scene)
     mus = jnp.linspace(0.1, 0.5, a.members, dtype=jnp.float32)
@@ -93,7 +96,8 @@ def main(argv=None):
     def naive_step(s, p):  # the update as a plain cond: under vmap it rebuilds every member every step
         half = jaxrot.simulate.kick_drift(scene, s)
         nb = jax.lax.cond(neighbors.needs_rebuild(scene, s.neighbors, half.x),
-                          lambda: neighbors.rebuild(s.neighbors, half.x, scene.box, scene.cutoff + scene.skin),
+                          lambda: neighbors.rebuild(s.neighbors, half.x, scene.box, scene.cutoff + scene.skin,
+                                                    kernel=scene.pair_kernel),
                           lambda: s.neighbors)
         return jaxrot.simulate.finish_step(scene, s, half, nb, p)
 
@@ -134,17 +138,22 @@ def main(argv=None):
         date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         cpu=cpu_model(), cores=len(os.sched_getaffinity(0)), jax=jax.__version__, backend=jax.default_backend(),
         members=a.members, spheres=n, steps=a.steps, rounds=a.rounds, dtype="float32",
+        pair_kernel=a.pair_kernel, pair_kernel_taken=scene.pair_kernel,
         member_steps_per_s=rate, ratio_to_loop=ratio, ratio_range=span, first_call_s=first,
         vmap_equals_loop_bitwise=bool(equal), max_position_deviation=deviation, members_spread=spread, load=list(os.getloadavg()),
     )
-    (out / "vmap_step.json").write_text(json.dumps(record, indent=1))
+    name = "vmap_step" if a.pair_kernel == "auto" else f"vmap_step_{a.pair_kernel}"
+    (out / f"{name}.json").write_text(json.dumps(record, indent=1))
     lines = [
         "# A plain jax.vmap of a scan of step against the members one by one (issue 13, item 2)",
         "",
         f"Produced by: `python benchmarks/vmap_step.py --members {a.members} --spheres {a.spheres} --steps {a.steps} "
-        f"--rounds {a.rounds}`, {record['date']}, {record['cpu']}, {record['cores']} cores, jax {jax.__version__} "
+        f"--rounds {a.rounds}" + ("" if a.pair_kernel == "auto" else f" --pair-kernel {a.pair_kernel}")
+        + f"`, {record['date']}, {record['cpu']}, {record['cores']} cores, jax {jax.__version__} "
         f"({record['backend']}), float32; {a.members} members (mu 0.1..0.5) of a periodic gas of {n} spheres, "
-        f"{a.steps} steps each; medians of {a.rounds} interleaved rounds; load {record['load']}.",
+        f"{a.steps} steps each; medians of {a.rounds} interleaved rounds; load {record['load']}. "
+        f"Scene(pair_kernel={a.pair_kernel!r}): the pair forces and list rebuilds by "
+        + ("the compiled CPU kernel" if scene.pair_kernel == "cpu" else "pure JAX") + ".",
         "",
         "| variant | member-steps/s | / loop (median of rounds) | range | first call (s) |",
         "|---|---:|---:|---|---:|",
@@ -153,7 +162,7 @@ def main(argv=None):
         lines.append(f"| {k} | {rate[k]:.0f} | {ratio[k]:.2f} | {span[k][0]:.2f}-{span[k][1]:.2f} | {first[k]:.1f} |")
     lines += ["", f"vmapped members equal the loop's runs bit for bit: {equal}; largest position difference "
               f"{deviation:.3g} (between the first and the last member: {spread:.3g}).", ""]
-    (out / "vmap_step.md").write_text("\n".join(lines))
+    (out / f"{name}.md").write_text("\n".join(lines))
     print("\n".join(lines))
 
 

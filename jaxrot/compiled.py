@@ -163,8 +163,8 @@ def _inputs(scene, d, v, omega, idx, offset, params):
 def _kernel(scene, x, v, omega, idx, offset, params):
     shape = jax.ShapeDtypeStruct(x.shape, x.dtype)
     call = jax.ffi.ffi_call(
-        TARGETS[np.dtype(x.dtype)], (shape, shape, jax.ShapeDtypeStruct((), jnp.int32)), vmap_method="sequential"
-    )
+        TARGETS[np.dtype(x.dtype)], (shape, shape, jax.ShapeDtypeStruct((), jnp.int32)), vmap_method="broadcast_all"
+    )  # under vmap one call takes every member (leading batch dimensions), as neighbor_rows does
     force, torque, overlap = call(*_inputs(scene, x, v, omega, idx, offset, _params(params)), **_options(scene))
     # the kernel's bit 1: an overlap beyond the guard; bit 2: one that also grew too fast (jaxrot.errors)
     flags = jnp.where((overlap & 1) != 0, errors.LARGE_OVERLAP, 0) | jnp.where((overlap & 2) != 0, errors.UNRESOLVED_CONTACT, 0)
@@ -183,7 +183,7 @@ def neighbor_rows(grid, x, active, box, reach, capacity):
         ROWS_TARGETS[np.dtype(x.dtype)],
         (jax.ShapeDtypeStruct((n, capacity), jnp.int32), jax.ShapeDtypeStruct((3, n, capacity), x.dtype),
          jax.ShapeDtypeStruct((), jnp.int32)),
-        vmap_method="sequential",
+        vmap_method="broadcast_all",  # under vmap one call rebuilds every member's rows
     )
     on = jnp.ones((n,), jnp.int32) if active is None else jnp.asarray(active).astype(jnp.int32)
     return call(jax.lax.stop_gradient(x), on, per_side=np.asarray(grid.per_side, np.int64),

@@ -8,7 +8,8 @@
 // intra-op threads (ffi_parts.h). A row's neighbours come first, in another order than the
 // reference's (which order is immaterial: the lists hold the same pairs).
 //
-// Inputs:  x (N, 3); active (N,) int32, 0 = not listed (in no cell and no row).
+// Inputs:  x (N, 3); active (N,) int32, 0 = not listed (in no cell and no row). Under vmap every
+//          input and output carries the members' leading dimensions, and the members run in turn.
 // Attrs:   per_side (3 cells, each >= 3), side (3 cell edges), box (3 periodic lengths; 0 in free
 //          space), reach: as jaxrot.neighbors.CellGrid and rebuild.
 // Outputs: idx (N, K) int32, N = empty slot; offset (3, N, K), x_i - x_j for j = idx[i, k] (0 in an
@@ -51,26 +52,21 @@ inline T nearest(T d, T box, T half_box) {
   return box > T(0) && std::abs(d) > half_box ? d - box * round_even(d / box) : d;
 }
 
-template <ffi::DataType DT>
-ffi::Error NeighborRows(ffi::ThreadPool pool, ffi::Buffer<DT> x_buffer, ffi::Buffer<ffi::S32> active, ffi::ResultBuffer<ffi::S32> idx,
-                        ffi::ResultBuffer<DT> offset, ffi::ResultBuffer<ffi::S32> most,
-                        ffi::Span<const int64_t> per_side, ffi::Span<const double> side_attr,
-                        ffi::Span<const double> box_attr, double reach) {
-  using T = ffi::NativeType<DT>;
-  const auto xd = x_buffer.dimensions(), id = idx->dimensions();
-  if (!(xd.size() == 2 && xd[1] == 3 && id.size() == 2 && id[0] == xd[0] && per_side.size() == 3 &&
-        side_attr.size() == 3 && box_attr.size() == 3)) {
-    return ffi::Error::InvalidArgument("jaxrot neighbour rows: expected x (N, 3), idx (N, K), 3 cells per side");
-  }
-  const int64_t n = xd[0], K = id[1];
-  const T* x = x_buffer.typed_data();
-  const int32_t* on = active.typed_data();
-  const T side[3] = {T(side_attr[0]), T(side_attr[1]), T(side_attr[2])};
-  const T box[3] = {T(box_attr[0]), T(box_attr[1]), T(box_attr[2])};
-  const int64_t P[3] = {per_side[0], per_side[1], per_side[2]};
-  const int64_t cells = P[0] * P[1] * P[2];
-  const T reach2 = T(reach * reach);
+// The grid, the periodic box and the reach of one call.
+template <typename T>
+struct Grid {
+  int64_t P[3];
+  T side[3], box[3], half[3], reach2;
+};
 
+// The rows of one member: x (N, 3), on (N,) -> row (N, K), off (3, N, K); returns the most
+// neighbours of a row.
+template <typename T>
+int64_t member_rows(ffi::ThreadPool& pool, const Grid<T>& g, const T* x, const int32_t* on, int64_t n, int64_t K,
+                    int32_t* row, T* off) {
+  const int64_t* P = g.P;
+  const T *side = g.side, *box = g.box, *half = g.half, reach2 = g.reach2;
+  const int64_t cells = P[0] * P[1] * P[2];
   // counting sort of the active spheres by cell: members of cell c are order[start[c] .. start[c + 1])
   std::vector<int64_t> cell(n, -1), start(cells + 1, 0), order;
   for (int64_t i = 0; i < n; ++i) {
@@ -97,9 +93,6 @@ ffi::Error NeighborRows(ffi::ThreadPool pool, ffi::Buffer<DT> x_buffer, ffi::Buf
     for (int a = 0; a < 3; ++a) sorted[3 * m + a] = x[3 * order[m] + a];
   }
 
-  int32_t* row = idx->typed_data();
-  T* off = offset->typed_data();
-  const T half[3] = {box[0] / 2, box[1] / 2, box[2] / 2};
   // rows in index order (each part writes its own rows, one after another), in parts over XLA's pool
   const int64_t count = std::max<int64_t>(1, std::min<int64_t>(4 * std::max<int64_t>(1, pool.num_threads()), n / 4096));
   std::vector<int64_t> most_of(count, 0);
@@ -155,7 +148,41 @@ ffi::Error NeighborRows(ffi::ThreadPool pool, ffi::Buffer<DT> x_buffer, ffi::Buf
     return 0;
   });
   const int64_t most_found = *std::max_element(most_of.begin(), most_of.end());
-  most->typed_data()[0] = static_cast<int32_t>(std::min<int64_t>(most_found, INT32_MAX));
+  return most_found;
+}
+
+template <ffi::DataType DT>
+ffi::Error NeighborRows(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<ffi::S32> active, ffi::ResultBuffer<ffi::S32> idx,
+                        ffi::ResultBuffer<DT> offset, ffi::ResultBuffer<ffi::S32> most,
+                        ffi::Span<const int64_t> per_side, ffi::Span<const double> side, ffi::Span<const double> box,
+                        double reach) {
+  using T = ffi::NativeType<DT>;
+  // x (..., N, 3), idx (..., N, K): the leading dimensions are the members of a vmap
+  // (vmap_method="broadcast_all"), each rebuilt in turn
+  const auto xd = x.dimensions(), id = idx->dimensions();
+  const size_t r = xd.size();
+  if (!(r >= 2 && id.size() == r && xd[r - 1] == 3 && id[r - 2] == xd[r - 2] && per_side.size() == 3 &&
+        side.size() == 3 && box.size() == 3)) {
+    return ffi::Error::InvalidArgument("jaxrot neighbour rows: expected x (..., N, 3), idx (..., N, K), 3 cells per side");
+  }
+  const int64_t n = xd[r - 2], K = id[r - 1], members = static_cast<int64_t>(most->element_count());
+  if (!(static_cast<int64_t>(x.element_count()) == members * 3 * n &&
+        static_cast<int64_t>(active.element_count()) == members * n)) {
+    return ffi::Error::InvalidArgument("jaxrot neighbour rows: x, active and the outputs have different members");
+  }
+  Grid<T> g;
+  for (int a = 0; a < 3; ++a) {
+    g.P[a] = per_side[a];
+    g.side[a] = T(side[a]);
+    g.box[a] = T(box[a]);
+    g.half[a] = g.box[a] / 2;
+  }
+  g.reach2 = T(reach * reach);
+  for (int64_t b = 0; b < members; ++b) {
+    const int64_t found = member_rows<T>(pool, g, x.typed_data() + b * 3 * n, active.typed_data() + b * n, n, K,
+                                         idx->typed_data() + b * n * K, offset->typed_data() + b * 3 * n * K);
+    most->typed_data()[b] = static_cast<int32_t>(std::min<int64_t>(found, INT32_MAX));
+  }
   return ffi::Error::Success();
 }
 

@@ -14,7 +14,8 @@
 //          offset (3, N, K), the pairs' separations x_i - x_j when the list was built (minimum image),
 //          so that x_ij = offset + d_i - d_j (no periodic image to find here);
 //          k_n, gamma_n, gamma_t, mu: 0-d. Outputs: force, torque (N, 3) on each sphere from its
-//          pairs; overlap: 0-d int32, the overlap guard's bits (see evaluate).
+//          pairs; overlap: 0-d int32, the overlap guard's bits (see evaluate). Under vmap every
+//          input and output carries the members' leading dimensions (one call, members in turn).
 //
 // A second handler is the reverse pass (what jax.vjp of those sums gives): the same inputs plus
 // the cotangents g_force, g_torque (N, 3); outputs g_x, g_v, g_omega (N, 3) and g_params (4,),
@@ -292,27 +293,40 @@ int over_rows(ffi::ThreadPool& pool, int64_t n, int64_t K, int64_t width, std::v
   return flags;
 }
 
-// The shared inputs of a call, or false if x is not (N, 3) or idx not (N, K).
+// The shared inputs of member b of a call, or false if x is not (..., N, 3), idx (..., N, K) and
+// offset (..., 3, N, K) with the same leading (batch) dimensions, which every input carries alike
+// (vmap_method="broadcast_all": the members of a vmap in one call); `members` is their product.
 template <ffi::DataType DT>
 bool decode(ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<DT> omega, ffi::Buffer<DT> radius,
             ffi::Buffer<ffi::S32> idx, ffi::Buffer<DT> offset, ffi::Buffer<DT> k_n, ffi::Buffer<DT> gamma_n, ffi::Buffer<DT> gamma_t,
-            ffi::Buffer<DT> mu, const Options& o, Pairs<ffi::NativeType<DT>>& in) {
-  using T = ffi::NativeType<DT>;
+            ffi::Buffer<DT> mu, const Options& o, int64_t b, Pairs<ffi::NativeType<DT>>& in, int64_t& members) {
   const auto xd = x.dimensions(), id = idx.dimensions(), od = offset.dimensions();
-  if (!(id.size() == 2 && xd.size() == 2 && xd[1] == 3 && xd[0] == id[0])) return false;
-  if (!(od.size() == 3 && od[0] == 3 && od[1] == id[0] && od[2] == id[1])) return false;
-  in.n = id[0];
-  in.K = id[1];
-  in.x = x.typed_data();
-  in.v = v.typed_data();
-  in.w = omega.typed_data();
-  in.radius = radius.typed_data();
-  in.idx = idx.typed_data();
-  in.offset = offset.typed_data();
-  in.k_n = k_n.typed_data()[0];
-  in.gamma_n = gamma_n.typed_data()[0];
-  in.gamma_t = gamma_t.typed_data()[0];
-  in.mu = mu.typed_data()[0];
+  const size_t r = id.size();
+  if (!(r >= 2 && xd.size() == r && od.size() == r + 1)) return false;
+  const int64_t n = id[r - 2], K = id[r - 1];
+  if (!(xd[r - 2] == n && xd[r - 1] == 3 && od[r - 2] == 3 && od[r - 1] == n && od[r] == K)) return false;
+  members = 1;
+  for (size_t a = 0; a + 2 < r; ++a) members *= id[a];
+  if (!(static_cast<int64_t>(x.element_count()) == members * 3 * n &&
+        static_cast<int64_t>(v.element_count()) == members * 3 * n &&
+        static_cast<int64_t>(omega.element_count()) == members * 3 * n &&
+        static_cast<int64_t>(radius.element_count()) == members * n &&
+        static_cast<int64_t>(offset.element_count()) == members * 3 * n * K &&
+        static_cast<int64_t>(k_n.element_count()) == members && static_cast<int64_t>(gamma_n.element_count()) == members &&
+        static_cast<int64_t>(gamma_t.element_count()) == members && static_cast<int64_t>(mu.element_count()) == members))
+    return false;
+  in.n = n;
+  in.K = K;
+  in.x = x.typed_data() + b * 3 * n;
+  in.v = v.typed_data() + b * 3 * n;
+  in.w = omega.typed_data() + b * 3 * n;
+  in.radius = radius.typed_data() + b * n;
+  in.idx = idx.typed_data() + b * n * K;
+  in.offset = offset.typed_data() + b * 3 * n * K;
+  in.k_n = k_n.typed_data()[b];
+  in.gamma_n = gamma_n.typed_data()[b];
+  in.gamma_t = gamma_t.typed_data()[b];
+  in.mu = mu.typed_data()[b];
   in.o = o;
   return true;
 }
@@ -325,19 +339,22 @@ ffi::Error PairForces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v
                       ffi::ResultBuffer<ffi::S32> overlap, bool clamp, bool friction, bool contact_point,
                       double max_overlap, double dt, double unresolved_fraction) {
   using T = ffi::NativeType<DT>;
+  const Options o{clamp, friction, contact_point, max_overlap, dt, unresolved_fraction};
   Pairs<T> in;
-  if (!decode<DT>(x, v, omega, radius, idx, offset, k_n, gamma_n, gamma_t, mu,
-                  {clamp, friction, contact_point, max_overlap, dt, unresolved_fraction}, in)) {
-    return ffi::Error::InvalidArgument("jaxrot pair forces: expected x (N, 3) and idx (N, K)");
-  }
-  const int64_t n = in.n;
+  int64_t members = 1;
   std::vector<T> sums;  // force (3N), torque (3N)
-  const int flags = over_rows<T>(pool, n, in.K, 6 * n, sums, [&](int64_t begin, int64_t end, T* out) {
-    return rows<T>(in, begin, end, out, out + 3 * n);
-  });
-  std::copy(sums.begin(), sums.begin() + 3 * n, force->typed_data());
-  std::copy(sums.begin() + 3 * n, sums.end(), torque->typed_data());
-  overlap->typed_data()[0] = flags;
+  for (int64_t b = 0; b < members; ++b) {  // the members of a vmap one after another, each in parts
+    if (!decode<DT>(x, v, omega, radius, idx, offset, k_n, gamma_n, gamma_t, mu, o, b, in, members)) {
+      return ffi::Error::InvalidArgument("jaxrot pair forces: expected x (..., N, 3) and idx (..., N, K)");
+    }
+    const int64_t n = in.n;
+    const int flags = over_rows<T>(pool, n, in.K, 6 * n, sums, [&](int64_t begin, int64_t end, T* out) {
+      return rows<T>(in, begin, end, out, out + 3 * n);
+    });
+    std::copy(sums.begin(), sums.begin() + 3 * n, force->typed_data() + b * 3 * n);
+    std::copy(sums.begin() + 3 * n, sums.end(), torque->typed_data() + b * 3 * n);
+    overlap->typed_data()[b] = flags;
+  }
   return ffi::Error::Success();
 }
 
@@ -351,8 +368,10 @@ ffi::Error PairForcesVjp(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
                          double unresolved_fraction) {
   using T = ffi::NativeType<DT>;
   Pairs<T> in;
+  int64_t members = 1;
   if (!decode<DT>(x, v, omega, radius, idx, offset, k_n, gamma_n, gamma_t, mu,
-                  {clamp, friction, contact_point, max_overlap, dt, unresolved_fraction}, in)) {
+                  {clamp, friction, contact_point, max_overlap, dt, unresolved_fraction}, 0, in, members) ||
+      members != 1) {  // (reverse mode runs once per member: compiled._sequential)
     return ffi::Error::InvalidArgument("jaxrot pair forces vjp: expected x (N, 3) and idx (N, K)");
   }
   const int64_t n = in.n;
