@@ -1,7 +1,7 @@
 """What a pool of waiting spheres costs (`jaxrot.pool`): a step of M active spheres alone, in a pool with
 none waiting, and in pools with M and 3 M more waiting, with and without an inserter trying every 10 steps.
 
-    python benchmarks/pool_cost.py [--spheres 2000] [--rounds 5] [--quick]
+    python benchmarks/pool_cost.py [--spheres 2000] [--rounds 5] [--quick] [--pair-kernel auto|jax|cpu]
 
 The active spheres: M of radii 0.4-0.5 on a loose lattice (spacing 1.02 diameters) in a box with a floor and
 gravity, random velocities of 0.5, the lecture's law: a bed forming, contacts opening and closing. The
@@ -10,7 +10,8 @@ waiting spheres all wait at one point above the box; the inserter's region lies 
 compiling call and 500 steps of settling; rounds interleave the configurations, the medians over rounds are
 reported, and the ratio to the M spheres alone.
 
-Writes benchmarks/results/pool_cost.{md,json} (--quick: 500 spheres, 2 rounds, under $TMPDIR).
+Writes benchmarks/results/pool_cost.{md,json}, or pool_cost_<kernel>.{md,json} for a named pair kernel
+(--quick: 500 spheres, 2 rounds, under $TMPDIR).
 """
 
 import argparse
@@ -52,6 +53,7 @@ def main():
     ap.add_argument("--spheres", type=int, default=2000)
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--pair-kernel", default="auto", choices=("auto", "jax", "cpu"), help="Scene(pair_kernel=...)")
     args = ap.parse_args()
     m = 500 if args.quick else args.spheres
     rounds = 2 if args.quick else args.rounds
@@ -67,13 +69,15 @@ def main():
                                     ("pool, M waiting", m, False), ("pool, 3 M waiting", 3 * m, False),
                                     ("pool, 3 M waiting, inserter", 3 * m, True)):
         if waiting is None:
-            scene = jaxrot.Scene(radius, radius**3, walls=walls, gravity=[0, 0, -9.81], dt=2e-4)
+            scene = jaxrot.Scene(radius, radius**3, walls=walls, gravity=[0, 0, -9.81], dt=2e-4,
+                                 pair_kernel=args.pair_kernel)
             state = scene.init(x, v=v, params=PARAMS)
         else:
             r = np.concatenate([radius, rng.uniform(0.4, 0.5, waiting)])
             # an inserter always due, whose sites the bed fills: a try every 10 steps that inserts nothing
             ins = [Inserter(region, rate=1e6, every=10, start=0.0)] if inserter else []
-            scene = jaxrot.Scene(r, r**3, walls=walls, gravity=[0, 0, -9.81], dt=2e-4, inserters=ins, outlets=[far])
+            scene = jaxrot.Scene(r, r**3, walls=walls, gravity=[0, 0, -9.81], dt=2e-4, inserters=ins, outlets=[far],
+                                 pair_kernel=args.pair_kernel)
             xs = np.concatenate([x, np.tile([side / 2, side / 2, 80.0], (waiting, 1))])
             vs = np.concatenate([v, np.zeros((waiting, 3))])
             active = np.arange(m + waiting) < m
@@ -107,14 +111,18 @@ def main():
         row["ratio"] = row["step_ms"] / alone
     out_dir = pathlib.Path(os.environ.get("TMPDIR", tempfile.gettempdir())) if args.quick else HERE / "results"
     meta = dict(date=datetime.date.today().isoformat(), cpu=cpu_model(), cores=os.cpu_count(), active=m,
-                rounds=rounds, steps=STEPS, jax=jax.__version__)
-    (out_dir / "pool_cost.json").write_text(json.dumps(dict(meta=meta, rows=rows), indent=1))
+                rounds=rounds, steps=STEPS, jax=jax.__version__, pair_kernel=args.pair_kernel,
+                pair_kernel_taken=scene.pair_kernel)
+    name = "pool_cost" if args.pair_kernel == "auto" else f"pool_cost_{args.pair_kernel}"
+    (out_dir / f"{name}.json").write_text(json.dumps(dict(meta=meta, rows=rows), indent=1))
     lines = [
         "# The cost of waiting spheres (a pool)",
         "",
-        f"`python benchmarks/pool_cost.py` on {meta['cpu']} ({meta['cores']} cores), {meta['date']}, jax "
+        f"`python benchmarks/pool_cost.py{'' if args.pair_kernel == 'auto' else ' --pair-kernel ' + args.pair_kernel}` "
+        f"on {meta['cpu']} ({meta['cores']} cores), {meta['date']}, jax "
         f"{meta['jax']}: M = {m} active spheres forming a bed in a box under gravity, float64, the lecture's "
-        f"law; medians of {rounds} interleaved rounds of a jitted {STEPS}-step rollout. The waiting spheres wait "
+        f"law (pair forces and rebuilds {'compiled' if scene.pair_kernel == 'cpu' else 'in pure JAX'}: "
+        f"pair_kernel={args.pair_kernel!r}); medians of {rounds} interleaved rounds of a jitted {STEPS}-step rollout. The waiting spheres wait "
         "at one point above the box. The inserter's row has an inserter always due, trying every 10 steps in a "
         "region inside the bed (every site taken: each try pays the search and inserts nothing).",
         "",
@@ -124,7 +132,7 @@ def main():
     for r in rows:
         lines.append(f"| {r['config']} | {r['spheres']} | {r['active']} | {r['step_ms']:.2f} | {r['ratio']:.2f} | "
                      f"{r['compile_s']:.1f} |")
-    (out_dir / "pool_cost.md").write_text("\n".join(lines) + "\n")
+    (out_dir / f"{name}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 
