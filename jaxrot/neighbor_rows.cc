@@ -30,9 +30,13 @@ namespace ffi = xla::ffi;
 namespace {
 
 // floor(x / side) modulo the cells per side, as CellGrid.cell_of (jnp.mod: non-negative).
+// A position that is not finite (or absurdly far) goes to cell 0: the step flags it anyway, and
+// converting it to an integer would be undefined.
 template <typename T>
 int64_t cell_index(T x, T side, int64_t per_side) {
-  const int64_t c = static_cast<int64_t>(std::floor(x / side)) % per_side;
+  const T q = std::floor(x / side);
+  if (!(std::abs(q) < T(1e15))) return 0;
+  const int64_t c = static_cast<int64_t>(q) % per_side;
   return c < 0 ? c + per_side : c;
 }
 
