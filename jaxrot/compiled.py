@@ -11,8 +11,8 @@ come out in another order than the reference's: equal to roundoff.
 
 Transforms: the kernel is wrapped in a `jax.custom_jvp` whose tangents are
 those of the pure-JAX reference (`jaxrot.forces.lecture_pair_sums`, the same
-functions the default `pair_kernel="jax"` runs), so `jit`, `vmap` (the kernel
-runs once per member), `grad`, `jacfwd` and `jax.checkpoint` all work and give
+functions `pair_kernel="jax"` runs), so `jit`, `vmap` (one call of the kernel
+takes all members, in turn), `grad`, `jacfwd` and `jax.checkpoint` all work and give
 the reference's derivatives. The tangent map is a primitive of its own,
 linear in the tangents, whose transpose -- what reverse mode runs -- is a
 second compiled loop over the touching pairs (`rows_vjp` in the C++ file):
@@ -228,7 +228,7 @@ def _pair_sums_jvp(reference, scene, primals, tangents):
 # each linear in what follows the primals and the transpose of the other. The
 # first is evaluated by the reference's JVP, the second by the compiled reverse
 # loop; derivatives of either (second order) are the reference's. Under vmap
-# both run once per member, like the kernel. Their `scene` parameter is the
+# both run once per member (`_sequential`). Their `scene` parameter is the
 # scene's weak handle (`jaxrot.cache.SceneRef`; call it for the scene).
 _N_PRIMALS = 9
 _FIXED = (3, 4)  # idx, offset
