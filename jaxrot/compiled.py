@@ -25,7 +25,10 @@ The same library rebuilds such a scene's neighbour list (`neighbor_rows`,
 `neighbor_rows.cc`): the spheres counting-sorted into the list's cell grid,
 each row searching the 27 cells around its sphere, in parts over XLA's
 threads; the pairs and offsets of `jaxrot.neighbors.rebuild` to the last bit,
-about 10x faster at 32k spheres.
+about 10x faster at 32k spheres. A step updates the list in place
+(`neighbor_update`: the rows rebuilt only where a member needs it, with no
+conditional around the call and no copy of the list), so under vmap each
+member keeps its own rebuild decisions in one call.
 
 `Scene(pair_kernel="auto")` (the default) takes this kernel where
 `unsupported` finds nothing against it.
@@ -62,8 +65,10 @@ _SYMBOLS = {
     "jaxrot_pair_forces_f32": "JaxrotPairForcesF32", "jaxrot_pair_forces_f64": "JaxrotPairForcesF64",
     "jaxrot_pair_forces_vjp_f32": "JaxrotPairForcesVjpF32", "jaxrot_pair_forces_vjp_f64": "JaxrotPairForcesVjpF64",
     "jaxrot_neighbor_rows_f32": "JaxrotNeighborRowsF32", "jaxrot_neighbor_rows_f64": "JaxrotNeighborRowsF64",
+    "jaxrot_neighbor_update_f32": "JaxrotNeighborUpdateF32", "jaxrot_neighbor_update_f64": "JaxrotNeighborUpdateF64",
 }
 ROWS_TARGETS = {np.dtype(np.float32): "jaxrot_neighbor_rows_f32", np.dtype(np.float64): "jaxrot_neighbor_rows_f64"}
+UPDATE_TARGETS = {np.dtype(np.float32): "jaxrot_neighbor_update_f32", np.dtype(np.float64): "jaxrot_neighbor_update_f64"}
 
 
 class KernelBuildError(RuntimeError):
@@ -186,9 +191,31 @@ def neighbor_rows(grid, x, active, box, reach, capacity):
         vmap_method="broadcast_all",  # under vmap one call rebuilds every member's rows
     )
     on = jnp.ones((n,), jnp.int32) if active is None else jnp.asarray(active).astype(jnp.int32)
-    return call(jax.lax.stop_gradient(x), on, per_side=np.asarray(grid.per_side, np.int64),
-                side=np.asarray(grid.side, np.float64), box=np.zeros(3) if box is None else np.asarray(box, np.float64),
-                reach=np.float64(reach))
+    return call(jax.lax.stop_gradient(x), on, **_grid_attrs(grid, box, reach))
+
+
+def _grid_attrs(grid, box, reach):
+    return dict(per_side=np.asarray(grid.per_side, np.int64), side=np.asarray(grid.side, np.float64),
+                box=np.zeros(3) if box is None else np.asarray(box, np.float64), reach=np.float64(reach))
+
+
+def neighbor_update(grid, x, active, need, idx, offset, box, reach):
+    """The list's rows (idx (N, K), offset (3, N, K)) rebuilt at x where `need`
+    (a bool scalar) is set and they fit, else left as they were, updated in place
+    (`neighbor_rows.cc`, NeighborUpdate): no conditional and no copy of the list on
+    the steps that need no rebuild. Returns (idx, offset, the rebuilt rows' most
+    neighbours (0 when not needed; above K the rows were not taken)). Under vmap,
+    one call, each member by its own `need`. No derivative (as `neighbor_rows`)."""
+    n = x.shape[0]
+    call = jax.ffi.ffi_call(
+        UPDATE_TARGETS[np.dtype(x.dtype)],
+        (jax.ShapeDtypeStruct(idx.shape, jnp.int32), jax.ShapeDtypeStruct(offset.shape, x.dtype),
+         jax.ShapeDtypeStruct((), jnp.int32)),
+        vmap_method="broadcast_all", input_output_aliases={3: 0, 4: 1},
+    )
+    on = jnp.ones((n,), jnp.int32) if active is None else jnp.asarray(active).astype(jnp.int32)
+    return call(jax.lax.stop_gradient(x), on, jnp.asarray(need).astype(jnp.int32), idx.astype(jnp.int32),
+                jax.lax.stop_gradient(offset).astype(x.dtype), **_grid_attrs(grid, box, reach))
 
 
 def pair_sums(reference, scene, d, v, omega, idx, offset, params):

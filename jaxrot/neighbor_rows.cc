@@ -190,7 +190,81 @@ ffi::Error NeighborRows(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<ffi
   return ffi::Error::Success();
 }
 
+// The list's update in place: for each member whose `need` is set, its rows rebuilt (as
+// NeighborRows) into scratch and copied over idx and offset if they fit (most <= K); the other
+// members', and an overflowing member's, rows are left as they were. idx and offset are the
+// inputs idx_in and offset_in themselves (the call aliases them), so a step that needs no rebuild
+// touches nothing: no conditional, no copy of the (N, K) list. most: the rebuilt rows' most
+// neighbours (0 where not needed).
+template <ffi::DataType DT>
+ffi::Error NeighborUpdate(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<ffi::S32> active,
+                          ffi::Buffer<ffi::S32> need, ffi::Buffer<ffi::S32> idx_in, ffi::Buffer<DT> offset_in,
+                          ffi::ResultBuffer<ffi::S32> idx, ffi::ResultBuffer<DT> offset, ffi::ResultBuffer<ffi::S32> most,
+                          ffi::Span<const int64_t> per_side, ffi::Span<const double> side, ffi::Span<const double> box,
+                          double reach) {
+  using T = ffi::NativeType<DT>;
+  const auto xd = x.dimensions(), id = idx->dimensions();
+  const size_t r = xd.size();
+  if (!(r >= 2 && id.size() == r && xd[r - 1] == 3 && id[r - 2] == xd[r - 2] && per_side.size() == 3 &&
+        side.size() == 3 && box.size() == 3)) {
+    return ffi::Error::InvalidArgument("jaxrot neighbour update: expected x (..., N, 3), idx (..., N, K), 3 cells per side");
+  }
+  const int64_t n = xd[r - 2], K = id[r - 1], members = static_cast<int64_t>(most->element_count());
+  if (!(static_cast<int64_t>(x.element_count()) == members * 3 * n &&
+        static_cast<int64_t>(active.element_count()) == members * n &&
+        static_cast<int64_t>(need.element_count()) == members)) {
+    return ffi::Error::InvalidArgument("jaxrot neighbour update: x, active, need and the outputs have different members");
+  }
+  int32_t* rows = idx->typed_data();
+  T* offsets = offset->typed_data();
+  if (rows != idx_in.typed_data()) std::copy(idx_in.typed_data(), idx_in.typed_data() + members * n * K, rows);
+  if (offsets != offset_in.typed_data())
+    std::copy(offset_in.typed_data(), offset_in.typed_data() + members * 3 * n * K, offsets);
+  Grid<T> g;
+  for (int a = 0; a < 3; ++a) {
+    g.P[a] = per_side[a];
+    g.side[a] = T(side[a]);
+    g.box[a] = T(box[a]);
+    g.half[a] = g.box[a] / 2;
+  }
+  g.reach2 = T(reach * reach);
+  std::vector<int32_t> new_rows;
+  std::vector<T> new_offsets;
+  for (int64_t b = 0; b < members; ++b) {
+    most->typed_data()[b] = 0;
+    if (!need.typed_data()[b]) continue;
+    new_rows.resize(n * K);
+    new_offsets.resize(3 * n * K);
+    const int64_t found = member_rows<T>(pool, g, x.typed_data() + b * 3 * n, active.typed_data() + b * n, n, K,
+                                         new_rows.data(), new_offsets.data());
+    most->typed_data()[b] = static_cast<int32_t>(std::min<int64_t>(found, INT32_MAX));
+    if (found > K) continue;  // no longer fits: the old rows stay (the step is flagged)
+    std::copy(new_rows.begin(), new_rows.end(), rows + b * n * K);
+    std::copy(new_offsets.begin(), new_offsets.end(), offsets + b * 3 * n * K);
+  }
+  return ffi::Error::Success();
+}
+
 }  // namespace
+
+#define JAXROT_NEIGHBOR_UPDATE_BINDING(DT)           \
+  ffi::Ffi::Bind()                                   \
+      .Ctx<ffi::ThreadPool>()                        \
+      .Arg<ffi::Buffer<DT>>()         /* x */        \
+      .Arg<ffi::Buffer<ffi::S32>>()   /* active */   \
+      .Arg<ffi::Buffer<ffi::S32>>()   /* need */     \
+      .Arg<ffi::Buffer<ffi::S32>>()   /* idx_in */   \
+      .Arg<ffi::Buffer<DT>>()         /* offset_in */ \
+      .Ret<ffi::Buffer<ffi::S32>>()   /* idx */      \
+      .Ret<ffi::Buffer<DT>>()         /* offset */   \
+      .Ret<ffi::Buffer<ffi::S32>>()   /* most */     \
+      .Attr<ffi::Span<const int64_t>>("per_side")    \
+      .Attr<ffi::Span<const double>>("side")         \
+      .Attr<ffi::Span<const double>>("box")          \
+      .Attr<double>("reach")
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxrotNeighborUpdateF32, NeighborUpdate<ffi::F32>, JAXROT_NEIGHBOR_UPDATE_BINDING(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxrotNeighborUpdateF64, NeighborUpdate<ffi::F64>, JAXROT_NEIGHBOR_UPDATE_BINDING(ffi::F64));
 
 #define JAXROT_NEIGHBOR_ROWS_BINDING(DT)             \
   ffi::Ffi::Bind()                                   \

@@ -525,6 +525,20 @@ def _updater(scene):
         return jax.lax.cond(needs_rebuild(neighbors, x, active, step), lambda: rebuilt(neighbors, x, active, step),
                             lambda: neighbors)
 
+    def in_place(neighbors, x, active, step):
+        """The compiled update of a list on a cell grid: each member's own decision, no conditional (a
+        cond copied the (N, K) list every step), and under vmap one call for all members."""
+        need = needs_rebuild(neighbors, x, active, step)
+        idx, offset, most = compiled.neighbor_update(neighbors.cell_list_fn, x, active, need, neighbors.idx,
+                                                     neighbors.offset, box, reach)
+        overflow = need & (most > neighbors.max_occupancy)
+        took = need & ~overflow  # an overflowing rebuild is not taken: the step is flagged (see `rebuilt`)
+        error = neighbors.error.update(partition.PEC.NEIGHBOR_LIST_OVERFLOW, overflow)
+        taken = lambda new, old: None if new is None else jnp.where(took, new, old)  # noqa: E731
+        return dataclasses.replace(neighbors, idx=idx, offset=offset, error=error,
+                                   reference_position=taken(x, neighbors.reference_position),
+                                   active=taken(active, neighbors.active))
+
     def batched(neighbors, x, active, step):  # off the CPU: rebuild all members when any needs it, keep the others'
         need = jax.vmap(needs_rebuild)(neighbors, x, active, step)
 
@@ -535,7 +549,16 @@ def _updater(scene):
 
         return jax.lax.cond(jnp.any(need), rebuild_needy, lambda: neighbors)
 
-    return batching.per_member(one, batched, needed=needs_rebuild, unchanged=lambda nb, x, active, step: nb)
+    per_member = batching.per_member(one, batched, needed=needs_rebuild, unchanged=lambda nb, x, active, step: nb)
+    if kernel != "cpu" or shear is not None:
+        return per_member
+
+    def compiled_or_per_member(neighbors, x, active, step):
+        if neighbors.cell_list_fn is None:  # (static) a small domain without cells: every pair a candidate
+            return per_member(neighbors, x, active, step)
+        return in_place(neighbors, x, active, step)
+
+    return compiled_or_per_member
 
 
 def update(scene, neighbors, x, active=None, step=None):

@@ -92,21 +92,25 @@ def test_a_plain_scan_from_init_loses_no_contact(case):
     assert end.neighbors.idx.shape[1] == start.neighbors.idx.shape[1]  # run never needed to grow it
 
 
-def _gas_members():
+def _gas_members(pair_kernel="auto"):
     """A periodic gas of 64 spheres and three members that drift apart: other velocities, other mu."""
     rng = np.random.default_rng(4)
     g = np.stack(np.meshgrid(*[np.arange(4)] * 3, indexing="ij"), -1).reshape(-1, 3)
     x = 1.4 * (g + 0.5) + rng.uniform(-0.15, 0.15, g.shape)
-    scene = jaxrot.Scene(np.full(64, 0.5), np.ones(64), box=(5.6, 5.6, 5.6), dt=DT)
+    scene = jaxrot.Scene(np.full(64, 0.5), np.ones(64), box=(5.6, 5.6, 5.6), dt=DT, pair_kernel=pair_kernel)
     states = [scene.init(x, s * rng.normal(0, 1.0, x.shape), params=PARAMS) for s in (0.5, 1.0, 2.0)]
     return scene, jax.tree_util.tree_map(lambda *a: jnp.stack(a), *states), jnp.array([0.1, 0.3, 0.5]), states
 
 
-def test_a_plain_vmap_of_scans_gives_each_members_own_run_also_under_grad(monkeypatch):
+# the default (on a CPU the compiled kernel: its list update in place, one call for all members) and the
+# pure-JAX path (its per-member rebuild rule, jaxrot.batching)
+@pytest.mark.parametrize("pair_kernel", ["auto", "jax"])
+def test_a_plain_vmap_of_scans_gives_each_members_own_run_also_under_grad(monkeypatch, pair_kernel):
     from jaxrot import forces
 
     monkeypatch.setattr(forces, "PAIR_BLOCKS_FROM", 0)  # the skipped pair blocks of a large scene, here too
-    scene, batch, mus, states = _gas_members()
+    scene, batch, mus, states = _gas_members(pair_kernel)
+    assert batch.neighbors.cell_list_fn is not None  # a list on a cell grid: the kernel's update in place
     step = jaxrot.make_step(scene)
 
     def final(state, mu, n=300):
