@@ -20,6 +20,7 @@
 #include <cmath>
 #include <cstdint>
 #include <limits>
+#include <string>
 #include <vector>
 
 #include "ffi_parts.h"
@@ -155,26 +156,24 @@ int64_t member_rows(ffi::ThreadPool& pool, const Grid<T>& g, const T* x, const i
   return most_found;
 }
 
-template <ffi::DataType DT>
-ffi::Error NeighborRows(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<ffi::S32> active, ffi::ResultBuffer<ffi::S32> idx,
-                        ffi::ResultBuffer<DT> offset, ffi::ResultBuffer<ffi::S32> most,
-                        ffi::Span<const int64_t> per_side, ffi::Span<const double> side, ffi::Span<const double> box,
-                        double reach) {
-  using T = ffi::NativeType<DT>;
-  // x (..., N, 3), idx (..., N, K): the leading dimensions are the members of a vmap
-  // (vmap_method="broadcast_all"), each rebuilt in turn
-  const auto xd = x.dimensions(), id = idx->dimensions();
-  const size_t r = xd.size();
-  if (!(r >= 2 && id.size() == r && xd[r - 1] == 3 && id[r - 2] == xd[r - 2] && per_side.size() == 3 &&
-        side.size() == 3 && box.size() == 3)) {
-    return ffi::Error::InvalidArgument("jaxrot neighbour rows: expected x (..., N, 3), idx (..., N, K), 3 cells per side");
+// The shapes both handlers take (x (..., N, 3), active (..., N), idx (..., N, K), most (...): the
+// leading dimensions are the members of a vmap, vmap_method="broadcast_all", each rebuilt in turn)
+// and the grid of their attributes; an error naming `who` if they do not fit.
+template <typename T>
+ffi::Error decode(const char* who, ffi::Span<const int64_t> x_dims, int64_t x_count, int64_t active_count,
+                  ffi::Span<const int64_t> idx_dims, int64_t members, ffi::Span<const int64_t> per_side,
+                  ffi::Span<const double> side, ffi::Span<const double> box, double reach, int64_t& n, int64_t& K,
+                  Grid<T>& g) {
+  const size_t r = x_dims.size();
+  if (!(r >= 2 && idx_dims.size() == r && x_dims[r - 1] == 3 && idx_dims[r - 2] == x_dims[r - 2] &&
+        per_side.size() == 3 && side.size() == 3 && box.size() == 3)) {
+    return ffi::Error::InvalidArgument(std::string(who) + ": expected x (..., N, 3), idx (..., N, K), 3 cells per side");
   }
-  const int64_t n = xd[r - 2], K = id[r - 1], members = static_cast<int64_t>(most->element_count());
-  if (!(static_cast<int64_t>(x.element_count()) == members * 3 * n &&
-        static_cast<int64_t>(active.element_count()) == members * n)) {
-    return ffi::Error::InvalidArgument("jaxrot neighbour rows: x, active and the outputs have different members");
+  n = x_dims[r - 2];
+  K = idx_dims[r - 1];
+  if (!(x_count == members * 3 * n && active_count == members * n)) {
+    return ffi::Error::InvalidArgument(std::string(who) + ": x, active and the outputs have different members");
   }
-  Grid<T> g;
   for (int a = 0; a < 3; ++a) {
     g.P[a] = per_side[a];
     g.side[a] = T(side[a]);
@@ -182,6 +181,22 @@ ffi::Error NeighborRows(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<ffi
     g.half[a] = g.box[a] / 2;
   }
   g.reach2 = T(reach * reach);
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType DT>
+ffi::Error NeighborRows(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<ffi::S32> active, ffi::ResultBuffer<ffi::S32> idx,
+                        ffi::ResultBuffer<DT> offset, ffi::ResultBuffer<ffi::S32> most,
+                        ffi::Span<const int64_t> per_side, ffi::Span<const double> side, ffi::Span<const double> box,
+                        double reach) {
+  using T = ffi::NativeType<DT>;
+  const int64_t members = static_cast<int64_t>(most->element_count());
+  int64_t n, K;
+  Grid<T> g;
+  const ffi::Error shapes = decode<T>("jaxrot neighbour rows", x.dimensions(), x.element_count(),
+                                      active.element_count(), idx->dimensions(), members, per_side, side, box, reach,
+                                      n, K, g);
+  if (shapes.failure()) return shapes;
   for (int64_t b = 0; b < members; ++b) {
     const int64_t found = member_rows<T>(pool, g, x.typed_data() + b * 3 * n, active.typed_data() + b * n, n, K,
                                          idx->typed_data() + b * n * K, offset->typed_data() + b * 3 * n * K);
@@ -203,31 +218,21 @@ ffi::Error NeighborUpdate(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<f
                           ffi::Span<const int64_t> per_side, ffi::Span<const double> side, ffi::Span<const double> box,
                           double reach) {
   using T = ffi::NativeType<DT>;
-  const auto xd = x.dimensions(), id = idx->dimensions();
-  const size_t r = xd.size();
-  if (!(r >= 2 && id.size() == r && xd[r - 1] == 3 && id[r - 2] == xd[r - 2] && per_side.size() == 3 &&
-        side.size() == 3 && box.size() == 3)) {
-    return ffi::Error::InvalidArgument("jaxrot neighbour update: expected x (..., N, 3), idx (..., N, K), 3 cells per side");
-  }
-  const int64_t n = xd[r - 2], K = id[r - 1], members = static_cast<int64_t>(most->element_count());
-  if (!(static_cast<int64_t>(x.element_count()) == members * 3 * n &&
-        static_cast<int64_t>(active.element_count()) == members * n &&
-        static_cast<int64_t>(need.element_count()) == members)) {
-    return ffi::Error::InvalidArgument("jaxrot neighbour update: x, active, need and the outputs have different members");
+  const int64_t members = static_cast<int64_t>(most->element_count());
+  int64_t n, K;
+  Grid<T> g;
+  const ffi::Error shapes = decode<T>("jaxrot neighbour update", x.dimensions(), x.element_count(),
+                                      active.element_count(), idx->dimensions(), members, per_side, side, box, reach,
+                                      n, K, g);
+  if (shapes.failure()) return shapes;
+  if (static_cast<int64_t>(need.element_count()) != members) {
+    return ffi::Error::InvalidArgument("jaxrot neighbour update: need and the outputs have different members");
   }
   int32_t* rows = idx->typed_data();
   T* offsets = offset->typed_data();
   if (rows != idx_in.typed_data()) std::copy(idx_in.typed_data(), idx_in.typed_data() + members * n * K, rows);
   if (offsets != offset_in.typed_data())
     std::copy(offset_in.typed_data(), offset_in.typed_data() + members * 3 * n * K, offsets);
-  Grid<T> g;
-  for (int a = 0; a < 3; ++a) {
-    g.P[a] = per_side[a];
-    g.side[a] = T(side[a]);
-    g.box[a] = T(box[a]);
-    g.half[a] = g.box[a] / 2;
-  }
-  g.reach2 = T(reach * reach);
   std::vector<int32_t> new_rows;
   std::vector<T> new_offsets;
   for (int64_t b = 0; b < members; ++b) {
