@@ -190,8 +190,13 @@ def neighbor_rows(grid, x, active, box, reach, capacity):
          jax.ShapeDtypeStruct((), jnp.int32)),
         vmap_method="broadcast_all",  # under vmap one call rebuilds every member's rows
     )
-    on = jnp.ones((n,), jnp.int32) if active is None else jnp.asarray(active).astype(jnp.int32)
-    return call(jax.lax.stop_gradient(x), on, **_grid_attrs(grid, box, reach))
+    return call(*_positions_and_active(x, active), **_grid_attrs(grid, box, reach))
+
+
+def _positions_and_active(x, active):
+    """The rows kernels' first two inputs: x as a constant, and active as int32 (all 1 for None)."""
+    on = jnp.ones((x.shape[0],), jnp.int32) if active is None else jnp.asarray(active).astype(jnp.int32)
+    return jax.lax.stop_gradient(x), on
 
 
 def _grid_attrs(grid, box, reach):
@@ -206,15 +211,13 @@ def neighbor_update(grid, x, active, need, idx, offset, box, reach):
     the steps that need no rebuild. Returns (idx, offset, the rebuilt rows' most
     neighbours (0 when not needed; above K the rows were not taken)). Under vmap,
     one call, each member by its own `need`. No derivative (as `neighbor_rows`)."""
-    n = x.shape[0]
     call = jax.ffi.ffi_call(
         UPDATE_TARGETS[np.dtype(x.dtype)],
         (jax.ShapeDtypeStruct(idx.shape, jnp.int32), jax.ShapeDtypeStruct(offset.shape, x.dtype),
          jax.ShapeDtypeStruct((), jnp.int32)),
         vmap_method="broadcast_all", input_output_aliases={3: 0, 4: 1},
     )
-    on = jnp.ones((n,), jnp.int32) if active is None else jnp.asarray(active).astype(jnp.int32)
-    return call(jax.lax.stop_gradient(x), on, jnp.asarray(need).astype(jnp.int32), idx.astype(jnp.int32),
+    return call(*_positions_and_active(x, active), jnp.asarray(need).astype(jnp.int32), idx.astype(jnp.int32),
                 jax.lax.stop_gradient(offset).astype(x.dtype), **_grid_attrs(grid, box, reach))
 
 

@@ -24,6 +24,12 @@ struct Parts {
   std::atomic<int> flags{0};
 };
 
+// How many parts to split `work` items into: one per `grain` items, at most four per pool thread,
+// at least one (a task hand-over costs microseconds, so small calls stay on the caller).
+inline int64_t parts_for(xla::ffi::ThreadPool& pool, int64_t work, int64_t grain) {
+  return std::max<int64_t>(1, std::min<int64_t>(4 * std::max<int64_t>(1, pool.num_threads()), work / grain));
+}
+
 // How many workers (the caller and pool tasks) share `count` parts: at most the pool's threads.
 inline int64_t workers_for(xla::ffi::ThreadPool& pool, int64_t count) {
   return std::min<int64_t>(std::max<int64_t>(1, pool.num_threads()), count);

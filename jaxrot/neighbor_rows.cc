@@ -99,7 +99,7 @@ int64_t member_rows(ffi::ThreadPool& pool, const Grid<T>& g, const T* x, const i
   }
 
   // rows in index order (each part writes its own rows, one after another), in parts over XLA's pool
-  const int64_t count = std::max<int64_t>(1, std::min<int64_t>(4 * std::max<int64_t>(1, pool.num_threads()), n / 4096));
+  const int64_t count = jaxrot::parts_for(pool, n, 4096);
   std::vector<int64_t> most_of(count, 0);
   jaxrot::in_parts(pool, count, jaxrot::workers_for(pool, count), [&](int64_t part, int64_t) {
     int64_t most_here = 0;
@@ -152,8 +152,7 @@ int64_t member_rows(ffi::ThreadPool& pool, const Grid<T>& g, const T* x, const i
     most_of[part] = most_here;
     return 0;
   });
-  const int64_t most_found = *std::max_element(most_of.begin(), most_of.end());
-  return most_found;
+  return *std::max_element(most_of.begin(), most_of.end());
 }
 
 // The shapes both handlers take (x (..., N, 3), active (..., N), idx (..., N, K), most (...): the

@@ -276,8 +276,7 @@ void rows_vjp(const Pairs<T>& in, int64_t begin, int64_t end, const T* g_force, 
 // hand-over costs microseconds.
 template <typename T, typename Body>
 int over_rows(ffi::ThreadPool& pool, int64_t n, int64_t K, int64_t width, std::vector<T>& total, Body body) {
-  const int64_t count = std::max<int64_t>(1, std::min<int64_t>(4 * std::max<int64_t>(1, pool.num_threads()),
-                                                               n * K / 16384));
+  const int64_t count = jaxrot::parts_for(pool, n * K, 16384);
   const int64_t workers = jaxrot::workers_for(pool, count);
   total.assign(static_cast<size_t>(width), T(0));
   auto scratch = std::make_shared<std::vector<T>>(static_cast<size_t>(width * (workers - 1)), T(0));

@@ -179,9 +179,10 @@ class Scene:
         compiled C++ loop called through XLA's FFI (`jaxrot.compiled`): the
         same forces to roundoff, several times faster on the CPU;
         derivatives (grad, jacfwd) are those of the "jax" path, and reverse
-        mode runs a compiled reverse loop too; under `vmap` it runs once per
-        member. It is built on first use (seconds, cached on disk) and needs
-        a C++ compiler.
+        mode runs a compiled reverse loop too; under `vmap` one call takes
+        every member. With "cpu" the neighbour list is rebuilt and updated by
+        compiled code too. It is built on first use (seconds, cached on disk)
+        and needs a C++ compiler.
       inserters: `jaxrot.pool.Inserter`s that bring waiting spheres of the
         pool in (the N spheres are the pool; `Scene.init(..., active=...)`
         says which take part at the start).
