@@ -1,18 +1,21 @@
 """What each contact law costs per step, against the lecture's law and against LAMMPS with the same law.
 
-    python benchmarks/law_cost.py [--cells 20] [--steps 50] [--rounds 3] [--quick]
+    python benchmarks/law_cost.py [--cells 20] [--steps 50] [--rounds 3] [--quick] [--kernels auto,jax]
 
 The scene is the suite's S1 (`benchmarks/suite.py`): a dense periodic fcc
 packing, nearest-neighbour distance 0.99 d (12 contacts per sphere, all
 lasting), d = 1, m = 1, v ~ N(0, 0.01), omega ~ N(0, 0.02), fcc n_cells 20 =
-32000 spheres, float32, skin 0.1, pure-JAX pair forces. Each law runs with its
-own dt = t_c/50 (`law.contact_duration`): `jaxrot.run(scene, state, params, n,
-chunk_steps=n)` after a compiling first run, and LAMMPS runs the same law
+32000 spheres, float32, skin 0.1. Each law runs with its own dt = t_c/50
+(`law.contact_duration`): `jaxrot.run(scene, state, params, n,
+chunk_steps=n)` after a compiling first run, on each path of `--kernels`:
+"auto", the default (`Scene(pair_kernel="auto")`: the compiled kernel of the
+lecture's law and of pair granular on a CPU, pure JAX for the others, the
+path each row names), and "jax", pure JAX for every law; LAMMPS runs the same law
 (`pair_style gran/...` or `pair_style granular`; 1 and 2 OpenMP threads) on
 the same state. Rounds interleave every configuration in a rotated order;
 reported are the medians over rounds of the time per step, of the ratio to
-the lecture's law in the same round, and of LAMMPS' time over jaxrot's
-(> 1: jaxrot faster) for the better of LAMMPS' 1 and 2 threads.
+the lecture's law on the same path in the same round, and of LAMMPS' time
+over jaxrot's (> 1: jaxrot faster) for the better of LAMMPS' 1 and 2 threads.
 
 Writes benchmarks/results/law_cost.{md,json} (--quick: 4000 spheres, 20 steps, 2 rounds, under $TMPDIR).
 """
@@ -54,14 +57,14 @@ LAWS = {
 LECTURE = jaxrot.ContactParams(k_n=1e5, gamma_n=5.0, gamma_t=5.0, mu=0.5)
 
 
-def setup(name, text, x, v, omega, box):
+def setup(name, text, x, v, omega, box, pair_kernel="auto"):
     if text is None:
         law, params = jaxrot.SpringDashpotHaffWerner(), LECTURE
     else:
         law, params = jaxrot.laws.from_lammps(text)
     dt = law.contact_duration(params, 1.0, 1.0, 0.5, 0.5) / 50
     scene = jaxrot.Scene(np.full(len(x), 0.5), np.ones(len(x)), box=box, dt=dt, law=law, skin=0.1,
-                         damping_velocity="half_step", orientation=None)
+                         damping_velocity="half_step", orientation=None, pair_kernel=pair_kernel)
     params = params.astype(np.float32)
     state = scene.init(x.astype(np.float32), v.astype(np.float32), omega.astype(np.float32), params=params)
     return scene, state, params, dt
@@ -88,7 +91,9 @@ def main():
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--kernels", default="auto,jax", help="the jaxrot paths, comma-separated: auto, jax, cpu")
     args = ap.parse_args()
+    kernels = args.kernels.split(",")
     if args.quick:
         args.cells, args.steps, args.rounds = 10, 20, 2
     out_dir = pathlib.Path(tempfile.gettempdir()) / "law_cost_quick" if args.quick else HERE / "results"
@@ -100,23 +105,27 @@ def main():
     n = len(x)
     runs = {}
     for name, text in LAWS.items():
-        scene, state, params, dt = setup(name, text, x, v, omega, box)
-        t0 = time.perf_counter()
-        time_jaxrot(scene, state, params, args.steps)  # compiles
-        runs[name] = dict(scene=scene, state=state, params=params, dt=dt, text=text,
-                          compile_s=time.perf_counter() - t0, contacts=float(jaxrot.contacts_per_sphere(scene, state)))
-        print(f"{name}: compiled + first run {runs[name]['compile_s']:.1f} s, {runs[name]['contacts']:.2f} contacts/sphere",
-              flush=True)
+        for kernel in kernels:
+            scene, state, params, dt = setup(name, text, x, v, omega, box, kernel)
+            t0 = time.perf_counter()
+            time_jaxrot(scene, state, params, args.steps)  # compiles
+            runs[name, kernel] = dict(scene=scene, state=state, params=params, dt=dt, text=text,
+                                      compile_s=time.perf_counter() - t0,
+                                      contacts=float(jaxrot.contacts_per_sphere(scene, state)))
+            print(f"{name} ({kernel} -> {scene.pair_kernel}): compiled + first run "
+                  f"{runs[name, kernel]['compile_s']:.1f} s, {runs[name, kernel]['contacts']:.2f} contacts/sphere",
+                  flush=True)
 
-    configs = [(name, code) for name in LAWS for code in ("jaxrot", "lammps1", "lammps2")]
+    configs = [(name, code) for name in LAWS for code in (*(f"jaxrot_{k}" for k in kernels), "lammps1", "lammps2")]
     times = {c: [] for c in configs}
     for r in range(args.rounds):
         order = configs[r % len(configs):] + configs[:r % len(configs)]
         for name, code in order:
-            run = runs[name]
-            if code == "jaxrot":
+            if code.startswith("jaxrot"):
+                run = runs[name, code.split("_", 1)[1]]
                 t = time_jaxrot(run["scene"], run["state"], run["params"], args.steps)
             else:
+                run = runs[name, kernels[0]]
                 t = time_lammps(run["text"], x, v, omega, box, run["dt"], args.steps, int(code[-1]))
             times[name, code].append(t / args.steps)
         print(f"round {r + 1}: " + ", ".join(f"{k[0][:12]}/{k[1]} {1e3 * v[-1]:.1f} ms" for k, v in times.items()),
@@ -125,17 +134,19 @@ def main():
     lecture = next(iter(LAWS))
     rows = []
     for name in LAWS:
-        jr = times[name, "jaxrot"]
         best_lammps = [min(a, b) for a, b in zip(times[name, "lammps1"], times[name, "lammps2"])]
-        rows.append(dict(
-            law=name, text=runs[name]["text"], contacts_per_sphere=runs[name]["contacts"],
-            ms_per_step=1e3 * statistics.median(jr),
-            vs_lecture=statistics.median([a / b for a, b in zip(jr, times[lecture, "jaxrot"])]),
-            lammps_ms_1=1e3 * statistics.median(times[name, "lammps1"]),
-            lammps_ms_2=1e3 * statistics.median(times[name, "lammps2"]),
-            lammps_over_jaxrot=statistics.median([b / a for a, b in zip(jr, best_lammps)]),
-            compile_s=runs[name]["compile_s"],
-        ))
+        for kernel in kernels:
+            jr = times[name, f"jaxrot_{kernel}"]
+            run = runs[name, kernel]
+            rows.append(dict(
+                law=name, text=run["text"], pair_kernel=kernel, path=run["scene"].pair_kernel,
+                contacts_per_sphere=run["contacts"], ms_per_step=1e3 * statistics.median(jr),
+                vs_lecture=statistics.median([a / b for a, b in zip(jr, times[lecture, f"jaxrot_{kernel}"])]),
+                lammps_ms_1=1e3 * statistics.median(times[name, "lammps1"]),
+                lammps_ms_2=1e3 * statistics.median(times[name, "lammps2"]),
+                lammps_over_jaxrot=statistics.median([b / a for a, b in zip(jr, best_lammps)]),
+                compile_s=run["compile_s"],
+            ))
     meta = dict(date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"), cpu=cpu_model(),
                 cores=os.cpu_count(), jax=jax.__version__, spheres=n, steps=args.steps, rounds=args.rounds,
                 load=os.getloadavg())
@@ -144,16 +155,19 @@ def main():
     lines = [
         "# What each contact law costs per step (dense S1, float32)",
         "",
-        f"`python benchmarks/law_cost.py --cells {args.cells} --steps {args.steps} --rounds {args.rounds}`, "
+        f"`python benchmarks/law_cost.py --cells {args.cells} --steps {args.steps} --rounds {args.rounds} "
+        f"--kernels {args.kernels}`, "
         f"{meta['date']}, {meta['cpu']}, {meta['cores']} cores, jax {meta['jax']}; {n} spheres (fcc, 12 lasting "
         f"contacts each), {args.steps} steps per run, medians of {args.rounds} interleaved rounds; load "
-        f"{[round(a, 2) for a in meta['load']]}. jaxrot: pure-JAX pair forces, `jaxrot.run`. LAMMPS: the same "
-        "law, 1 and 2 OpenMP threads.",
+        f"{[round(a, 2) for a in meta['load']]}. jaxrot: `jaxrot.run`, with `Scene(pair_kernel=...)` as the "
+        "column says (auto: the default, which takes the path named in brackets: cpu, the compiled kernel; "
+        "jax, pure JAX). LAMMPS: the same law, 1 and 2 OpenMP threads.",
         "",
-        "| law | contacts/sphere | jaxrot ms/step | / lecture's law | LAMMPS 1 thread ms | LAMMPS 2 threads ms | "
-        "LAMMPS / jaxrot (better LAMMPS) | jaxrot compile + first run s |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|",
-    ] + [f"| {r['law']} | {r['contacts_per_sphere']:.2f} | {r['ms_per_step']:.1f} | {r['vs_lecture']:.2f} | "
+        "| law | pair_kernel | contacts/sphere | jaxrot ms/step | / lecture's law (same path) | LAMMPS 1 thread ms | "
+        "LAMMPS 2 threads ms | LAMMPS / jaxrot (better LAMMPS) | jaxrot compile + first run s |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+    ] + [f"| {r['law']} | {r['pair_kernel']} ({r['path']}) | {r['contacts_per_sphere']:.2f} | {r['ms_per_step']:.1f} | "
+         f"{r['vs_lecture']:.2f} | "
          f"{r['lammps_ms_1']:.1f} | {r['lammps_ms_2']:.1f} | {r['lammps_over_jaxrot']:.2f} | {r['compile_s']:.0f} |"
          for r in rows]
     (out_dir / "law_cost.md").write_text("\n".join(lines) + "\n")

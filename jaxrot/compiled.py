@@ -53,11 +53,12 @@ import numpy as np
 from jax.extend.core import Primitive
 from jax.interpreters import ad, batching, mlir
 
-from jaxrot import cache, errors
+from jaxrot import cache, compiled_granular, errors
 from jaxrot.laws.lecture import ContactParams
 
 
-SOURCES = (pathlib.Path(__file__).with_name("pair_forces.cc"), pathlib.Path(__file__).with_name("neighbor_rows.cc"))
+SOURCES = tuple(pathlib.Path(__file__).with_name(name) for name in ("pair_forces.cc", "neighbor_rows.cc",
+                                                                   "granular_forces.cc"))
 HEADERS = (pathlib.Path(__file__).with_name("ffi_parts.h"),)  # included by the sources (part of the build's key)
 TARGETS = {np.dtype(np.float32): "jaxrot_pair_forces_f32", np.dtype(np.float64): "jaxrot_pair_forces_f64"}
 VJP_TARGETS = {np.dtype(np.float32): "jaxrot_pair_forces_vjp_f32", np.dtype(np.float64): "jaxrot_pair_forces_vjp_f64"}
@@ -66,6 +67,7 @@ _SYMBOLS = {
     "jaxrot_pair_forces_vjp_f32": "JaxrotPairForcesVjpF32", "jaxrot_pair_forces_vjp_f64": "JaxrotPairForcesVjpF64",
     "jaxrot_neighbor_rows_f32": "JaxrotNeighborRowsF32", "jaxrot_neighbor_rows_f64": "JaxrotNeighborRowsF64",
     "jaxrot_neighbor_update_f32": "JaxrotNeighborUpdateF32", "jaxrot_neighbor_update_f64": "JaxrotNeighborUpdateF64",
+    **compiled_granular.SYMBOLS,
 }
 ROWS_TARGETS = {np.dtype(np.float32): "jaxrot_neighbor_rows_f32", np.dtype(np.float64): "jaxrot_neighbor_rows_f64"}
 UPDATE_TARGETS = {np.dtype(np.float32): "jaxrot_neighbor_update_f32", np.dtype(np.float64): "jaxrot_neighbor_update_f64"}
@@ -124,13 +126,44 @@ def load():
     return library
 
 
-def unsupported(law, species, lees_edwards):
-    """Why this kernel cannot compute a scene with this law, species table and
-    Lees-Edwards boundaries (a sentence), or None if it can."""
-    from jaxrot.laws import SpringDashpotHaffWerner
+def _kernels():
+    """The compiled pair kernels, one per law class: (unsupported(law) -> a sentence or None,
+    sums(scene, d, v, omega, idx, offset, params, history, dt) -> (force, torque, flags, history))."""
+    from jaxrot.laws import Granular, SpringDashpotHaffWerner
 
-    if type(law) is not SpringDashpotHaffWerner:
-        return f"pair_kernel='cpu' implements the lecture's law (SpringDashpotHaffWerner) only, not {law!r}"
+    return {SpringDashpotHaffWerner: (lambda law: None, _lecture_sums),
+            Granular: (compiled_granular.unsupported, _granular_sums)}
+
+
+def _lecture_sums(scene, d, v, omega, idx, offset, params, history, dt):
+    from jaxrot.forces import lecture_pair_sums
+
+    return (*pair_sums(lecture_pair_sums, scene, d, v, omega, idx, offset, params), history)
+
+
+def _granular_sums(scene, d, v, omega, idx, offset, params, history, dt):
+    from jaxrot.forces import reference_pair_sums
+
+    return compiled_granular.pair_sums(reference_pair_sums, scene, d, v, omega, idx, offset, params, history, dt)
+
+
+def law_pair_sums(scene, d, v, omega, idx, offset, params, history, dt):
+    """(force, torque (N, 3), the overlap flags, the new pair history) of the scene law's pairs by its
+    compiled kernel (for a scene whose `pair_kernel` is "cpu"); history: the law's pair history;
+    dt: the step it advances by, a number."""
+    return _kernels()[type(scene.law)][1](scene, d, v, omega, idx, offset, params, history, dt)
+
+
+def unsupported(law, species, lees_edwards):
+    """Why no compiled kernel computes a scene with this law, species table and
+    Lees-Edwards boundaries (a sentence), or None if one does."""
+    kernel = _kernels().get(type(law))
+    if kernel is None:
+        return (f"pair_kernel='cpu' implements the lecture's law (SpringDashpotHaffWerner) and pair granular "
+                f"(Granular) only, not {law!r}")
+    why = kernel[0](law)
+    if why is not None:
+        return why
     if species is not None:
         return "pair_kernel='cpu' takes one material (scalar parameters), not species"
     if lees_edwards is not None:

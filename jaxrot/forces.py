@@ -152,6 +152,13 @@ def lecture_pair_sums(scene, d, v, omega, idx, offset, params):
     return pair_sums(scene, d, v, omega, idx, offset, params, blocks=False)[:3]
 
 
+def reference_pair_sums(scene, d, v, omega, idx, offset, params, history=(), dt=None):
+    """`pair_sums` in one block (all slots at once, without the skipping conds): the reference of the
+    compiled kernels of laws with a history (`jaxrot.compiled_granular`), which take their derivatives
+    from it."""
+    return pair_sums(scene, d, v, omega, idx, offset, params, history, blocks=False, dt=dt)
+
+
 def pair_geometry(scene, x, x_lo, neighbors, step=None):
     """(displacements d (N, 3), pair offsets (3, N, K), image velocities (3, N, K) or None): what
     `pair_contacts` takes for the list's pairs at x, at `step` with Lees-Edwards boundaries
@@ -205,8 +212,9 @@ def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None, dt=N
     wall_history = scene.law.forget(wall_history, walls.mask)
     wall = _block_sums(scene, walls, wall_force, wall_f_t, wall_extra)
     d, offset, image_velocity = pair_geometry(scene, x, x_lo, neighbors, step)
-    if scene.pair_kernel == "cpu":  # the pairs by the compiled kernel (the lecture's law, history-free)
-        pair = compiled.pair_sums(lecture_pair_sums, scene, d, v, omega, neighbors.idx, offset, params)
+    if scene.pair_kernel == "cpu" and isinstance(dt, (int, float)):  # the pairs by the law's compiled kernel
+        *pair, pair_history = compiled.law_pair_sums(scene, d, v, omega, neighbors.idx, offset, params, pair_history,
+                                                     dt)
     else:
         *pair, pair_history = pair_sums(scene, d, v, omega, neighbors.idx, offset, params, pair_history, dt=dt,
                                         image_velocity=image_velocity)

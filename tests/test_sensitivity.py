@@ -131,14 +131,17 @@ def test_any_law_s_parameters_hertz_mindlin_with_its_tangential_history():
     run = lambda method, **kw: sensitivity.sensitivity(scene, states, params, 200, kinetic, method=method,  # noqa: E731
                                                        window=W, **kw)
     ad = run("ad")
-    fd = {h: run("fd", wrt=("damp", "mu"), fd_step=h) for h in (1e-5, 1e-6)}
+    # steps 1e-4 and 1e-5: the central difference's truncation error is below 1e-7 here, and roundoff takes
+    # over below (measured: at 1e-6 the damp difference moves by 5e-6 of itself with the forces' summation
+    # order, pure JAX against the compiled kernel; at 1e-4 both are within 8e-8 of AD)
+    fd = {h: run("fd", wrt=("damp", "mu"), fd_step=h) for h in (1e-4, 1e-5)}
     assert type(ad.gradient) is type(params) and param_names(ad.gradient) == param_names(params)
     for name in ("damp", "mu"):
-        coarse, fine = getattr(fd[1e-5].gradient, name), getattr(fd[1e-6].gradient, name)
-        assert abs(coarse - fine) < 1e-5 * abs(fine), (name, coarse, fine)  # converged, no event crossed
-        np.testing.assert_allclose(getattr(ad.gradient, name), fine, rtol=1e-5, err_msg=name)
+        accurate, finer = getattr(fd[1e-4].gradient, name), getattr(fd[1e-5].gradient, name)
+        assert abs(accurate - finer) < 1e-5 * abs(finer), (name, accurate, finer)  # converged, no event crossed
+        np.testing.assert_allclose(getattr(ad.gradient, name), accurate, rtol=1e-6, err_msg=name)
     assert ad.gradient.mu < 0 and ad.gradient.damp < 0  # friction and damping cool the gas
-    assert np.isnan(fd[1e-6].gradient.kn) and "kn" in str(ad) and "damp" in str(ad)
+    assert np.isnan(fd[1e-5].gradient.kn) and "kn" in str(ad) and "damp" in str(ad)
     # the windowed sources, each window's own pulled back through the history, sum to reverse mode
     windowed = run("windowed", age=2)
     for name in ("damp", "kt", "mu"):

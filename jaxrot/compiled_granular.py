@@ -1,0 +1,124 @@
+"""LAMMPS' pair granular (`jaxrot.laws.Granular`) as a compiled CPU kernel, beside its pure-JAX reference.
+
+The kernel (`granular_forces.cc`, in the library `jaxrot.compiled` builds)
+evaluates every slot of the dense neighbour list with its history, as the
+reference (`jaxrot.forces.reference_pair_sums`) does, in one loop over rows
+that keeps each pair's intermediates in registers and skips empty and
+non-touching slots: the same forces, torques and histories to roundoff.
+
+Derivatives are the reference's: the kernel is wrapped in a `jax.custom_jvp`
+whose tangents are `jax.jvp` of the reference, so `grad`, `jacfwd`, `vmap`
+(one kernel call takes every member) and `jax.checkpoint` work and give the
+"jax" path's derivatives; reverse mode evaluates the reference's forward pass
+too (its residuals), so only forward runs gain the kernel's speed.
+
+`unsupported(law)` says which options stay in pure JAX: the JKR neck (a
+contact past touching) and the smoothed caps.
+"""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxrot import cache, errors
+from jaxrot.laws.base import param_names
+from jaxrot.laws.granular import GranularParams
+
+TARGETS = {np.dtype(np.float32): "jaxrot_granular_forces_f32", np.dtype(np.float64): "jaxrot_granular_forces_f64"}
+SYMBOLS = {"jaxrot_granular_forces_f32": "JaxrotGranularForcesF32", "jaxrot_granular_forces_f64": "JaxrotGranularForcesF64"}
+
+# each option's code in granular_forces.cc
+CODES = dict(
+    normal={"hooke": 0, "hertz": 1, "hertz/material": 2, "dmt": 3},
+    damping={"velocity": 0, "mass_velocity": 1, "viscoelastic": 2, "tsuji": 3},
+    tangential={"linear_nohistory": 0, "linear_history": 1, "mindlin": 2, "mindlin_rescale": 3},
+    rolling={"none": 0, "sds": 1, "constant": 2, "epsd2": 3},
+    twisting={"none": 0, "sds": 1, "marshall": 2},
+)
+# the kernel's eight history buffers: (the law's history key, the Vec3 component or None for a scalar)
+HISTORY = (("shear", 0), ("shear", 1), ("shear", 2), ("a_prev", None), ("roll", 0), ("roll", 1), ("roll", 2),
+           ("twist", None))
+PARAMS = param_names(GranularParams)  # the kernel's params vector, in this order
+
+
+def unsupported(law):
+    """Why the kernel cannot compute `law`'s pairs (a sentence), or None."""
+    for name, codes in CODES.items():
+        if getattr(law, name) not in codes:
+            return f"pair_kernel='cpu' does not implement pair granular's {name} {getattr(law, name)!r}"
+    if law.smoothing:
+        return "pair_kernel='cpu' implements pair granular's exact caps, not smoothing > 0"
+    return None
+
+
+def pair_sums(reference, scene, d, v, omega, idx, offset, params, history, dt):
+    """`reference(scene, d, v, omega, idx, offset, params, history, dt)` -- force, torque (N, 3), the
+    overlap flags and the new pair history -- computed by the compiled kernel, for a `Granular` law
+    that `unsupported` accepts. dt: the step the history advances by, a number (0: the setup's
+    forces, which do not advance it). Derivatives are the reference's."""
+    return _pair_sums(reference, cache.scene_ref(scene), float(dt), d, v, omega, idx, jax.lax.stop_gradient(offset),
+                      params, history)
+
+
+def _options(scene, dt):
+    law = scene.law
+    return dict(
+        **{name: np.int64(codes[getattr(law, name)]) for name, codes in CODES.items()},
+        kt_from_material=bool(law.kt_from_material), limit_damping=bool(law.limit_damping),
+        contact_point=scene.contact_arm == "contact_point", update=dt != 0,
+        max_overlap=np.float64(scene.max_overlap), flag_dt=np.float64(scene.dt),
+        unresolved_fraction=np.float64(errors.UNRESOLVED_FRACTION),
+    )
+
+
+def _kernel(scene, dt, d, v, omega, idx, offset, params, history):
+    dtype = d.dtype
+    empty = jnp.zeros((0,), dtype)
+    buffers = [empty if key not in history else jnp.asarray(history[key] if part is None else history[key][part], dtype)
+               for key, part in HISTORY]
+    vector = jnp.stack([jnp.asarray(getattr(params, name), dtype).reshape(()) for name in PARAMS])
+    shape = jax.ShapeDtypeStruct(d.shape, dtype)
+    used = [k for k, (key, _) in enumerate(HISTORY) if key in history]
+    call = jax.ffi.ffi_call(
+        TARGETS[np.dtype(dtype)],
+        (shape, shape, jax.ShapeDtypeStruct((), jnp.int32), *(jax.ShapeDtypeStruct(b.shape, dtype) for b in buffers)),
+        vmap_method="broadcast_all",  # under vmap one call takes every member (leading batch dimensions)
+        input_output_aliases={9 + k: 3 + k for k in used},  # the history updated in place
+    )
+    force, torque, overlap, *out = call(
+        d, v, omega, jnp.asarray(scene.radius, dtype), jnp.asarray(scene.mass, dtype), idx.astype(jnp.int32),
+        offset.astype(dtype), vector, jnp.asarray(dt, dtype), *buffers, **_options(scene, dt),
+    )
+    new = {}
+    for (key, part), buffer in zip(HISTORY, out):
+        if key in history:
+            if part is None:
+                new[key] = buffer
+            else:
+                new.setdefault(key, [])
+                new[key].append(buffer)
+    new = {key: (type(history[key])(*value) if isinstance(value, list) else value) for key, value in new.items()}
+    # the kernel's bit 1: an overlap beyond the guard; bit 2: one that also grew too fast (jaxrot.errors)
+    flags = jnp.where((overlap & 1) != 0, errors.LARGE_OVERLAP, 0) | jnp.where((overlap & 2) != 0, errors.UNRESOLVED_CONTACT, 0)
+    return force, torque, flags.astype(jnp.int32), new
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
+def _pair_sums(reference, scene, dt, d, v, omega, idx, offset, params, history):
+    return _kernel(scene(), dt, d, v, omega, idx, offset, params, history)
+
+
+@_pair_sums.defjvp
+def _pair_sums_jvp(reference, scene, dt, primals, tangents):
+    d, v, omega, idx, offset, params, history = primals
+    td, tv, tomega, _, _, tparams, thistory = tangents
+
+    def f(d, v, omega, params, history):
+        force, torque, _, new = reference(scene(), d, v, omega, idx, offset, params, history, dt)
+        return force, torque, new
+
+    _, (t_force, t_torque, t_history) = jax.jvp(f, (d, v, omega, params, history), (td, tv, tomega, tparams, thistory))
+    force, torque, flags, new = _pair_sums(reference, scene, dt, *primals)
+    return (force, torque, flags, new), (t_force, t_torque, np.zeros((), jax.dtypes.float0), t_history)

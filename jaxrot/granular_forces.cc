@@ -1,0 +1,395 @@
+// LAMMPS' pair granular (jaxrot.laws.Granular) summed over a dense neighbour list with its per-contact
+// history, as one compiled loop: an XLA FFI handler for the CPU.
+//
+// It computes what jaxrot.contacts.pair_contacts, Granular.block and Granular.forget and the sums over
+// candidates in jaxrot.forces compute (the pure-JAX reference, jaxrot.forces.reference_pair_sums), to
+// roundoff, slot by slot: row i evaluates each of its slots (i, j) and adds the force on i only, so the
+// rows own their outputs (no scatter, no per-thread sums) and every slot's history is updated where it
+// lies, as the reference does. Empty slots and slots not in contact get a zero history (forget).
+//
+// The sub-models it takes (the rest stay in pure JAX: jaxrot.compiled_granular.unsupported says which):
+//   normal: hooke, hertz, hertz/material, dmt; damping: velocity, mass_velocity, viscoelastic, tsuji;
+//   tangential: linear_nohistory, linear_history, mindlin, mindlin_rescale (kt from E, nu or given);
+//   rolling: none, sds, constant, epsd2; twisting: none, sds, marshall; limit_damping; no smoothing.
+//
+// Inputs:  d, v, omega (N, 3), d the displacements since the list was built; radius, mass (N,);
+//          idx (N, K) int32, N = empty slot, each row's neighbours first; offset (3, N, K), the pairs'
+//          separations x_i - x_j at the rebuild, so x_ij = offset + d_i - d_j; params (14,), the
+//          GranularParams fields in their order; dt 0-d, the step the history advances by;
+//          the history: shear x, y, z, a_prev, roll x, y, z, twist, each (N, K), or empty where the
+//          options carry none. Outputs: force, torque (N, 3); the overlap guard's bits (0-d int32);
+//          the new history (same shapes). Under vmap every input and output carries the members'
+//          leading dimensions (one call, members in turn).
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+
+#include "ffi_parts.h"
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+constexpr int kParams = 14;  // GranularParams: kn E nu cohesion damp kt xt mu k_roll gamma_roll mu_roll
+                             // k_twist gamma_twist mu_twist
+constexpr int kHistory = 8;  // shear x y z, a_prev, roll x y z, twist
+constexpr double kPi = 3.14159265358979323846;
+constexpr double kEpsilon = 1e-10;  // LAMMPS': below it a history vector already lies in the tangent plane
+
+enum Normal { HOOKE = 0, HERTZ = 1, HERTZ_MATERIAL = 2, DMT = 3 };
+enum Damping { VELOCITY = 0, MASS_VELOCITY = 1, VISCOELASTIC = 2, TSUJI = 3 };
+enum Tangential { NO_HISTORY = 0, LINEAR_HISTORY = 1, MINDLIN = 2, MINDLIN_RESCALE = 3 };
+enum Rolling { ROLL_NONE = 0, ROLL_SDS = 1, ROLL_CONSTANT = 2, ROLL_EPSD2 = 3 };
+enum Twisting { TWIST_NONE = 0, TWIST_SDS = 1, TWIST_MARSHALL = 2 };
+
+struct Options {
+  int normal, damping, tangential, rolling, twisting;
+  bool kt_from_material, limit_damping, contact_point, update;
+  double max_overlap, flag_dt, unresolved_fraction;
+};
+
+template <typename T>
+T safe_sqrt(T s) { return s > T(0) ? std::sqrt(s) : T(0); }
+
+template <typename T>
+T norm3(const T* a) { return safe_sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2]); }
+
+template <typename T>
+T dot3(const T* a, const T* b) { return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]; }
+
+template <typename T>
+void cross3(const T* a, const T* b, T* out) {
+  out[0] = a[1] * b[2] - a[2] * b[1];
+  out[1] = a[2] * b[0] - a[0] * b[2];
+  out[2] = a[0] * b[1] - a[1] * b[0];
+}
+
+template <typename T>
+T inv_or_zero(T k) { return k != T(0) ? T(1) / k : T(0); }
+
+// One member's inputs.
+template <typename T>
+struct Pairs {
+  int64_t n, K;
+  const T *x, *v, *w, *radius, *mass, *offset;
+  const int32_t* idx;
+  const T* hist[kHistory];  // nullptr where the options carry none
+  T* out_hist[kHistory];
+  T dt;
+  // the parameters after LAMMPS' setup: the normal stiffness k ((4/3) E* for a material), kt (8 G* with
+  // kt_from_material), damp (tsuji's alpha(e))
+  T k, kt, damp, xt, mu, cohesion, k_roll, gamma_roll, mu_roll, k_twist, gamma_twist, mu_twist;
+  Options o;
+};
+
+// h turned into the plane normal to n keeping its length (zero if it lies along n): _rotate_rescale.
+template <typename T>
+void rotate_rescale(T* h, const T* n) {
+  const T length = norm3(h);
+  const T along = dot3(h, n);
+  for (int c = 0; c < 3; ++c) h[c] -= n[c] * along;
+  const T projected = norm3(h);
+  const T s = projected > T(0) ? length / projected : T(0);
+  for (int c = 0; c < 3; ++c) h[c] *= s;
+}
+
+// One history spring-dashpot (granular.py _spring_dashpot, smoothing 0): h grows by rate dt update,
+// f = -k h - gamma rate capped at crit; at the cap h becomes the displacement whose force is the capped
+// one; a zero h (before the cap) gives a zero force there.
+template <typename T>
+void spring_dashpot(T* h, const T* rate, T k, T gamma, T crit, T step, T* f) {
+  T damping[3];
+  for (int c = 0; c < 3; ++c) {
+    h[c] = h[c] + rate[c] * step;
+    damping[c] = rate[c] * -gamma;
+    f[c] = h[c] * -k + damping[c];
+  }
+  const T fmag = norm3(f);
+  const bool slip = fmag > crit;
+  const bool held = norm3(h) != T(0);
+  const T scale = slip ? crit / fmag : T(1);
+  const T factor = (slip && !held) ? T(0) : scale;
+  for (int c = 0; c < 3; ++c) f[c] *= factor;
+  if (slip && held) {
+    const T ik = -inv_or_zero(k);
+    for (int c = 0; c < 3; ++c) h[c] = (f[c] - damping[c]) * ik;
+  }
+}
+
+// Rows [begin, end): force and torque on each sphere from its slots, and each slot's new history.
+// Returns the overlap guard's bits (1: an overlap beyond max_overlap x the smaller radius, 2: one that
+// also changes by more than unresolved_fraction of itself in a step).
+template <typename T>
+int rows(const Pairs<T>& in, int64_t begin, int64_t end, T* force, T* torque) {
+  const Options& o = in.o;
+  const int64_t n = in.n, K = in.K, plane = n * K;
+  const T step = o.update ? in.dt : T(0);
+  const bool shear = o.tangential != NO_HISTORY, roll = o.rolling == ROLL_SDS || o.rolling == ROLL_EPSD2;
+  int flags = 0;
+  for (int64_t i = begin; i < end; ++i) {
+    T f_i[3] = {0, 0, 0}, t_i[3] = {0, 0, 0};
+    for (int64_t k = 0; k < K; ++k) {
+      const int64_t slot = i * K + k;
+      const int32_t j = in.idx[slot];
+      bool touching = false;
+      T h_s[3] = {0, 0, 0}, a_prev = 0, h_r[3] = {0, 0, 0}, twist = 0;  // the new history (0: forgotten)
+      if (j < n) {
+        T x_ij[3];
+        // (offset + d_i) - d_j, the reference's order: float32's overlap cancels in R_i + R_j - r
+        for (int c = 0; c < 3; ++c) x_ij[c] = (in.offset[c * plane + slot] + in.x[3 * i + c]) - in.x[3 * j + c];
+        const T r = safe_sqrt(dot3(x_ij, x_ij));
+        const T r_i = in.radius[i], r_j = in.radius[j];
+        const T delta = r_i + r_j - r;
+        touching = delta > T(0);
+        if (touching) {
+          const T inv = r > T(0) ? T(1) / r : T(0);
+          T nn[3], v_ij[3], w_ij[3], spin[3];
+          const T arm_i = o.contact_point ? r_i - T(0.5) * delta : r_i;
+          const T arm_j = o.contact_point ? r_j - T(0.5) * delta : r_j;
+          for (int c = 0; c < 3; ++c) {
+            nn[c] = x_ij[c] * inv;
+            v_ij[c] = in.v[3 * i + c] - in.v[3 * j + c];
+            w_ij[c] = in.w[3 * i + c] - in.w[3 * j + c];
+            spin[c] = in.w[3 * i + c] * arm_i + in.w[3 * j + c] * arm_j;
+          }
+          const T r_eff = r_i * r_j / (r_i + r_j);
+          const T m_i = in.mass[i], m_j = in.mass[j];
+          const T m = m_i * m_j / (m_i + m_j);
+          const T v_n = dot3(nn, v_ij);
+          if (delta > T(o.max_overlap) * std::min(r_i, r_j)) {
+            flags |= std::abs(v_n) * T(o.flag_dt) > T(o.unresolved_fraction) * delta ? 3 : 1;
+          }
+          // normal: F_ne, the damping prefactor eta, F_n and the Coulomb limit F_crit
+          const T a = safe_sqrt(delta * r_eff);
+          T f_e = o.normal == HOOKE ? in.k * delta : in.k * a * delta;
+          T pulloff = 0;
+          if (o.normal == DMT) {
+            pulloff = T(4.0 * kPi) * in.cohesion * r_eff;
+            f_e = f_e - pulloff;
+          }
+          T eta;
+          switch (o.damping) {
+            case VELOCITY: eta = in.damp; break;
+            case MASS_VELOCITY: eta = in.damp * m; break;
+            case VISCOELASTIC: eta = in.damp * m * a; break;
+            default: eta = in.damp * safe_sqrt(std::max(m * f_e / delta, T(0)));  // tsuji
+          }
+          T f_n = f_e - eta * v_n;
+          if (o.limit_damping) f_n = std::max(f_n, T(0));
+          const T crit = o.normal == DMT ? std::abs(f_e + T(2) * pulloff) : std::abs(f_n);
+          // the surface velocity v_t = v_ij - n v_n + n x spin
+          T v_t[3], ns[3];
+          cross3(nn, spin, ns);
+          for (int c = 0; c < 3; ++c) v_t[c] = v_ij[c] - nn[c] * v_n + ns[c];
+          const T eta_t = in.xt * eta;
+          const T cap = in.mu * crit;
+          T f_t[3];
+          if (!shear) {  // linear_nohistory
+            const T speed = norm3(v_t);
+            const T s = -(std::min(cap, eta_t * speed) * inv_or_zero(speed));
+            for (int c = 0; c < 3; ++c) f_t[c] = v_t[c] * s;
+          } else {
+            const T kk = o.tangential == LINEAR_HISTORY ? in.kt : in.kt * a;
+            for (int c = 0; c < 3; ++c) h_s[c] = in.hist[c][slot];
+            if (o.tangential == MINDLIN_RESCALE) {  // unloading shrinks the displacement with a
+              const T prev = in.hist[3][slot];
+              const T s = a < prev ? a / prev : T(1);
+              for (int c = 0; c < 3; ++c) h_s[c] *= s;
+              a_prev = o.update ? a : prev;
+            }
+            if (o.update && std::abs(dot3(h_s, nn)) * kk > T(kEpsilon) * cap) rotate_rescale(h_s, nn);
+            spring_dashpot(h_s, v_t, kk, eta_t, cap, step, f_t);
+          }
+          T torque_ij[3], c_t[3];
+          cross3(nn, f_t, c_t);
+          const T lever = r_i - T(0.5) * delta;  // LAMMPS' lever arm of a pair
+          for (int c = 0; c < 3; ++c) {
+            f_i[c] += nn[c] * f_n + f_t[c];
+            torque_ij[c] = c_t[c] * -lever;
+          }
+          if (o.rolling != ROLL_NONE) {
+            T v_r[3], f_r[3], c_r[3];
+            cross3(w_ij, nn, v_r);
+            for (int c = 0; c < 3; ++c) v_r[c] *= r_eff;
+            const T crit_r = in.mu_roll * crit;
+            if (o.rolling == ROLL_CONSTANT) {
+              const T s = -(crit_r * inv_or_zero(norm3(v_r)));
+              for (int c = 0; c < 3; ++c) f_r[c] = v_r[c] * s;
+            } else {
+              T k_r = in.k_roll, gamma_r = in.gamma_roll;
+              if (o.rolling == ROLL_EPSD2) {  // the normal stiffness dF_ne/ddelta sets the spring
+                const T k_n = o.normal == HOOKE ? in.k : T(1.5) * in.k * a;
+                k_r = T(2.25) * k_n * in.mu_roll * in.mu_roll;
+                gamma_r = 0;
+              }
+              for (int c = 0; c < 3; ++c) h_r[c] = in.hist[4 + c][slot];
+              T old[3] = {h_r[0], h_r[1], h_r[2]};
+              if (o.update && std::abs(dot3(h_r, nn)) * k_r > T(kEpsilon) * crit_r) rotate_rescale(h_r, nn);
+              spring_dashpot(h_r, v_r, k_r, gamma_r, crit_r, step, f_r);
+              if (!o.update) std::copy(old, old + 3, h_r);  // LAMMPS keeps the rolling history at setup
+            }
+            cross3(nn, f_r, c_r);
+            for (int c = 0; c < 3; ++c) torque_ij[c] += c_r[c] * r_eff;
+          }
+          if (o.twisting != TWIST_NONE) {
+            const T w_n = dot3(w_ij, nn);
+            T k_tw = in.k_twist, g_tw = in.gamma_twist, mu_tw = in.mu_twist;
+            if (o.twisting == TWIST_MARSHALL) {
+              k_tw = T(0.5) * in.kt * a * a;
+              g_tw = T(0.5) * eta_t * a * a;
+              mu_tw = T(2.0 / 3.0) * in.mu * a;
+            }
+            const T angle = in.hist[7][slot] + w_n * step;
+            const T m_tw = -k_tw * angle - g_tw * w_n;
+            const T sign = w_n > T(0) ? T(1) : (w_n < T(0) ? T(-1) : T(0));
+            const T m_crit = mu_tw * crit;
+            const bool slip = std::abs(m_tw) > m_crit;
+            twist = slip ? (m_crit * sign - g_tw * w_n) * inv_or_zero(k_tw) : angle;
+            const T m_n = slip ? -m_crit * sign : m_tw;
+            for (int c = 0; c < 3; ++c) torque_ij[c] += nn[c] * m_n;
+          }
+          for (int c = 0; c < 3; ++c) t_i[c] += torque_ij[c];
+        }
+      }
+      if (shear) {
+        for (int c = 0; c < 3; ++c) in.out_hist[c][slot] = touching ? h_s[c] : T(0);
+      }
+      if (in.out_hist[3]) in.out_hist[3][slot] = touching ? a_prev : T(0);
+      if (roll) {
+        for (int c = 0; c < 3; ++c) in.out_hist[4 + c][slot] = touching ? h_r[c] : T(0);
+      }
+      if (in.out_hist[7]) in.out_hist[7][slot] = touching ? twist : T(0);
+    }
+    for (int c = 0; c < 3; ++c) {
+      force[3 * i + c] = f_i[c];
+      torque[3 * i + c] = t_i[c];
+    }
+  }
+  return flags;
+}
+
+template <ffi::DataType DT>
+ffi::Error GranularForces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<DT> omega,
+                          ffi::Buffer<DT> radius, ffi::Buffer<DT> mass, ffi::Buffer<ffi::S32> idx,
+                          ffi::Buffer<DT> offset, ffi::Buffer<DT> params, ffi::Buffer<DT> dt,
+                          ffi::Buffer<DT> h0, ffi::Buffer<DT> h1, ffi::Buffer<DT> h2, ffi::Buffer<DT> h3,
+                          ffi::Buffer<DT> h4, ffi::Buffer<DT> h5, ffi::Buffer<DT> h6, ffi::Buffer<DT> h7,
+                          ffi::ResultBuffer<DT> force, ffi::ResultBuffer<DT> torque,
+                          ffi::ResultBuffer<ffi::S32> overlap, ffi::ResultBuffer<DT> o0, ffi::ResultBuffer<DT> o1,
+                          ffi::ResultBuffer<DT> o2, ffi::ResultBuffer<DT> o3, ffi::ResultBuffer<DT> o4,
+                          ffi::ResultBuffer<DT> o5, ffi::ResultBuffer<DT> o6, ffi::ResultBuffer<DT> o7,
+                          int64_t normal, int64_t damping, int64_t tangential, int64_t rolling, int64_t twisting,
+                          bool kt_from_material, bool limit_damping, bool contact_point, bool update,
+                          double max_overlap, double flag_dt, double unresolved_fraction) {
+  using T = ffi::NativeType<DT>;
+  const Options o{static_cast<int>(normal), static_cast<int>(damping), static_cast<int>(tangential),
+                  static_cast<int>(rolling), static_cast<int>(twisting), kt_from_material, limit_damping,
+                  contact_point, update, max_overlap, flag_dt, unresolved_fraction};
+  const auto xd = x.dimensions(), id = idx.dimensions(), od = offset.dimensions();
+  const size_t rank = id.size();
+  auto bad = [] { return ffi::Error::InvalidArgument("jaxrot granular forces: expected x (..., N, 3), idx (..., N, K)"); };
+  if (!(rank >= 2 && xd.size() == rank && od.size() == rank + 1)) return bad();
+  const int64_t n = id[rank - 2], K = id[rank - 1];
+  if (!(xd[rank - 2] == n && xd[rank - 1] == 3 && od[rank - 2] == 3 && od[rank - 1] == n && od[rank] == K)) return bad();
+  int64_t members = 1;
+  for (size_t a = 0; a + 2 < rank; ++a) members *= id[a];
+  const int64_t per = n * K;
+  const ffi::Buffer<DT>* hist[kHistory] = {&h0, &h1, &h2, &h3, &h4, &h5, &h6, &h7};
+  ffi::ResultBuffer<DT>* outs[kHistory] = {&o0, &o1, &o2, &o3, &o4, &o5, &o6, &o7};
+  if (!(static_cast<int64_t>(v.element_count()) == members * 3 * n &&
+        static_cast<int64_t>(omega.element_count()) == members * 3 * n &&
+        static_cast<int64_t>(radius.element_count()) == members * n &&
+        static_cast<int64_t>(mass.element_count()) == members * n &&
+        static_cast<int64_t>(params.element_count()) == members * kParams &&
+        static_cast<int64_t>(dt.element_count()) == members))
+    return bad();
+  for (int h = 0; h < kHistory; ++h) {
+    const int64_t count = static_cast<int64_t>(hist[h]->element_count());
+    if (!(count == 0 || count == members * per) || static_cast<int64_t>((*outs[h])->element_count()) != count)
+      return ffi::Error::InvalidArgument("jaxrot granular forces: a history input is neither (..., N, K) nor empty");
+  }
+  for (int64_t b = 0; b < members; ++b) {  // the members of a vmap one after another, each in parts
+    Pairs<T> in;
+    in.n = n;
+    in.K = K;
+    in.x = x.typed_data() + b * 3 * n;
+    in.v = v.typed_data() + b * 3 * n;
+    in.w = omega.typed_data() + b * 3 * n;
+    in.radius = radius.typed_data() + b * n;
+    in.mass = mass.typed_data() + b * n;
+    in.idx = idx.typed_data() + b * per;
+    in.offset = offset.typed_data() + b * 3 * per;
+    for (int h = 0; h < kHistory; ++h) {
+      const bool used = hist[h]->element_count() > 0;
+      in.hist[h] = used ? hist[h]->typed_data() + b * per : nullptr;
+      in.out_hist[h] = used ? (*outs[h])->typed_data() + b * per : nullptr;
+    }
+    in.dt = dt.typed_data()[b];
+    in.o = o;
+    const T* p = params.typed_data() + b * kParams;
+    const T kn = p[0], E = p[1], nu = p[2];
+    in.cohesion = p[3];
+    const bool material = o.normal == HERTZ_MATERIAL || o.normal == DMT;
+    in.k = material ? T(4.0 / 3.0) * E / (T(2) * (T(1) - nu * nu)) : kn;
+    in.kt = o.kt_from_material ? T(8) * E / (T(4) * (T(2) - nu) * (T(1) + nu)) : p[5];
+    const T e = p[4];
+    in.damp = o.damping != TSUJI ? e
+        : T(1.2728) - T(4.2783) * e + T(11.087) * e * e - T(22.348) * e * e * e + T(27.467) * e * e * e * e -
+          T(18.022) * e * e * e * e * e + T(4.8218) * e * e * e * e * e * e;
+    in.xt = p[6];
+    in.mu = p[7];
+    in.k_roll = p[8];
+    in.gamma_roll = p[9];
+    in.mu_roll = p[10];
+    in.k_twist = p[11];
+    in.gamma_twist = p[12];
+    in.mu_twist = p[13];
+    T* f = force->typed_data() + b * 3 * n;
+    T* t = torque->typed_data() + b * 3 * n;
+    const int64_t count = jaxrot::parts_for(pool, per, 16384);
+    overlap->typed_data()[b] = jaxrot::in_parts(pool, count, jaxrot::workers_for(pool, count),
+                                                [&](int64_t part, int64_t) {
+      return rows<T>(in, n * part / count, n * (part + 1) / count, f, t);
+    });
+  }
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+#define JAXROT_GRANULAR_BINDING(DT)                                                                   \
+  ffi::Ffi::Bind()                                                                                    \
+      .Ctx<ffi::ThreadPool>()                                                                         \
+      .Arg<ffi::Buffer<DT>>()       /* x */                                                           \
+      .Arg<ffi::Buffer<DT>>()       /* v */                                                           \
+      .Arg<ffi::Buffer<DT>>()       /* omega */                                                       \
+      .Arg<ffi::Buffer<DT>>()       /* radius */                                                      \
+      .Arg<ffi::Buffer<DT>>()       /* mass */                                                        \
+      .Arg<ffi::Buffer<ffi::S32>>() /* idx */                                                         \
+      .Arg<ffi::Buffer<DT>>()       /* offset */                                                      \
+      .Arg<ffi::Buffer<DT>>()       /* params */                                                      \
+      .Arg<ffi::Buffer<DT>>()       /* dt */                                                          \
+      .Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>()    \
+      .Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>()    \
+      .Ret<ffi::Buffer<DT>>()       /* force */                                                       \
+      .Ret<ffi::Buffer<DT>>()       /* torque */                                                      \
+      .Ret<ffi::Buffer<ffi::S32>>() /* overlap flags */                                               \
+      .Ret<ffi::Buffer<DT>>().Ret<ffi::Buffer<DT>>().Ret<ffi::Buffer<DT>>().Ret<ffi::Buffer<DT>>()    \
+      .Ret<ffi::Buffer<DT>>().Ret<ffi::Buffer<DT>>().Ret<ffi::Buffer<DT>>().Ret<ffi::Buffer<DT>>()    \
+      .Attr<int64_t>("normal")                                                                        \
+      .Attr<int64_t>("damping")                                                                       \
+      .Attr<int64_t>("tangential")                                                                    \
+      .Attr<int64_t>("rolling")                                                                       \
+      .Attr<int64_t>("twisting")                                                                      \
+      .Attr<bool>("kt_from_material")                                                                 \
+      .Attr<bool>("limit_damping")                                                                    \
+      .Attr<bool>("contact_point")                                                                    \
+      .Attr<bool>("update")                                                                           \
+      .Attr<double>("max_overlap")                                                                    \
+      .Attr<double>("flag_dt")                                                                        \
+      .Attr<double>("unresolved_fraction")
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxrotGranularForcesF32, GranularForces<ffi::F32>, JAXROT_GRANULAR_BINDING(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxrotGranularForcesF64, GranularForces<ffi::F64>, JAXROT_GRANULAR_BINDING(ffi::F64));

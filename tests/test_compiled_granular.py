@@ -1,0 +1,212 @@
+"""The compiled pair granular kernel (`jaxrot.compiled_granular`) against the pure-JAX reference it replaces.
+
+What it must give: the reference's forces, torques, overlap flags and new pair
+history slot by slot (`jaxrot.forces.reference_pair_sums`), for every
+sub-model it takes, at setup (dt = 0) and within a step; the same runs, with
+contacts forming and breaking and the list rebuilding; and the reference's
+derivatives. The peer check (LAMMPS) of the law itself is
+benchmarks/peer/compare_laws.py, which runs on the default path.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxrot
+from jaxrot import compiled, compiled_granular
+from jaxrot.forces import reference_pair_sums
+from jaxrot.laws import from_lammps
+from jaxrot.vector import Vec3
+
+from test_compiled import needs_compiler
+
+# each sub-model the kernel takes, at least once
+TEXTS = {
+    "hooke_linear_history_sds": "hooke 2e4 20 tangential linear_history 1e4 0.5 0.5 rolling sds 2e3 0 0.1",
+    "hertz_material_mindlin_tsuji_marshall": (
+        "hertz/material 1e5 0.3 0.3 tangential mindlin NULL 1.0 0.5 damping tsuji rolling sds 500 20 0.1 "
+        "twisting marshall"),
+    "hertz_viscoelastic_rescale_epsd2_twist_sds": (
+        "hertz 1e5 20 damping viscoelastic tangential mindlin_rescale 1e4 0.5 0.4 rolling epsd2 0.2 "
+        "twisting sds 10 1 0.1"),
+    "dmt_nohistory_constant": "dmt 1e5 0.3 0.3 5 tangential linear_nohistory 0.5 0.4 rolling constant 0.1",
+    "hooke_velocity_limit_damping": (
+        "hooke 2e4 20 damping velocity tangential linear_history 1e4 0.5 0.5 limit_damping"),
+    "hooke_mass_velocity_mindlin_contact_point": (
+        "hooke 5e3 43 damping mass_velocity tangential mindlin 2.5e3 0.5 0.5 rolling sds 500 0 0.1"),
+}
+DT = 2e-4
+
+
+def _packed(n_side=4, spacing=0.97, seed=0):
+    """A jittered cubic packing of spheres of diameter 1 in a periodic box (about 6 contacts each)."""
+    rng = np.random.default_rng(seed)
+    grid = np.stack(np.meshgrid(*[np.arange(n_side)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    x = (grid + 0.5) * spacing + rng.uniform(-0.02, 0.02, grid.shape)
+    return x, rng.normal(0, 1.0, x.shape), rng.normal(0, 2.0, x.shape), np.full(3, n_side * spacing)
+
+
+def _scene(name, kernel, dtype="float64"):
+    law, params = from_lammps(TEXTS[name])
+    x, v, omega, side = _packed()
+    arm = "contact_point" if name.endswith("contact_point") else "radius"
+    radius = np.random.default_rng(1).uniform(0.47, 0.5, len(x))  # unequal radii and masses
+    scene = jaxrot.Scene(radius, 8 * radius**3, box=side, dt=DT, skin=0.2, law=law, pair_kernel=kernel,
+                         contact_arm=arm)
+    params = params.astype(dtype)
+    state = scene.init(jnp.asarray(x, dtype), jnp.asarray(v, dtype), jnp.asarray(omega, dtype), params=params)
+    return scene, state, params
+
+
+def _random_history(law, idx, dtype, seed=2):
+    """The law's pair history with random values in every slot (the kernel must read, not assume, them);
+    a_prev near the contacts' a, so that both of mindlin_rescale's branches are taken."""
+    rng = np.random.default_rng(seed)
+    history = law.init_history(idx.shape, dtype)
+    out = {}
+    for key, value in history.items():
+        scale = {"shear": 3e-3, "roll": 3e-3, "twist": 1e-2, "a_prev": 0.05}[key]
+        draw = lambda: jnp.asarray(rng.uniform(0, 2, idx.shape) * scale, dtype)  # noqa: E731
+        out[key] = Vec3(draw(), draw(), draw()) if isinstance(value, Vec3) else draw()
+    return out
+
+
+def _close(got, want, rtol, what):
+    for a, b in zip(jax.tree_util.tree_leaves(want), jax.tree_util.tree_leaves(got)):
+        a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+        assert a.shape == b.shape, what
+        np.testing.assert_allclose(b, a, rtol=0, atol=rtol * (np.max(np.abs(a)) or 1.0), err_msg=what)
+
+
+@needs_compiler
+@pytest.mark.parametrize("update", [True, False], ids=["step", "setup"])
+@pytest.mark.parametrize("name,dtype", [(n, "float64") for n in TEXTS]
+                         + [("hertz_material_mindlin_tsuji_marshall", "float32"),
+                            ("hertz_viscoelastic_rescale_epsd2_twist_sds", "float32")])
+def test_the_kernel_gives_the_reference_sums_and_history_slot_by_slot(name, dtype, update):
+    """float64: within 1e-12 of each output's largest entry (measured: 4e-16 to 2e-15). float32: as close
+    to the float64 reference as the float32 reference is, within 3x (or 2e-6 of the largest entry): the
+    overlap R_i + R_j - r cancels, so both carry float32's error of r amplified (measured up to 4e-5
+    of a slot's history, the same size for both)."""
+    scene, state, params = _scene(name, "cpu", dtype)
+    assert scene.pair_kernel == "cpu"
+    nb = state.neighbors
+    d = jnp.asarray(np.random.default_rng(5).normal(0, 0.01, state.x.shape), dtype)  # moved since the rebuild
+    history = _random_history(scene.law, nb.idx, dtype)
+    dt = DT if update else 0.0
+    args = (d, state.v, state.omega, nb.idx, nb.offset, params, history)
+    reference = jax.jit(lambda *a: reference_pair_sums(scene, *a, dt=dt))
+    want = reference(*args)
+    got = jax.jit(lambda *a: compiled.law_pair_sums(scene, *a, dt))(*args)
+    assert float(jnp.mean(jaxrot.contacts_per_sphere(scene, state))) > 3
+    outputs = ((0, "force"), (1, "torque"), (3, "history"))
+    if dtype == "float64":
+        for k, what in outputs:
+            _close(got[k], want[k], 1e-12, f"{name}: {what}")
+    else:
+        wide = lambda a: a.astype(jnp.float64) if jnp.issubdtype(a.dtype, jnp.floating) else a  # noqa: E731
+        exact = jax.jit(lambda *a: reference_pair_sums(scene, *a, dt=dt))(*jax.tree_util.tree_map(wide, args))
+        for k, what in outputs:
+            for e, w, g in zip(*(jax.tree_util.tree_leaves(o[k]) for o in (exact, want, got))):
+                e, w, g = (np.asarray(a, np.float64) for a in (e, w, g))
+                floor = 2e-6 * (np.max(np.abs(e)) or 1.0)
+                assert np.max(np.abs(g - e)) <= 3 * np.max(np.abs(w - e)) + floor, f"{name}: {what}"
+    assert int(got[2]) == int(want[2])
+    assert jax.tree_util.tree_structure(got[3]) == jax.tree_util.tree_structure(want[3])
+    # a slot out of contact (or empty) keeps no history
+    mask = np.asarray(jaxrot.contacts.pair_contacts(d, state.v, state.omega, jnp.asarray(scene.radius, dtype),
+                                                    nb.idx, nb.offset).mask)
+    assert 0 < mask.sum() < mask.size
+    for leaf in jax.tree_util.tree_leaves(got[3]):
+        assert np.all(np.asarray(leaf)[~mask] == 0)
+
+
+def _mask(scene, state):
+    """Which (i, j) pairs touch in `state`, an (N, N) bool array."""
+    x = np.asarray(state.x)
+    d = x[:, None] - x[None]
+    d -= scene.box * np.round(d / scene.box)
+    gap = np.linalg.norm(d, axis=-1) - (scene.radius[:, None] + scene.radius[None])
+    return (gap < 0) & ~np.eye(len(x), dtype=bool)
+
+
+def _canonical(state):
+    """The pair history with each row's slots ordered by partner (the compiled rebuild lists a row's
+    partners in another order than the pure-JAX one)."""
+    idx = np.asarray(state.neighbors.idx)
+    order = np.argsort(idx, axis=1, kind="stable")
+    return (np.take_along_axis(idx, order, 1),
+            [np.take_along_axis(np.asarray(h), order, 1) for h in jax.tree_util.tree_leaves(state.history[0])])
+
+
+@needs_compiler
+def test_a_run_with_contacts_forming_breaking_and_rebuilds_is_the_reference_run():
+    """1000 steps of a hot packing (contacts form and break, the list rebuilds): positions within 1e-12
+    (measured 2.7e-14), spins within 1e-10 (measured 1.4e-12), histories within 1e-11 (measured 4.5e-13,
+    of springs up to 0.24)."""
+    name = "hertz_viscoelastic_rescale_epsd2_twist_sds"
+    runs = {}
+    for kernel in ("jax", "cpu"):
+        scene, state, params = _scene(name, kernel)
+        step = jaxrot.make_step(scene)
+        run = jax.jit(lambda s: jax.lax.scan(lambda s, _: (step(s, params), s.neighbors.reference_position[0, 0]),
+                                             s, None, 1000))
+        end, built_at = run(state)
+        runs[kernel] = end
+        assert int(end.error) == 0
+        assert len(np.unique(np.asarray(built_at))) >= 3  # the list was rebuilt (measured: 5 lists)
+        touching = [set(zip(*np.nonzero(np.asarray(_mask(scene, s))))) for s in (state, end)]
+        assert touching[0] - touching[1] and touching[1] - touching[0]  # contacts broke and formed
+    a, b = runs["jax"], runs["cpu"]
+    np.testing.assert_allclose(np.asarray(b.x), np.asarray(a.x), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(b.omega), np.asarray(a.omega), rtol=0, atol=1e-10)
+    (ia, ha), (ib, hb) = _canonical(a), _canonical(b)
+    assert np.array_equal(ia, ib)
+    for p, q in zip(ha, hb):
+        np.testing.assert_allclose(q, p, rtol=0, atol=1e-11)
+    assert max(np.max(np.abs(h)) for h in ha) > 1e-3  # springs were loaded
+
+
+@needs_compiler
+def test_gradients_and_vmap_are_the_reference_paths():
+    """d(loss)/d(params) through 60 steps, and per-member runs of a vmap over mu: the kernel's equal the
+    pure-JAX path's (1e-10 of the largest entry; measured 3e-15, and 4e-16 for the members' positions) and
+    the loop's, bit for bit."""
+    name = "hertz_material_mindlin_tsuji_marshall"
+    grads, members = {}, {}
+    for kernel in ("jax", "cpu"):
+        scene, state, params = _scene(name, kernel)
+        step = jaxrot.make_step(scene)
+
+        def loss(p, state=state, step=step):
+            end = jax.lax.fori_loop(0, 60, lambda i, s: step(s, p), state)
+            return jnp.sum(end.v**2) + 0.1 * jnp.sum(end.omega**2)
+
+        grads[kernel] = jax.jit(jax.grad(loss))(params)
+        mus = jnp.array([0.2, 0.5, 0.8])
+        batch = jax.vmap(lambda mu: dataclasses.replace(params, mu=mu))(mus)
+        run = jax.jit(jax.vmap(lambda p, state=state, step=step: jax.lax.fori_loop(0, 60, lambda i, s: step(s, p),
+                                                                                    state).x))
+        members[kernel] = run(batch)
+        if kernel == "cpu":
+            one = jax.jit(lambda p, state=state, step=step: jax.lax.fori_loop(0, 60, lambda i, s: step(s, p), state).x)
+            for k, mu in enumerate(mus):
+                p = dataclasses.replace(params, mu=mu)
+                np.testing.assert_array_equal(np.asarray(members[kernel][k]), np.asarray(one(p)))
+    _close(grads["cpu"], grads["jax"], 1e-10, "d loss / d params")
+    assert float(jnp.abs(grads["cpu"].mu)) > 0
+    _close(members["cpu"], members["jax"], 1e-12, "vmap members")
+
+
+def test_unsupported_options_say_why_and_auto_takes_pure_jax():
+    law, _ = from_lammps("jkr 1e5 0.3 0.3 5 tangential mindlin NULL 1.0 0.5")
+    assert "jkr" in compiled_granular.unsupported(law)
+    smooth = jaxrot.laws.Granular(normal="hooke", tangential="linear_history", smoothing=0.1)
+    assert "smoothing" in compiled_granular.unsupported(smooth)
+    scene = jaxrot.Scene([0.5, 0.5], [1.0, 1.0], dt=1e-4, law=smooth)
+    assert scene.pair_kernel == "jax"
+    with pytest.raises(ValueError, match="smoothing > 0; use pair_kernel='jax'"):
+        jaxrot.Scene([0.5, 0.5], [1.0, 1.0], dt=1e-4, law=smooth, pair_kernel="cpu")
