@@ -10,6 +10,7 @@ import math
 import warnings
 from typing import Optional, Sequence
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -459,6 +460,8 @@ class Scene:
         """Validate concrete parameters (the law's checks) and refuse a dt above a tenth of the contact duration."""
         from jaxrot import materials
 
+        if is_concrete(params):  # read on the host: under a user's jit a closed-over jax array's own ops are traced
+            params = jax.tree_util.tree_map(np.asarray, params)
         self.law.check_params(params)
         materials.check_tables(self, params)
         if not is_concrete(params):

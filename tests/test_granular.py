@@ -73,8 +73,9 @@ def test_a_users_jitted_scan_with_the_parameters_closed_over_traces():
     scene = jaxrot.Scene([0.5] * 2, [1.0] * 2, dt=1e-4, law=law)
     state = scene.init(np.array([[0.0, 0, 0], [0.999, 0, 0]]), params=params)
     step = jaxrot.make_step(scene)
-    jaxpr = jax.make_jaxpr(lambda s: jax.lax.scan(lambda s, _: (step(s, params), None), s, None, length=5)[0])(state)
-    assert "scan" in str(jaxpr)
+    for closed in (params, params.astype(np.float64)):  # Python numbers, and jax arrays (Params.astype)
+        jaxpr = jax.make_jaxpr(lambda s: jax.lax.scan(lambda s, _: (step(s, closed), None), s, None, length=5)[0])(state)
+        assert "scan" in str(jaxpr)
     bad = dataclasses.replace(params, kn=jax.numpy.asarray(1.0))  # a coefficient hertz/material does not use
     with pytest.raises(ValueError, match="does not use"):
         jax.make_jaxpr(lambda s: step(s, bad))(state)
