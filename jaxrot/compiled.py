@@ -30,8 +30,11 @@ about 10x faster at 32k spheres. A step updates the list in place
 conditional around the call and no copy of the list), so under vmap each
 member keeps its own rebuild decisions in one call.
 
-`Scene(pair_kernel="auto")` (the default) takes this kernel where
-`unsupported` finds nothing against it.
+The same library holds the kernel of LAMMPS' granular laws with their
+history (`granular_forces.cc`, `jaxrot.compiled_granular`). `_kernels` is the
+registry: one entry per law class, the kernel's own `unsupported` and sums.
+`Scene(pair_kernel="auto")` (the default) takes a kernel where `unsupported`
+finds nothing against it.
 
 The kernel is built on first use with the C++ compiler ($CXX, else g++ or
 c++) against the FFI headers shipped with jaxlib, into a cache folder
@@ -129,10 +132,11 @@ def load():
 def _kernels():
     """The compiled pair kernels, one per law class: (unsupported(law) -> a sentence or None,
     sums(scene, d, v, omega, idx, offset, params, history, dt) -> (force, torque, flags, history))."""
-    from jaxrot.laws import Granular, SpringDashpotHaffWerner
+    from jaxrot.laws import GranHistory, Granular, SpringDashpotHaffWerner
 
     return {SpringDashpotHaffWerner: (lambda law: None, _lecture_sums),
-            Granular: (compiled_granular.unsupported, _granular_sums)}
+            Granular: (compiled_granular.unsupported, _granular_sums),
+            GranHistory: (compiled_granular.unsupported, _granular_sums)}
 
 
 def _lecture_sums(scene, d, v, omega, idx, offset, params, history, dt):
@@ -159,8 +163,8 @@ def unsupported(law, species, lees_edwards):
     Lees-Edwards boundaries (a sentence), or None if one does."""
     kernel = _kernels().get(type(law))
     if kernel is None:
-        return (f"pair_kernel='cpu' implements the lecture's law (SpringDashpotHaffWerner) and pair granular "
-                f"(Granular) only, not {law!r}")
+        return (f"pair_kernel='cpu' implements the lecture's law (SpringDashpotHaffWerner), pair granular "
+                f"(Granular) and gran/*/history (GranHistory) only, not {law!r}")
     why = kernel[0](law)
     if why is not None:
         return why

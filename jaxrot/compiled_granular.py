@@ -1,4 +1,5 @@
-"""LAMMPS' pair granular (`jaxrot.laws.Granular`) as a compiled CPU kernel, beside its pure-JAX reference.
+"""LAMMPS' granular laws as a compiled CPU kernel, beside their pure-JAX reference: pair granular
+(`jaxrot.laws.Granular`) and gran/hooke/history, gran/hertz/history (`jaxrot.laws.GranHistory`).
 
 The kernel (`granular_forces.cc`, in the library `jaxrot.compiled` builds)
 evaluates every slot of the dense neighbour list with its history, as the
@@ -24,7 +25,9 @@ import numpy as np
 
 from jaxrot import cache, errors
 from jaxrot.laws.base import param_names
+from jaxrot.laws.gran import GranHistory, GranParams
 from jaxrot.laws.granular import GranularParams
+from jaxrot.vector import Vec3
 
 TARGETS = {np.dtype(np.float32): "jaxrot_granular_forces_f32", np.dtype(np.float64): "jaxrot_granular_forces_f64"}
 SYMBOLS = {"jaxrot_granular_forces_f32": "JaxrotGranularForcesF32", "jaxrot_granular_forces_f64": "JaxrotGranularForcesF64"}
@@ -40,11 +43,14 @@ CODES = dict(
 # the kernel's eight history buffers: (the law's history key, the Vec3 component or None for a scalar)
 HISTORY = (("shear", 0), ("shear", 1), ("shear", 2), ("a_prev", None), ("roll", 0), ("roll", 1), ("roll", 2),
            ("twist", None))
-PARAMS = param_names(GranularParams)  # the kernel's params vector, in this order
+PARAMS = param_names(GranularParams)  # the kernel's params vector, in this order (pair granular)
+GRAN_PARAMS = param_names(GranParams)  # (gran/*/history)
 
 
 def unsupported(law):
     """Why the kernel cannot compute `law`'s pairs (a sentence), or None."""
+    if isinstance(law, GranHistory):
+        return None
     for name, codes in CODES.items():
         if getattr(law, name) not in codes:
             return f"pair_kernel='cpu' does not implement pair granular's {name} {getattr(law, name)!r}"
@@ -56,7 +62,7 @@ def unsupported(law):
 def pair_sums(reference, scene, d, v, omega, idx, offset, params, history, dt):
     """`reference(scene, d, v, omega, idx, offset, params, history, dt)` -- force, torque (N, 3), the
     overlap flags and the new pair history -- computed by the compiled kernel, for a `Granular` law
-    that `unsupported` accepts. dt: the step the history advances by, a number (0: the setup's
+    that `unsupported` accepts or a `GranHistory`. dt: the step the history advances by, a number (0: the setup's
     forces, which do not advance it). Derivatives are the reference's."""
     return _pair_sums(reference, cache.scene_ref(scene), float(dt), d, v, omega, idx, jax.lax.stop_gradient(offset),
                       params, history)
@@ -64,9 +70,15 @@ def pair_sums(reference, scene, d, v, omega, idx, offset, params, history, dt):
 
 def _options(scene, dt):
     law = scene.law
+    if isinstance(law, GranHistory):  # a Cundall-Strack spring (the kernel's own branch for it)
+        models = dict(law=1, normal=CODES["normal"][law.normal], damping=0, tangential=1, rolling=0, twisting=0)
+        material = False
+    else:
+        models = dict(law=0, **{name: codes[getattr(law, name)] for name, codes in CODES.items()})
+        material = law.kt_from_material
     return dict(
-        **{name: np.int64(codes[getattr(law, name)]) for name, codes in CODES.items()},
-        kt_from_material=bool(law.kt_from_material), limit_damping=bool(law.limit_damping),
+        **{name: np.int64(code) for name, code in models.items()},
+        kt_from_material=bool(material), limit_damping=bool(law.limit_damping),
         contact_point=scene.contact_arm == "contact_point", update=dt != 0,
         max_overlap=np.float64(scene.max_overlap), flag_dt=np.float64(scene.dt),
         unresolved_fraction=np.float64(errors.UNRESOLVED_FRACTION),
@@ -74,11 +86,15 @@ def _options(scene, dt):
 
 
 def _kernel(scene, dt, d, v, omega, idx, offset, params, history):
+    if isinstance(history, Vec3):  # GranHistory's history: its shear displacement alone
+        force, torque, flags, new = _kernel(scene, dt, d, v, omega, idx, offset, params, {"shear": history})
+        return force, torque, flags, new["shear"]
     dtype = d.dtype
     empty = jnp.zeros((0,), dtype)
     buffers = [empty if key not in history else jnp.asarray(history[key] if part is None else history[key][part], dtype)
                for key, part in HISTORY]
-    vector = jnp.stack([jnp.asarray(getattr(params, name), dtype).reshape(()) for name in PARAMS])
+    names = GRAN_PARAMS if isinstance(scene.law, GranHistory) else PARAMS
+    vector = jnp.stack([jnp.asarray(getattr(params, name), dtype).reshape(()) for name in names])
     shape = jax.ShapeDtypeStruct(d.shape, dtype)
     used = [k for k, (key, _) in enumerate(HISTORY) if key in history]
     call = jax.ffi.ffi_call(

@@ -1,7 +1,8 @@
-// LAMMPS' pair granular (jaxrot.laws.Granular) summed over a dense neighbour list with its per-contact
-// history, as one compiled loop: an XLA FFI handler for the CPU.
+// LAMMPS' granular laws summed over a dense neighbour list with their per-contact history, as one
+// compiled loop: an XLA FFI handler for the CPU. Pair granular (jaxrot.laws.Granular) and, as a branch
+// of its own (gran_history), gran/hooke/history and gran/hertz/history (jaxrot.laws.GranHistory).
 //
-// It computes what jaxrot.contacts.pair_contacts, Granular.block and Granular.forget and the sums over
+// It computes what jaxrot.contacts.pair_contacts, the law's block and forget and the sums over
 // candidates in jaxrot.forces compute (the pure-JAX reference, jaxrot.forces.reference_pair_sums), to
 // roundoff, slot by slot: row i evaluates each of its slots (i, j) and adds the force on i only, so the
 // rows own their outputs (no scatter, no per-thread sums) and every slot's history is updated where it
@@ -15,7 +16,8 @@
 // Inputs:  d, v, omega (N, 3), d the displacements since the list was built; radius, mass (N,);
 //          idx (N, K) int32, N = empty slot, each row's neighbours first; offset (3, N, K), the pairs'
 //          separations x_i - x_j at the rebuild, so x_ij = offset + d_i - d_j; params (14,), the
-//          GranularParams fields in their order; dt 0-d, the step the history advances by;
+//          GranularParams fields in their order (GranParams (5,) with law = 1); dt 0-d, the step the
+//          history advances by;
 //          the history: shear x, y, z, a_prev, roll x, y, z, twist, each (N, K), or empty where the
 //          options carry none. Outputs: force, torque (N, 3); the overlap guard's bits (0-d int32);
 //          the new history (same shapes). Under vmap every input and output carries the members'
@@ -34,6 +36,7 @@ namespace {
 
 constexpr int kParams = 14;  // GranularParams: kn E nu cohesion damp kt xt mu k_roll gamma_roll mu_roll
                              // k_twist gamma_twist mu_twist
+constexpr int kGranParams = 5;  // GranParams: kn kt gamman gammat xmu
 constexpr int kHistory = 8;  // shear x y z, a_prev, roll x y z, twist
 constexpr double kPi = 3.14159265358979323846;
 constexpr double kEpsilon = 1e-10;  // LAMMPS': below it a history vector already lies in the tangent plane
@@ -43,9 +46,10 @@ enum Damping { VELOCITY = 0, MASS_VELOCITY = 1, VISCOELASTIC = 2, TSUJI = 3 };
 enum Tangential { NO_HISTORY = 0, LINEAR_HISTORY = 1, MINDLIN = 2, MINDLIN_RESCALE = 3 };
 enum Rolling { ROLL_NONE = 0, ROLL_SDS = 1, ROLL_CONSTANT = 2, ROLL_EPSD2 = 3 };
 enum Twisting { TWIST_NONE = 0, TWIST_SDS = 1, TWIST_MARSHALL = 2 };
+enum Law { GRANULAR = 0, GRAN_HISTORY = 1 };  // pair granular, or gran/hooke/history and gran/hertz/history
 
 struct Options {
-  int normal, damping, tangential, rolling, twisting;
+  int law, normal, damping, tangential, rolling, twisting;
   bool kt_from_material, limit_damping, contact_point, update;
   double max_overlap, flag_dt, unresolved_fraction;
 };
@@ -81,6 +85,7 @@ struct Pairs {
   // the parameters after LAMMPS' setup: the normal stiffness k ((4/3) E* for a material), kt (8 G* with
   // kt_from_material), damp (tsuji's alpha(e))
   T k, kt, damp, xt, mu, cohesion, k_roll, gamma_roll, mu_roll, k_twist, gamma_twist, mu_twist;
+  T gamman, gammat;  // gran/*/history's (with k = kn, kt, mu = xmu)
   Options o;
 };
 
@@ -115,6 +120,44 @@ void spring_dashpot(T* h, const T* rate, T k, T gamma, T crit, T step, T* f) {
   if (slip && held) {
     const T ik = -inv_or_zero(k);
     for (int c = 0; c < 3; ++c) h[c] = (f[c] - damping[c]) * ik;
+  }
+}
+
+// One touching slot of gran/hooke/history or gran/hertz/history (jaxrot.laws.GranHistory.block): the
+// Cundall-Strack spring h grows by v_s dt and loses its normal part; F_t = -p (kt h + m gammat v_s),
+// at Coulomb slip scaled to xmu |F_n| with h reset to the displacement of the capped force. Adds the
+// force and the torque -arm n x F_t on i into f_i, t_i; h is the slot's history (in: the old, out: new).
+template <typename T>
+void gran_history(const Pairs<T>& in, T delta, T r_eff, T m, T v_n, const T* nn, const T* v_s, T arm, T* h, T* f_i,
+                  T* t_i) {
+  const T poly = in.o.normal == HERTZ ? safe_sqrt(delta * r_eff) : T(1);
+  T f_n = poly * (in.k * delta - m * in.gamman * v_n);
+  if (in.o.limit_damping) f_n = std::max(f_n, T(0));
+  for (int c = 0; c < 3; ++c) h[c] = h[c] + v_s[c] * in.dt;
+  const bool held = norm3(h) != T(0);  // |h| before the projection, as LAMMPS tests it
+  const T along = dot3(nn, h);
+  for (int c = 0; c < 3; ++c) h[c] = h[c] - nn[c] * along;
+  const T drag = m * in.gammat;
+  T f_t[3];
+  for (int c = 0; c < 3; ++c) f_t[c] = (h[c] * in.kt + v_s[c] * drag) * -poly;
+  const T fs = norm3(f_t);
+  const T cap = in.mu * std::abs(f_n);
+  const bool slip = fs > cap;
+  const T ratio = slip ? cap / (fs > T(0) ? fs : T(1)) : T(1);
+  if (slip && held) {  // the displacement whose force is the capped one
+    const T per = drag / (in.kt > T(0) ? in.kt : T(1));
+    for (int c = 0; c < 3; ++c) {
+      const T lag = v_s[c] * per;
+      h[c] = (h[c] + lag) * ratio - lag;
+    }
+  }
+  const T scale = (slip && !held) ? T(0) : ratio;
+  T c_t[3];
+  for (int c = 0; c < 3; ++c) f_t[c] *= scale;
+  cross3(nn, f_t, c_t);
+  for (int c = 0; c < 3; ++c) {
+    f_i[c] += nn[c] * f_n + f_t[c];
+    t_i[c] += c_t[c] * -arm;
   }
 }
 
@@ -161,6 +204,14 @@ int rows(const Pairs<T>& in, int64_t begin, int64_t end, T* force, T* torque) {
           if (delta > T(o.max_overlap) * std::min(r_i, r_j)) {
             flags |= std::abs(v_n) * T(o.flag_dt) > T(o.unresolved_fraction) * delta ? 3 : 1;
           }
+          // the surface velocity v_t = v_ij - n v_n + n x spin
+          T v_t[3], ns[3];
+          cross3(nn, spin, ns);
+          for (int c = 0; c < 3; ++c) v_t[c] = v_ij[c] - nn[c] * v_n + ns[c];
+          if (o.law == GRAN_HISTORY) {
+            for (int c = 0; c < 3; ++c) h_s[c] = in.hist[c][slot];
+            gran_history(in, delta, r_eff, m, v_n, nn, v_t, arm_i, h_s, f_i, t_i);
+          } else {
           // normal: F_ne, the damping prefactor eta, F_n and the Coulomb limit F_crit
           const T a = safe_sqrt(delta * r_eff);
           T f_e = o.normal == HOOKE ? in.k * delta : in.k * a * delta;
@@ -179,10 +230,6 @@ int rows(const Pairs<T>& in, int64_t begin, int64_t end, T* force, T* torque) {
           T f_n = f_e - eta * v_n;
           if (o.limit_damping) f_n = std::max(f_n, T(0));
           const T crit = o.normal == DMT ? std::abs(f_e + T(2) * pulloff) : std::abs(f_n);
-          // the surface velocity v_t = v_ij - n v_n + n x spin
-          T v_t[3], ns[3];
-          cross3(nn, spin, ns);
-          for (int c = 0; c < 3; ++c) v_t[c] = v_ij[c] - nn[c] * v_n + ns[c];
           const T eta_t = in.xt * eta;
           const T cap = in.mu * crit;
           T f_t[3];
@@ -251,6 +298,7 @@ int rows(const Pairs<T>& in, int64_t begin, int64_t end, T* force, T* torque) {
             for (int c = 0; c < 3; ++c) torque_ij[c] += nn[c] * m_n;
           }
           for (int c = 0; c < 3; ++c) t_i[c] += torque_ij[c];
+          }
         }
       }
       if (shear) {
@@ -280,11 +328,12 @@ ffi::Error GranularForces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<D
                           ffi::ResultBuffer<ffi::S32> overlap, ffi::ResultBuffer<DT> o0, ffi::ResultBuffer<DT> o1,
                           ffi::ResultBuffer<DT> o2, ffi::ResultBuffer<DT> o3, ffi::ResultBuffer<DT> o4,
                           ffi::ResultBuffer<DT> o5, ffi::ResultBuffer<DT> o6, ffi::ResultBuffer<DT> o7,
-                          int64_t normal, int64_t damping, int64_t tangential, int64_t rolling, int64_t twisting,
+                          int64_t law, int64_t normal, int64_t damping, int64_t tangential, int64_t rolling,
+                          int64_t twisting,
                           bool kt_from_material, bool limit_damping, bool contact_point, bool update,
                           double max_overlap, double flag_dt, double unresolved_fraction) {
   using T = ffi::NativeType<DT>;
-  const Options o{static_cast<int>(normal), static_cast<int>(damping), static_cast<int>(tangential),
+  const Options o{static_cast<int>(law), static_cast<int>(normal), static_cast<int>(damping), static_cast<int>(tangential),
                   static_cast<int>(rolling), static_cast<int>(twisting), kt_from_material, limit_damping,
                   contact_point, update, max_overlap, flag_dt, unresolved_fraction};
   const auto xd = x.dimensions(), id = idx.dimensions(), od = offset.dimensions();
@@ -302,7 +351,7 @@ ffi::Error GranularForces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<D
         static_cast<int64_t>(omega.element_count()) == members * 3 * n &&
         static_cast<int64_t>(radius.element_count()) == members * n &&
         static_cast<int64_t>(mass.element_count()) == members * n &&
-        static_cast<int64_t>(params.element_count()) == members * kParams &&
+        static_cast<int64_t>(params.element_count()) == members * (law == GRAN_HISTORY ? kGranParams : kParams) &&
         static_cast<int64_t>(dt.element_count()) == members))
     return bad();
   for (int h = 0; h < kHistory; ++h) {
@@ -328,24 +377,33 @@ ffi::Error GranularForces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<D
     }
     in.dt = dt.typed_data()[b];
     in.o = o;
-    const T* p = params.typed_data() + b * kParams;
-    const T kn = p[0], E = p[1], nu = p[2];
-    in.cohesion = p[3];
-    const bool material = o.normal == HERTZ_MATERIAL || o.normal == DMT;
-    in.k = material ? T(4.0 / 3.0) * E / (T(2) * (T(1) - nu * nu)) : kn;
-    in.kt = o.kt_from_material ? T(8) * E / (T(4) * (T(2) - nu) * (T(1) + nu)) : p[5];
-    const T e = p[4];
-    in.damp = o.damping != TSUJI ? e
-        : T(1.2728) - T(4.2783) * e + T(11.087) * e * e - T(22.348) * e * e * e + T(27.467) * e * e * e * e -
-          T(18.022) * e * e * e * e * e + T(4.8218) * e * e * e * e * e * e;
-    in.xt = p[6];
-    in.mu = p[7];
-    in.k_roll = p[8];
-    in.gamma_roll = p[9];
-    in.mu_roll = p[10];
-    in.k_twist = p[11];
-    in.gamma_twist = p[12];
-    in.mu_twist = p[13];
+    if (law == GRAN_HISTORY) {
+      const T* p = params.typed_data() + b * kGranParams;
+      in.k = p[0];
+      in.kt = p[1];
+      in.gamman = p[2];
+      in.gammat = p[3];
+      in.mu = p[4];
+    } else {
+      const T* p = params.typed_data() + b * kParams;
+      const T kn = p[0], E = p[1], nu = p[2];
+      in.cohesion = p[3];
+      const bool material = o.normal == HERTZ_MATERIAL || o.normal == DMT;
+      in.k = material ? T(4.0 / 3.0) * E / (T(2) * (T(1) - nu * nu)) : kn;
+      in.kt = o.kt_from_material ? T(8) * E / (T(4) * (T(2) - nu) * (T(1) + nu)) : p[5];
+      const T e = p[4];
+      in.damp = o.damping != TSUJI ? e
+          : T(1.2728) - T(4.2783) * e + T(11.087) * e * e - T(22.348) * e * e * e + T(27.467) * e * e * e * e -
+            T(18.022) * e * e * e * e * e + T(4.8218) * e * e * e * e * e * e;
+      in.xt = p[6];
+      in.mu = p[7];
+      in.k_roll = p[8];
+      in.gamma_roll = p[9];
+      in.mu_roll = p[10];
+      in.k_twist = p[11];
+      in.gamma_twist = p[12];
+      in.mu_twist = p[13];
+    }
     T* f = force->typed_data() + b * 3 * n;
     T* t = torque->typed_data() + b * 3 * n;
     const int64_t count = jaxrot::parts_for(pool, per, 16384);
@@ -378,6 +436,7 @@ ffi::Error GranularForces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<D
       .Ret<ffi::Buffer<ffi::S32>>() /* overlap flags */                                               \
       .Ret<ffi::Buffer<DT>>().Ret<ffi::Buffer<DT>>().Ret<ffi::Buffer<DT>>().Ret<ffi::Buffer<DT>>()    \
       .Ret<ffi::Buffer<DT>>().Ret<ffi::Buffer<DT>>().Ret<ffi::Buffer<DT>>().Ret<ffi::Buffer<DT>>()    \
+      .Attr<int64_t>("law")                                                                           \
       .Attr<int64_t>("normal")                                                                        \
       .Attr<int64_t>("damping")                                                                       \
       .Attr<int64_t>("tangential")                                                                    \

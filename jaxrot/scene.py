@@ -173,15 +173,16 @@ class Scene:
         species, `Plane(species=...)`); `jaxrot.materials` builds tables from
         per-species parameters with the law's mixing rule.
       pair_kernel: who computes the sphere-sphere forces: "auto" (default)
-        takes "cpu" where it computes the scene (the lecture's law, one
-        material, no Lees-Edwards boundaries, JAX on the CPU) and can be built,
-        else "jax" (with a warning if only the build failed); the choice is
+        takes "cpu" where it computes the scene (the lecture's law, pair
+        granular without jkr or smoothing, gran/*/history; one material, no
+        Lees-Edwards boundaries, JAX on the CPU) and can be built, else "jax"
+        (with a warning if only the build failed); the choice is
         `scene.pair_kernel`. "jax": pure JAX, every backend, any law. "cpu": a
-        compiled C++ loop called through XLA's FFI (`jaxrot.compiled`): the
-        same forces to roundoff, several times faster on the CPU;
-        derivatives (grad, jacfwd) are those of the "jax" path, and reverse
-        mode runs a compiled reverse loop too; under `vmap` one call takes
-        every member. With "cpu" the neighbour list is rebuilt and updated by
+        compiled C++ loop called through XLA's FFI (`jaxrot.compiled`,
+        `jaxrot.compiled_granular`): the same forces and histories to
+        roundoff, several times faster on the CPU; derivatives (grad, jacfwd)
+        are those of the "jax" path (for the lecture's law reverse mode runs a
+        compiled reverse loop too); under `vmap` one call takes every member. With "cpu" the neighbour list is rebuilt and updated by
         compiled code too. It is built on first use (seconds, cached on disk)
         and needs a C++ compiler.
       inserters: `jaxrot.pool.Inserter`s that bring waiting spheres of the

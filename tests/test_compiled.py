@@ -293,7 +293,8 @@ def test_auto_takes_the_kernel_where_it_computes_the_scene(monkeypatch):
         return jaxrot.Scene([0.5, 0.5], [1.0, 1.0], dt=1e-3, box=[4.0, 4.0, 4.0], **kw).pair_kernel
 
     assert kernel() == "cpu" and kernel(pair_kernel="auto") == "cpu" and kernel(pair_kernel="jax") == "jax"
-    assert kernel(law=jaxrot.laws.REGISTRY["gran_history"]()) == "jax"  # no kernel for that law
+    assert kernel(law=jaxrot.laws.REGISTRY["gran_history"]()) == "cpu"  # jaxrot.compiled_granular
+    assert kernel(law=jaxrot.laws.REGISTRY["lecture_smooth"]()) == "jax"  # no kernel for that law
     assert kernel(species=[0, 1]) == "jax"
     assert kernel(lees_edwards=jaxrot.LeesEdwards(1.0)) == "jax"
 

@@ -37,6 +37,8 @@ TEXTS = {
         "hooke 2e4 20 damping velocity tangential linear_history 1e4 0.5 0.5 limit_damping"),
     "hooke_mass_velocity_mindlin_contact_point": (
         "hooke 5e3 43 damping mass_velocity tangential mindlin 2.5e3 0.5 0.5 rolling sds 500 0 0.1"),
+    "gran_hooke_history": "gran/hooke/history 2e4 NULL 40 NULL 0.5 1",
+    "gran_hertz_history_limit_damping_contact_point": "gran/hertz/history 2e5 NULL 40 NULL 0.5 1 limit_damping",
 }
 DT = 2e-4
 
@@ -66,6 +68,9 @@ def _random_history(law, idx, dtype, seed=2):
     a_prev near the contacts' a, so that both of mindlin_rescale's branches are taken."""
     rng = np.random.default_rng(seed)
     history = law.init_history(idx.shape, dtype)
+    if isinstance(history, Vec3):  # GranHistory's: the shear displacement alone
+        return _random_history(type("Shear", (), {"init_history": lambda self, *a: {"shear": history}})(), idx,
+                               dtype, seed)["shear"]
     out = {}
     for key, value in history.items():
         scale = {"shear": 3e-3, "roll": 3e-3, "twist": 1e-2, "a_prev": 0.05}[key]
@@ -85,7 +90,7 @@ def _close(got, want, rtol, what):
 @pytest.mark.parametrize("update", [True, False], ids=["step", "setup"])
 @pytest.mark.parametrize("name,dtype", [(n, "float64") for n in TEXTS]
                          + [("hertz_material_mindlin_tsuji_marshall", "float32"),
-                            ("hertz_viscoelastic_rescale_epsd2_twist_sds", "float32")])
+                            ("hertz_viscoelastic_rescale_epsd2_twist_sds", "float32"), ("gran_hooke_history", "float32")])
 def test_the_kernel_gives_the_reference_sums_and_history_slot_by_slot(name, dtype, update):
     """float64: within 1e-12 of each output's largest entry (measured: 4e-16 to 2e-15). float32: as close
     to the float64 reference as the float32 reference is, within 3x (or 2e-6 of the largest entry): the
