@@ -305,7 +305,10 @@ def render(data, out):
         "neighbour skin (0.2) and dt = t_c/50 of the lightest pair (`law.contact_duration`). Differences after "
         "`steps` steps: positions (minimum image) over the smallest radius; velocities and spins over the largest; "
         "energies relative. *LAMMPS vs nudged LAMMPS*: LAMMPS against itself started from positions scaled by "
-        f"(1 + {NUDGE:g}), the floor set by the scene's own chaos: no two codes can agree better than that.",
+        f"(1 + {NUDGE:g}), the floor set by the scene's own chaos: no two codes can agree better than that. "
+        "jaxrot runs its default path, `Scene(pair_kernel=\"auto\")`: on a CPU the compiled kernel of LAMMPS' "
+        "granular laws (`jaxrot.compiled_granular`) for every law here but jkr and the two species' rows, "
+        "which run in pure JAX.",
         "",
         f"## A periodic gas of {n} spheres",
         "",
