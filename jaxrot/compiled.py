@@ -208,9 +208,7 @@ def _kernel(scene, x, v, omega, idx, offset, params):
         TARGETS[np.dtype(x.dtype)], (shape, shape, jax.ShapeDtypeStruct((), jnp.int32)), vmap_method="broadcast_all"
     )  # under vmap one call takes every member (leading batch dimensions), as neighbor_rows does
     force, torque, overlap = call(*_inputs(scene, x, v, omega, idx, offset, _params(params)), **_options(scene))
-    # the kernel's bit 1: an overlap beyond the guard; bit 2: one that also grew too fast (jaxrot.errors)
-    flags = jnp.where((overlap & 1) != 0, errors.LARGE_OVERLAP, 0) | jnp.where((overlap & 2) != 0, errors.UNRESOLVED_CONTACT, 0)
-    return force, torque, flags.astype(jnp.int32)
+    return force, torque, errors.from_overlap_bits(overlap)
 
 
 def neighbor_rows(grid, x, active, box, reach, capacity):

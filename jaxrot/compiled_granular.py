@@ -107,18 +107,10 @@ def _kernel(scene, dt, d, v, omega, idx, offset, params, history):
         d, v, omega, jnp.asarray(scene.radius, dtype), jnp.asarray(scene.mass, dtype), idx.astype(jnp.int32),
         offset.astype(dtype), vector, jnp.asarray(dt, dtype), *buffers, **_options(scene, dt),
     )
-    new = {}
-    for (key, part), buffer in zip(HISTORY, out):
-        if key in history:
-            if part is None:
-                new[key] = buffer
-            else:
-                new.setdefault(key, [])
-                new[key].append(buffer)
-    new = {key: (type(history[key])(*value) if isinstance(value, list) else value) for key, value in new.items()}
-    # the kernel's bit 1: an overlap beyond the guard; bit 2: one that also grew too fast (jaxrot.errors)
-    flags = jnp.where((overlap & 1) != 0, errors.LARGE_OVERLAP, 0) | jnp.where((overlap & 2) != 0, errors.UNRESOLVED_CONTACT, 0)
-    return force, torque, flags.astype(jnp.int32), new
+    out = dict(zip(HISTORY, out))
+    new = {key: Vec3(*(out[key, c] for c in range(3))) if isinstance(value, Vec3) else out[key, None]
+           for key, value in history.items()}
+    return force, torque, errors.from_overlap_bits(overlap), new
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))

@@ -79,6 +79,13 @@ def flag(condition, bit):
     return jnp.where(jnp.any(condition), jnp.int32(bit), jnp.int32(0))
 
 
+def from_overlap_bits(bits):
+    """The flags of a compiled kernel's overlap guard (int32, any shape): its bit 1, an overlap beyond the
+    guard, is LARGE_OVERLAP; its bit 2, one that also grew too fast for dt, UNRESOLVED_CONTACT."""
+    return (jnp.where((bits & 1) != 0, LARGE_OVERLAP, 0) | jnp.where((bits & 2) != 0, UNRESOLVED_CONTACT, 0)).astype(
+        jnp.int32)
+
+
 def is_fatal(error):
     """True where `error` (an int, or a traced int32) holds a fatal bit."""
     return (error & FATAL) != 0
