@@ -104,8 +104,8 @@ def _kernel(scene, dt, d, v, omega, idx, offset, params, history):
         input_output_aliases={9 + k: 3 + k for k in used},  # the history updated in place
     )
     force, torque, overlap, *out = call(
-        d, v, omega, jnp.asarray(scene.radius, dtype), jnp.asarray(scene.mass, dtype), idx.astype(jnp.int32),
-        offset.astype(dtype), vector, jnp.asarray(dt, dtype), *buffers, **_options(scene, dt),
+        d, v, omega, jnp.asarray(scene.radius, dtype), idx.astype(jnp.int32), offset.astype(dtype),
+        jnp.asarray(scene.mass, dtype), vector, jnp.asarray(dt, dtype), *buffers, **_options(scene, dt),
     )
     out = dict(zip(HISTORY, out))
     new = {key: Vec3(*(out[key, c] for c in range(3))) if isinstance(value, Vec3) else out[key, None]

@@ -15,6 +15,17 @@
 
 #include "xla/ffi/api/ffi.h"
 
+// The inputs every pair kernel starts with: the thread pool, then x (the displacements since the list
+// was built), v, omega (N, 3), radius (N,), idx (N, K) int32 and offset (3, N, K).
+#define JAXROT_LIST_INPUTS(DT)                    \
+      .Ctx<xla::ffi::ThreadPool>()                \
+      .Arg<xla::ffi::Buffer<DT>>()       /* x */  \
+      .Arg<xla::ffi::Buffer<DT>>()       /* v */  \
+      .Arg<xla::ffi::Buffer<DT>>()       /* omega */ \
+      .Arg<xla::ffi::Buffer<DT>>()       /* radius */ \
+      .Arg<xla::ffi::Buffer<xla::ffi::S32>>() /* idx */ \
+      .Arg<xla::ffi::Buffer<DT>>()       /* offset */
+
 namespace jaxrot {
 
 struct Parts {

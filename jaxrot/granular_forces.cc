@@ -13,9 +13,9 @@
 //   tangential: linear_nohistory, linear_history, mindlin, mindlin_rescale (kt from E, nu or given);
 //   rolling: none, sds, constant, epsd2; twisting: none, sds, marshall; limit_damping; no smoothing.
 //
-// Inputs:  d, v, omega (N, 3), d the displacements since the list was built; radius, mass (N,);
+// Inputs:  d, v, omega (N, 3), d the displacements since the list was built; radius (N,);
 //          idx (N, K) int32, N = empty slot, each row's neighbours first; offset (3, N, K), the pairs'
-//          separations x_i - x_j at the rebuild, so x_ij = offset + d_i - d_j; params (14,), the
+//          separations x_i - x_j at the rebuild, so x_ij = offset + d_i - d_j; mass (N,); params (14,), the
 //          GranularParams fields in their order (GranParams (5,) with law = 1); dt 0-d, the step the
 //          history advances by;
 //          the history: shear x, y, z, a_prev, roll x, y, z, twist, each (N, K), or empty where the
@@ -320,8 +320,8 @@ int rows(const Pairs<T>& in, int64_t begin, int64_t end, T* force, T* torque) {
 
 template <ffi::DataType DT>
 ffi::Error GranularForces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<DT> omega,
-                          ffi::Buffer<DT> radius, ffi::Buffer<DT> mass, ffi::Buffer<ffi::S32> idx,
-                          ffi::Buffer<DT> offset, ffi::Buffer<DT> params, ffi::Buffer<DT> dt,
+                          ffi::Buffer<DT> radius, ffi::Buffer<ffi::S32> idx, ffi::Buffer<DT> offset,
+                          ffi::Buffer<DT> mass, ffi::Buffer<DT> params, ffi::Buffer<DT> dt,
                           ffi::Buffer<DT> h0, ffi::Buffer<DT> h1, ffi::Buffer<DT> h2, ffi::Buffer<DT> h3,
                           ffi::Buffer<DT> h4, ffi::Buffer<DT> h5, ffi::Buffer<DT> h6, ffi::Buffer<DT> h7,
                           ffi::ResultBuffer<DT> force, ffi::ResultBuffer<DT> torque,
@@ -418,15 +418,8 @@ ffi::Error GranularForces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<D
 }  // namespace
 
 #define JAXROT_GRANULAR_BINDING(DT)                                                                   \
-  ffi::Ffi::Bind()                                                                                    \
-      .Ctx<ffi::ThreadPool>()                                                                         \
-      .Arg<ffi::Buffer<DT>>()       /* x */                                                           \
-      .Arg<ffi::Buffer<DT>>()       /* v */                                                           \
-      .Arg<ffi::Buffer<DT>>()       /* omega */                                                       \
-      .Arg<ffi::Buffer<DT>>()       /* radius */                                                      \
+  ffi::Ffi::Bind() JAXROT_LIST_INPUTS(DT)                                                             \
       .Arg<ffi::Buffer<DT>>()       /* mass */                                                        \
-      .Arg<ffi::Buffer<ffi::S32>>() /* idx */                                                         \
-      .Arg<ffi::Buffer<DT>>()       /* offset */                                                      \
       .Arg<ffi::Buffer<DT>>()       /* params */                                                      \
       .Arg<ffi::Buffer<DT>>()       /* dt */                                                          \
       .Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>()    \

@@ -390,13 +390,7 @@ ffi::Error PairForcesVjp(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
 }  // namespace
 
 #define JAXROT_PAIR_INPUTS(DT)                    \
-      .Ctx<ffi::ThreadPool>()                     \
-      .Arg<ffi::Buffer<DT>>()       /* x */       \
-      .Arg<ffi::Buffer<DT>>()       /* v */       \
-      .Arg<ffi::Buffer<DT>>()       /* omega */   \
-      .Arg<ffi::Buffer<DT>>()       /* radius */  \
-      .Arg<ffi::Buffer<ffi::S32>>() /* idx */     \
-      .Arg<ffi::Buffer<DT>>()       /* offset */  \
+      JAXROT_LIST_INPUTS(DT)                      \
       .Arg<ffi::Buffer<DT>>()       /* k_n */     \
       .Arg<ffi::Buffer<DT>>()       /* gamma_n */ \
       .Arg<ffi::Buffer<DT>>()       /* gamma_t */ \
