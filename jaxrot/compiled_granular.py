@@ -8,10 +8,11 @@ that keeps each pair's intermediates in registers and skips empty and
 non-touching slots: the same forces, torques and histories to roundoff.
 
 Derivatives are the reference's: the kernel is wrapped in a `jax.custom_jvp`
-whose tangents are `jax.jvp` of the reference, so `grad`, `jacfwd`, `vmap`
-(one kernel call takes every member) and `jax.checkpoint` work and give the
-"jax" path's derivatives; reverse mode evaluates the reference's forward pass
-too (its residuals), so only forward runs gain the kernel's speed.
+whose rule is `jax.jvp` of the reference, primals and tangents, so `grad`,
+`jacfwd`, `vmap` (one kernel call takes every member) and `jax.checkpoint`
+work and give the "jax" path's derivatives at the "jax" path's cost: a
+differentiated run evaluates the reference and not the kernel, so only
+forward runs gain the kernel's speed.
 
 `unsupported(law)` says which options stay in pure JAX: the JKR neck (a
 contact past touching) and the smoothed caps.
@@ -124,9 +125,10 @@ def _pair_sums_jvp(reference, scene, dt, primals, tangents):
     td, tv, tomega, _, _, tparams, thistory = tangents
 
     def f(d, v, omega, params, history):
-        force, torque, _, new = reference(scene(), d, v, omega, idx, offset, params, history, dt)
-        return force, torque, new
+        return reference(scene(), d, v, omega, idx, offset, params, history, dt)
 
-    _, (t_force, t_torque, t_history) = jax.jvp(f, (d, v, omega, params, history), (td, tv, tomega, tparams, thistory))
-    force, torque, flags, new = _pair_sums(reference, scene, dt, *primals)
-    return (force, torque, flags, new), (t_force, t_torque, np.zeros((), jax.dtypes.float0), t_history)
+    # the primals too are the reference's (equal to the kernel's to roundoff): a differentiated step
+    # evaluates the reference once, as the pure-JAX path's does, and not the kernel besides
+    primal, (t_force, t_torque, _, t_history) = jax.jvp(f, (d, v, omega, params, history),
+                                                        (td, tv, tomega, tparams, thistory))
+    return primal, (t_force, t_torque, np.zeros((), jax.dtypes.float0), t_history)

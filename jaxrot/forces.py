@@ -153,10 +153,9 @@ def lecture_pair_sums(scene, d, v, omega, idx, offset, params):
 
 
 def reference_pair_sums(scene, d, v, omega, idx, offset, params, history=(), dt=None):
-    """`pair_sums` in one block (all slots at once, without the skipping conds): the reference of the
-    compiled kernels of laws with a history (`jaxrot.compiled_granular`), which take their derivatives
-    from it."""
-    return pair_sums(scene, d, v, omega, idx, offset, params, history, blocks=False, dt=dt)
+    """`pair_sums` (the pure-JAX path's, in blocks): the reference of the compiled kernels of laws with a
+    history (`jaxrot.compiled_granular`), which take their derivatives from it."""
+    return pair_sums(scene, d, v, omega, idx, offset, params, history, dt=dt)
 
 
 def pair_geometry(scene, x, x_lo, neighbors, step=None):
