@@ -227,21 +227,20 @@ class Granular(ContactLaw):
         return used | set(ROLLING[self.rolling]) | set(TWISTING[self.twisting])
 
     def check_params(self, params):
-        # np.asarray: under an outer jit a closed-over jax array's own reductions are traced
         super().check_params(params)
         unused = [n for n in param_names(params) if n not in self.used_params()
                   and _nonzero(getattr(params, n))]
         if unused:
             raise ValueError(f"GranularParams sets {unused}, which the law {self!r} does not use; "
                              "leave them 0 or choose the sub-model that uses them.")
-        if self.material and is_concrete(params.nu) and not (float(np.max(np.asarray(params.nu))) < 0.5):
+        if self.material and is_concrete(params.nu) and not (float(np.max(params.nu)) < 0.5):
             raise ValueError(f"GranularParams.nu = {params.nu}: Poisson's ratio must be below 0.5.")
-        if self.damping == "tsuji" and is_concrete(params.damp) and not (0 < float(np.min(np.asarray(params.damp))) <= 1):
+        if self.damping == "tsuji" and is_concrete(params.damp) and not (0 < float(np.min(params.damp)) <= 1):
             raise ValueError(f"GranularParams.damp = {params.damp}: with tsuji damping it is the coefficient of "
                              "restitution, in (0, 1].")
         needed = ("E",) if self.material else ("kn",)
         for name in needed:
-            if is_concrete(getattr(params, name)) and not float(np.min(np.asarray(getattr(params, name)))) > 0:
+            if is_concrete(getattr(params, name)) and not float(np.min(getattr(params, name))) > 0:
                 raise ValueError(f"GranularParams.{name} = {getattr(params, name)} must be > 0 for normal "
                                  f"{self.normal!r}.")
 
