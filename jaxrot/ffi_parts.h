@@ -28,6 +28,48 @@
 
 namespace jaxrot {
 
+// One member's list inputs (JAXROT_LIST_INPUTS), the start of every pair kernel's inputs.
+template <typename T>
+struct List {
+  int64_t n, K;
+  const T *x, *v, *w, *radius;  // x: the displacements d since the list was built
+  const int32_t* idx;
+  const T* offset;  // (3, N, K): x_i - x_j at the rebuild (minimum image); x_ij = offset + d_i - d_j
+};
+
+// The members of a call -- the product of the leading (batch) dimensions, which every input carries
+// alike (vmap_method="broadcast_all": the members of a vmap in one call) -- with N and K; 0 if x is not
+// (..., N, 3), idx (..., N, K) and offset (..., 3, N, K), v and omega as x, radius (..., N).
+template <xla::ffi::DataType DT>
+int64_t list_members(const xla::ffi::Buffer<DT>& x, const xla::ffi::Buffer<DT>& v, const xla::ffi::Buffer<DT>& omega,
+                     const xla::ffi::Buffer<DT>& radius, const xla::ffi::Buffer<xla::ffi::S32>& idx,
+                     const xla::ffi::Buffer<DT>& offset, int64_t& n, int64_t& K) {
+  const auto xd = x.dimensions(), id = idx.dimensions(), od = offset.dimensions();
+  const size_t r = id.size();
+  if (!(r >= 2 && xd.size() == r && od.size() == r + 1)) return 0;
+  n = id[r - 2];
+  K = id[r - 1];
+  if (!(xd[r - 2] == n && xd[r - 1] == 3 && od[r - 2] == 3 && od[r - 1] == n && od[r] == K)) return 0;
+  int64_t members = 1;
+  for (size_t a = 0; a + 2 < r; ++a) members *= id[a];
+  const bool fits = static_cast<int64_t>(x.element_count()) == members * 3 * n &&
+                    static_cast<int64_t>(v.element_count()) == members * 3 * n &&
+                    static_cast<int64_t>(omega.element_count()) == members * 3 * n &&
+                    static_cast<int64_t>(radius.element_count()) == members * n &&
+                    static_cast<int64_t>(offset.element_count()) == members * 3 * n * K;
+  return fits ? members : 0;
+}
+
+// Member b's list inputs.
+template <xla::ffi::DataType DT>
+List<xla::ffi::NativeType<DT>> list_member(const xla::ffi::Buffer<DT>& x, const xla::ffi::Buffer<DT>& v,
+                                           const xla::ffi::Buffer<DT>& omega, const xla::ffi::Buffer<DT>& radius,
+                                           const xla::ffi::Buffer<xla::ffi::S32>& idx,
+                                           const xla::ffi::Buffer<DT>& offset, int64_t n, int64_t K, int64_t b) {
+  return {n, K, x.typed_data() + b * 3 * n, v.typed_data() + b * 3 * n, omega.typed_data() + b * 3 * n,
+          radius.typed_data() + b * n, idx.typed_data() + b * n * K, offset.typed_data() + b * 3 * n * K};
+}
+
 struct Parts {
   explicit Parts(int64_t count) : count(count) {}
   const int64_t count;

@@ -75,10 +75,8 @@ T inv_or_zero(T k) { return k != T(0) ? T(1) / k : T(0); }
 
 // One member's inputs.
 template <typename T>
-struct Pairs {
-  int64_t n, K;
-  const T *x, *v, *w, *radius, *mass, *offset;
-  const int32_t* idx;
+struct Pairs : jaxrot::List<T> {
+  const T* mass;
   const T* hist[kHistory];  // nullptr where the options carry none
   T* out_hist[kHistory];
   T dt;
@@ -336,21 +334,14 @@ ffi::Error GranularForces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<D
   const Options o{static_cast<int>(law), static_cast<int>(normal), static_cast<int>(damping), static_cast<int>(tangential),
                   static_cast<int>(rolling), static_cast<int>(twisting), kt_from_material, limit_damping,
                   contact_point, update, max_overlap, flag_dt, unresolved_fraction};
-  const auto xd = x.dimensions(), id = idx.dimensions(), od = offset.dimensions();
-  const size_t rank = id.size();
   auto bad = [] { return ffi::Error::InvalidArgument("jaxrot granular forces: expected x (..., N, 3), idx (..., N, K)"); };
-  if (!(rank >= 2 && xd.size() == rank && od.size() == rank + 1)) return bad();
-  const int64_t n = id[rank - 2], K = id[rank - 1];
-  if (!(xd[rank - 2] == n && xd[rank - 1] == 3 && od[rank - 2] == 3 && od[rank - 1] == n && od[rank] == K)) return bad();
-  int64_t members = 1;
-  for (size_t a = 0; a + 2 < rank; ++a) members *= id[a];
+  int64_t n, K;
+  const int64_t members = jaxrot::list_members<DT>(x, v, omega, radius, idx, offset, n, K);
+  if (members == 0) return bad();
   const int64_t per = n * K;
   const ffi::Buffer<DT>* hist[kHistory] = {&h0, &h1, &h2, &h3, &h4, &h5, &h6, &h7};
   ffi::ResultBuffer<DT>* outs[kHistory] = {&o0, &o1, &o2, &o3, &o4, &o5, &o6, &o7};
-  if (!(static_cast<int64_t>(v.element_count()) == members * 3 * n &&
-        static_cast<int64_t>(omega.element_count()) == members * 3 * n &&
-        static_cast<int64_t>(radius.element_count()) == members * n &&
-        static_cast<int64_t>(mass.element_count()) == members * n &&
+  if (!(static_cast<int64_t>(mass.element_count()) == members * n &&
         static_cast<int64_t>(params.element_count()) == members * (law == GRAN_HISTORY ? kGranParams : kParams) &&
         static_cast<int64_t>(dt.element_count()) == members))
     return bad();
@@ -361,15 +352,8 @@ ffi::Error GranularForces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<D
   }
   for (int64_t b = 0; b < members; ++b) {  // the members of a vmap one after another, each in parts
     Pairs<T> in;
-    in.n = n;
-    in.K = K;
-    in.x = x.typed_data() + b * 3 * n;
-    in.v = v.typed_data() + b * 3 * n;
-    in.w = omega.typed_data() + b * 3 * n;
-    in.radius = radius.typed_data() + b * n;
+    static_cast<jaxrot::List<T>&>(in) = jaxrot::list_member<DT>(x, v, omega, radius, idx, offset, n, K, b);
     in.mass = mass.typed_data() + b * n;
-    in.idx = idx.typed_data() + b * per;
-    in.offset = offset.typed_data() + b * 3 * per;
     for (int h = 0; h < kHistory; ++h) {
       const bool used = hist[h]->element_count() > 0;
       in.hist[h] = used ? hist[h]->typed_data() + b * per : nullptr;

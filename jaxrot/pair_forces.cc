@@ -52,11 +52,7 @@ T safe_sqrt(T s) { return s > T(0) ? std::sqrt(s) : T(0); }
 
 // The inputs both handlers share, decoded once per call.
 template <typename T>
-struct Pairs {
-  int64_t n, K;
-  const T *x, *v, *w, *radius;  // x: the displacements d since the list was built
-  const int32_t* idx;
-  const T* offset;  // (3, N, K): x_i - x_j at the rebuild (minimum image); x_ij = offset + d_i - d_j
+struct Pairs : jaxrot::List<T> {
   T k_n, gamma_n, gamma_t, mu;
   Options o;
 };
@@ -292,36 +288,19 @@ int over_rows(ffi::ThreadPool& pool, int64_t n, int64_t K, int64_t width, std::v
   return flags;
 }
 
-// The shared inputs of member b of a call, or false if x is not (..., N, 3), idx (..., N, K) and
-// offset (..., 3, N, K) with the same leading (batch) dimensions, which every input carries alike
-// (vmap_method="broadcast_all": the members of a vmap in one call); `members` is their product.
+// The shared inputs of member b of a call, or false if they do not have the shapes of
+// jaxrot::list_members or the parameters are not one per member; `members` is their number.
 template <ffi::DataType DT>
 bool decode(ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<DT> omega, ffi::Buffer<DT> radius,
             ffi::Buffer<ffi::S32> idx, ffi::Buffer<DT> offset, ffi::Buffer<DT> k_n, ffi::Buffer<DT> gamma_n, ffi::Buffer<DT> gamma_t,
             ffi::Buffer<DT> mu, const Options& o, int64_t b, Pairs<ffi::NativeType<DT>>& in, int64_t& members) {
-  const auto xd = x.dimensions(), id = idx.dimensions(), od = offset.dimensions();
-  const size_t r = id.size();
-  if (!(r >= 2 && xd.size() == r && od.size() == r + 1)) return false;
-  const int64_t n = id[r - 2], K = id[r - 1];
-  if (!(xd[r - 2] == n && xd[r - 1] == 3 && od[r - 2] == 3 && od[r - 1] == n && od[r] == K)) return false;
-  members = 1;
-  for (size_t a = 0; a + 2 < r; ++a) members *= id[a];
-  if (!(static_cast<int64_t>(x.element_count()) == members * 3 * n &&
-        static_cast<int64_t>(v.element_count()) == members * 3 * n &&
-        static_cast<int64_t>(omega.element_count()) == members * 3 * n &&
-        static_cast<int64_t>(radius.element_count()) == members * n &&
-        static_cast<int64_t>(offset.element_count()) == members * 3 * n * K &&
-        static_cast<int64_t>(k_n.element_count()) == members && static_cast<int64_t>(gamma_n.element_count()) == members &&
+  int64_t n, K;
+  members = jaxrot::list_members<DT>(x, v, omega, radius, idx, offset, n, K);
+  if (!(members > 0 && static_cast<int64_t>(k_n.element_count()) == members &&
+        static_cast<int64_t>(gamma_n.element_count()) == members &&
         static_cast<int64_t>(gamma_t.element_count()) == members && static_cast<int64_t>(mu.element_count()) == members))
     return false;
-  in.n = n;
-  in.K = K;
-  in.x = x.typed_data() + b * 3 * n;
-  in.v = v.typed_data() + b * 3 * n;
-  in.w = omega.typed_data() + b * 3 * n;
-  in.radius = radius.typed_data() + b * n;
-  in.idx = idx.typed_data() + b * n * K;
-  in.offset = offset.typed_data() + b * 3 * n * K;
+  static_cast<jaxrot::List<ffi::NativeType<DT>>&>(in) = jaxrot::list_member<DT>(x, v, omega, radius, idx, offset, n, K, b);
   in.k_n = k_n.typed_data()[b];
   in.gamma_n = gamma_n.typed_data()[b];
   in.gamma_t = gamma_t.typed_data()[b];
