@@ -32,7 +32,9 @@ member keeps its own rebuild decisions in one call.
 
 The same library holds the kernel of LAMMPS' granular laws with their
 history (`granular_forces.cc`, `jaxrot.compiled_granular`). `_kernels` is the
-registry: one entry per law class, the kernel's own `unsupported` and sums.
+registry: one entry per law class, the kernel's own `unsupported`, its pair sums and
+its sums over the walls' candidates (None for the lecture's law, whose walls stay
+in pure JAX).
 `Scene(pair_kernel="auto")` (the default) takes a kernel where `unsupported`
 finds nothing against it.
 
@@ -130,13 +132,15 @@ def load():
 
 
 def _kernels():
-    """The compiled pair kernels, one per law class: (unsupported(law) -> a sentence or None,
-    sums(scene, d, v, omega, idx, offset, params, history, dt) -> (force, torque, flags, history))."""
+    """The compiled kernels, one entry per law class: (unsupported(law) -> a sentence or None,
+    sums(scene, d, v, omega, idx, offset, params, history, dt) -> (force, torque, flags, history) of the
+    pairs, and block_sums(scene, block, params, history, dt) -> the same of a block of candidates whose
+    geometry is given (the walls'), or None where the walls stay in pure JAX)."""
     from jaxrot.laws import GranHistory, Granular, SpringDashpotHaffWerner
 
-    return {SpringDashpotHaffWerner: (lambda law: None, _lecture_sums),
-            Granular: (compiled_granular.unsupported, _granular_sums),
-            GranHistory: (compiled_granular.unsupported, _granular_sums)}
+    return {SpringDashpotHaffWerner: (lambda law: None, _lecture_sums, None),
+            Granular: (compiled_granular.unsupported, _granular_sums, _granular_block_sums),
+            GranHistory: (compiled_granular.unsupported, _granular_sums, _granular_block_sums)}
 
 
 def _lecture_sums(scene, d, v, omega, idx, offset, params, history, dt):
@@ -149,6 +153,20 @@ def _granular_sums(scene, d, v, omega, idx, offset, params, history, dt):
     from jaxrot.forces import reference_pair_sums
 
     return compiled_granular.pair_sums(reference_pair_sums, scene, d, v, omega, idx, offset, params, history, dt)
+
+
+def _granular_block_sums(scene, block, params, history, dt):
+    from jaxrot.forces import reference_block_sums
+
+    return compiled_granular.block_sums(reference_block_sums, scene, block, params, history, dt)
+
+
+def law_block_sums(scene, block, params, history, dt):
+    """(force, torque (N, 3), the overlap flags, the new history) of a block of candidates with their
+    geometry (`jaxrot.contacts.Contacts`, the walls') by the scene law's compiled kernel, or None where
+    its kernel takes no blocks; dt: the step the history advances by, a number."""
+    sums = _kernels()[type(scene.law)][2]
+    return None if sums is None else sums(scene, block, params, history, dt)
 
 
 def law_pair_sums(scene, d, v, omega, idx, offset, params, history, dt):

@@ -7,7 +7,12 @@ reference (`jaxrot.forces.reference_pair_sums`) does, in one loop over rows
 that keeps each pair's intermediates in registers and skips empty and
 non-touching slots: the same forces, torques and histories to roundoff.
 
-Derivatives are the reference's: the kernel is wrapped in a `jax.custom_jvp`
+The walls' candidates take the same law in a second handler of the same
+file (`block_sums`): their geometry (`jaxrot.contacts.Contacts`, (N, W)) is
+computed in JAX, by each wall primitive, and the kernel evaluates the law on
+it and sums over the walls, against `jaxrot.forces.reference_block_sums`.
+
+Derivatives are the reference's: each kernel is wrapped in a `jax.custom_jvp`
 whose rule is `jax.jvp` of the reference, primals and tangents, so `grad`,
 `jacfwd`, `vmap` (one kernel call takes every member) and `jax.checkpoint`
 work and give the "jax" path's derivatives at the "jax" path's cost: a
@@ -31,7 +36,9 @@ from jaxrot.laws.granular import GranularParams
 from jaxrot.vector import Vec3
 
 TARGETS = {np.dtype(np.float32): "jaxrot_granular_forces_f32", np.dtype(np.float64): "jaxrot_granular_forces_f64"}
-SYMBOLS = {"jaxrot_granular_forces_f32": "JaxrotGranularForcesF32", "jaxrot_granular_forces_f64": "JaxrotGranularForcesF64"}
+BLOCK_TARGETS = {np.dtype(np.float32): "jaxrot_granular_block_f32", np.dtype(np.float64): "jaxrot_granular_block_f64"}
+SYMBOLS = {"jaxrot_granular_forces_f32": "JaxrotGranularForcesF32", "jaxrot_granular_forces_f64": "JaxrotGranularForcesF64",
+           "jaxrot_granular_block_f32": "JaxrotGranularBlockF32", "jaxrot_granular_block_f64": "JaxrotGranularBlockF64"}
 
 # each option's code in granular_forces.cc
 CODES = dict(
@@ -69,7 +76,7 @@ def pair_sums(reference, scene, d, v, omega, idx, offset, params, history, dt):
                       params, history)
 
 
-def _options(scene, dt):
+def _options(scene, dt, wall=False):
     law = scene.law
     if isinstance(law, GranHistory):  # a Cundall-Strack spring (the kernel's own branch for it)
         models = dict(law=1, normal=CODES["normal"][law.normal], damping=0, tangential=1, rolling=0, twisting=0)
@@ -80,38 +87,46 @@ def _options(scene, dt):
     return dict(
         **{name: np.int64(code) for name, code in models.items()},
         kt_from_material=bool(material), limit_damping=bool(law.limit_damping),
-        contact_point=scene.contact_arm == "contact_point", update=dt != 0,
+        contact_point=scene.contact_arm == "contact_point", update=dt != 0, wall=bool(wall),
         max_overlap=np.float64(scene.max_overlap), flag_dt=np.float64(scene.dt),
         unresolved_fraction=np.float64(errors.UNRESOLVED_FRACTION),
     )
 
 
-def _kernel(scene, dt, d, v, omega, idx, offset, params, history):
+def _call(target, inputs, scene, dt, params, history, n, wall=False):
+    """(force, torque (N, 3), the overlap flags, the new history) from kernel `target` called with its own
+    `inputs`, then the law's params, dt and history (updated in place) and the options."""
     if isinstance(history, Vec3):  # GranHistory's history: its shear displacement alone
-        force, torque, flags, new = _kernel(scene, dt, d, v, omega, idx, offset, params, {"shear": history})
+        force, torque, flags, new = _call(target, inputs, scene, dt, params, {"shear": history}, n, wall)
         return force, torque, flags, new["shear"]
-    dtype = d.dtype
+    dtype = inputs[0].dtype
     empty = jnp.zeros((0,), dtype)
     buffers = [empty if key not in history else jnp.asarray(history[key] if part is None else history[key][part], dtype)
                for key, part in HISTORY]
     names = GRAN_PARAMS if isinstance(scene.law, GranHistory) else PARAMS
     vector = jnp.stack([jnp.asarray(getattr(params, name), dtype).reshape(()) for name in names])
-    shape = jax.ShapeDtypeStruct(d.shape, dtype)
+    shape = jax.ShapeDtypeStruct((n, 3), dtype)
     used = [k for k, (key, _) in enumerate(HISTORY) if key in history]
+    first = len(inputs) + 2  # the first history buffer's argument
     call = jax.ffi.ffi_call(
-        TARGETS[np.dtype(dtype)],
+        target[np.dtype(dtype)],
         (shape, shape, jax.ShapeDtypeStruct((), jnp.int32), *(jax.ShapeDtypeStruct(b.shape, dtype) for b in buffers)),
         vmap_method="broadcast_all",  # under vmap one call takes every member (leading batch dimensions)
-        input_output_aliases={9 + k: 3 + k for k in used},  # the history updated in place
+        input_output_aliases={first + k: 3 + k for k in used},  # the history updated in place
     )
-    force, torque, overlap, *out = call(
-        d, v, omega, jnp.asarray(scene.radius, dtype), idx.astype(jnp.int32), offset.astype(dtype),
-        jnp.asarray(scene.mass, dtype), vector, jnp.asarray(dt, dtype), *buffers, **_options(scene, dt),
-    )
+    force, torque, overlap, *out = call(*inputs, vector, jnp.asarray(dt, dtype), *buffers,
+                                        **_options(scene, dt, wall))
     out = dict(zip(HISTORY, out))
     new = {key: Vec3(*(out[key, c] for c in range(3))) if isinstance(value, Vec3) else out[key, None]
            for key, value in history.items()}
     return force, torque, errors.from_overlap_bits(overlap), new
+
+
+def _kernel(scene, dt, d, v, omega, idx, offset, params, history):
+    dtype = d.dtype
+    inputs = (d, v, omega, jnp.asarray(scene.radius, dtype), idx.astype(jnp.int32), offset.astype(dtype),
+              jnp.asarray(scene.mass, dtype))
+    return _call(TARGETS, inputs, scene, dt, params, history, d.shape[0])
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
@@ -131,4 +146,44 @@ def _pair_sums_jvp(reference, scene, dt, primals, tangents):
     # evaluates the reference once, as the pure-JAX path's does, and not the kernel besides
     primal, (t_force, t_torque, _, t_history) = jax.jvp(f, (d, v, omega, params, history),
                                                         (td, tv, tomega, tparams, thistory))
+    return primal, (t_force, t_torque, np.zeros((), jax.dtypes.float0), t_history)
+
+
+def block_sums(reference, scene, block, params, history, dt):
+    """`reference(scene, block, params, history, dt)` -- force, torque (N, 3), the overlap flags and the
+    new history of a block of candidates whose geometry is given (`jaxrot.contacts.Contacts`, (N, C): the
+    walls') -- computed by the compiled kernel, for the laws `pair_sums` takes. Derivatives are the
+    reference's."""
+    return _block_sums(reference, cache.scene_ref(scene), float(dt), block, params, history)
+
+
+def _block_kernel(scene, dt, block, params, history):
+    dtype = block.overlap.dtype
+    shape = block.overlap.shape
+
+    def scalar(a):
+        return jnp.broadcast_to(jnp.asarray(a, dtype), shape)
+
+    def vector(a):
+        return jnp.stack([scalar(c) for c in a])
+
+    inputs = (vector(block.normal), vector(block.v_ij), vector(block.spin), vector(block.omega_ij),
+              jnp.where(block.mask, scalar(block.overlap), 0.0),  # the kernel's contacts: overlap > 0
+              scalar(block.arm), scalar(block.radius_i), scalar(block.radius_eff), scalar(block.mass_eff),
+              scalar(block.size))
+    return _call(BLOCK_TARGETS, inputs, scene, dt, params, history, shape[0], wall=block.wall)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
+def _block_sums(reference, scene, dt, block, params, history):
+    return _block_kernel(scene(), dt, block, params, history)
+
+
+@_block_sums.defjvp
+def _block_sums_jvp(reference, scene, dt, primals, tangents):
+    # as _pair_sums_jvp: the reference's primals and tangents
+    def f(block, params, history):
+        return reference(scene(), block, params, history, dt)
+
+    primal, (t_force, t_torque, _, t_history) = jax.jvp(f, primals, tangents)
     return primal, (t_force, t_torque, np.zeros((), jax.dtypes.float0), t_history)

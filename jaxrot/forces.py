@@ -158,6 +158,16 @@ def reference_pair_sums(scene, d, v, omega, idx, offset, params, history=(), dt=
     return pair_sums(scene, d, v, omega, idx, offset, params, history, dt=dt)
 
 
+def reference_block_sums(scene, block, params, history, dt, eligible=None):
+    """(force, torque (N, 3), the overlap flags, the new history) of one block of candidates (the walls'),
+    pure JAX: the law on the block (within `eligible`, `law_block`), its history forgotten where nothing
+    touches, the sums over candidates. The reference of the compiled kernels' blocks
+    (`jaxrot.compiled.law_block_sums`)."""
+    block, force, f_t, history, extra = law_block(scene.law, block, params, history, dt, eligible)
+    history = scene.law.forget(history, block.mask)
+    return (*_block_sums(scene, block, force, f_t, extra), history)
+
+
 def pair_geometry(scene, x, x_lo, neighbors, step=None):
     """(displacements d (N, 3), pair offsets (3, N, K), image velocities (3, N, K) or None): what
     `pair_contacts` takes for the list's pairs at x, at `step` with Lees-Edwards boundaries
@@ -206,12 +216,13 @@ def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None, dt=N
     pair_history, wall_history = history
     walls = contacts.scene_wall_contacts(scene, x, v, omega, x_lo, t, wall_args, active)
     wall_history = primitives.carry_history(scene.walls, wall_history, walls.mask)
-    walls, wall_force, wall_f_t, wall_history, wall_extra = law_block(scene.law, walls, params, wall_history, dt,
-                                                                      contacts.active_rows(active))
-    wall_history = scene.law.forget(wall_history, walls.mask)
-    wall = _block_sums(scene, walls, wall_force, wall_f_t, wall_extra)
+    kernel = scene.pair_kernel == "cpu" and isinstance(dt, (int, float))  # the law's compiled kernel
+    wall = compiled.law_block_sums(scene, walls, params, wall_history, dt) if kernel and scene.walls else None
+    if wall is None:
+        wall = reference_block_sums(scene, walls, params, wall_history, dt, contacts.active_rows(active))
+    *wall, wall_history = wall
     d, offset, image_velocity = pair_geometry(scene, x, x_lo, neighbors, step)
-    if scene.pair_kernel == "cpu" and isinstance(dt, (int, float)):  # the pairs by the law's compiled kernel
+    if kernel:  # the pairs by the law's compiled kernel
         *pair, pair_history = compiled.law_pair_sums(scene, d, v, omega, neighbors.idx, offset, params, pair_history,
                                                      dt)
     else:

@@ -1,6 +1,9 @@
 // LAMMPS' granular laws summed over a dense neighbour list with their per-contact history, as one
-// compiled loop: an XLA FFI handler for the CPU. Pair granular (jaxrot.laws.Granular) and, as a branch
+// compiled loop: XLA FFI handlers for the CPU. Pair granular (jaxrot.laws.Granular) and, as a branch
 // of its own (gran_history), gran/hooke/history and gran/hertz/history (jaxrot.laws.GranHistory).
+// Two handlers share the law (touch): GranularForces takes the neighbour list's pairs and computes
+// their geometry; GranularBlock takes candidates whose geometry is given (the walls' block,
+// jaxrot.contacts.Contacts).
 //
 // It computes what jaxrot.contacts.pair_contacts, the law's block and forget and the sums over
 // candidates in jaxrot.forces compute (the pure-JAX reference, jaxrot.forces.reference_pair_sums), to
@@ -22,6 +25,11 @@
 //          options carry none. Outputs: force, torque (N, 3); the overlap guard's bits (0-d int32);
 //          the new history (same shapes). Under vmap every input and output carries the members'
 //          leading dimensions (one call, members in turn).
+// GranularBlock's inputs: normal, v_ij, spin, omega_ij (3, N, C) and overlap, arm, radius_i,
+//          radius_eff, mass_eff, size (N, C), the Contacts fields of C candidates per sphere (overlap
+//          0 where the candidate is not a contact), then params, dt and the history (N, C) as above;
+//          its outputs as GranularForces'. Its options add wall: the candidates are walls (pair
+//          granular's lever arm R_i, not R_i - delta/2).
 
 #include <algorithm>
 #include <cmath>
@@ -46,11 +54,12 @@ enum Damping { VELOCITY = 0, MASS_VELOCITY = 1, VISCOELASTIC = 2, TSUJI = 3 };
 enum Tangential { NO_HISTORY = 0, LINEAR_HISTORY = 1, MINDLIN = 2, MINDLIN_RESCALE = 3 };
 enum Rolling { ROLL_NONE = 0, ROLL_SDS = 1, ROLL_CONSTANT = 2, ROLL_EPSD2 = 3 };
 enum Twisting { TWIST_NONE = 0, TWIST_SDS = 1, TWIST_MARSHALL = 2 };
-enum Law { GRANULAR = 0, GRAN_HISTORY = 1 };  // pair granular, or gran/hooke/history and gran/hertz/history
+enum LawKind { GRANULAR = 0, GRAN_HISTORY = 1 };  // pair granular, or gran/hooke/history and gran/hertz/history
 
+// The handlers' attributes (decoded by name: XLA_FFI_REGISTER_STRUCT_ATTR_DECODING below).
 struct Options {
-  int law, normal, damping, tangential, rolling, twisting;
-  bool kt_from_material, limit_damping, contact_point, update;
+  int64_t law, normal, damping, tangential, rolling, twisting;
+  bool kt_from_material, limit_damping, contact_point, update, wall;
   double max_overlap, flag_dt, unresolved_fraction;
 };
 
@@ -73,10 +82,9 @@ void cross3(const T* a, const T* b, T* out) {
 template <typename T>
 T inv_or_zero(T k) { return k != T(0) ? T(1) / k : T(0); }
 
-// One member's inputs.
+// One member's law: its parameters, options and history buffers (the slots', or the candidates').
 template <typename T>
-struct Pairs : jaxrot::List<T> {
-  const T* mass;
+struct Law {
   const T* hist[kHistory];  // nullptr where the options carry none
   T* out_hist[kHistory];
   T dt;
@@ -85,6 +93,19 @@ struct Pairs : jaxrot::List<T> {
   T k, kt, damp, xt, mu, cohesion, k_roll, gamma_roll, mu_roll, k_twist, gamma_twist, mu_twist;
   T gamman, gammat;  // gran/*/history's (with k = kn, kt, mu = xmu)
   Options o;
+};
+
+// One member's pairs: the list's inputs and the masses.
+template <typename T>
+struct Pairs : jaxrot::List<T>, Law<T> {
+  const T* mass;
+};
+
+// One member's candidates with their geometry given (GranularBlock): (3, N, C) and (N, C) arrays.
+template <typename T>
+struct Block : Law<T> {
+  int64_t n, C;
+  const T *normal, *v_ij, *spin, *omega_ij, *overlap, *arm, *radius_i, *radius_eff, *mass_eff, *size;
 };
 
 // h turned into the plane normal to n keeping its length (zero if it lies along n): _rotate_rescale.
@@ -126,7 +147,7 @@ void spring_dashpot(T* h, const T* rate, T k, T gamma, T crit, T step, T* f) {
 // at Coulomb slip scaled to xmu |F_n| with h reset to the displacement of the capped force. Adds the
 // force and the torque -arm n x F_t on i into f_i, t_i; h is the slot's history (in: the old, out: new).
 template <typename T>
-void gran_history(const Pairs<T>& in, T delta, T r_eff, T m, T v_n, const T* nn, const T* v_s, T arm, T* h, T* f_i,
+void gran_history(const Law<T>& in, T delta, T r_eff, T m, T v_n, const T* nn, const T* v_s, T arm, T* h, T* f_i,
                   T* t_i) {
   const T poly = in.o.normal == HERTZ ? safe_sqrt(delta * r_eff) : T(1);
   T f_n = poly * (in.k * delta - m * in.gamman * v_n);
@@ -159,23 +180,151 @@ void gran_history(const Pairs<T>& in, T delta, T r_eff, T m, T v_n, const T* nn,
   }
 }
 
+// The overlap guard's bits of one contact (1: an overlap beyond max_overlap x size, the smaller
+// radius; 2: one that also changes by more than unresolved_fraction of itself in a step).
+template <typename T>
+int overlap_bits(const Options& o, T delta, T size, T v_n) {
+  if (!(delta > T(o.max_overlap) * size)) return 0;
+  return std::abs(v_n) * T(o.flag_dt) > T(o.unresolved_fraction) * delta ? 3 : 1;
+}
+
+// A candidate's new history (0 where forgotten), as the law's history keys hold it.
+template <typename T>
+struct Memory {
+  T shear[3] = {0, 0, 0}, a_prev = 0, roll[3] = {0, 0, 0}, twist = 0;
+};
+
+// One touching candidate, history slot `slot`: adds the law's force and torque on i into f_i, t_i and
+// fills its new history. delta: the overlap; nn: the unit normal from j to i; v_ij, w_ij: the relative
+// velocity and spin; spin: the arms' R_i omega_i + R_j omega_j; v_n = nn . v_ij; arm: where F_t acts
+// (forces' -arm n x F_t, gran/*/history's); lever: pair granular's (R_i - delta/2, a wall's R_i).
+template <typename T>
+void touch(const Law<T>& in, int64_t slot, T delta, T r_eff, T m, const T* nn, const T* v_ij, const T* w_ij,
+           const T* spin, T v_n, T arm, T lever, T* f_i, T* t_i, Memory<T>& out) {
+  const Options& o = in.o;
+  const T step = o.update ? in.dt : T(0);
+  // the surface velocity v_t = v_ij - n v_n + n x spin
+  T v_t[3], ns[3];
+  cross3(nn, spin, ns);
+  for (int c = 0; c < 3; ++c) v_t[c] = v_ij[c] - nn[c] * v_n + ns[c];
+  if (o.law == GRAN_HISTORY) {
+    for (int c = 0; c < 3; ++c) out.shear[c] = in.hist[c][slot];
+    gran_history(in, delta, r_eff, m, v_n, nn, v_t, arm, out.shear, f_i, t_i);
+    return;
+  }
+  // normal: F_ne, the damping prefactor eta, F_n and the Coulomb limit F_crit
+  const T a = safe_sqrt(delta * r_eff);
+  T f_e = o.normal == HOOKE ? in.k * delta : in.k * a * delta;
+  T pulloff = 0;
+  if (o.normal == DMT) {
+    pulloff = T(4.0 * kPi) * in.cohesion * r_eff;
+    f_e = f_e - pulloff;
+  }
+  T eta;
+  switch (o.damping) {
+    case VELOCITY: eta = in.damp; break;
+    case MASS_VELOCITY: eta = in.damp * m; break;
+    case VISCOELASTIC: eta = in.damp * m * a; break;
+    default: eta = in.damp * safe_sqrt(std::max(m * f_e / delta, T(0)));  // tsuji
+  }
+  T f_n = f_e - eta * v_n;
+  if (o.limit_damping) f_n = std::max(f_n, T(0));
+  const T crit = o.normal == DMT ? std::abs(f_e + T(2) * pulloff) : std::abs(f_n);
+  const T eta_t = in.xt * eta;
+  const T cap = in.mu * crit;
+  T f_t[3];
+  if (o.tangential == NO_HISTORY) {  // linear_nohistory
+    const T speed = norm3(v_t);
+    const T s = -(std::min(cap, eta_t * speed) * inv_or_zero(speed));
+    for (int c = 0; c < 3; ++c) f_t[c] = v_t[c] * s;
+  } else {
+    T* h_s = out.shear;
+    const T kk = o.tangential == LINEAR_HISTORY ? in.kt : in.kt * a;
+    for (int c = 0; c < 3; ++c) h_s[c] = in.hist[c][slot];
+    if (o.tangential == MINDLIN_RESCALE) {  // unloading shrinks the displacement with a
+      const T prev = in.hist[3][slot];
+      const T s = a < prev ? a / prev : T(1);
+      for (int c = 0; c < 3; ++c) h_s[c] *= s;
+      out.a_prev = o.update ? a : prev;
+    }
+    if (o.update && std::abs(dot3(h_s, nn)) * kk > T(kEpsilon) * cap) rotate_rescale(h_s, nn);
+    spring_dashpot(h_s, v_t, kk, eta_t, cap, step, f_t);
+  }
+  T torque_ij[3], c_t[3];
+  cross3(nn, f_t, c_t);
+  for (int c = 0; c < 3; ++c) {
+    f_i[c] += nn[c] * f_n + f_t[c];
+    torque_ij[c] = c_t[c] * -lever;
+  }
+  if (o.rolling != ROLL_NONE) {
+    T v_r[3], f_r[3], c_r[3];
+    cross3(w_ij, nn, v_r);
+    for (int c = 0; c < 3; ++c) v_r[c] *= r_eff;
+    const T crit_r = in.mu_roll * crit;
+    if (o.rolling == ROLL_CONSTANT) {
+      const T s = -(crit_r * inv_or_zero(norm3(v_r)));
+      for (int c = 0; c < 3; ++c) f_r[c] = v_r[c] * s;
+    } else {
+      T k_r = in.k_roll, gamma_r = in.gamma_roll;
+      if (o.rolling == ROLL_EPSD2) {  // the normal stiffness dF_ne/ddelta sets the spring
+        const T k_n = o.normal == HOOKE ? in.k : T(1.5) * in.k * a;
+        k_r = T(2.25) * k_n * in.mu_roll * in.mu_roll;
+        gamma_r = 0;
+      }
+      T* h_r = out.roll;
+      for (int c = 0; c < 3; ++c) h_r[c] = in.hist[4 + c][slot];
+      T old[3] = {h_r[0], h_r[1], h_r[2]};
+      if (o.update && std::abs(dot3(h_r, nn)) * k_r > T(kEpsilon) * crit_r) rotate_rescale(h_r, nn);
+      spring_dashpot(h_r, v_r, k_r, gamma_r, crit_r, step, f_r);
+      if (!o.update) std::copy(old, old + 3, h_r);  // LAMMPS keeps the rolling history at setup
+    }
+    cross3(nn, f_r, c_r);
+    for (int c = 0; c < 3; ++c) torque_ij[c] += c_r[c] * r_eff;
+  }
+  if (o.twisting != TWIST_NONE) {
+    const T w_n = dot3(w_ij, nn);
+    T k_tw = in.k_twist, g_tw = in.gamma_twist, mu_tw = in.mu_twist;
+    if (o.twisting == TWIST_MARSHALL) {
+      k_tw = T(0.5) * in.kt * a * a;
+      g_tw = T(0.5) * eta_t * a * a;
+      mu_tw = T(2.0 / 3.0) * in.mu * a;
+    }
+    const T angle = in.hist[7][slot] + w_n * step;
+    const T m_tw = -k_tw * angle - g_tw * w_n;
+    const T sign = w_n > T(0) ? T(1) : (w_n < T(0) ? T(-1) : T(0));
+    const T m_crit = mu_tw * crit;
+    const bool slip = std::abs(m_tw) > m_crit;
+    out.twist = slip ? (m_crit * sign - g_tw * w_n) * inv_or_zero(k_tw) : angle;
+    const T m_n = slip ? -m_crit * sign : m_tw;
+    for (int c = 0; c < 3; ++c) torque_ij[c] += nn[c] * m_n;
+  }
+  for (int c = 0; c < 3; ++c) t_i[c] += torque_ij[c];
+}
+
+// Writes slot `slot`'s new history into the buffers the options carry.
+template <typename T>
+void store(const Law<T>& in, int64_t slot, const Memory<T>& h) {
+  for (int c = 0; c < 3; ++c) {
+    if (in.out_hist[c]) in.out_hist[c][slot] = h.shear[c];
+    if (in.out_hist[4 + c]) in.out_hist[4 + c][slot] = h.roll[c];
+  }
+  if (in.out_hist[3]) in.out_hist[3][slot] = h.a_prev;
+  if (in.out_hist[7]) in.out_hist[7][slot] = h.twist;
+}
+
 // Rows [begin, end): force and torque on each sphere from its slots, and each slot's new history.
-// Returns the overlap guard's bits (1: an overlap beyond max_overlap x the smaller radius, 2: one that
-// also changes by more than unresolved_fraction of itself in a step).
+// Returns the overlap guard's bits.
 template <typename T>
 int rows(const Pairs<T>& in, int64_t begin, int64_t end, T* force, T* torque) {
   const Options& o = in.o;
   const int64_t n = in.n, K = in.K, plane = n * K;
-  const T step = o.update ? in.dt : T(0);
-  const bool shear = o.tangential != NO_HISTORY, roll = o.rolling == ROLL_SDS || o.rolling == ROLL_EPSD2;
   int flags = 0;
   for (int64_t i = begin; i < end; ++i) {
     T f_i[3] = {0, 0, 0}, t_i[3] = {0, 0, 0};
     for (int64_t k = 0; k < K; ++k) {
       const int64_t slot = i * K + k;
       const int32_t j = in.idx[slot];
-      bool touching = false;
-      T h_s[3] = {0, 0, 0}, a_prev = 0, h_r[3] = {0, 0, 0}, twist = 0;  // the new history (0: forgotten)
+      Memory<T> h;  // forgotten unless the slot touches
       if (j < n) {
         T x_ij[3];
         // (offset + d_i) - d_j, the reference's order: float32's overlap cancels in R_i + R_j - r
@@ -183,8 +332,7 @@ int rows(const Pairs<T>& in, int64_t begin, int64_t end, T* force, T* torque) {
         const T r = safe_sqrt(dot3(x_ij, x_ij));
         const T r_i = in.radius[i], r_j = in.radius[j];
         const T delta = r_i + r_j - r;
-        touching = delta > T(0);
-        if (touching) {
+        if (delta > T(0)) {
           const T inv = r > T(0) ? T(1) / r : T(0);
           T nn[3], v_ij[3], w_ij[3], spin[3];
           const T arm_i = o.contact_point ? r_i - T(0.5) * delta : r_i;
@@ -199,114 +347,11 @@ int rows(const Pairs<T>& in, int64_t begin, int64_t end, T* force, T* torque) {
           const T m_i = in.mass[i], m_j = in.mass[j];
           const T m = m_i * m_j / (m_i + m_j);
           const T v_n = dot3(nn, v_ij);
-          if (delta > T(o.max_overlap) * std::min(r_i, r_j)) {
-            flags |= std::abs(v_n) * T(o.flag_dt) > T(o.unresolved_fraction) * delta ? 3 : 1;
-          }
-          // the surface velocity v_t = v_ij - n v_n + n x spin
-          T v_t[3], ns[3];
-          cross3(nn, spin, ns);
-          for (int c = 0; c < 3; ++c) v_t[c] = v_ij[c] - nn[c] * v_n + ns[c];
-          if (o.law == GRAN_HISTORY) {
-            for (int c = 0; c < 3; ++c) h_s[c] = in.hist[c][slot];
-            gran_history(in, delta, r_eff, m, v_n, nn, v_t, arm_i, h_s, f_i, t_i);
-          } else {
-          // normal: F_ne, the damping prefactor eta, F_n and the Coulomb limit F_crit
-          const T a = safe_sqrt(delta * r_eff);
-          T f_e = o.normal == HOOKE ? in.k * delta : in.k * a * delta;
-          T pulloff = 0;
-          if (o.normal == DMT) {
-            pulloff = T(4.0 * kPi) * in.cohesion * r_eff;
-            f_e = f_e - pulloff;
-          }
-          T eta;
-          switch (o.damping) {
-            case VELOCITY: eta = in.damp; break;
-            case MASS_VELOCITY: eta = in.damp * m; break;
-            case VISCOELASTIC: eta = in.damp * m * a; break;
-            default: eta = in.damp * safe_sqrt(std::max(m * f_e / delta, T(0)));  // tsuji
-          }
-          T f_n = f_e - eta * v_n;
-          if (o.limit_damping) f_n = std::max(f_n, T(0));
-          const T crit = o.normal == DMT ? std::abs(f_e + T(2) * pulloff) : std::abs(f_n);
-          const T eta_t = in.xt * eta;
-          const T cap = in.mu * crit;
-          T f_t[3];
-          if (!shear) {  // linear_nohistory
-            const T speed = norm3(v_t);
-            const T s = -(std::min(cap, eta_t * speed) * inv_or_zero(speed));
-            for (int c = 0; c < 3; ++c) f_t[c] = v_t[c] * s;
-          } else {
-            const T kk = o.tangential == LINEAR_HISTORY ? in.kt : in.kt * a;
-            for (int c = 0; c < 3; ++c) h_s[c] = in.hist[c][slot];
-            if (o.tangential == MINDLIN_RESCALE) {  // unloading shrinks the displacement with a
-              const T prev = in.hist[3][slot];
-              const T s = a < prev ? a / prev : T(1);
-              for (int c = 0; c < 3; ++c) h_s[c] *= s;
-              a_prev = o.update ? a : prev;
-            }
-            if (o.update && std::abs(dot3(h_s, nn)) * kk > T(kEpsilon) * cap) rotate_rescale(h_s, nn);
-            spring_dashpot(h_s, v_t, kk, eta_t, cap, step, f_t);
-          }
-          T torque_ij[3], c_t[3];
-          cross3(nn, f_t, c_t);
-          const T lever = r_i - T(0.5) * delta;  // LAMMPS' lever arm of a pair
-          for (int c = 0; c < 3; ++c) {
-            f_i[c] += nn[c] * f_n + f_t[c];
-            torque_ij[c] = c_t[c] * -lever;
-          }
-          if (o.rolling != ROLL_NONE) {
-            T v_r[3], f_r[3], c_r[3];
-            cross3(w_ij, nn, v_r);
-            for (int c = 0; c < 3; ++c) v_r[c] *= r_eff;
-            const T crit_r = in.mu_roll * crit;
-            if (o.rolling == ROLL_CONSTANT) {
-              const T s = -(crit_r * inv_or_zero(norm3(v_r)));
-              for (int c = 0; c < 3; ++c) f_r[c] = v_r[c] * s;
-            } else {
-              T k_r = in.k_roll, gamma_r = in.gamma_roll;
-              if (o.rolling == ROLL_EPSD2) {  // the normal stiffness dF_ne/ddelta sets the spring
-                const T k_n = o.normal == HOOKE ? in.k : T(1.5) * in.k * a;
-                k_r = T(2.25) * k_n * in.mu_roll * in.mu_roll;
-                gamma_r = 0;
-              }
-              for (int c = 0; c < 3; ++c) h_r[c] = in.hist[4 + c][slot];
-              T old[3] = {h_r[0], h_r[1], h_r[2]};
-              if (o.update && std::abs(dot3(h_r, nn)) * k_r > T(kEpsilon) * crit_r) rotate_rescale(h_r, nn);
-              spring_dashpot(h_r, v_r, k_r, gamma_r, crit_r, step, f_r);
-              if (!o.update) std::copy(old, old + 3, h_r);  // LAMMPS keeps the rolling history at setup
-            }
-            cross3(nn, f_r, c_r);
-            for (int c = 0; c < 3; ++c) torque_ij[c] += c_r[c] * r_eff;
-          }
-          if (o.twisting != TWIST_NONE) {
-            const T w_n = dot3(w_ij, nn);
-            T k_tw = in.k_twist, g_tw = in.gamma_twist, mu_tw = in.mu_twist;
-            if (o.twisting == TWIST_MARSHALL) {
-              k_tw = T(0.5) * in.kt * a * a;
-              g_tw = T(0.5) * eta_t * a * a;
-              mu_tw = T(2.0 / 3.0) * in.mu * a;
-            }
-            const T angle = in.hist[7][slot] + w_n * step;
-            const T m_tw = -k_tw * angle - g_tw * w_n;
-            const T sign = w_n > T(0) ? T(1) : (w_n < T(0) ? T(-1) : T(0));
-            const T m_crit = mu_tw * crit;
-            const bool slip = std::abs(m_tw) > m_crit;
-            twist = slip ? (m_crit * sign - g_tw * w_n) * inv_or_zero(k_tw) : angle;
-            const T m_n = slip ? -m_crit * sign : m_tw;
-            for (int c = 0; c < 3; ++c) torque_ij[c] += nn[c] * m_n;
-          }
-          for (int c = 0; c < 3; ++c) t_i[c] += torque_ij[c];
-          }
+          flags |= overlap_bits(o, delta, std::min(r_i, r_j), v_n);
+          touch(in, slot, delta, r_eff, m, nn, v_ij, w_ij, spin, v_n, arm_i, r_i - T(0.5) * delta, f_i, t_i, h);
         }
       }
-      if (shear) {
-        for (int c = 0; c < 3; ++c) in.out_hist[c][slot] = touching ? h_s[c] : T(0);
-      }
-      if (in.out_hist[3]) in.out_hist[3][slot] = touching ? a_prev : T(0);
-      if (roll) {
-        for (int c = 0; c < 3; ++c) in.out_hist[4 + c][slot] = touching ? h_r[c] : T(0);
-      }
-      if (in.out_hist[7]) in.out_hist[7][slot] = touching ? twist : T(0);
+      store(in, slot, h);
     }
     for (int c = 0; c < 3; ++c) {
       force[3 * i + c] = f_i[c];
@@ -314,6 +359,100 @@ int rows(const Pairs<T>& in, int64_t begin, int64_t end, T* force, T* torque) {
     }
   }
   return flags;
+}
+
+// Rows [begin, end) of a block: force and torque on each sphere from its candidates, each candidate's
+// new history, the overlap guard's bits.
+template <typename T>
+int block_rows(const Block<T>& in, int64_t begin, int64_t end, T* force, T* torque) {
+  const int64_t C = in.C, plane = in.n * C;
+  int flags = 0;
+  for (int64_t i = begin; i < end; ++i) {
+    T f_i[3] = {0, 0, 0}, t_i[3] = {0, 0, 0};
+    for (int64_t k = 0; k < C; ++k) {
+      const int64_t slot = i * C + k;
+      const T delta = in.overlap[slot];
+      Memory<T> h;
+      if (delta > T(0)) {
+        T nn[3], v_ij[3], w_ij[3], spin[3];
+        for (int c = 0; c < 3; ++c) {
+          nn[c] = in.normal[c * plane + slot];
+          v_ij[c] = in.v_ij[c * plane + slot];
+          w_ij[c] = in.omega_ij[c * plane + slot];
+          spin[c] = in.spin[c * plane + slot];
+        }
+        const T v_n = dot3(nn, v_ij);
+        const T r_i = in.radius_i[slot];
+        flags |= overlap_bits(in.o, delta, in.size[slot], v_n);
+        touch(in, slot, delta, in.radius_eff[slot], in.mass_eff[slot], nn, v_ij, w_ij, spin, v_n, in.arm[slot],
+              in.o.wall ? r_i : r_i - T(0.5) * delta, f_i, t_i, h);
+      }
+      store(in, slot, h);
+    }
+    for (int c = 0; c < 3; ++c) {
+      force[3 * i + c] = f_i[c];
+      torque[3 * i + c] = t_i[c];
+    }
+  }
+  return flags;
+}
+
+// Member b's parameters (params: the GranularParams fields in their order, or GranParams'), after
+// LAMMPS' setup, and its history buffers (none where a buffer is empty).
+template <ffi::DataType DT>
+void set_law(Law<ffi::NativeType<DT>>& in, const Options& o, const ffi::Buffer<DT>& params, const ffi::Buffer<DT>& dt,
+             const ffi::Buffer<DT>* const* hist, ffi::ResultBuffer<DT>* const* outs, int64_t per, int64_t b) {
+  using T = ffi::NativeType<DT>;
+  for (int h = 0; h < kHistory; ++h) {
+    const bool used = hist[h]->element_count() > 0;
+    in.hist[h] = used ? hist[h]->typed_data() + b * per : nullptr;
+    in.out_hist[h] = used ? (*outs[h])->typed_data() + b * per : nullptr;
+  }
+  in.dt = dt.typed_data()[b];
+  in.o = o;
+  if (o.law == GRAN_HISTORY) {
+    const T* p = params.typed_data() + b * kGranParams;
+    in.k = p[0];
+    in.kt = p[1];
+    in.gamman = p[2];
+    in.gammat = p[3];
+    in.mu = p[4];
+    return;
+  }
+  const T* p = params.typed_data() + b * kParams;
+  const T kn = p[0], E = p[1], nu = p[2];
+  in.cohesion = p[3];
+  const bool material = o.normal == HERTZ_MATERIAL || o.normal == DMT;
+  in.k = material ? T(4.0 / 3.0) * E / (T(2) * (T(1) - nu * nu)) : kn;
+  in.kt = o.kt_from_material ? T(8) * E / (T(4) * (T(2) - nu) * (T(1) + nu)) : p[5];
+  const T e = p[4];
+  in.damp = o.damping != TSUJI ? e
+      : T(1.2728) - T(4.2783) * e + T(11.087) * e * e - T(22.348) * e * e * e + T(27.467) * e * e * e * e -
+        T(18.022) * e * e * e * e * e + T(4.8218) * e * e * e * e * e * e;
+  in.xt = p[6];
+  in.mu = p[7];
+  in.k_roll = p[8];
+  in.gamma_roll = p[9];
+  in.mu_roll = p[10];
+  in.k_twist = p[11];
+  in.gamma_twist = p[12];
+  in.mu_twist = p[13];
+}
+
+// The parameters', dt's and history buffers' sizes for `members` members of `per` candidates each.
+template <ffi::DataType DT>
+ffi::Error check_law(const Options& o, const ffi::Buffer<DT>& params, const ffi::Buffer<DT>& dt,
+                     const ffi::Buffer<DT>* const* hist, ffi::ResultBuffer<DT>* const* outs, int64_t members,
+                     int64_t per) {
+  if (!(static_cast<int64_t>(params.element_count()) == members * (o.law == GRAN_HISTORY ? kGranParams : kParams) &&
+        static_cast<int64_t>(dt.element_count()) == members))
+    return ffi::Error::InvalidArgument("jaxrot granular forces: expected params (..., P) and dt (...) per member");
+  for (int h = 0; h < kHistory; ++h) {
+    const int64_t count = static_cast<int64_t>(hist[h]->element_count());
+    if (!(count == 0 || count == members * per) || static_cast<int64_t>((*outs[h])->element_count()) != count)
+      return ffi::Error::InvalidArgument("jaxrot granular forces: a history input is neither (..., N, K) nor empty");
+  }
+  return ffi::Error::Success();
 }
 
 template <ffi::DataType DT>
@@ -325,69 +464,21 @@ ffi::Error GranularForces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<D
                           ffi::ResultBuffer<DT> force, ffi::ResultBuffer<DT> torque,
                           ffi::ResultBuffer<ffi::S32> overlap, ffi::ResultBuffer<DT> o0, ffi::ResultBuffer<DT> o1,
                           ffi::ResultBuffer<DT> o2, ffi::ResultBuffer<DT> o3, ffi::ResultBuffer<DT> o4,
-                          ffi::ResultBuffer<DT> o5, ffi::ResultBuffer<DT> o6, ffi::ResultBuffer<DT> o7,
-                          int64_t law, int64_t normal, int64_t damping, int64_t tangential, int64_t rolling,
-                          int64_t twisting,
-                          bool kt_from_material, bool limit_damping, bool contact_point, bool update,
-                          double max_overlap, double flag_dt, double unresolved_fraction) {
+                          ffi::ResultBuffer<DT> o5, ffi::ResultBuffer<DT> o6, ffi::ResultBuffer<DT> o7, Options o) {
   using T = ffi::NativeType<DT>;
-  const Options o{static_cast<int>(law), static_cast<int>(normal), static_cast<int>(damping), static_cast<int>(tangential),
-                  static_cast<int>(rolling), static_cast<int>(twisting), kt_from_material, limit_damping,
-                  contact_point, update, max_overlap, flag_dt, unresolved_fraction};
-  auto bad = [] { return ffi::Error::InvalidArgument("jaxrot granular forces: expected x (..., N, 3), idx (..., N, K)"); };
   int64_t n, K;
   const int64_t members = jaxrot::list_members<DT>(x, v, omega, radius, idx, offset, n, K);
-  if (members == 0) return bad();
+  if (members == 0 || static_cast<int64_t>(mass.element_count()) != members * n)
+    return ffi::Error::InvalidArgument("jaxrot granular forces: expected x (..., N, 3), idx (..., N, K), mass (..., N)");
   const int64_t per = n * K;
   const ffi::Buffer<DT>* hist[kHistory] = {&h0, &h1, &h2, &h3, &h4, &h5, &h6, &h7};
   ffi::ResultBuffer<DT>* outs[kHistory] = {&o0, &o1, &o2, &o3, &o4, &o5, &o6, &o7};
-  if (!(static_cast<int64_t>(mass.element_count()) == members * n &&
-        static_cast<int64_t>(params.element_count()) == members * (law == GRAN_HISTORY ? kGranParams : kParams) &&
-        static_cast<int64_t>(dt.element_count()) == members))
-    return bad();
-  for (int h = 0; h < kHistory; ++h) {
-    const int64_t count = static_cast<int64_t>(hist[h]->element_count());
-    if (!(count == 0 || count == members * per) || static_cast<int64_t>((*outs[h])->element_count()) != count)
-      return ffi::Error::InvalidArgument("jaxrot granular forces: a history input is neither (..., N, K) nor empty");
-  }
+  if (ffi::Error bad = check_law<DT>(o, params, dt, hist, outs, members, per); bad.failure()) return bad;
   for (int64_t b = 0; b < members; ++b) {  // the members of a vmap one after another, each in parts
     Pairs<T> in;
     static_cast<jaxrot::List<T>&>(in) = jaxrot::list_member<DT>(x, v, omega, radius, idx, offset, n, K, b);
     in.mass = mass.typed_data() + b * n;
-    for (int h = 0; h < kHistory; ++h) {
-      const bool used = hist[h]->element_count() > 0;
-      in.hist[h] = used ? hist[h]->typed_data() + b * per : nullptr;
-      in.out_hist[h] = used ? (*outs[h])->typed_data() + b * per : nullptr;
-    }
-    in.dt = dt.typed_data()[b];
-    in.o = o;
-    if (law == GRAN_HISTORY) {
-      const T* p = params.typed_data() + b * kGranParams;
-      in.k = p[0];
-      in.kt = p[1];
-      in.gamman = p[2];
-      in.gammat = p[3];
-      in.mu = p[4];
-    } else {
-      const T* p = params.typed_data() + b * kParams;
-      const T kn = p[0], E = p[1], nu = p[2];
-      in.cohesion = p[3];
-      const bool material = o.normal == HERTZ_MATERIAL || o.normal == DMT;
-      in.k = material ? T(4.0 / 3.0) * E / (T(2) * (T(1) - nu * nu)) : kn;
-      in.kt = o.kt_from_material ? T(8) * E / (T(4) * (T(2) - nu) * (T(1) + nu)) : p[5];
-      const T e = p[4];
-      in.damp = o.damping != TSUJI ? e
-          : T(1.2728) - T(4.2783) * e + T(11.087) * e * e - T(22.348) * e * e * e + T(27.467) * e * e * e * e -
-            T(18.022) * e * e * e * e * e + T(4.8218) * e * e * e * e * e * e;
-      in.xt = p[6];
-      in.mu = p[7];
-      in.k_roll = p[8];
-      in.gamma_roll = p[9];
-      in.mu_roll = p[10];
-      in.k_twist = p[11];
-      in.gamma_twist = p[12];
-      in.mu_twist = p[13];
-    }
+    set_law<DT>(in, o, params, dt, hist, outs, per, b);
     T* f = force->typed_data() + b * 3 * n;
     T* t = torque->typed_data() + b * 3 * n;
     const int64_t count = jaxrot::parts_for(pool, per, 16384);
@@ -399,11 +490,74 @@ ffi::Error GranularForces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<D
   return ffi::Error::Success();
 }
 
+template <ffi::DataType DT>
+ffi::Error GranularBlock(ffi::ThreadPool pool, ffi::Buffer<DT> normal, ffi::Buffer<DT> v_ij, ffi::Buffer<DT> spin,
+                         ffi::Buffer<DT> omega_ij, ffi::Buffer<DT> overlap, ffi::Buffer<DT> arm,
+                         ffi::Buffer<DT> radius_i, ffi::Buffer<DT> radius_eff, ffi::Buffer<DT> mass_eff,
+                         ffi::Buffer<DT> size, ffi::Buffer<DT> params, ffi::Buffer<DT> dt,
+                         ffi::Buffer<DT> h0, ffi::Buffer<DT> h1, ffi::Buffer<DT> h2, ffi::Buffer<DT> h3,
+                         ffi::Buffer<DT> h4, ffi::Buffer<DT> h5, ffi::Buffer<DT> h6, ffi::Buffer<DT> h7,
+                         ffi::ResultBuffer<DT> force, ffi::ResultBuffer<DT> torque,
+                         ffi::ResultBuffer<ffi::S32> flags, ffi::ResultBuffer<DT> o0, ffi::ResultBuffer<DT> o1,
+                         ffi::ResultBuffer<DT> o2, ffi::ResultBuffer<DT> o3, ffi::ResultBuffer<DT> o4,
+                         ffi::ResultBuffer<DT> o5, ffi::ResultBuffer<DT> o6, ffi::ResultBuffer<DT> o7, Options o) {
+  using T = ffi::NativeType<DT>;
+  const auto sd = overlap.dimensions();
+  const size_t r = sd.size();
+  auto bad = [] {
+    return ffi::Error::InvalidArgument("jaxrot granular block: expected (..., 3, N, C) vectors, (..., N, C) scalars");
+  };
+  if (r < 2) return bad();
+  const int64_t n = sd[r - 2], C = sd[r - 1], per = n * C;
+  int64_t members = 1;
+  for (size_t a = 0; a + 2 < r; ++a) members *= sd[a];
+  for (const ffi::Buffer<DT>* vec : {&normal, &v_ij, &spin, &omega_ij})
+    if (static_cast<int64_t>(vec->element_count()) != members * 3 * per) return bad();
+  for (const ffi::Buffer<DT>* scalar : {&arm, &radius_i, &radius_eff, &mass_eff, &size})
+    if (static_cast<int64_t>(scalar->element_count()) != members * per) return bad();
+  const ffi::Buffer<DT>* hist[kHistory] = {&h0, &h1, &h2, &h3, &h4, &h5, &h6, &h7};
+  ffi::ResultBuffer<DT>* outs[kHistory] = {&o0, &o1, &o2, &o3, &o4, &o5, &o6, &o7};
+  if (ffi::Error e = check_law<DT>(o, params, dt, hist, outs, members, per); e.failure()) return e;
+  for (int64_t b = 0; b < members; ++b) {
+    Block<T> in;
+    set_law<DT>(in, o, params, dt, hist, outs, per, b);
+    in.n = n;
+    in.C = C;
+    in.normal = normal.typed_data() + b * 3 * per;
+    in.v_ij = v_ij.typed_data() + b * 3 * per;
+    in.spin = spin.typed_data() + b * 3 * per;
+    in.omega_ij = omega_ij.typed_data() + b * 3 * per;
+    in.overlap = overlap.typed_data() + b * per;
+    in.arm = arm.typed_data() + b * per;
+    in.radius_i = radius_i.typed_data() + b * per;
+    in.radius_eff = radius_eff.typed_data() + b * per;
+    in.mass_eff = mass_eff.typed_data() + b * per;
+    in.size = size.typed_data() + b * per;
+    T* f = force->typed_data() + b * 3 * n;
+    T* t = torque->typed_data() + b * 3 * n;
+    const int64_t count = jaxrot::parts_for(pool, per, 16384);
+    flags->typed_data()[b] = jaxrot::in_parts(pool, count, jaxrot::workers_for(pool, count),
+                                              [&](int64_t part, int64_t) {
+      return block_rows<T>(in, n * part / count, n * (part + 1) / count, f, t);
+    });
+  }
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
-#define JAXROT_GRANULAR_BINDING(DT)                                                                   \
-  ffi::Ffi::Bind() JAXROT_LIST_INPUTS(DT)                                                             \
-      .Arg<ffi::Buffer<DT>>()       /* mass */                                                        \
+XLA_FFI_REGISTER_STRUCT_ATTR_DECODING(
+    Options, ffi::StructMember<int64_t>("law"), ffi::StructMember<int64_t>("normal"),
+    ffi::StructMember<int64_t>("damping"), ffi::StructMember<int64_t>("tangential"),
+    ffi::StructMember<int64_t>("rolling"), ffi::StructMember<int64_t>("twisting"),
+    ffi::StructMember<bool>("kt_from_material"), ffi::StructMember<bool>("limit_damping"),
+    ffi::StructMember<bool>("contact_point"), ffi::StructMember<bool>("update"), ffi::StructMember<bool>("wall"),
+    ffi::StructMember<double>("max_overlap"), ffi::StructMember<double>("flag_dt"),
+    ffi::StructMember<double>("unresolved_fraction"));
+
+// After either handler's own inputs: params, dt and the eight history buffers; the force, torque, the
+// overlap guard's bits and the eight new histories; the options.
+#define JAXROT_GRANULAR_LAW(DT)                                                                       \
       .Arg<ffi::Buffer<DT>>()       /* params */                                                      \
       .Arg<ffi::Buffer<DT>>()       /* dt */                                                          \
       .Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>()    \
@@ -413,19 +567,20 @@ ffi::Error GranularForces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<D
       .Ret<ffi::Buffer<ffi::S32>>() /* overlap flags */                                               \
       .Ret<ffi::Buffer<DT>>().Ret<ffi::Buffer<DT>>().Ret<ffi::Buffer<DT>>().Ret<ffi::Buffer<DT>>()    \
       .Ret<ffi::Buffer<DT>>().Ret<ffi::Buffer<DT>>().Ret<ffi::Buffer<DT>>().Ret<ffi::Buffer<DT>>()    \
-      .Attr<int64_t>("law")                                                                           \
-      .Attr<int64_t>("normal")                                                                        \
-      .Attr<int64_t>("damping")                                                                       \
-      .Attr<int64_t>("tangential")                                                                    \
-      .Attr<int64_t>("rolling")                                                                       \
-      .Attr<int64_t>("twisting")                                                                      \
-      .Attr<bool>("kt_from_material")                                                                 \
-      .Attr<bool>("limit_damping")                                                                    \
-      .Attr<bool>("contact_point")                                                                    \
-      .Attr<bool>("update")                                                                           \
-      .Attr<double>("max_overlap")                                                                    \
-      .Attr<double>("flag_dt")                                                                        \
-      .Attr<double>("unresolved_fraction")
+      .Attrs<Options>()
+
+#define JAXROT_GRANULAR_BINDING(DT) \
+  ffi::Ffi::Bind() JAXROT_LIST_INPUTS(DT) .Arg<ffi::Buffer<DT>>() /* mass */ JAXROT_GRANULAR_LAW(DT)
+
+#define JAXROT_BLOCK_BINDING(DT)                                                                      \
+  ffi::Ffi::Bind().Ctx<ffi::ThreadPool>()                                                             \
+      .Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>()    \
+      /* normal, v_ij, spin, omega_ij */                                                              \
+      .Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>()    \
+      .Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>()                                                  \
+      /* overlap, arm, radius_i, radius_eff, mass_eff, size */ JAXROT_GRANULAR_LAW(DT)
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxrotGranularForcesF32, GranularForces<ffi::F32>, JAXROT_GRANULAR_BINDING(ffi::F32));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxrotGranularForcesF64, GranularForces<ffi::F64>, JAXROT_GRANULAR_BINDING(ffi::F64));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxrotGranularBlockF32, GranularBlock<ffi::F32>, JAXROT_BLOCK_BINDING(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxrotGranularBlockF64, GranularBlock<ffi::F64>, JAXROT_BLOCK_BINDING(ffi::F64));

@@ -4,7 +4,8 @@ What it must give: the reference's forces, torques, overlap flags and new pair
 history slot by slot (`jaxrot.forces.reference_pair_sums`), for every
 sub-model it takes, at setup (dt = 0) and within a step; the same runs, with
 contacts forming and breaking and the list rebuilding; and the reference's
-derivatives. The peer check (LAMMPS) of the law itself is
+derivatives; and the same of the walls' candidates (`jaxrot.forces.reference_block_sums`). The peer check
+(LAMMPS) of the law itself is
 benchmarks/peer/compare_laws.py, which runs on the default path.
 """
 
@@ -17,7 +18,8 @@ import pytest
 
 import jaxrot
 from jaxrot import compiled, compiled_granular
-from jaxrot.forces import reference_pair_sums
+from jaxrot.forces import reference_block_sums, reference_pair_sums
+from jaxrot.walls import Cylinder, Plane, Rigid, SphereWall
 from jaxrot.laws import from_lammps
 from jaxrot.vector import Vec3
 
@@ -204,6 +206,88 @@ def test_gradients_and_vmap_are_the_reference_paths():
     _close(grads["cpu"], grads["jax"], 1e-10, "d loss / d params")
     assert float(jnp.abs(grads["cpu"].mu)) > 0
     _close(members["cpu"], members["jax"], 1e-12, "vmap members")
+
+
+# a floor, a turning drum and a ball moving through the spheres (a wall's velocity and spin in the contacts)
+# (the packing's bottom layer, corner columns and middle eight pressed about 0.1 into them)
+WALLS = (Plane((0, 0, 0.05), (0, 0, 1)),
+         Cylinder((1.94, 1.94, 0), (0, 0, 1), 2.45, motion=Rigid(angular_velocity=(0, 0, 3))),
+         SphereWall((1.94, 1.94, 1.94), 0.45, inside=False, motion=Rigid(velocity=(0.5, -0.2, 0.1))))
+
+
+def _walled(name, kernel, dtype):
+    """A jittered packing in a floor, a turning drum and around a moving ball, many spheres pressed into them."""
+    law, params = from_lammps(TEXTS[name])
+    x, v, omega, _ = _packed()
+    arm = "contact_point" if name.endswith("contact_point") else "radius"
+    radius = np.random.default_rng(1).uniform(0.47, 0.5, len(x))
+    scene = jaxrot.Scene(radius, 8 * radius**3, walls=WALLS, dt=DT, skin=0.2, law=law, pair_kernel=kernel,
+                         contact_arm=arm)
+    params = params.astype(dtype)
+    state = scene.init(jnp.asarray(x, dtype), jnp.asarray(v, dtype), jnp.asarray(omega, dtype), params=params)
+    return scene, state, params
+
+
+@needs_compiler
+@pytest.mark.parametrize("name,dtype", [(n, "float64") for n in TEXTS]
+                         + [("hertz_material_mindlin_tsuji_marshall", "float32"), ("gran_hooke_history", "float32")])
+def test_the_kernel_gives_the_reference_sums_and_history_of_the_walls_candidates(name, dtype):
+    """The walls' block (N, W; 38 of its 192 candidates touch), with random histories, within a step and at
+    setup: float64 within 1e-12 of each output's largest entry (measured: up to 1.1e-15); float32 within
+    3e-6 (the geometry is the block's, so no overlap cancels; measured: up to 6.3e-7, a few roundoffs of
+    float32 in another order)."""
+    scene, state, params = _walled(name, "cpu", dtype)
+    block = jaxrot.contacts.scene_wall_contacts(scene, state.x, state.v, state.omega, None, 0.3, state.walls)
+    assert 10 < int(jnp.sum(block.mask)) < block.mask.size  # many spheres touch a wall, not all
+    history = _random_history(scene.law, block.mask, dtype)
+    for dt in (DT, 0.0):
+        want = jax.jit(lambda b, p, h: reference_block_sums(scene, b, p, h, dt))(block, params, history)
+        got = jax.jit(lambda b, p, h: compiled.law_block_sums(scene, b, p, h, dt))(block, params, history)
+        for k, what in ((0, "force"), (1, "torque"), (3, "history")):
+            _close(got[k], want[k], 1e-12 if dtype == "float64" else 3e-6, f"{name}, dt {dt}: {what}")
+        assert int(got[2]) == int(want[2])
+        for leaf in jax.tree_util.tree_leaves(got[3]):  # a candidate out of contact keeps no history
+            assert np.all(np.asarray(leaf)[~np.asarray(block.mask)] == 0)
+
+
+@needs_compiler
+def test_a_run_in_moving_walls_is_the_reference_run():
+    """400 steps of the packing in the floor, the drum and around the ball, kernel against pure JAX:
+    positions within 1e-12 (measured 3.9e-14), the walls' histories within 1e-10 of the largest spring
+    (measured 9.0e-13 absolute, springs over 1e-2; the hot packing's roundoff grows: at 600 steps 2.5e-13 and
+    2.7e-11)."""
+    name = "hooke_mass_velocity_mindlin_contact_point"
+    ends = {}
+    for kernel in ("jax", "cpu"):
+        scene, state, params = _walled(name, kernel, "float64")
+        step = jaxrot.make_step(scene)
+        ends[kernel] = jax.jit(lambda s, step=step, p=params: jax.lax.fori_loop(0, 400, lambda i, s: step(s, p), s))(state)
+        assert int(ends[kernel].error) == 0
+    a, b = ends["jax"], ends["cpu"]
+    np.testing.assert_allclose(np.asarray(b.x), np.asarray(a.x), rtol=0, atol=1e-12)
+    _close(b.history[1], a.history[1], 1e-10, "the walls' history")
+    assert max(float(jnp.max(jnp.abs(h))) for h in jax.tree_util.tree_leaves(a.history[1])) > 1e-2  # springs loaded
+
+
+@needs_compiler
+def test_the_walls_derivatives_are_the_reference_ones():
+    """The kernel's block takes its derivatives from the reference: d/d(params, positions) of a weighted sum
+    of the walls' forces, torques and new history equals the reference's (1e-12 of the largest entry)."""
+    scene, state, params = _walled("hertz_material_mindlin_tsuji_marshall", "cpu", "float64")
+    history = _random_history(scene.law, np.zeros((scene.n, len(WALLS))), "float64")
+    w = jnp.asarray(np.random.default_rng(3).normal(size=(scene.n, 3)))
+
+    def loss(sums):
+        def value(p, x):
+            block = jaxrot.contacts.scene_wall_contacts(scene, x, state.v, state.omega, None, 0.3, state.walls)
+            force, torque, _, new = sums(scene, block, p, history, DT)
+            return jnp.sum(w * force) + jnp.sum(w * torque) + sum(jnp.sum(h) for h in jax.tree_util.tree_leaves(new))
+        return value
+
+    want = jax.jit(jax.grad(loss(reference_block_sums), argnums=(0, 1)))(params, state.x)
+    got = jax.jit(jax.grad(loss(compiled.law_block_sums), argnums=(0, 1)))(params, state.x)
+    _close(got, want, 1e-12, "d / d(params, x)")
+    assert float(jnp.abs(got[0].mu)) > 0 and float(jnp.max(jnp.abs(got[1]))) > 0
 
 
 def test_unsupported_options_say_why_and_auto_takes_pure_jax():
