@@ -13,15 +13,15 @@ import pytest
 NOTEBOOKS = sorted((pathlib.Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 
 
-# speed_vs_error times the schemes (a benchmark, not a check); lifted_cylinder lifts a tube off four beds of 600
-# (26000 steps, 134 s with the compiled granular kernel), plane_shear shears four cells of 490 (24000 steps, about
-# 5-7 minutes: Lees-Edwards boundaries, pure JAX): outside CI's budget, with the slow checks (their scene files
-# are built and checked in CI by tests/test_scenes.py). gradient_horizon compiles the reverse-mode, finite-
+# speed_vs_error times the schemes (a benchmark, not a check); plane_shear shears four cells of 490 (24000 steps,
+# about 5-7 minutes: Lees-Edwards boundaries, pure JAX): outside CI's budget, with the slow checks (its scene file
+# is built and checked in CI by tests/test_scenes.py). gradient_horizon compiles the reverse-mode, finite-
 # difference and windowed runs of three scenes (about 80 s): with the slow checks too; its estimators are checked
 # in CI by tests/test_sensitivity.py (the horizon of a small gas among them). rotating_drum (four drums, 33500
-# steps, 46 s) and hopper (a silo of 2000 through three orifices, 3 x 10000 steps, 100 s) run in CI since their
-# law runs compiled (timed alone on the 2-core machine, 2026-12-25)
-SLOW_NOTEBOOKS = {"speed_vs_error.ipynb", "lifted_cylinder.ipynb", "plane_shear.ipynb", "gradient_horizon.ipynb"}
+# steps, 46 s), hopper (a silo of 2000 through three orifices, 3 x 10000 steps, 100 s) and lifted_cylinder (a tube
+# lifted off four beds of 600, 26000 steps, 69 s) run in CI since their laws run compiled, the walls' contacts
+# too (timed alone on the 2-core machine, 2026-12-25)
+SLOW_NOTEBOOKS = {"speed_vs_error.ipynb", "plane_shear.ipynb", "gradient_horizon.ipynb"}
 
 
 @pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.name in SLOW_NOTEBOOKS else p
