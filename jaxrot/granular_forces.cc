@@ -28,8 +28,8 @@
 // GranularBlock's inputs: normal, v_ij, spin, omega_ij (3, N, C) and overlap, arm, radius_i,
 //          radius_eff, mass_eff, size (N, C), the Contacts fields of C candidates per sphere (overlap
 //          0 where the candidate is not a contact), then params, dt and the history (N, C) as above;
-//          its outputs as GranularForces'. Its options add wall: the candidates are walls (pair
-//          granular's lever arm R_i, not R_i - delta/2).
+//          its outputs as GranularForces'. The option wall (which GranularForces' pairs ignore): the
+//          candidates are walls (pair granular's lever arm R_i, not R_i - delta/2).
 
 #include <algorithm>
 #include <cmath>
@@ -455,6 +455,15 @@ ffi::Error check_law(const Options& o, const ffi::Buffer<DT>& params, const ffi:
   return ffi::Error::Success();
 }
 
+// One member's rows [0, n) in parts over XLA's threads (per: its candidates, which set the parts): the OR of
+// the overlap bits that rows(begin, end) returns for each part.
+template <typename Rows>
+int in_row_parts(ffi::ThreadPool& pool, int64_t n, int64_t per, Rows rows) {
+  const int64_t count = jaxrot::parts_for(pool, per, 16384);
+  return jaxrot::in_parts(pool, count, jaxrot::workers_for(pool, count),
+                          [&](int64_t part, int64_t) { return rows(n * part / count, n * (part + 1) / count); });
+}
+
 template <ffi::DataType DT>
 ffi::Error GranularForces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<DT> omega,
                           ffi::Buffer<DT> radius, ffi::Buffer<ffi::S32> idx, ffi::Buffer<DT> offset,
@@ -469,7 +478,8 @@ ffi::Error GranularForces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<D
   int64_t n, K;
   const int64_t members = jaxrot::list_members<DT>(x, v, omega, radius, idx, offset, n, K);
   if (members == 0 || static_cast<int64_t>(mass.element_count()) != members * n)
-    return ffi::Error::InvalidArgument("jaxrot granular forces: expected x (..., N, 3), idx (..., N, K), mass (..., N)");
+    return ffi::Error::InvalidArgument(
+        "jaxrot granular forces: expected x (..., N, 3), idx (..., N, K), mass (..., N)");
   const int64_t per = n * K;
   const ffi::Buffer<DT>* hist[kHistory] = {&h0, &h1, &h2, &h3, &h4, &h5, &h6, &h7};
   ffi::ResultBuffer<DT>* outs[kHistory] = {&o0, &o1, &o2, &o3, &o4, &o5, &o6, &o7};
@@ -481,11 +491,8 @@ ffi::Error GranularForces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<D
     set_law<DT>(in, o, params, dt, hist, outs, per, b);
     T* f = force->typed_data() + b * 3 * n;
     T* t = torque->typed_data() + b * 3 * n;
-    const int64_t count = jaxrot::parts_for(pool, per, 16384);
-    overlap->typed_data()[b] = jaxrot::in_parts(pool, count, jaxrot::workers_for(pool, count),
-                                                [&](int64_t part, int64_t) {
-      return rows<T>(in, n * part / count, n * (part + 1) / count, f, t);
-    });
+    overlap->typed_data()[b] = in_row_parts(pool, n, per,
+                                            [&](int64_t lo, int64_t hi) { return rows<T>(in, lo, hi, f, t); });
   }
   return ffi::Error::Success();
 }
@@ -535,11 +542,8 @@ ffi::Error GranularBlock(ffi::ThreadPool pool, ffi::Buffer<DT> normal, ffi::Buff
     in.size = size.typed_data() + b * per;
     T* f = force->typed_data() + b * 3 * n;
     T* t = torque->typed_data() + b * 3 * n;
-    const int64_t count = jaxrot::parts_for(pool, per, 16384);
-    flags->typed_data()[b] = jaxrot::in_parts(pool, count, jaxrot::workers_for(pool, count),
-                                              [&](int64_t part, int64_t) {
-      return block_rows<T>(in, n * part / count, n * (part + 1) / count, f, t);
-    });
+    flags->typed_data()[b] = in_row_parts(pool, n, per,
+                                          [&](int64_t lo, int64_t hi) { return block_rows<T>(in, lo, hi, f, t); });
   }
   return ffi::Error::Success();
 }
