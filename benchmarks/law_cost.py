@@ -1,6 +1,7 @@
 """What each contact law costs per step, against the lecture's law and against LAMMPS with the same law.
 
-    python benchmarks/law_cost.py [--cells 20] [--steps 50] [--rounds 3] [--quick] [--kernels auto,jax]
+    python benchmarks/law_cost.py [--cells 20] [--steps 50] [--rounds 3] [--quick] [--kernels auto,jax] [--name law_cost]
+    taskset -c 0 python benchmarks/law_cost.py --kernels auto --name law_cost_1core   (one core)
 
 The scene is the suite's S1 (`benchmarks/suite.py`): a dense periodic fcc
 packing, nearest-neighbour distance 0.99 d (12 contacts per sphere, all
@@ -17,7 +18,8 @@ reported are the medians over rounds of the time per step, of the ratio to
 the lecture's law on the same path in the same round, and of LAMMPS' time
 over jaxrot's (> 1: jaxrot faster) for the better of LAMMPS' 1 and 2 threads.
 
-Writes benchmarks/results/law_cost.{md,json} (--quick: 4000 spheres, 20 steps, 2 rounds, under $TMPDIR).
+Writes benchmarks/results/<name>.{md,json}, name law_cost by default (--quick: 4000 spheres, 20 steps, 2
+rounds, under $TMPDIR). The cores it may use are the process's (`taskset`), said in the md.
 """
 
 import argparse
@@ -92,6 +94,7 @@ def main():
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--kernels", default="auto,jax", help="the jaxrot paths, comma-separated: auto, jax, cpu")
+    ap.add_argument("--name", default="law_cost", help="the results' file name (without .md, .json)")
     args = ap.parse_args()
     kernels = args.kernels.split(",")
     if args.quick:
@@ -148,16 +151,16 @@ def main():
                 compile_s=run["compile_s"],
             ))
     meta = dict(date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"), cpu=cpu_model(),
-                cores=os.cpu_count(), jax=jax.__version__, spheres=n, steps=args.steps, rounds=args.rounds,
+                cores=os.cpu_count(), usable=len(os.sched_getaffinity(0)), jax=jax.__version__, spheres=n, steps=args.steps, rounds=args.rounds,
                 load=os.getloadavg())
-    with open(out_dir / "law_cost.json", "w") as f:
+    with open(out_dir / f"{args.name}.json", "w") as f:
         json.dump(dict(meta=meta, rows=rows), f, indent=1)
     lines = [
         "# What each contact law costs per step (dense S1, float32)",
         "",
         f"`python benchmarks/law_cost.py --cells {args.cells} --steps {args.steps} --rounds {args.rounds} "
-        f"--kernels {args.kernels}`, "
-        f"{meta['date']}, {meta['cpu']}, {meta['cores']} cores, jax {meta['jax']}; {n} spheres (fcc, 12 lasting "
+        f"--kernels {args.kernels} --name {args.name}`, "
+        f"{meta['date']}, {meta['cpu']}, {meta['usable']} of its {meta['cores']} cores usable, jax {meta['jax']}; {n} spheres (fcc, 12 lasting "
         f"contacts each), {args.steps} steps per run, medians of {args.rounds} interleaved rounds; load "
         f"{[round(a, 2) for a in meta['load']]}. jaxrot: `jaxrot.run`, with `Scene(pair_kernel=...)` as the "
         "column says (auto: the default, which takes the path named in brackets: cpu, the compiled kernel; "
@@ -170,7 +173,7 @@ def main():
          f"{r['vs_lecture']:.2f} | "
          f"{r['lammps_ms_1']:.1f} | {r['lammps_ms_2']:.1f} | {r['lammps_over_jaxrot']:.2f} | {r['compile_s']:.0f} |"
          for r in rows]
-    (out_dir / "law_cost.md").write_text("\n".join(lines) + "\n")
+    (out_dir / f"{args.name}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 
