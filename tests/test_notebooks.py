@@ -18,9 +18,9 @@ NOTEBOOKS = sorted((pathlib.Path(__file__).parent.parent / "notebooks").glob("*.
 # is built and checked in CI by tests/test_scenes.py). gradient_horizon compiles the reverse-mode, finite-
 # difference and windowed runs of three scenes (about 80 s): with the slow checks too; its estimators are checked
 # in CI by tests/test_sensitivity.py (the horizon of a small gas among them). rotating_drum (four drums, 33500
-# steps, 46 s), hopper (a silo of 2000 through three orifices, 3 x 10000 steps, 100 s) and lifted_cylinder (a tube
-# lifted off four beds of 600, 26000 steps, 69 s) run in CI since their laws run compiled, the walls' contacts
-# too (timed alone on the 2-core machine, 2026-12-25)
+# steps, 46 s), hopper (a silo of 2000 through three orifices, 3 x 10000 steps, 62 s) and lifted_cylinder (a tube
+# lifted off four beds of 600, 26000 steps, 69-77 s) run in CI since their laws run compiled, the walls' contacts
+# too (timed on the 2-core machine, one notebook at a time, 2026-12-25)
 SLOW_NOTEBOOKS = {"speed_vs_error.ipynb", "plane_shear.ipynb", "gradient_horizon.ipynb"}
 
 
