@@ -151,8 +151,9 @@ def main():
                 compile_s=run["compile_s"],
             ))
     meta = dict(date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"), cpu=cpu_model(),
-                cores=os.cpu_count(), usable=len(os.sched_getaffinity(0)), jax=jax.__version__, spheres=n, steps=args.steps, rounds=args.rounds,
-                load=os.getloadavg())
+                cores=os.cpu_count(), jax=jax.__version__,
+                usable=len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+                spheres=n, steps=args.steps, rounds=args.rounds, load=os.getloadavg())
     with open(out_dir / f"{args.name}.json", "w") as f:
         json.dump(dict(meta=meta, rows=rows), f, indent=1)
     lines = [

@@ -19,7 +19,7 @@ second compiled loop over the touching pairs (`rows_vjp` in the C++ file):
 `grad` never evaluates the reference, and the cotangents equal the
 reference's `jax.vjp` to roundoff (tests/test_compiled.py). Forward mode
 evaluates the reference's JVP; second derivatives go through the reference
-too. Walls, gravity and everything else stay in JAX.
+too. The lecture's law's walls, gravity and everything else stay in JAX.
 
 The same library rebuilds such a scene's neighbour list (`neighbor_rows`,
 `neighbor_rows.cc`): the spheres counting-sorted into the list's cell grid,

@@ -6,10 +6,11 @@
 // jaxrot.contacts.Contacts).
 //
 // It computes what jaxrot.contacts.pair_contacts, the law's block and forget and the sums over
-// candidates in jaxrot.forces compute (the pure-JAX reference, jaxrot.forces.reference_pair_sums), to
-// roundoff, slot by slot: row i evaluates each of its slots (i, j) and adds the force on i only, so the
-// rows own their outputs (no scatter, no per-thread sums) and every slot's history is updated where it
-// lies, as the reference does. Empty slots and slots not in contact get a zero history (forget).
+// candidates in jaxrot.forces compute (the pure-JAX reference, jaxrot.forces.reference_pair_sums;
+// GranularBlock's is reference_block_sums), to roundoff, slot by slot: row i evaluates each of its
+// slots (i, j) and adds the force on i only, so the rows own their outputs (no scatter, no per-thread
+// sums) and every slot's history is updated where it lies, as the reference does. Empty slots and
+// slots not in contact get a zero history (forget).
 //
 // The sub-models it takes (the rest stay in pure JAX: jaxrot.compiled_granular.unsupported says which):
 //   normal: hooke, hertz, hertz/material, dmt; damping: velocity, mass_velocity, viscoelastic, tsuji;
@@ -450,7 +451,8 @@ ffi::Error check_law(const Options& o, const ffi::Buffer<DT>& params, const ffi:
   for (int h = 0; h < kHistory; ++h) {
     const int64_t count = static_cast<int64_t>(hist[h]->element_count());
     if (!(count == 0 || count == members * per) || static_cast<int64_t>((*outs[h])->element_count()) != count)
-      return ffi::Error::InvalidArgument("jaxrot granular forces: a history input is neither (..., N, K) nor empty");
+      return ffi::Error::InvalidArgument(
+          "jaxrot granular forces: a history input is neither (..., N, K) (a block's (..., N, C)) nor empty");
   }
   return ffi::Error::Success();
 }

@@ -172,7 +172,8 @@ class Scene:
         [a, b] for a contact of species a and b (walls have their own
         species, `Plane(species=...)`); `jaxrot.materials` builds tables from
         per-species parameters with the law's mixing rule.
-      pair_kernel: who computes the sphere-sphere forces: "auto" (default)
+      pair_kernel: who computes the sphere-sphere forces (and, for LAMMPS'
+        granular laws, the law on the walls' contacts): "auto" (default)
         takes "cpu" where it computes the scene (the lecture's law, pair
         granular without jkr or smoothing, gran/*/history; one material, no
         Lees-Edwards boundaries, JAX on the CPU) and can be built, else "jax"

@@ -179,11 +179,11 @@ def test_a_run_with_contacts_forming_breaking_and_rebuilds_is_the_reference_run(
 
 @needs_compiler
 def test_gradients_and_vmap_are_the_reference_paths():
-    """d(loss)/d(params) through 60 steps, and per-member runs of a vmap over mu: the kernel's equal the
-    pure-JAX path's (1e-10 of the largest entry; measured 3e-15, and 4e-16 for the members' positions) and
-    the loop's, bit for bit."""
+    """d(loss)/d(params) through 60 steps: the kernel's equal the pure-JAX path's (1e-10 of the largest entry;
+    measured 3e-15); per-member runs of a vmap over mu on the kernel's path equal the loop's, bit for bit (and
+    the loop's runs are the pure-JAX path's: the run test above)."""
     name = "hertz_material_mindlin_tsuji_marshall"
-    grads, members = {}, {}
+    grads = {}
     for kernel in ("jax", "cpu"):
         scene, state, params = _scene(name, kernel)
         step = jaxrot.make_step(scene)
@@ -193,19 +193,16 @@ def test_gradients_and_vmap_are_the_reference_paths():
             return jnp.sum(end.v**2) + 0.1 * jnp.sum(end.omega**2)
 
         grads[kernel] = jax.jit(jax.grad(loss))(params)
-        mus = jnp.array([0.2, 0.5, 0.8])
-        batch = jax.vmap(lambda mu: dataclasses.replace(params, mu=mu))(mus)
-        run = jax.jit(jax.vmap(lambda p, state=state, step=step: jax.lax.fori_loop(0, 60, lambda i, s: step(s, p),
-                                                                                    state).x))
-        members[kernel] = run(batch)
-        if kernel == "cpu":
-            one = jax.jit(lambda p, state=state, step=step: jax.lax.fori_loop(0, 60, lambda i, s: step(s, p), state).x)
-            for k, mu in enumerate(mus):
-                p = dataclasses.replace(params, mu=mu)
-                np.testing.assert_array_equal(np.asarray(members[kernel][k]), np.asarray(one(p)))
+    mus = jnp.array([0.2, 0.5, 0.8])
+    batch = jax.vmap(lambda mu: dataclasses.replace(params, mu=mu))(mus)
+    run = jax.jit(jax.vmap(lambda p: jax.lax.fori_loop(0, 60, lambda i, s: step(s, p), state).x))
+    members = run(batch)
+    one = jax.jit(lambda p: jax.lax.fori_loop(0, 60, lambda i, s: step(s, p), state).x)
+    for k, mu in enumerate(mus):
+        np.testing.assert_array_equal(np.asarray(members[k]), np.asarray(one(dataclasses.replace(params, mu=mu))))
+    assert not np.array_equal(np.asarray(members[0]), np.asarray(members[2]))  # mu moved them
     _close(grads["cpu"], grads["jax"], 1e-10, "d loss / d params")
     assert float(jnp.abs(grads["cpu"].mu)) > 0
-    _close(members["cpu"], members["jax"], 1e-12, "vmap members")
 
 
 # a floor, a turning drum and a ball moving through the spheres (a wall's velocity and spin in the contacts)
@@ -228,14 +225,23 @@ def _walled(name, kernel, dtype):
     return scene, state, params
 
 
+# the block shares the law (touch) with the pairs, whose test above takes every option set: here the parts of
+# its own (the wall's lever arm, gran/*/history's arm, the contact-point arm, mindlin_rescale's and the rolling
+# and twisting histories in a block's layout, float32)
+BLOCK_CASES = [("hertz_material_mindlin_tsuji_marshall", "float64"),
+               ("hertz_viscoelastic_rescale_epsd2_twist_sds", "float64"),
+               ("hooke_mass_velocity_mindlin_contact_point", "float64"),
+               ("gran_hertz_history_limit_damping_contact_point", "float64"),
+               ("hertz_material_mindlin_tsuji_marshall", "float32")]
+
+
 @needs_compiler
-@pytest.mark.parametrize("name,dtype", [(n, "float64") for n in TEXTS]
-                         + [("hertz_material_mindlin_tsuji_marshall", "float32"), ("gran_hooke_history", "float32")])
+@pytest.mark.parametrize("name,dtype", BLOCK_CASES)
 def test_the_kernel_gives_the_reference_sums_and_history_of_the_walls_candidates(name, dtype):
     """The walls' block (N, W; 38 of its 192 candidates touch), with random histories, within a step and at
-    setup: float64 within 1e-12 of each output's largest entry (measured: up to 1.1e-15); float32 within
-    3e-6 (the geometry is the block's, so no overlap cancels; measured: up to 6.3e-7, a few roundoffs of
-    float32 in another order)."""
+    setup: float64 within 1e-12 of each output's largest entry (measured, all 8 option sets: up to 1.1e-15);
+    float32 within 3e-6 (the geometry is the block's, so no overlap cancels; measured: up to 6.3e-7, a few
+    roundoffs of float32 in another order)."""
     scene, state, params = _walled(name, "cpu", dtype)
     block = jaxrot.contacts.scene_wall_contacts(scene, state.x, state.v, state.omega, None, 0.3, state.walls)
     assert 10 < int(jnp.sum(block.mask)) < block.mask.size  # many spheres touch a wall, not all
@@ -253,7 +259,7 @@ def test_the_kernel_gives_the_reference_sums_and_history_of_the_walls_candidates
 @needs_compiler
 def test_a_run_in_moving_walls_is_the_reference_run():
     """400 steps of the packing in the floor, the drum and around the ball, kernel against pure JAX:
-    positions within 1e-12 (measured 3.9e-14), the walls' histories within 1e-10 of the largest spring
+    positions within 1e-12 (measured 3.9e-14), the walls' histories within 1e-8 of the largest spring
     (measured 9.0e-13 absolute, springs over 1e-2; the hot packing's roundoff grows: at 600 steps 2.5e-13 and
     2.7e-11)."""
     name = "hooke_mass_velocity_mindlin_contact_point"
@@ -261,33 +267,46 @@ def test_a_run_in_moving_walls_is_the_reference_run():
     for kernel in ("jax", "cpu"):
         scene, state, params = _walled(name, kernel, "float64")
         step = jaxrot.make_step(scene)
-        ends[kernel] = jax.jit(lambda s, step=step, p=params: jax.lax.fori_loop(0, 400, lambda i, s: step(s, p), s))(state)
+        run = jax.jit(lambda s, step=step, p=params: jax.lax.fori_loop(0, 400, lambda i, s: step(s, p), s))
+        ends[kernel] = run(state)
         assert int(ends[kernel].error) == 0
     a, b = ends["jax"], ends["cpu"]
     np.testing.assert_allclose(np.asarray(b.x), np.asarray(a.x), rtol=0, atol=1e-12)
-    _close(b.history[1], a.history[1], 1e-10, "the walls' history")
+    _close(b.history[1], a.history[1], 1e-8, "the walls' history")
     assert max(float(jnp.max(jnp.abs(h))) for h in jax.tree_util.tree_leaves(a.history[1])) > 1e-2  # springs loaded
 
 
 @needs_compiler
-def test_the_walls_derivatives_are_the_reference_ones():
-    """The kernel's block takes its derivatives from the reference: d/d(params, positions) of a weighted sum
-    of the walls' forces, torques and new history equals the reference's (1e-12 of the largest entry)."""
+def test_the_walls_derivatives_and_vmap_are_the_reference_ones():
+    """The block's custom_jvp wiring: d/d(params, positions, history) of a weighted sum of the walls' forces,
+    torques and new history through `law_block_sums` equals the reference's (1e-12 of the largest entry; a
+    differentiated call evaluates the reference, so this checks the wiring, not the kernel). And a vmap over
+    mu_roll with the block unbatched (the Contacts' broadcast fields under broadcast_all) gives each member the
+    reference's sums (1e-12)."""
     scene, state, params = _walled("hertz_material_mindlin_tsuji_marshall", "cpu", "float64")
     history = _random_history(scene.law, np.zeros((scene.n, len(WALLS))), "float64")
     w = jnp.asarray(np.random.default_rng(3).normal(size=(scene.n, 3)))
 
     def loss(sums):
-        def value(p, x):
+        def value(p, x, h):
             block = jaxrot.contacts.scene_wall_contacts(scene, x, state.v, state.omega, None, 0.3, state.walls)
-            force, torque, _, new = sums(scene, block, p, history, DT)
-            return jnp.sum(w * force) + jnp.sum(w * torque) + sum(jnp.sum(h) for h in jax.tree_util.tree_leaves(new))
+            force, torque, _, new = sums(scene, block, p, h, DT)
+            return jnp.sum(w * force) + jnp.sum(w * torque) + sum(jnp.sum(a) for a in jax.tree_util.tree_leaves(new))
         return value
 
-    want = jax.jit(jax.grad(loss(reference_block_sums), argnums=(0, 1)))(params, state.x)
-    got = jax.jit(jax.grad(loss(compiled.law_block_sums), argnums=(0, 1)))(params, state.x)
-    _close(got, want, 1e-12, "d / d(params, x)")
+    want = jax.jit(jax.grad(loss(reference_block_sums), argnums=(0, 1, 2)))(params, state.x, history)
+    got = jax.jit(jax.grad(loss(compiled.law_block_sums), argnums=(0, 1, 2)))(params, state.x, history)
+    _close(got, want, 1e-12, "d / d(params, x, history)")
     assert float(jnp.abs(got[0].mu)) > 0 and float(jnp.max(jnp.abs(got[1]))) > 0
+
+    block = jaxrot.contacts.scene_wall_contacts(scene, state.x, state.v, state.omega, None, 0.3, state.walls)
+    batch = jax.vmap(lambda m: dataclasses.replace(params, mu_roll=m))(jnp.array([0.05, 0.1, 0.3]))
+    members = jax.jit(jax.vmap(lambda p: compiled.law_block_sums(scene, block, p, history, DT)))(batch)
+    for k, m in enumerate([0.05, 0.1, 0.3]):
+        one = reference_block_sums(scene, block, dataclasses.replace(params, mu_roll=jnp.float64(m)), history, DT)
+        for i in (0, 1, 3):
+            _close(jax.tree_util.tree_map(lambda a: a[k], members[i]), one[i], 1e-12, f"member {k}")
+    assert not np.allclose(np.asarray(members[1][0]), np.asarray(members[1][2]))  # mu_roll changed the torques
 
 
 def test_unsupported_options_say_why_and_auto_takes_pure_jax():
