@@ -53,13 +53,15 @@ def _packed(n_side=4, spacing=0.97, seed=0):
     return x, rng.normal(0, 1.0, x.shape), rng.normal(0, 2.0, x.shape), np.full(3, n_side * spacing)
 
 
-def _scene(name, kernel, dtype="float64"):
+def _scene(name, kernel, dtype="float64", walls=()):
+    """The jittered packing under law TEXTS[name]: in its periodic box, or with `walls` in free space."""
     law, params = from_lammps(TEXTS[name])
     x, v, omega, side = _packed()
     arm = "contact_point" if name.endswith("contact_point") else "radius"
     radius = np.random.default_rng(1).uniform(0.47, 0.5, len(x))  # unequal radii and masses
-    scene = jaxrot.Scene(radius, 8 * radius**3, box=side, dt=DT, skin=0.2, law=law, pair_kernel=kernel,
-                         contact_arm=arm)
+    space = dict(walls=walls) if walls else dict(box=side)
+    scene = jaxrot.Scene(radius, 8 * radius**3, dt=DT, skin=0.2, law=law, pair_kernel=kernel, contact_arm=arm,
+                         **space)
     params = params.astype(dtype)
     state = scene.init(jnp.asarray(x, dtype), jnp.asarray(v, dtype), jnp.asarray(omega, dtype), params=params)
     return scene, state, params
@@ -213,16 +215,8 @@ WALLS = (Plane((0, 0, 0.05), (0, 0, 1)),
 
 
 def _walled(name, kernel, dtype):
-    """A jittered packing in a floor, a turning drum and around a moving ball, many spheres pressed into them."""
-    law, params = from_lammps(TEXTS[name])
-    x, v, omega, _ = _packed()
-    arm = "contact_point" if name.endswith("contact_point") else "radius"
-    radius = np.random.default_rng(1).uniform(0.47, 0.5, len(x))
-    scene = jaxrot.Scene(radius, 8 * radius**3, walls=WALLS, dt=DT, skin=0.2, law=law, pair_kernel=kernel,
-                         contact_arm=arm)
-    params = params.astype(dtype)
-    state = scene.init(jnp.asarray(x, dtype), jnp.asarray(v, dtype), jnp.asarray(omega, dtype), params=params)
-    return scene, state, params
+    """The packing in a floor, a turning drum and around a moving ball, many spheres pressed into them."""
+    return _scene(name, kernel, dtype, walls=WALLS)
 
 
 # the block shares the law (touch) with the pairs, whose test above takes every option set: here the parts of
