@@ -132,15 +132,21 @@ def load():
 
 
 def _kernels():
-    """The compiled kernels, one entry per law class: (unsupported(law) -> a sentence or None,
+    """The compiled kernels, one entry per law class: (unsupported(law, species) -> a sentence or None,
     sums(scene, d, v, omega, idx, offset, params, history, dt) -> (force, torque, flags, history) of the
     pairs, and block_sums(scene, block, params, history, dt) -> the same of a block of candidates whose
     geometry is given (the walls'), or None where the walls stay in pure JAX)."""
     from jaxrot.laws import GranHistory, Granular, SpringDashpotHaffWerner
 
-    return {SpringDashpotHaffWerner: (lambda law: None, _lecture_sums, None),
+    return {SpringDashpotHaffWerner: (_lecture_unsupported, _lecture_sums, None),
             Granular: (compiled_granular.unsupported, _granular_sums, _granular_block_sums),
             GranHistory: (compiled_granular.unsupported, _granular_sums, _granular_block_sums)}
+
+
+def _lecture_unsupported(law, species=None):
+    if species is not None:
+        return "pair_kernel='cpu' takes the lecture's law with one material (scalar parameters), not species"
+    return None
 
 
 def _lecture_sums(scene, d, v, omega, idx, offset, params, history, dt):
@@ -183,11 +189,9 @@ def unsupported(law, species, lees_edwards):
     if kernel is None:
         return (f"pair_kernel='cpu' implements the lecture's law (SpringDashpotHaffWerner), pair granular "
                 f"(Granular) and gran/*/history (GranHistory) only, not {law!r}")
-    why = kernel[0](law)
+    why = kernel[0](law, species)
     if why is not None:
         return why
-    if species is not None:
-        return "pair_kernel='cpu' takes one material (scalar parameters), not species"
     if lees_edwards is not None:
         return "pair_kernel='cpu' does not take Lees-Edwards boundaries (the pairs' image velocities)"
     backend = jax.default_backend()

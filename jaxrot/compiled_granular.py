@@ -19,6 +19,8 @@ work and give the "jax" path's derivatives at the "jax" path's cost: a
 differentiated run evaluates the reference and not the kernel, so only
 forward runs gain the kernel's speed.
 
+Species tables (`jaxrot.materials`) are the kernel's too: it takes the
+law's parameters as one row per species pair and each candidate's row.
 `unsupported(law)` says which options stay in pure JAX: the JKR neck (a
 contact past touching) and the smoothed caps.
 """
@@ -55,8 +57,9 @@ PARAMS = param_names(GranularParams)  # the kernel's params vector, in this orde
 GRAN_PARAMS = param_names(GranParams)  # (gran/*/history)
 
 
-def unsupported(law):
-    """Why the kernel cannot compute `law`'s pairs (a sentence), or None."""
+def unsupported(law, species=None):
+    """Why the kernel cannot compute `law`'s pairs (a sentence), or None. It takes species
+    (`jaxrot.materials`' (S, S) tables), so `species` does not matter."""
     if isinstance(law, GranHistory):
         return None
     for name, codes in CODES.items():
@@ -93,28 +96,34 @@ def _options(scene, dt, wall=False):
     )
 
 
-def _call(target, inputs, scene, dt, params, history, n, wall=False):
+def _call(target, inputs, scene, dt, params, history, n, pair=None, wall=False):
     """(force, torque (N, 3), the overlap flags, the new history) from kernel `target` called with its own
-    `inputs`, then the law's params, dt and history (updated in place) and the options."""
+    `inputs`, then the law's params as a table per species pair, each candidate's pair (`pair`, int32, its
+    row a S + b in the table for species a and b; None without species), dt and history (updated in place)
+    and the options."""
     if isinstance(history, Vec3):  # GranHistory's history: its shear displacement alone
-        force, torque, flags, new = _call(target, inputs, scene, dt, params, {"shear": history}, n, wall)
+        force, torque, flags, new = _call(target, inputs, scene, dt, params, {"shear": history}, n, pair, wall)
         return force, torque, flags, new["shear"]
     dtype = inputs[0].dtype
     empty = jnp.zeros((0,), dtype)
     buffers = [empty if key not in history else jnp.asarray(history[key] if part is None else history[key][part], dtype)
                for key, part in HISTORY]
     names = GRAN_PARAMS if isinstance(scene.law, GranHistory) else PARAMS
-    vector = jnp.stack([jnp.asarray(getattr(params, name), dtype).reshape(()) for name in names])
+    s = 1 if pair is None else scene.n_species
+    # (S S, P): each leaf a scalar or an (S, S) table (jaxrot.materials), one row per species pair
+    table = jnp.stack([jnp.broadcast_to(jnp.asarray(getattr(params, name), dtype), (s, s)).reshape(s * s)
+                       for name in names], axis=-1)
+    pair = jnp.zeros((0,), jnp.int32) if pair is None else pair.astype(jnp.int32)
     shape = jax.ShapeDtypeStruct((n, 3), dtype)
     used = [k for k, (key, _) in enumerate(HISTORY) if key in history]
-    first = len(inputs) + 2  # the first history buffer's argument
+    first = len(inputs) + 3  # the first history buffer's argument (after the table, the pairs and dt)
     call = jax.ffi.ffi_call(
         target[np.dtype(dtype)],
         (shape, shape, jax.ShapeDtypeStruct((), jnp.int32), *(jax.ShapeDtypeStruct(b.shape, dtype) for b in buffers)),
         vmap_method="broadcast_all",  # under vmap one call takes every member (leading batch dimensions)
         input_output_aliases={first + k: 3 + k for k in used},  # the history updated in place
     )
-    force, torque, overlap, *out = call(*inputs, vector, jnp.asarray(dt, dtype), *buffers,
+    force, torque, overlap, *out = call(*inputs, table, pair, jnp.asarray(dt, dtype), *buffers,
                                         **_options(scene, dt, wall))
     out = dict(zip(HISTORY, out))
     new = {key: Vec3(*(out[key, c] for c in range(3))) if isinstance(value, Vec3) else out[key, None]
@@ -126,7 +135,11 @@ def _kernel(scene, dt, d, v, omega, idx, offset, params, history):
     dtype = d.dtype
     inputs = (d, v, omega, jnp.asarray(scene.radius, dtype), idx.astype(jnp.int32), offset.astype(dtype),
               jnp.asarray(scene.mass, dtype))
-    return _call(TARGETS, inputs, scene, dt, params, history, d.shape[0])
+    pair = None
+    if scene.species is not None:  # each slot's species pair (an empty slot's partner: the last sphere, unread)
+        species = jnp.asarray(scene.species, jnp.int32)
+        pair = species[:, None] * scene.n_species + species[jnp.minimum(idx, d.shape[0] - 1)]
+    return _call(TARGETS, inputs, scene, dt, params, history, d.shape[0], pair)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
@@ -171,7 +184,9 @@ def _block_kernel(scene, dt, block, params, history):
               jnp.where(block.mask, scalar(block.overlap), 0.0),  # the kernel's contacts: overlap > 0
               scalar(block.arm), scalar(block.radius_i), scalar(block.radius_eff), scalar(block.mass_eff),
               scalar(block.size))
-    return _call(BLOCK_TARGETS, inputs, scene, dt, params, history, shape[0], wall=block.wall)
+    pair = None if block.species_i is None else jnp.broadcast_to(
+        block.species_i * scene.n_species + block.species_j, shape)
+    return _call(BLOCK_TARGETS, inputs, scene, dt, params, history, shape[0], pair, wall=block.wall)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))

@@ -19,22 +19,25 @@
 //
 // Inputs:  d, v, omega (N, 3), d the displacements since the list was built; radius (N,);
 //          idx (N, K) int32, N = empty slot, each row's neighbours first; offset (3, N, K), the pairs'
-//          separations x_i - x_j at the rebuild, so x_ij = offset + d_i - d_j; mass (N,); params (14,), the
-//          GranularParams fields in their order (GranParams (5,) with law = 1); dt 0-d, the step the
-//          history advances by;
+//          separations x_i - x_j at the rebuild, so x_ij = offset + d_i - d_j; mass (N,); params
+//          (tables, 14), the GranularParams fields in their order (GranParams (tables, 5) with law = 1), a
+//          row per species pair (one row without species); pair (N, K) int32, each slot's row in params
+//          (a S + b for species a and b), or empty with one row; dt 0-d, the step the history advances by;
 //          the history: shear x, y, z, a_prev, roll x, y, z, twist, each (N, K), or empty where the
 //          options carry none. Outputs: force, torque (N, 3); the overlap guard's bits (0-d int32);
 //          the new history (same shapes). Under vmap every input and output carries the members'
 //          leading dimensions (one call, members in turn).
 // GranularBlock's inputs: normal, v_ij, spin, omega_ij (3, N, C) and overlap, arm, radius_i,
 //          radius_eff, mass_eff, size (N, C), the Contacts fields of C candidates per sphere (overlap
-//          0 where the candidate is not a contact), then params, dt and the history (N, C) as above;
+//          0 where the candidate is not a contact), then params, pair (N, C), dt and the history (N, C)
+//          as above;
 //          its outputs as GranularForces'. The option wall (which GranularForces' pairs ignore): the
 //          candidates are walls (pair granular's lever arm R_i, not R_i - delta/2).
 
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <vector>
 
 #include "ffi_parts.h"
 #include "xla/ffi/api/ffi.h"
@@ -83,17 +86,25 @@ void cross3(const T* a, const T* b, T* out) {
 template <typename T>
 T inv_or_zero(T k) { return k != T(0) ? T(1) / k : T(0); }
 
-// One member's law: its parameters, options and history buffers (the slots', or the candidates').
+// One species pair's parameters after LAMMPS' setup: the normal stiffness k ((4/3) E* for a material),
+// kt (8 G* with kt_from_material), damp (tsuji's alpha(e)).
+template <typename T>
+struct Coefficients {
+  T k, kt, damp, xt, mu, cohesion, k_roll, gamma_roll, mu_roll, k_twist, gamma_twist, mu_twist;
+  T gamman, gammat;  // gran/*/history's (with k = kn, kt, mu = xmu)
+};
+
+// One member's law: its parameters per species pair, options and history buffers (the slots', or the
+// candidates').
 template <typename T>
 struct Law {
   const T* hist[kHistory];  // nullptr where the options carry none
   T* out_hist[kHistory];
   T dt;
-  // the parameters after LAMMPS' setup: the normal stiffness k ((4/3) E* for a material), kt (8 G* with
-  // kt_from_material), damp (tsuji's alpha(e))
-  T k, kt, damp, xt, mu, cohesion, k_roll, gamma_roll, mu_roll, k_twist, gamma_twist, mu_twist;
-  T gamman, gammat;  // gran/*/history's (with k = kn, kt, mu = xmu)
+  std::vector<Coefficients<T>> table;  // [a S + b] for species a, b (one entry without species)
+  const int32_t* pair = nullptr;       // each slot's entry, or nullptr: entry 0 for every slot
   Options o;
+  const Coefficients<T>& at(int64_t slot) const { return table[pair ? pair[slot] : 0]; }
 };
 
 // One member's pairs: the list's inputs and the masses.
@@ -148,24 +159,24 @@ void spring_dashpot(T* h, const T* rate, T k, T gamma, T crit, T step, T* f) {
 // at Coulomb slip scaled to xmu |F_n| with h reset to the displacement of the capped force. Adds the
 // force and the torque -arm n x F_t on i into f_i, t_i; h is the slot's history (in: the old, out: new).
 template <typename T>
-void gran_history(const Law<T>& in, T delta, T r_eff, T m, T v_n, const T* nn, const T* v_s, T arm, T* h, T* f_i,
-                  T* t_i) {
-  const T poly = in.o.normal == HERTZ ? safe_sqrt(delta * r_eff) : T(1);
-  T f_n = poly * (in.k * delta - m * in.gamman * v_n);
-  if (in.o.limit_damping) f_n = std::max(f_n, T(0));
-  for (int c = 0; c < 3; ++c) h[c] = h[c] + v_s[c] * in.dt;
+void gran_history(const Coefficients<T>& p, bool hertz, bool limit_damping, T dt, T delta, T r_eff, T m, T v_n,
+                  const T* nn, const T* v_s, T arm, T* h, T* f_i, T* t_i) {
+  const T poly = hertz ? safe_sqrt(delta * r_eff) : T(1);
+  T f_n = poly * (p.k * delta - m * p.gamman * v_n);
+  if (limit_damping) f_n = std::max(f_n, T(0));
+  for (int c = 0; c < 3; ++c) h[c] = h[c] + v_s[c] * dt;
   const bool held = norm3(h) != T(0);  // |h| before the projection, as LAMMPS tests it
   const T along = dot3(nn, h);
   for (int c = 0; c < 3; ++c) h[c] = h[c] - nn[c] * along;
-  const T drag = m * in.gammat;
+  const T drag = m * p.gammat;
   T f_t[3];
-  for (int c = 0; c < 3; ++c) f_t[c] = (h[c] * in.kt + v_s[c] * drag) * -poly;
+  for (int c = 0; c < 3; ++c) f_t[c] = (h[c] * p.kt + v_s[c] * drag) * -poly;
   const T fs = norm3(f_t);
-  const T cap = in.mu * std::abs(f_n);
+  const T cap = p.mu * std::abs(f_n);
   const bool slip = fs > cap;
   const T ratio = slip ? cap / (fs > T(0) ? fs : T(1)) : T(1);
   if (slip && held) {  // the displacement whose force is the capped one
-    const T per = drag / (in.kt > T(0) ? in.kt : T(1));
+    const T per = drag / (p.kt > T(0) ? p.kt : T(1));
     for (int c = 0; c < 3; ++c) {
       const T lag = v_s[c] * per;
       h[c] = (h[c] + lag) * ratio - lag;
@@ -203,6 +214,7 @@ template <typename T>
 void touch(const Law<T>& in, int64_t slot, T delta, T r_eff, T m, const T* nn, const T* v_ij, const T* w_ij,
            const T* spin, T v_n, T arm, T lever, T* f_i, T* t_i, Memory<T>& out) {
   const Options& o = in.o;
+  const Coefficients<T>& p = in.at(slot);
   const T step = o.update ? in.dt : T(0);
   // the surface velocity v_t = v_ij - n v_n + n x spin
   T v_t[3], ns[3];
@@ -210,29 +222,30 @@ void touch(const Law<T>& in, int64_t slot, T delta, T r_eff, T m, const T* nn, c
   for (int c = 0; c < 3; ++c) v_t[c] = v_ij[c] - nn[c] * v_n + ns[c];
   if (o.law == GRAN_HISTORY) {
     for (int c = 0; c < 3; ++c) out.shear[c] = in.hist[c][slot];
-    gran_history(in, delta, r_eff, m, v_n, nn, v_t, arm, out.shear, f_i, t_i);
+    gran_history(p, o.normal == HERTZ, o.limit_damping, in.dt, delta, r_eff, m, v_n, nn, v_t, arm, out.shear, f_i,
+                 t_i);
     return;
   }
   // normal: F_ne, the damping prefactor eta, F_n and the Coulomb limit F_crit
   const T a = safe_sqrt(delta * r_eff);
-  T f_e = o.normal == HOOKE ? in.k * delta : in.k * a * delta;
+  T f_e = o.normal == HOOKE ? p.k * delta : p.k * a * delta;
   T pulloff = 0;
   if (o.normal == DMT) {
-    pulloff = T(4.0 * kPi) * in.cohesion * r_eff;
+    pulloff = T(4.0 * kPi) * p.cohesion * r_eff;
     f_e = f_e - pulloff;
   }
   T eta;
   switch (o.damping) {
-    case VELOCITY: eta = in.damp; break;
-    case MASS_VELOCITY: eta = in.damp * m; break;
-    case VISCOELASTIC: eta = in.damp * m * a; break;
-    default: eta = in.damp * safe_sqrt(std::max(m * f_e / delta, T(0)));  // tsuji
+    case VELOCITY: eta = p.damp; break;
+    case MASS_VELOCITY: eta = p.damp * m; break;
+    case VISCOELASTIC: eta = p.damp * m * a; break;
+    default: eta = p.damp * safe_sqrt(std::max(m * f_e / delta, T(0)));  // tsuji
   }
   T f_n = f_e - eta * v_n;
   if (o.limit_damping) f_n = std::max(f_n, T(0));
   const T crit = o.normal == DMT ? std::abs(f_e + T(2) * pulloff) : std::abs(f_n);
-  const T eta_t = in.xt * eta;
-  const T cap = in.mu * crit;
+  const T eta_t = p.xt * eta;
+  const T cap = p.mu * crit;
   T f_t[3];
   if (o.tangential == NO_HISTORY) {  // linear_nohistory
     const T speed = norm3(v_t);
@@ -240,7 +253,7 @@ void touch(const Law<T>& in, int64_t slot, T delta, T r_eff, T m, const T* nn, c
     for (int c = 0; c < 3; ++c) f_t[c] = v_t[c] * s;
   } else {
     T* h_s = out.shear;
-    const T kk = o.tangential == LINEAR_HISTORY ? in.kt : in.kt * a;
+    const T kk = o.tangential == LINEAR_HISTORY ? p.kt : p.kt * a;
     for (int c = 0; c < 3; ++c) h_s[c] = in.hist[c][slot];
     if (o.tangential == MINDLIN_RESCALE) {  // unloading shrinks the displacement with a
       const T prev = in.hist[3][slot];
@@ -261,15 +274,15 @@ void touch(const Law<T>& in, int64_t slot, T delta, T r_eff, T m, const T* nn, c
     T v_r[3], f_r[3], c_r[3];
     cross3(w_ij, nn, v_r);
     for (int c = 0; c < 3; ++c) v_r[c] *= r_eff;
-    const T crit_r = in.mu_roll * crit;
+    const T crit_r = p.mu_roll * crit;
     if (o.rolling == ROLL_CONSTANT) {
       const T s = -(crit_r * inv_or_zero(norm3(v_r)));
       for (int c = 0; c < 3; ++c) f_r[c] = v_r[c] * s;
     } else {
-      T k_r = in.k_roll, gamma_r = in.gamma_roll;
+      T k_r = p.k_roll, gamma_r = p.gamma_roll;
       if (o.rolling == ROLL_EPSD2) {  // the normal stiffness dF_ne/ddelta sets the spring
-        const T k_n = o.normal == HOOKE ? in.k : T(1.5) * in.k * a;
-        k_r = T(2.25) * k_n * in.mu_roll * in.mu_roll;
+        const T k_n = o.normal == HOOKE ? p.k : T(1.5) * p.k * a;
+        k_r = T(2.25) * k_n * p.mu_roll * p.mu_roll;
         gamma_r = 0;
       }
       T* h_r = out.roll;
@@ -284,11 +297,11 @@ void touch(const Law<T>& in, int64_t slot, T delta, T r_eff, T m, const T* nn, c
   }
   if (o.twisting != TWIST_NONE) {
     const T w_n = dot3(w_ij, nn);
-    T k_tw = in.k_twist, g_tw = in.gamma_twist, mu_tw = in.mu_twist;
+    T k_tw = p.k_twist, g_tw = p.gamma_twist, mu_tw = p.mu_twist;
     if (o.twisting == TWIST_MARSHALL) {
-      k_tw = T(0.5) * in.kt * a * a;
+      k_tw = T(0.5) * p.kt * a * a;
       g_tw = T(0.5) * eta_t * a * a;
-      mu_tw = T(2.0 / 3.0) * in.mu * a;
+      mu_tw = T(2.0 / 3.0) * p.mu * a;
     }
     const T angle = in.hist[7][slot] + w_n * step;
     const T m_tw = -k_tw * angle - g_tw * w_n;
@@ -398,12 +411,47 @@ int block_rows(const Block<T>& in, int64_t begin, int64_t end, T* force, T* torq
   return flags;
 }
 
-// Member b's parameters (params: the GranularParams fields in their order, or GranParams'), after
-// LAMMPS' setup, and its history buffers (none where a buffer is empty).
+// A species pair's coefficients from its parameters p (the GranularParams fields in their order, or
+// GranParams'), after LAMMPS' setup.
+template <typename T>
+Coefficients<T> coefficients(const Options& o, const T* p) {
+  Coefficients<T> c{};
+  if (o.law == GRAN_HISTORY) {
+    c.k = p[0];
+    c.kt = p[1];
+    c.gamman = p[2];
+    c.gammat = p[3];
+    c.mu = p[4];
+    return c;
+  }
+  const T kn = p[0], E = p[1], nu = p[2];
+  c.cohesion = p[3];
+  const bool material = o.normal == HERTZ_MATERIAL || o.normal == DMT;
+  c.k = material ? T(4.0 / 3.0) * E / (T(2) * (T(1) - nu * nu)) : kn;
+  c.kt = o.kt_from_material ? T(8) * E / (T(4) * (T(2) - nu) * (T(1) + nu)) : p[5];
+  const T e = p[4];
+  c.damp = o.damping != TSUJI ? e
+      : T(1.2728) - T(4.2783) * e + T(11.087) * e * e - T(22.348) * e * e * e + T(27.467) * e * e * e * e -
+        T(18.022) * e * e * e * e * e + T(4.8218) * e * e * e * e * e * e;
+  c.xt = p[6];
+  c.mu = p[7];
+  c.k_roll = p[8];
+  c.gamma_roll = p[9];
+  c.mu_roll = p[10];
+  c.k_twist = p[11];
+  c.gamma_twist = p[12];
+  c.mu_twist = p[13];
+  return c;
+}
+
+int params_per_pair(const Options& o) { return o.law == GRAN_HISTORY ? kGranParams : kParams; }
+
+// Member b's coefficients (params: (tables, P) per member, a row per species pair), its slots' species
+// pairs (pair: per slot, or empty) and its history buffers (none where a buffer is empty).
 template <ffi::DataType DT>
-void set_law(Law<ffi::NativeType<DT>>& in, const Options& o, const ffi::Buffer<DT>& params, const ffi::Buffer<DT>& dt,
-             const ffi::Buffer<DT>* const* hist, ffi::ResultBuffer<DT>* const* outs, int64_t per, int64_t b) {
-  using T = ffi::NativeType<DT>;
+void set_law(Law<ffi::NativeType<DT>>& in, const Options& o, const ffi::Buffer<DT>& params,
+             const ffi::Buffer<ffi::S32>& pair, const ffi::Buffer<DT>& dt, const ffi::Buffer<DT>* const* hist,
+             ffi::ResultBuffer<DT>* const* outs, int64_t members, int64_t per, int64_t b) {
   for (int h = 0; h < kHistory; ++h) {
     const bool used = hist[h]->element_count() > 0;
     in.hist[h] = used ? hist[h]->typed_data() + b * per : nullptr;
@@ -411,43 +459,31 @@ void set_law(Law<ffi::NativeType<DT>>& in, const Options& o, const ffi::Buffer<D
   }
   in.dt = dt.typed_data()[b];
   in.o = o;
-  if (o.law == GRAN_HISTORY) {
-    const T* p = params.typed_data() + b * kGranParams;
-    in.k = p[0];
-    in.kt = p[1];
-    in.gamman = p[2];
-    in.gammat = p[3];
-    in.mu = p[4];
-    return;
-  }
-  const T* p = params.typed_data() + b * kParams;
-  const T kn = p[0], E = p[1], nu = p[2];
-  in.cohesion = p[3];
-  const bool material = o.normal == HERTZ_MATERIAL || o.normal == DMT;
-  in.k = material ? T(4.0 / 3.0) * E / (T(2) * (T(1) - nu * nu)) : kn;
-  in.kt = o.kt_from_material ? T(8) * E / (T(4) * (T(2) - nu) * (T(1) + nu)) : p[5];
-  const T e = p[4];
-  in.damp = o.damping != TSUJI ? e
-      : T(1.2728) - T(4.2783) * e + T(11.087) * e * e - T(22.348) * e * e * e + T(27.467) * e * e * e * e -
-        T(18.022) * e * e * e * e * e + T(4.8218) * e * e * e * e * e * e;
-  in.xt = p[6];
-  in.mu = p[7];
-  in.k_roll = p[8];
-  in.gamma_roll = p[9];
-  in.mu_roll = p[10];
-  in.k_twist = p[11];
-  in.gamma_twist = p[12];
-  in.mu_twist = p[13];
+  const int64_t P = params_per_pair(o), tables = static_cast<int64_t>(params.element_count()) / (members * P);
+  in.table.clear();
+  for (int64_t a = 0; a < tables; ++a) in.table.push_back(coefficients(o, params.typed_data() + (b * tables + a) * P));
+  in.pair = pair.element_count() > 0 ? pair.typed_data() + b * per : nullptr;
 }
 
-// The parameters', dt's and history buffers' sizes for `members` members of `per` candidates each.
+// The parameters', species pairs', dt's and history buffers' sizes for `members` members of `per`
+// candidates each; every slot's species pair an entry of the table.
 template <ffi::DataType DT>
-ffi::Error check_law(const Options& o, const ffi::Buffer<DT>& params, const ffi::Buffer<DT>& dt,
-                     const ffi::Buffer<DT>* const* hist, ffi::ResultBuffer<DT>* const* outs, int64_t members,
-                     int64_t per) {
-  if (!(static_cast<int64_t>(params.element_count()) == members * (o.law == GRAN_HISTORY ? kGranParams : kParams) &&
-        static_cast<int64_t>(dt.element_count()) == members))
-    return ffi::Error::InvalidArgument("jaxrot granular forces: expected params (..., P) and dt (...) per member");
+ffi::Error check_law(const Options& o, const ffi::Buffer<DT>& params, const ffi::Buffer<ffi::S32>& pair,
+                     const ffi::Buffer<DT>& dt, const ffi::Buffer<DT>* const* hist, ffi::ResultBuffer<DT>* const* outs,
+                     int64_t members, int64_t per) {
+  const int64_t count = static_cast<int64_t>(params.element_count()), P = params_per_pair(o);
+  if (!(count > 0 && count % (members * P) == 0 && static_cast<int64_t>(dt.element_count()) == members))
+    return ffi::Error::InvalidArgument(
+        "jaxrot granular forces: expected params (..., tables, P) and dt (...) per member");
+  const int64_t tables = count / (members * P);
+  const int64_t pairs = static_cast<int64_t>(pair.element_count());
+  if (!((pairs == 0 && tables == 1) || pairs == members * per))
+    return ffi::Error::InvalidArgument(
+        "jaxrot granular forces: expected a species pair per candidate (..., N, K), or none with one table");
+  const int32_t* code = pair.typed_data();
+  for (int64_t s = 0; s < pairs; ++s)
+    if (code[s] < 0 || code[s] >= tables)
+      return ffi::Error::InvalidArgument("jaxrot granular forces: a species pair outside the parameter tables");
   for (int h = 0; h < kHistory; ++h) {
     const int64_t count = static_cast<int64_t>(hist[h]->element_count());
     if (!(count == 0 || count == members * per) || static_cast<int64_t>((*outs[h])->element_count()) != count)
@@ -469,7 +505,8 @@ int in_row_parts(ffi::ThreadPool& pool, int64_t n, int64_t per, Rows rows) {
 template <ffi::DataType DT>
 ffi::Error GranularForces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<DT> omega,
                           ffi::Buffer<DT> radius, ffi::Buffer<ffi::S32> idx, ffi::Buffer<DT> offset,
-                          ffi::Buffer<DT> mass, ffi::Buffer<DT> params, ffi::Buffer<DT> dt,
+                          ffi::Buffer<DT> mass, ffi::Buffer<DT> params, ffi::Buffer<ffi::S32> pair,
+                          ffi::Buffer<DT> dt,
                           ffi::Buffer<DT> h0, ffi::Buffer<DT> h1, ffi::Buffer<DT> h2, ffi::Buffer<DT> h3,
                           ffi::Buffer<DT> h4, ffi::Buffer<DT> h5, ffi::Buffer<DT> h6, ffi::Buffer<DT> h7,
                           ffi::ResultBuffer<DT> force, ffi::ResultBuffer<DT> torque,
@@ -485,12 +522,12 @@ ffi::Error GranularForces(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<D
   const int64_t per = n * K;
   const ffi::Buffer<DT>* hist[kHistory] = {&h0, &h1, &h2, &h3, &h4, &h5, &h6, &h7};
   ffi::ResultBuffer<DT>* outs[kHistory] = {&o0, &o1, &o2, &o3, &o4, &o5, &o6, &o7};
-  if (ffi::Error bad = check_law<DT>(o, params, dt, hist, outs, members, per); bad.failure()) return bad;
+  if (ffi::Error bad = check_law<DT>(o, params, pair, dt, hist, outs, members, per); bad.failure()) return bad;
   for (int64_t b = 0; b < members; ++b) {  // the members of a vmap one after another, each in parts
     Pairs<T> in;
     static_cast<jaxrot::List<T>&>(in) = jaxrot::list_member<DT>(x, v, omega, radius, idx, offset, n, K, b);
     in.mass = mass.typed_data() + b * n;
-    set_law<DT>(in, o, params, dt, hist, outs, per, b);
+    set_law<DT>(in, o, params, pair, dt, hist, outs, members, per, b);
     T* f = force->typed_data() + b * 3 * n;
     T* t = torque->typed_data() + b * 3 * n;
     overlap->typed_data()[b] = in_row_parts(pool, n, per,
@@ -503,7 +540,8 @@ template <ffi::DataType DT>
 ffi::Error GranularBlock(ffi::ThreadPool pool, ffi::Buffer<DT> normal, ffi::Buffer<DT> v_ij, ffi::Buffer<DT> spin,
                          ffi::Buffer<DT> omega_ij, ffi::Buffer<DT> overlap, ffi::Buffer<DT> arm,
                          ffi::Buffer<DT> radius_i, ffi::Buffer<DT> radius_eff, ffi::Buffer<DT> mass_eff,
-                         ffi::Buffer<DT> size, ffi::Buffer<DT> params, ffi::Buffer<DT> dt,
+                         ffi::Buffer<DT> size, ffi::Buffer<DT> params, ffi::Buffer<ffi::S32> pair,
+                         ffi::Buffer<DT> dt,
                          ffi::Buffer<DT> h0, ffi::Buffer<DT> h1, ffi::Buffer<DT> h2, ffi::Buffer<DT> h3,
                          ffi::Buffer<DT> h4, ffi::Buffer<DT> h5, ffi::Buffer<DT> h6, ffi::Buffer<DT> h7,
                          ffi::ResultBuffer<DT> force, ffi::ResultBuffer<DT> torque,
@@ -526,10 +564,10 @@ ffi::Error GranularBlock(ffi::ThreadPool pool, ffi::Buffer<DT> normal, ffi::Buff
     if (static_cast<int64_t>(scalar->element_count()) != members * per) return bad();
   const ffi::Buffer<DT>* hist[kHistory] = {&h0, &h1, &h2, &h3, &h4, &h5, &h6, &h7};
   ffi::ResultBuffer<DT>* outs[kHistory] = {&o0, &o1, &o2, &o3, &o4, &o5, &o6, &o7};
-  if (ffi::Error e = check_law<DT>(o, params, dt, hist, outs, members, per); e.failure()) return e;
+  if (ffi::Error e = check_law<DT>(o, params, pair, dt, hist, outs, members, per); e.failure()) return e;
   for (int64_t b = 0; b < members; ++b) {
     Block<T> in;
-    set_law<DT>(in, o, params, dt, hist, outs, per, b);
+    set_law<DT>(in, o, params, pair, dt, hist, outs, members, per, b);
     in.n = n;
     in.C = C;
     in.normal = normal.typed_data() + b * 3 * per;
@@ -565,6 +603,7 @@ XLA_FFI_REGISTER_STRUCT_ATTR_DECODING(
 // overlap guard's bits and the eight new histories; the options.
 #define JAXROT_GRANULAR_LAW(DT)                                                                       \
       .Arg<ffi::Buffer<DT>>()       /* params */                                                      \
+      .Arg<ffi::Buffer<ffi::S32>>() /* species pair per candidate */                                  \
       .Arg<ffi::Buffer<DT>>()       /* dt */                                                          \
       .Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>()    \
       .Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>()    \

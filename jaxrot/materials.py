@@ -34,7 +34,9 @@ def per_contact(params, c):
     """`params` with every (S, S) leaf gathered to the contacts' species pairs (shape S of `c`)."""
     if c.species_i is None:
         return params
-    return jax.tree_util.tree_map(lambda p: p[c.species_i, c.species_j] if jnp.ndim(p) == 2 else p, params)
+    # jnp.asarray: a numpy table closed over under jit takes traced species
+    return jax.tree_util.tree_map(lambda p: jnp.asarray(p)[c.species_i, c.species_j] if jnp.ndim(p) == 2 else p,
+                                  params)
 
 
 def pair_params(params, a, b):

@@ -175,8 +175,9 @@ class Scene:
       pair_kernel: who computes the sphere-sphere forces (and, for LAMMPS'
         granular laws, the law on the walls' contacts): "auto" (default)
         takes "cpu" where it computes the scene (the lecture's law, pair
-        granular without jkr or smoothing, gran/*/history; one material, no
-        Lees-Edwards boundaries, JAX on the CPU) and can be built, else "jax"
+        granular without jkr or smoothing and gran/*/history, with species
+        tables; the lecture's law with one material; no Lees-Edwards
+        boundaries, JAX on the CPU) and can be built, else "jax"
         (with a warning if only the build failed); the choice is
         `scene.pair_kernel`. "jax": pure JAX, every backend, any law. "cpu": a
         compiled C++ loop called through XLA's FFI (`jaxrot.compiled`,

@@ -295,7 +295,8 @@ def test_auto_takes_the_kernel_where_it_computes_the_scene(monkeypatch):
     assert kernel() == "cpu" and kernel(pair_kernel="auto") == "cpu" and kernel(pair_kernel="jax") == "jax"
     assert kernel(law=jaxrot.laws.REGISTRY["gran_history"]()) == "cpu"  # jaxrot.compiled_granular
     assert kernel(law=jaxrot.laws.REGISTRY["lecture_smooth"]()) == "jax"  # no kernel for that law
-    assert kernel(species=[0, 1]) == "jax"
+    assert kernel(species=[0, 1]) == "jax"  # the lecture's law's kernel takes one material
+    assert kernel(species=[0, 1], law=jaxrot.laws.REGISTRY["gran_history"]()) == "cpu"  # the granular one species
     assert kernel(lees_edwards=jaxrot.LeesEdwards(1.0)) == "jax"
 
     def no_compiler():

@@ -312,3 +312,55 @@ def test_unsupported_options_say_why_and_auto_takes_pure_jax():
     assert scene.pair_kernel == "jax"
     with pytest.raises(ValueError, match="smoothing > 0; use pair_kernel='jax'"):
         jaxrot.Scene([0.5, 0.5], [1.0, 1.0], dt=1e-4, law=smooth, pair_kernel="cpu")
+
+
+@needs_compiler
+def test_species_tables_give_the_reference_sums_pairs_and_walls():
+    """Three species of spheres and walls of two more, every parameter an (S, S) table (`jaxrot.materials`,
+    mixed by the law's rule, one pair given): the kernel's sums and histories of the pairs and of the walls'
+    candidates, with random histories, equal the reference's slot by slot (1e-12 of the largest entry;
+    measured: up to 5.9e-14, the pairs' history, 8e-15 their torque), and a 300-step run equals the pure-JAX
+    run (positions 1e-12; measured 2.2e-15). One law with every table entry the kernel reads at setup (kt and
+    tsuji's damping from E, nu, e; rolling; marshall's twisting from kt and mu); gran/*/history takes its
+    entry in the same place (`touch`), measured as close (4.4e-14)."""
+    name = "hertz_material_mindlin_tsuji_marshall"
+    law, base = from_lammps(TEXTS[name])
+    fields = [f.name for f in dataclasses.fields(base)]
+    rng = np.random.default_rng(7)
+    per_species = [dataclasses.replace(base, **{f: getattr(base, f) * rng.uniform(0.5, 1.5) for f in fields
+                                                if f not in ("nu", "xt") and float(getattr(base, f)) != 0})
+                   for _ in range(5)]
+    params = jaxrot.materials.table(law, per_species, pairs={(0, 1): per_species[4]})
+    walls = tuple(dataclasses.replace(w, species=s) for w, s in zip(WALLS, (3, 4, 3)))
+    x, v, omega, _ = _packed()
+    radius = np.random.default_rng(1).uniform(0.47, 0.5, len(x))
+    species = np.arange(len(x)) % 3
+    ends = {}
+    for kernel in ("cpu", "jax"):  # both runs from the kernel's start (its setup forces, the reference's to 1e-15)
+        scene = jaxrot.Scene(radius, 8 * radius**3, dt=DT, skin=0.2, law=law, pair_kernel=kernel, walls=walls,
+                             species=species)
+        assert scene.pair_kernel == kernel
+        if kernel == "cpu":
+            state = scene.init(jnp.asarray(x), jnp.asarray(v), jnp.asarray(omega), params=params)
+        step = jaxrot.make_step(scene)
+        ends[kernel] = jax.jit(lambda s, step=step: jax.lax.fori_loop(0, 300, lambda i, s: step(s, params), s))(state)
+        assert int(ends[kernel].error) == 0
+    nb = state.neighbors
+    d = jnp.asarray(np.random.default_rng(5).normal(0, 0.01, state.x.shape))
+    history = _random_history(law, nb.idx, "float64")
+    args = (d, state.v, state.omega, nb.idx, nb.offset, params, history)
+    reference = jax.jit(lambda *a: reference_pair_sums(scene, *a, dt=DT))
+    want = reference(*args)
+    got = jax.jit(lambda *a: compiled.law_pair_sums(scene, *a, DT))(*args)
+    for k, what in ((0, "force"), (1, "torque"), (3, "history")):
+        _close(got[k], want[k], 1e-12, f"{name}, pairs: {what}")
+    one = reference(*args[:5], jaxrot.materials.table(law, per_species[:1] * 5), history)  # one material's differ
+    assert not np.allclose(np.asarray(one[0]), np.asarray(want[0]))
+    block = jaxrot.contacts.scene_wall_contacts(scene, state.x, state.v, state.omega, None, 0.3, state.walls)
+    assert 10 < int(jnp.sum(block.mask)) < block.mask.size
+    history = _random_history(law, block.mask, "float64")
+    want = jax.jit(lambda b, h: reference_block_sums(scene, b, params, h, DT))(block, history)
+    got = jax.jit(lambda b, h: compiled.law_block_sums(scene, b, params, h, DT))(block, history)
+    for k, what in ((0, "force"), (1, "torque"), (3, "history")):
+        _close(got[k], want[k], 1e-12, f"{name}, walls: {what}")
+    np.testing.assert_allclose(np.asarray(ends["cpu"].x), np.asarray(ends["jax"].x), rtol=0, atol=1e-12)
