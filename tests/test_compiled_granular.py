@@ -180,21 +180,14 @@ def test_a_run_with_contacts_forming_breaking_and_rebuilds_is_the_reference_run(
 
 
 @needs_compiler
-def test_gradients_and_vmap_are_the_reference_paths():
-    """d(loss)/d(params) through 60 steps: the kernel's equal the pure-JAX path's (1e-10 of the largest entry;
-    measured 3e-15); per-member runs of a vmap over mu on the kernel's path equal the loop's, bit for bit (and
-    the loop's runs are the pure-JAX path's: the run test above)."""
-    name = "hertz_material_mindlin_tsuji_marshall"
-    grads = {}
-    for kernel in ("jax", "cpu"):
-        scene, state, params = _scene(name, kernel)
-        step = jaxrot.make_step(scene)
-
-        def loss(p, state=state, step=step):
-            end = jax.lax.fori_loop(0, 60, lambda i, s: step(s, p), state)
-            return jnp.sum(end.v**2) + 0.1 * jnp.sum(end.omega**2)
-
-        grads[kernel] = jax.jit(jax.grad(loss))(params)
+def test_a_vmap_over_mu_gives_each_member_the_loop_s_run():
+    """Per-member runs of a vmap over mu on the kernel's path (one kernel call takes every member) equal the
+    loop's, bit for bit; and the loop's runs are the pure-JAX path's (the run test above). The kernel's
+    derivatives: through a run, AD on the kernel's path equals converged finite differences for Hertz-Mindlin
+    with its history (tests/test_sensitivity.py, the default path is the kernel's); the walls' custom_jvp
+    wiring below equals the reference's."""
+    scene, state, params = _scene("hertz_material_mindlin_tsuji_marshall", "cpu")
+    step = jaxrot.make_step(scene)
     mus = jnp.array([0.2, 0.5, 0.8])
     batch = jax.vmap(lambda mu: dataclasses.replace(params, mu=mu))(mus)
     run = jax.jit(jax.vmap(lambda p: jax.lax.fori_loop(0, 60, lambda i, s: step(s, p), state).x))
@@ -203,8 +196,6 @@ def test_gradients_and_vmap_are_the_reference_paths():
     for k, mu in enumerate(mus):
         np.testing.assert_array_equal(np.asarray(members[k]), np.asarray(one(dataclasses.replace(params, mu=mu))))
     assert not np.array_equal(np.asarray(members[0]), np.asarray(members[2]))  # mu moved them
-    _close(grads["cpu"], grads["jax"], 1e-10, "d loss / d params")
-    assert float(jnp.abs(grads["cpu"].mu)) > 0
 
 
 # a floor, a turning drum and a ball moving through the spheres (a wall's velocity and spin in the contacts)
@@ -248,26 +239,6 @@ def test_the_kernel_gives_the_reference_sums_and_history_of_the_walls_candidates
         assert int(got[2]) == int(want[2])
         for leaf in jax.tree_util.tree_leaves(got[3]):  # a candidate out of contact keeps no history
             assert np.all(np.asarray(leaf)[~np.asarray(block.mask)] == 0)
-
-
-@needs_compiler
-def test_a_run_in_moving_walls_is_the_reference_run():
-    """400 steps of the packing in the floor, the drum and around the ball, kernel against pure JAX:
-    positions within 1e-12 (measured 3.9e-14), the walls' histories within 1e-8 of the largest spring
-    (measured 9.0e-13 absolute, springs over 1e-2; the hot packing's roundoff grows: at 600 steps 2.5e-13 and
-    2.7e-11)."""
-    name = "hooke_mass_velocity_mindlin_contact_point"
-    ends = {}
-    for kernel in ("jax", "cpu"):
-        scene, state, params = _walled(name, kernel, "float64")
-        step = jaxrot.make_step(scene)
-        run = jax.jit(lambda s, step=step, p=params: jax.lax.fori_loop(0, 400, lambda i, s: step(s, p), s))
-        ends[kernel] = run(state)
-        assert int(ends[kernel].error) == 0
-    a, b = ends["jax"], ends["cpu"]
-    np.testing.assert_allclose(np.asarray(b.x), np.asarray(a.x), rtol=0, atol=1e-12)
-    _close(b.history[1], a.history[1], 1e-8, "the walls' history")
-    assert max(float(jnp.max(jnp.abs(h))) for h in jax.tree_util.tree_leaves(a.history[1])) > 1e-2  # springs loaded
 
 
 @needs_compiler
@@ -319,10 +290,12 @@ def test_species_tables_give_the_reference_sums_pairs_and_walls():
     """Three species of spheres and walls of two more, every parameter an (S, S) table (`jaxrot.materials`,
     mixed by the law's rule, one pair given): the kernel's sums and histories of the pairs and of the walls'
     candidates, with random histories, equal the reference's slot by slot (1e-12 of the largest entry;
-    measured: up to 5.9e-14, the pairs' history, 8e-15 their torque), and a 300-step run equals the pure-JAX
-    run (positions 1e-12; measured 2.2e-15). One law with every table entry the kernel reads at setup (kt and
-    tsuji's damping from E, nu, e; rolling; marshall's twisting from kt and mu); gran/*/history takes its
-    entry in the same place (`touch`), measured as close (4.4e-14)."""
+    measured: up to 5.9e-14, the pairs' history, 8e-15 their torque). And a 300-step run in the moving walls
+    (the drum turning, the ball moving) equals the pure-JAX run: positions within 1e-12 (measured 2.2e-15),
+    the walls' histories within 1e-8 of the largest spring (measured 2.4e-15 absolute, springs over
+    1e-2). One law with every table entry the
+    kernel reads at setup (kt and tsuji's damping from E, nu, e; rolling; marshall's twisting from kt and mu);
+    gran/*/history takes its entry in the same place (`touch`), measured as close (4.4e-14)."""
     name = "hertz_material_mindlin_tsuji_marshall"
     law, base = from_lammps(TEXTS[name])
     fields = [f.name for f in dataclasses.fields(base)]
@@ -363,4 +336,7 @@ def test_species_tables_give_the_reference_sums_pairs_and_walls():
     got = jax.jit(lambda b, h: compiled.law_block_sums(scene, b, params, h, DT))(block, history)
     for k, what in ((0, "force"), (1, "torque"), (3, "history")):
         _close(got[k], want[k], 1e-12, f"{name}, walls: {what}")
-    np.testing.assert_allclose(np.asarray(ends["cpu"].x), np.asarray(ends["jax"].x), rtol=0, atol=1e-12)
+    a, b = ends["jax"], ends["cpu"]
+    np.testing.assert_allclose(np.asarray(b.x), np.asarray(a.x), rtol=0, atol=1e-12)
+    _close(b.history[1], a.history[1], 1e-8, "the walls' history")
+    assert max(float(jnp.max(jnp.abs(h))) for h in jax.tree_util.tree_leaves(a.history[1])) > 1e-2  # springs loaded

@@ -13,15 +13,15 @@ import pytest
 NOTEBOOKS = sorted((pathlib.Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 
 
-# speed_vs_error times the schemes (a benchmark, not a check); plane_shear shears four cells of 490 (24000 steps,
-# about 5-7 minutes: Lees-Edwards boundaries, pure JAX): outside CI's budget, with the slow checks (its scene file
-# is built and checked in CI by tests/test_scenes.py). gradient_horizon compiles the reverse-mode, finite-
+# speed_vs_error times the schemes (a benchmark, not a check). gradient_horizon compiles the reverse-mode, finite-
 # difference and windowed runs of three scenes (about 80 s): with the slow checks too; its estimators are checked
 # in CI by tests/test_sensitivity.py (the horizon of a small gas among them). rotating_drum (four drums, 33500
-# steps, 46 s), hopper (a silo of 2000 through three orifices, 3 x 10000 steps, 62 s) and lifted_cylinder (a tube
-# lifted off four beds of 600, 26000 steps, 69-77 s) run in CI since their laws run compiled, the walls' contacts
-# too (timed on the 2-core machine, one notebook at a time, 2026-12-25)
-SLOW_NOTEBOOKS = {"speed_vs_error.ipynb", "plane_shear.ipynb", "gradient_horizon.ipynb"}
+# steps, 46 s), hopper (a silo of 2000 through three orifices, 3 x 10000 steps, 62 s), lifted_cylinder (a tube
+# lifted off four beds of 600, 26000 steps, 69-77 s) and plane_shear (four cells of 490 sheared between walls of
+# their own material, 24000 steps, 76-85 s) run in CI since their laws run compiled, the walls' contacts and
+# species tables too (timed on the 2-core machine, one notebook at a time, 2026-12-25; plane_shear took 5-7 minutes
+# in pure JAX)
+SLOW_NOTEBOOKS = {"speed_vs_error.ipynb", "gradient_horizon.ipynb"}
 
 
 @pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.name in SLOW_NOTEBOOKS else p

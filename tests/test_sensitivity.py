@@ -115,10 +115,13 @@ def test_windowed_agrees_with_the_finite_difference_along_the_run(long_horizon):
 
 def test_any_law_s_parameters_hertz_mindlin_with_its_tangential_history():
     """The estimators take the scene's law's own parameters: Hertz-Mindlin with a Mindlin spring (a
-    per-contact history in the state, carried through every window's reverse pass); AD = converged FD."""
+    per-contact history in the state, carried through every window's reverse pass); AD = converged FD. On the
+    default path, the compiled kernel (its derivatives the reference's, by a custom_jvp:
+    this is also the check of that wiring through a run)."""
     law, params = laws.from_lammps("hertz/material 1e5 0.5 0.3 tangential mindlin NULL 1.0 0.3")
     t_c = law.contact_duration(params, M, M, R, R)
     scene = jaxrot.Scene(np.full(N, R), np.full(N, M), box=SIDE * SPACING, dt=float(t_c) / 50, law=law)
+    assert scene.pair_kernel == "cpu"
     grid = np.stack(np.meshgrid(*[np.arange(SIDE)] * 3, indexing="ij"), -1).reshape(-1, 3)
     states = []
     for seed in range(3):
