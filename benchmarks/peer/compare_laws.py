@@ -307,8 +307,8 @@ def render(data, out):
         "energies relative. *LAMMPS vs nudged LAMMPS*: LAMMPS against itself started from positions scaled by "
         f"(1 + {NUDGE:g}), the floor set by the scene's own chaos: no two codes can agree better than that. "
         "jaxrot runs its default path, `Scene(pair_kernel=\"auto\")`: on a CPU the compiled kernel of LAMMPS' "
-        "granular laws (`jaxrot.compiled_granular`) for every law here but jkr and the two species' rows, "
-        "which run in pure JAX.",
+        "granular laws (`jaxrot.compiled_granular`, species tables included) for every law here but jkr, "
+        "which runs in pure JAX.",
         "",
         f"## A periodic gas of {n} spheres",
         "",
