@@ -2,6 +2,7 @@
 
     python benchmarks/law_cost.py [--cells 20] [--steps 50] [--rounds 3] [--quick] [--kernels auto,jax] [--name law_cost]
     taskset -c 0 python benchmarks/law_cost.py --kernels auto --name law_cost_1core   (one core)
+    python benchmarks/law_cost.py --scene S2 --steps 200 --kernels auto              (the gas: law_cost_gas)
 
 The scene is the suite's S1 (`benchmarks/suite.py`): a dense periodic fcc
 packing, nearest-neighbour distance 0.99 d (12 contacts per sphere, all
@@ -18,7 +19,11 @@ reported are the medians over rounds of the time per step, of the ratio to
 the lecture's law on the same path in the same round, and of LAMMPS' time
 over jaxrot's (> 1: jaxrot faster) for the better of LAMMPS' 1 and 2 threads.
 
-Writes benchmarks/results/<name>.{md,json}, name law_cost by default (--quick: 4000 spheres, 20 steps, 2
+`--scene S2` takes the suite's gas instead: 32^3 = 32768 spheres at packing
+fraction 0.3 in a periodic box, v, omega ~ N(0, 1) (`suite.make_scene("S2",
+"32k")`; --quick: 16^3), contacts forming and breaking, the list rebuilding.
+
+Writes benchmarks/results/<name>.{md,json}, name law_cost (law_cost_gas for S2) by default (--quick: 4000 spheres, 20 steps, 2
 rounds, under $TMPDIR). The cores it may use are the process's (`taskset`), said in the md.
 """
 
@@ -94,17 +99,28 @@ def main():
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--kernels", default="auto,jax", help="the jaxrot paths, comma-separated: auto, jax, cpu")
-    ap.add_argument("--name", default="law_cost", help="the results' file name (without .md, .json)")
+    ap.add_argument("--name", default=None, help="the results' file name (without .md, .json; default law_cost, "
+                                                 "law_cost_gas for S2)")
+    ap.add_argument("--scene", default="S1", choices=("S1", "S2"), help="the suite's dense packing or its gas")
     args = ap.parse_args()
+    args.name = args.name or ("law_cost" if args.scene == "S1" else "law_cost_gas")
     kernels = args.kernels.split(",")
     if args.quick:
         args.cells, args.steps, args.rounds = 10, 20, 2
     out_dir = pathlib.Path(tempfile.gettempdir()) / "law_cost_quick" if args.quick else HERE / "results"
     out_dir.mkdir(parents=True, exist_ok=True)
 
-    x, box = fcc_lattice(args.cells, 0.99)
-    rng = np.random.default_rng(12345)
-    v, omega = rng.normal(0.0, 0.01, x.shape), rng.normal(0.0, 0.02, x.shape)
+    if args.scene == "S1":
+        x, box = fcc_lattice(args.cells, 0.99)
+        rng = np.random.default_rng(12345)
+        v, omega = rng.normal(0.0, 0.01, x.shape), rng.normal(0.0, 0.02, x.shape)
+        described = f"--cells {args.cells}", "(fcc, 12 lasting contacts each)", "dense S1"
+    else:
+        from suite import make_scene
+
+        gas = make_scene("S2", "4k" if args.quick else "32k")
+        x, v, omega, box = gas["x"], gas["v"], gas["omega"], gas["box"]
+        described = "--scene S2", "(a gas at packing fraction 0.3: contacts form and break)", "gas S2"
     n = len(x)
     runs = {}
     for name, text in LAWS.items():
@@ -157,12 +173,12 @@ def main():
     with open(out_dir / f"{args.name}.json", "w") as f:
         json.dump(dict(meta=meta, rows=rows), f, indent=1)
     lines = [
-        "# What each contact law costs per step (dense S1, float32)",
+        f"# What each contact law costs per step ({described[2]}, float32)",
         "",
-        f"`python benchmarks/law_cost.py --cells {args.cells} --steps {args.steps} --rounds {args.rounds} "
+        f"`python benchmarks/law_cost.py {described[0]} --steps {args.steps} --rounds {args.rounds} "
         f"--kernels {args.kernels} --name {args.name}`, "
-        f"{meta['date']}, {meta['cpu']}, {meta['usable']} of its {meta['cores']} cores usable, jax {meta['jax']}; {n} spheres (fcc, 12 lasting "
-        f"contacts each), {args.steps} steps per run, medians of {args.rounds} interleaved rounds; load "
+        f"{meta['date']}, {meta['cpu']}, {meta['usable']} of its {meta['cores']} cores usable, jax {meta['jax']}; {n} spheres "
+        f"{described[1]}, {args.steps} steps per run, medians of {args.rounds} interleaved rounds; load "
         f"{[round(a, 2) for a in meta['load']]}. jaxrot: `jaxrot.run`, with `Scene(pair_kernel=...)` as the "
         "column says (auto: the default, which takes the path named in brackets: cpu, the compiled kernel; "
         "jax, pure JAX). LAMMPS: the same law, 1 and 2 OpenMP threads.",
