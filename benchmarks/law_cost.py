@@ -183,7 +183,7 @@ def main():
         "column says (auto: the default, which takes the path named in brackets: cpu, the compiled kernel; "
         "jax, pure JAX). LAMMPS: the same law, 1 and 2 OpenMP threads.",
         "",
-        "| law | pair_kernel | contacts/sphere | jaxrot ms/step | / lecture's law (same path) | LAMMPS 1 thread ms | "
+        "| law | pair_kernel | contacts/sphere at the start | jaxrot ms/step | / lecture's law (same path) | LAMMPS 1 thread ms | "
         "LAMMPS 2 threads ms | LAMMPS / jaxrot (better LAMMPS) | jaxrot compile + first run s |",
         "|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ] + [f"| {r['law']} | {r['pair_kernel']} ({r['path']}) | {r['contacts_per_sphere']:.2f} | {r['ms_per_step']:.1f} | "

@@ -21,7 +21,7 @@ forward runs gain the kernel's speed.
 
 Species tables (`jaxrot.materials`) are the kernel's too: it takes the
 law's parameters as one row per species pair and each candidate's row.
-`unsupported(law)` says which options stay in pure JAX: the JKR neck (a
+`unsupported(law, species)` says which options stay in pure JAX: the JKR neck (a
 contact past touching) and the smoothed caps.
 """
 
@@ -53,7 +53,7 @@ CODES = dict(
 # the kernel's eight history buffers: (the law's history key, the Vec3 component or None for a scalar)
 HISTORY = (("shear", 0), ("shear", 1), ("shear", 2), ("a_prev", None), ("roll", 0), ("roll", 1), ("roll", 2),
            ("twist", None))
-PARAMS = param_names(GranularParams)  # the kernel's params vector, in this order (pair granular)
+PARAMS = param_names(GranularParams)  # the columns of the kernel's table (a row per species pair), pair granular
 GRAN_PARAMS = param_names(GranParams)  # (gran/*/history)
 
 

@@ -471,6 +471,7 @@ template <ffi::DataType DT>
 ffi::Error check_law(const Options& o, const ffi::Buffer<DT>& params, const ffi::Buffer<ffi::S32>& pair,
                      const ffi::Buffer<DT>& dt, const ffi::Buffer<DT>* const* hist, ffi::ResultBuffer<DT>* const* outs,
                      int64_t members, int64_t per) {
+  if (members == 0) return ffi::Error::Success();  // an empty batch: nothing to read
   const int64_t count = static_cast<int64_t>(params.element_count()), P = params_per_pair(o);
   if (!(count > 0 && count % (members * P) == 0 && static_cast<int64_t>(dt.element_count()) == members))
     return ffi::Error::InvalidArgument(

@@ -293,9 +293,11 @@ def test_species_tables_give_the_reference_sums_pairs_and_walls():
     measured: up to 5.9e-14, the pairs' history, 8e-15 their torque). And a 300-step run in the moving walls
     (the drum turning, the ball moving) equals the pure-JAX run: positions within 1e-12 (measured 2.2e-15),
     the walls' histories within 1e-8 of the largest spring (measured 2.4e-15 absolute, springs over
-    1e-2). One law with every table entry the
-    kernel reads at setup (kt and tsuji's damping from E, nu, e; rolling; marshall's twisting from kt and mu);
-    gran/*/history takes its entry in the same place (`touch`), measured as close (4.4e-14)."""
+    1e-2). Under vmap, two members with other tables (mu and kt scaled) each get the reference's sums
+    (1e-12), pairs and walls; d / d(tables, displacements, history) of the pairs' sums through the kernel's
+    custom_jvp equals the reference's (1e-12). One law with every table entry the kernel reads at setup (kt
+    and tsuji's damping from E, nu, e; rolling; marshall's twisting from kt and mu); gran/*/history takes its
+    entry in the same place (`touch`), measured as close in a scratch run (4.4e-14), not asserted here."""
     name = "hertz_material_mindlin_tsuji_marshall"
     law, base = from_lammps(TEXTS[name])
     fields = [f.name for f in dataclasses.fields(base)]
@@ -327,8 +329,28 @@ def test_species_tables_give_the_reference_sums_pairs_and_walls():
     got = jax.jit(lambda *a: compiled.law_pair_sums(scene, *a, DT))(*args)
     for k, what in ((0, "force"), (1, "torque"), (3, "history")):
         _close(got[k], want[k], 1e-12, f"{name}, pairs: {what}")
+    assert int(got[2]) == int(want[2])
     one = reference(*args[:5], jaxrot.materials.table(law, per_species[:1] * 5), history)  # one material's differ
     assert not np.allclose(np.asarray(one[0]), np.asarray(want[0]))
+    # members of a vmap, each its own tables (the kernel's per-member offsets), and the custom_jvp's wiring
+    scaled = jax.vmap(lambda f: dataclasses.replace(params, mu=params.mu * f, kt=params.kt * f))(jnp.array([1.0, 1.6]))
+    members = jax.jit(jax.vmap(lambda p: compiled.law_pair_sums(scene, *args[:5], p, history, DT)))(scaled)
+    for m in range(2):
+        member = reference(*args[:5], jax.tree_util.tree_map(lambda a: a[m], scaled), history)
+        for k in (0, 1, 3):
+            _close(jax.tree_util.tree_map(lambda a: a[m], members[k]), member[k], 1e-12, f"pairs, member {m}")
+    w = jnp.asarray(np.random.default_rng(3).normal(size=d.shape))
+
+    def loss(sums):
+        def value(p, d, h):
+            force, torque, _, new = sums(scene, d, *args[1:5], p, h, DT)
+            return jnp.sum(w * force) + jnp.sum(w * torque) + sum(jnp.sum(a) for a in jax.tree_util.tree_leaves(new))
+        return value
+
+    grads = [jax.jit(jax.grad(loss(f), argnums=(0, 1, 2)))(params, d, history)
+             for f in (lambda *a: reference_pair_sums(*a[:-1], dt=a[-1]), compiled.law_pair_sums)]
+    _close(grads[1], grads[0], 1e-12, "pairs: d / d(tables, d, history)")
+    assert float(jnp.max(jnp.abs(grads[1][0].mu))) > 0
     block = jaxrot.contacts.scene_wall_contacts(scene, state.x, state.v, state.omega, None, 0.3, state.walls)
     assert 10 < int(jnp.sum(block.mask)) < block.mask.size
     history = _random_history(law, block.mask, "float64")
@@ -336,6 +358,12 @@ def test_species_tables_give_the_reference_sums_pairs_and_walls():
     got = jax.jit(lambda b, h: compiled.law_block_sums(scene, b, params, h, DT))(block, history)
     for k, what in ((0, "force"), (1, "torque"), (3, "history")):
         _close(got[k], want[k], 1e-12, f"{name}, walls: {what}")
+    assert int(got[2]) == int(want[2])
+    members = jax.jit(jax.vmap(lambda p: compiled.law_block_sums(scene, block, p, history, DT)))(scaled)
+    for m in range(2):
+        member = reference_block_sums(scene, block, jax.tree_util.tree_map(lambda a: a[m], scaled), history, DT)
+        for k in (0, 1, 3):
+            _close(jax.tree_util.tree_map(lambda a: a[m], members[k]), member[k], 1e-12, f"walls, member {m}")
     a, b = ends["jax"], ends["cpu"]
     np.testing.assert_allclose(np.asarray(b.x), np.asarray(a.x), rtol=0, atol=1e-12)
     _close(b.history[1], a.history[1], 1e-8, "the walls' history")
