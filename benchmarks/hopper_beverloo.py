@@ -84,7 +84,7 @@ def discharge(orifice, steps, settle, seed=0):
     se = math.sqrt(np.sum((m[steady] - fit) ** 2) / max(dof, 1) / np.sum((t[steady] - t[steady].mean()) ** 2))
     return dict(orifice=orifice, seed=seed, W=w, W_se=se, rho_b=float(rho[steady].mean()), g=g,
                 d=float(2 * scene.radius.mean()), dt=scene.dt, steps=steps, wall_s=wall,
-                removed=int(state.pool.removed[0]), active_end=int(active[-1]), error=int(state.error),
+                removed=int(state.pool.removed[0]), active_end=int(active[-1]), pool=scene.n, error=int(state.error),
                 t=t.tolist(), mass=m.tolist())
 
 
@@ -106,6 +106,7 @@ def mean_rows(runs, orifices):
         rows.append(dict(orifice=D, W=float(W.mean()), W_sd=float(W.std(ddof=1)) if len(W) > 1 else 0.0,
                          rho_b=float(np.mean([r["rho_b"] for r in each])), g=each[0]["g"], d=each[0]["d"],
                          removed=float(np.mean([r["removed"] for r in each])), wall_s=float(np.mean([r["wall_s"] for r in each])),
+                         active_end=[min(r["active_end"] for r in each), max(r["active_end"] for r in each)],
                          error=int(np.bitwise_or.reduce([r["error"] for r in each]))))
     return rows
 
@@ -176,12 +177,13 @@ def main():
         f"{args.steps} steps per orifice and seed, {args.seeds} seeds (lattices); the rate W is the slope of the "
         f"discharged mass after t = {args.settle:g}.",
         "",
-        "| orifice D | W (mass / time), mean ± sd over seeds | rho_b | spheres out | run (s) |",
-        "|---:|---:|---:|---:|---:|",
+        f"| orifice D | W (mass / time), mean ± sd over seeds | rho_b | spheres out | active at the end (of "
+        f"{runs[0]['pool']}), least-most over seeds | run (s) |",
+        "|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(f"| {r['orifice']:g} | {r['W']:.1f} ± {r['W_sd']:.1f} | {r['rho_b']:.3f} | {r['removed']:.0f} | "
-                     f"{r['wall_s']:.0f} |")
+                     f"{r['active_end'][0]}-{r['active_end'][1]} | {r['wall_s']:.0f} |")
     if fit:
         lines += ["", f"Beverloo fit of the mean rates: C = {fit['C']:.3f}, k = {fit['k']:.2f} (d = {fit['d']:.3f})."]
     if spread:
