@@ -39,10 +39,9 @@ import warnings
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax_md import dataclasses as jax_md_dataclasses
-from jax_md import partition
-
 from jaxrot import batching, cache, compiled, lees_edwards
+from jaxrot._jax_md import dataclasses as jax_md_dataclasses
+from jaxrot._jax_md import partition
 from jaxrot.contacts import minimum_image, pair_offsets_now
 
 # the rebuild gathers the cells' slots CELL_BLOCK layers at a time (layer k: every cell's k-th

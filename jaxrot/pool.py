@@ -27,9 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jax_md import partition
-
 from jaxrot import batching, errors
+from jaxrot._jax_md import partition
 from jaxrot.neighbors import squared_distances
 from jaxrot.walls.base import vector3
 

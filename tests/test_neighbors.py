@@ -233,3 +233,20 @@ def test_the_default_capacity_is_the_bound_and_fits_a_dense_scene():
         jaxrot.Scene(np.full(n, 0.5), np.ones(n), dt=1e-3, capacity=0)
     with pytest.raises(ValueError, match="give capacity or capacity_multiplier, not both"):
         jaxrot.Scene(np.full(n, 0.5), np.ones(n), dt=1e-3, capacity=5, capacity_multiplier=1.5)
+
+
+def test_importing_jaxrot_leaves_jax_md_s_other_modules_unloaded_and_reachable():
+    """`import jaxrot` loads jax-md's partition alone (its package's __init__ builds every module, 6-9 s);
+    `import jax_md` afterwards still reaches every submodule."""
+    import subprocess
+    import sys
+
+    script = ("import sys, jaxrot; loaded = sorted(m for m in sys.modules if m.startswith('jax_md')); print(loaded)\n"
+              "import jax_md; from jax_md import simulate\n"
+              "assert jax_md.energy.soft_sphere_pair and jax_md.rigid_body.RigidBody and simulate.nve\n"
+              "try:\n    jax_md.no_such_module\nexcept AttributeError as e:\n    print(e)\n")
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.splitlines() == [
+        "['jax_md', 'jax_md.dataclasses', 'jax_md.partition', 'jax_md.space', 'jax_md.util']",
+        "module 'jax_md' has no attribute 'no_such_module'"]
