@@ -4,6 +4,11 @@ The run's processes (pytest-xdist's workers and the notebooks' kernels) share
 one persistent compilation cache, made afresh for the run and removed after it,
 so a program that several tests build alike (same scene sizes, law and dt) is
 compiled once. Set JAX_COMPILATION_CACHE_DIR to keep one of your own instead.
+
+With pytest-xdist, each worker (and the notebooks' kernels it starts) keeps to its own
+share of the CPUs: on a 2-core machine with `-n 2`, XLA's threads of one worker no
+longer contend with the other's (the small scenes run faster on one core than on two),
+and the notebooks, the longest items, start first.
 """
 
 import atexit
@@ -18,9 +23,29 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:  # the first process of the ru
 # cache every program: the tests' many small ones add up
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
+
+def _pin_worker():
+    """Keep xdist worker i to the i-th equal share of this process's CPUs, if it has one CPU each at least."""
+    worker, count = os.environ.get("PYTEST_XDIST_WORKER", ""), int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0"))
+    if not worker.startswith("gw") or count < 2 or not hasattr(os, "sched_setaffinity"):
+        return
+    cpus = sorted(os.sched_getaffinity(0))
+    share = len(cpus) // count
+    if share >= 1:
+        i = int(worker[2:])
+        os.sched_setaffinity(0, cpus[i * share:(i + 1) * share])
+
+
+_pin_worker()  # before XLA sizes its thread pool
+
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs",
                   float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
+
+
+def pytest_collection_modifyitems(items):
+    # the longest items first, so that no worker is left running one of them alone at the end
+    items.sort(key=lambda item: item.path.name != "test_notebooks.py")
