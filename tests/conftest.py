@@ -9,6 +9,12 @@ With pytest-xdist, each worker (and the notebooks' kernels it starts) keeps to i
 share of the CPUs: on a 2-core machine with `-n 2`, XLA's threads of one worker no
 longer contend with the other's (the small scenes run faster on one core than on two),
 and the notebooks, the longest items, start first.
+
+The tests' processes compile far more than they run (XLA's backend compile took ~800 s of the
+~1000 s the in-process tests took on 2 cores), so they run XLA's backend at optimization level 0,
+as do the subprocesses they start (which then compile alike: the CLI's resumed run is compared
+bit for bit with the test's). Its numbers differ from the default's in the last bits (no fused
+multiply-adds). The notebooks' kernels, long runs, keep the flags as given (tests/test_notebooks.py).
 """
 
 import atexit
@@ -22,6 +28,9 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:  # the first process of the ru
     atexit.register(shutil.rmtree, _cache, ignore_errors=True)
 # cache every program: the tests' many small ones add up
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+if "JAXROT_NOTEBOOK_XLA_FLAGS" not in os.environ:  # the run's first process: keep the flags as given
+    os.environ["JAXROT_NOTEBOOK_XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "")
+    os.environ["XLA_FLAGS"] = f"{os.environ['JAXROT_NOTEBOOK_XLA_FLAGS']} --xla_backend_optimization_level=0".strip()
 
 
 def _pin_worker():

@@ -4,6 +4,7 @@ Each notebook ends with plain `assert`s on its numbers, so a notebook whose resu
 here; its metadata declares how many figures it draws ("jaxrot": {"figures": n}).
 """
 
+import os
 import pathlib
 import time
 
@@ -39,7 +40,10 @@ def test_notebook_runs(path, tmp_path):
     # a generous per-cell limit: the machine running CI is shared; each runs in under 60 s when it is not busy
     # (a slow notebook whose run is one cell declares its own: "jaxrot": {"cell_timeout": seconds})
     timeout = nb.metadata.get("jaxrot", {}).get("cell_timeout", 180)
-    NotebookClient(nb, timeout=timeout, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}).execute()
+    # the kernel runs with the XLA flags the run was given, not the tests' (tests/conftest.py): as users run it
+    env = {**os.environ, "XLA_FLAGS": os.environ.get("JAXROT_NOTEBOOK_XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))}
+    NotebookClient(nb, timeout=timeout, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}).execute(
+        env=env)
     elapsed = time.perf_counter() - t0
     images = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs if "image/png" in o.get("data", {})]
     assert len(images) == figures, f"{path.name}: drew {len(images)} figures, its metadata declares {figures}"

@@ -64,7 +64,9 @@ def test_each_primitive_s_distance_normal_and_moved_pose():
         n_m, d_m, _, v_m, w_m = walls.surfaces((m,), jnp.asarray(x), t=t)
         n_s, d_s, _, _, _ = walls.surfaces((s,), jnp.asarray(x))
         assert np.max(np.abs(np.asarray(d_m) - np.asarray(d_s))) < 1e-13
-        assert max(np.max(np.abs(np.asarray(p) - np.asarray(q))) for p, q in zip(n_m, n_s)) < 1e-13
+        # the normals: measured up to 2.1e-15 (XLA's default), 5.7e-13 (its backend at level 0, the tests'), the
+        # revolution's: a difference of poses of 1e-16 grows by the inverse distance to its axis
+        assert max(np.max(np.abs(np.asarray(p) - np.asarray(q))) for p, q in zip(n_m, n_s)) < 2e-12
         assert np.allclose([np.asarray(w)[0, 0] for w in w_m], W, rtol=0, atol=1e-14)
         # the material point under the contact point, carried by the pose: its velocity by central differences
         n_m, d_m = np.stack([np.asarray(q)[:, 0] for q in n_m], 1), np.asarray(d_m)[:, 0]
