@@ -14,15 +14,14 @@ import pytest
 NOTEBOOKS = sorted((pathlib.Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 
 
-# speed_vs_error times the schemes (a benchmark, not a check). gradient_horizon compiles the reverse-mode, finite-
-# difference and windowed runs of three scenes (about 80 s): with the slow checks too; its estimators are checked
-# in CI by tests/test_sensitivity.py (the horizon of a small gas among them). rotating_drum (four drums, 33500
-# steps, 46 s), hopper (a silo of 2000 through three orifices, 3 x 10000 steps, 62 s), lifted_cylinder (a tube
-# lifted off four beds of 600, 26000 steps, 69-77 s) and plane_shear (four cells of 490 sheared between walls of
-# their own material, 24000 steps, 76-85 s) run in CI since their laws run compiled, the walls' contacts and
-# species tables too (timed on the 2-core machine, one notebook at a time, 2026-12-25; plane_shear took 5-7 minutes
-# in pure JAX)
-SLOW_NOTEBOOKS = {"speed_vs_error.ipynb", "gradient_horizon.ipynb"}
+# speed_vs_error times the schemes (a benchmark, not a check): with the slow checks. The others run in CI:
+# gradient_horizon (the reverse-mode, finite-difference and windowed runs of three scenes, 36 s), rotating_drum (four
+# drums, 33500 steps, 46 s), hopper (a silo of 2000 through three orifices, 3 x 10000 steps, 62 s), lifted_cylinder
+# (a tube lifted off four beds of 600, 26000 steps, 69-77 s) and plane_shear (four cells of 490 sheared between
+# walls of their own material, 24000 steps, 76-85 s), the scenes' laws compiled, the walls' contacts and species
+# tables too (timed on the 2-core machine, one notebook at a time, 2026-12-25; gradient_horizon on one core, in
+# pytest)
+SLOW_NOTEBOOKS = {"speed_vs_error.ipynb"}
 
 
 @pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.name in SLOW_NOTEBOOKS else p
