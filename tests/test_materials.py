@@ -58,7 +58,7 @@ def test_one_table_for_all_equals_one_material_to_the_last_bit():
     assert float(jaxrot.contacts_per_sphere(plain, a)) > 1
     np.testing.assert_array_equal(np.asarray(a.x), np.asarray(b.x))
     np.testing.assert_array_equal(np.asarray(a.omega), np.asarray(b.omega))
-    assert plain.species is None and materials.per_contact(p, jaxrot.observables._pairs(plain, a)) is p
+    assert plain.species is None and materials.per_contact(p, jaxrot.observables._pairs(plain, a)[0]) is p
 
 
 def test_a_wall_of_its_own_material_and_gradients_by_table_entry():
