@@ -7,11 +7,13 @@ every notebook kernel. jaxrot needs `partition` and what it imports (space, util
 
 So when `jax_md` is not imported yet, the package is registered without running its `__init__`,
 and its other submodules load on first access: `import jax_md; jax_md.energy` and
-`from jax_md import energy` work as before.
+`from jax_md import energy` work as before. A name that is not a submodule runs the package's
+`__init__` then, once, and is looked up in what it defined.
 """
 
 import importlib
 import importlib.util
+import pkgutil
 import sys
 
 
@@ -21,15 +23,26 @@ def _lazy_package():
         raise ImportError("jaxrot needs jax-md: pip install jax-md")
     package = importlib.util.module_from_spec(spec)  # the package module, with its __path__; __init__ not run
 
-    def __getattr__(name):
-        try:
-            return importlib.import_module(f"jax_md.{name}")
-        except ModuleNotFoundError as e:
-            if e.name != f"jax_md.{name}":  # a submodule's own missing dependency: say so
-                raise
-            raise AttributeError(f"module 'jax_md' has no attribute {name!r}") from None
+    ran = []  # whether the package's own __init__ has run
 
-    package.__getattr__ = __getattr__
+    def __getattr__(name):
+        if "." not in name:
+            try:
+                return importlib.import_module(f"jax_md.{name}")
+            except ModuleNotFoundError as e:
+                if e.name != f"jax_md.{name}":  # a submodule's own missing dependency: say so
+                    raise
+            if not ran:  # not a submodule: a name of the package's __init__, which runs now, once
+                ran.append(True)
+                spec.loader.exec_module(package)
+                if name in package.__dict__:
+                    return package.__dict__[name]
+        raise AttributeError(f"module 'jax_md' has no attribute {name!r}")
+
+    def __dir__():
+        return sorted(set(package.__dict__) | {m.name for m in pkgutil.iter_modules(package.__path__)})
+
+    package.__getattr__, package.__dir__ = __getattr__, __dir__
     sys.modules["jax_md"] = package
 
 

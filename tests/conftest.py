@@ -7,14 +7,17 @@ compiled once. Set JAX_COMPILATION_CACHE_DIR to keep one of your own instead.
 
 With pytest-xdist, each worker (and the notebooks' kernels it starts) keeps to its own
 share of the CPUs: on a 2-core machine with `-n 2`, XLA's threads of one worker no
-longer contend with the other's (the small scenes run faster on one core than on two),
-and the notebooks, the longest items, start first.
+longer contend with the other's (the small scenes run faster on one core than on two).
+The notebooks, the longest items, are collected first: xdist hands them to the first
+worker in its first batch, so none of them starts late and runs alone at the end.
 
 The tests' processes compile far more than they run (XLA's backend compile took ~800 s of the
 ~1000 s the in-process tests took on 2 cores), so they run XLA's backend at optimization level 0,
 as do the subprocesses they start (which then compile alike: the CLI's resumed run is compared
 bit for bit with the test's). Its numbers differ from the default's in the last bits (no fused
-multiply-adds). The notebooks' kernels, long runs, keep the flags as given (tests/test_notebooks.py).
+multiply-adds). The notebooks' kernels, long runs, keep the flags as given (tests/test_notebooks.py),
+so they share no cache entries with the tests (JAX's cache key holds the flags). A level the run is
+given in XLA_FLAGS is kept.
 """
 
 import atexit
@@ -29,20 +32,20 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:  # the first process of the ru
 # cache every program: the tests' many small ones add up
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 if "JAXROT_NOTEBOOK_XLA_FLAGS" not in os.environ:  # the run's first process: keep the flags as given
-    os.environ["JAXROT_NOTEBOOK_XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "")
-    os.environ["XLA_FLAGS"] = f"{os.environ['JAXROT_NOTEBOOK_XLA_FLAGS']} --xla_backend_optimization_level=0".strip()
+    _given = os.environ["JAXROT_NOTEBOOK_XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "")
+    if "--xla_backend_optimization_level" not in _given:  # XLA takes the last of a flag given twice
+        os.environ["XLA_FLAGS"] = f"{_given} --xla_backend_optimization_level=0".strip()
 
 
 def _pin_worker():
-    """Keep xdist worker i to the i-th equal share of this process's CPUs, if it has one CPU each at least."""
+    """Keep xdist worker i to every count-th of this process's CPUs from the i-th, if there is one CPU per worker
+    at least (a worker that replaces a crashed one, gw{count} on, takes the share of i mod count)."""
     worker, count = os.environ.get("PYTEST_XDIST_WORKER", ""), int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0"))
     if not worker.startswith("gw") or count < 2 or not hasattr(os, "sched_setaffinity"):
         return
     cpus = sorted(os.sched_getaffinity(0))
-    share = len(cpus) // count
-    if share >= 1:
-        i = int(worker[2:])
-        os.sched_setaffinity(0, cpus[i * share:(i + 1) * share])
+    if len(cpus) >= count:
+        os.sched_setaffinity(0, cpus[int(worker[2:]) % count::count])
 
 
 _pin_worker()  # before XLA sizes its thread pool
@@ -56,5 +59,5 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs",
 
 
 def pytest_collection_modifyitems(items):
-    # the longest items first, so that no worker is left running one of them alone at the end
+    # the longest items first (see above)
     items.sort(key=lambda item: item.path.name != "test_notebooks.py")

@@ -219,6 +219,7 @@ SHARDED_SCRIPT = textwrap.dedent(
 
 @pytest.mark.slow  # CI's budget: a subprocess that compiles everything afresh on two host devices
 def test_sharded_over_two_host_devices():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    # the run's XLA flags (tests/conftest.py's among them) and two host devices
+    env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2".strip())
     proc = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT], env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0 and "SHARDED OK" in proc.stdout, proc.stdout[-3000:] + proc.stderr[-3000:]

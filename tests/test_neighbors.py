@@ -236,17 +236,20 @@ def test_the_default_capacity_is_the_bound_and_fits_a_dense_scene():
 
 
 def test_importing_jaxrot_leaves_jax_md_s_other_modules_unloaded_and_reachable():
-    """`import jaxrot` loads jax-md's partition alone (its package's __init__ builds every module, 6-9 s);
-    `import jax_md` afterwards still reaches every submodule."""
+    """`import jaxrot` loads jax-md's partition and what it needs, not the package's __init__ (which builds every
+    module, 6-9 s); `import jax_md` afterwards still reaches every submodule, and a name that is no submodule
+    runs the __init__ once."""
     import subprocess
     import sys
 
-    script = ("import sys, jaxrot; loaded = sorted(m for m in sys.modules if m.startswith('jax_md')); print(loaded)\n"
+    script = ("import sys, jaxrot\n"
+              "print(sorted({'jax_md.partition', 'jax_md.energy', 'jax_md.rigid_body'} & set(sys.modules)))\n"
               "import jax_md; from jax_md import simulate\n"
               "assert jax_md.energy.soft_sphere_pair and jax_md.rigid_body.RigidBody and simulate.nve\n"
-              "try:\n    jax_md.no_such_module\nexcept AttributeError as e:\n    print(e)\n")
+              "print('minimize' in dir(jax_md), 'jax_md.minimize' in sys.modules)\n"
+              "try:\n    jax_md.no_such_module\nexcept AttributeError as e:\n    print(e)\n"
+              "print('jax_md.minimize' in sys.modules)\n")
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.splitlines() == [
-        "['jax_md', 'jax_md.dataclasses', 'jax_md.partition', 'jax_md.space', 'jax_md.util']",
-        "module 'jax_md' has no attribute 'no_such_module'"]
+    assert out.stdout.splitlines() == ["['jax_md.partition']", "True False",
+                                       "module 'jax_md' has no attribute 'no_such_module'", "True"]
