@@ -223,7 +223,6 @@ def test_gradients_through_a_rollout_with_the_kernel_equal_the_reference_gradien
     assert float(forward) == pytest.approx(float(grads["cpu"].mu), rel=1e-9)
 
 
-@pytest.mark.slow  # CI's budget: vmap through the kernel stays in CI (test_second_derivatives_vmap_and_eager_...)
 @needs_compiler
 def test_vmapped_members_with_the_kernel_equal_their_single_runs():
     scenes, states = _both()

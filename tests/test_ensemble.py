@@ -217,7 +217,6 @@ SHARDED_SCRIPT = textwrap.dedent(
 )
 
 
-@pytest.mark.slow  # CI's budget: a subprocess that compiles everything afresh on two host devices
 def test_sharded_over_two_host_devices():
     # the run's XLA flags (tests/conftest.py's among them) and two host devices
     env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2".strip())

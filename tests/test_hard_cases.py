@@ -51,7 +51,6 @@ def test_sphere_resting_on_a_floor(dtype, creep, jitter):
     check_resting_sphere(dtype, creep, jitter, 20_000)
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("dtype, creep, jitter", RESTING_CASES)
 def test_sphere_resting_on_a_floor_for_1e5_steps(dtype, creep, jitter):
     check_resting_sphere(dtype, creep, jitter, 100_000)
@@ -101,7 +100,6 @@ def test_dense_pile_under_gravity_stays_at_rest():
     assert max(energies) <= e0 + 1e-12 * abs(e0)
 
 
-@pytest.mark.slow
 def test_dense_pile_under_gravity_stays_at_rest_for_1e5_steps():
     _, drift, v_max, omega_max, e0, energies = check_pile_stays(100_000)
     assert drift < 1e-12 and v_max < 1e-11 and omega_max < 1e-10
@@ -347,7 +345,6 @@ def test_pair_in_contact_drifting_across_the_periodic_edge():
 # ---- repeated neighbour-list overflow -------------------------------------------------------
 
 
-@pytest.mark.slow  # CI's budget: growth on overflow is also checked by test_neighbors, losing no contact by test_pure_path
 def test_clustering_overflows_the_list_several_times_and_loses_no_contact(monkeypatch):
     rng = np.random.default_rng(2)
     g = np.stack(np.meshgrid(*[np.arange(4)] * 3, indexing="ij"), -1).reshape(-1, 3)

@@ -41,7 +41,7 @@ def test_restitution_and_duration_converge_with_half_step_damping(clamp, zeta):
 
 
 @pytest.mark.parametrize("clamp", [False, True], ids=["lecture", "clamped"])
-@pytest.mark.parametrize("zeta", [0.1, pytest.param(0.3, marks=pytest.mark.slow), 0.6])  # 0.3: CI's budget
+@pytest.mark.parametrize("zeta", [0.1, 0.3, 0.6])
 def test_restitution_and_duration_converge_with_predicted_damping(clamp, zeta):
     """The default damping velocity at a whole number of steps per contact, the contact starting 0.3 dt
     after a step: second order for the lecture's law (the errors of the start and the end cancel to

@@ -41,7 +41,6 @@ def test_unlike_spheres_meet_with_hertz_s_mixed_modulus():
     assert _impact(scene, table, 300) / overlap == pytest.approx(1, abs=5e-5)
 
 
-@pytest.mark.slow  # CI's budget (32 s): the ensemble over table entries and the wall material stay in CI
 def test_one_table_for_all_equals_one_material_to_the_last_bit():
     """Species whose tables hold one value everywhere run exactly as the scene without species (the gather
     is the only difference), and a scene without species carries no species arrays."""

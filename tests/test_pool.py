@@ -295,7 +295,6 @@ def test_vmapped_members_that_try_on_other_steps_insert_only_on_their_own():
     assert min(int(batched.pool.inserted[k, 0]) for k in (0, 1)) > 0 and int(batched.pool.inserted[2, 0]) == 0
 
 
-@pytest.mark.slow  # CI's budget
 def test_a_sphere_taken_out_of_a_column_in_contact_leaves_no_contact_behind():
     """Three spheres stacked on a floor, in contact, with a tangential spring (a history law); an outlet
     around the middle one takes it out at the end of the first step. From then on the top sphere falls

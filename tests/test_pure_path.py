@@ -64,11 +64,7 @@ def _occupancy(state):
     return int(np.max(np.sum(np.asarray(state.neighbors.idx) < state.x.shape[0], axis=1)))
 
 
-# the crystal and the clustering gas run with the slow checks (CI's budget; the pour densifies the list in CI)
-SLOW_CASES = ("crystal that melts", "gas that clusters")
-
-
-@pytest.mark.parametrize("case", [pytest.param(c, marks=pytest.mark.slow) if c in SLOW_CASES else c for c in CASES])
+@pytest.mark.parametrize("case", list(CASES))
 def test_a_plain_scan_from_init_loses_no_contact(case):
     make, options, n_steps = CASES[case]
     x, v = make()

@@ -68,7 +68,7 @@ SCENE_FILES = sorted((pathlib.Path(jaxrot.__file__).parent / "scenes").glob("*.t
 
 @pytest.mark.parametrize("path", SCENE_FILES, ids=[p.name for p in SCENE_FILES])
 def test_every_scene_file_builds_a_valid_start(path):
-    # the scene files the notebooks and the command line run (their notebooks are slow checks): each builds,
+    # the scene files the notebooks and the command line run (tests/test_notebooks.py runs them): each builds,
     # its start passes the scene's checks (no sphere through a wall, inside its box), and its law's dt holds
     scene, x, v, params = config.build(config.load(path), path.parent, path)
     scene.check_params(params)
