@@ -31,29 +31,17 @@ def total_energy(scene, state, params):
 RESTING = jaxrot.Scene([R], [M], walls=[FLOOR], gravity=[0, 0, -G], dt=T_WALL / 50)
 
 
-def check_resting_sphere(dtype, creep, jitter, n_steps):
+@pytest.mark.parametrize("dtype, creep, jitter", [(np.float64, 1e-15, 1e-13), (np.float32, 1e-7, 1e-5)])
+def test_sphere_resting_on_a_floor_for_1e5_steps(dtype, creep, jitter):
     z_rest = R - M * G / K
     state = RESTING.init(np.array([[0.0, 0.0, z_rest]], dtype), params=REST)
     e0 = total_energy(RESTING, state, REST)
-    _, traj = jaxrot.run(RESTING, state, REST, n_steps, record_every=1000, chunk_steps=20_000)
+    _, traj = jaxrot.run(RESTING, state, REST, 100_000, record_every=1000, chunk_steps=20_000)
     x, v = np.asarray(traj.x, float), np.asarray(traj.v, float)
     assert np.abs(x[:, 0] - [0.0, 0.0, z_rest]).max() <= creep  # no creep: float32 stays within one ulp
     assert np.abs(v).max() <= jitter
-    final = traj_state(state, traj)
-    assert total_energy(RESTING, final, REST) <= e0 + 10 * np.finfo(dtype).eps * abs(e0)  # no energy gain
-
-
-RESTING_CASES = [(np.float64, 1e-15, 1e-13), (np.float32, 1e-7, 1e-5)]
-
-
-@pytest.mark.parametrize("dtype, creep, jitter", RESTING_CASES)
-def test_sphere_resting_on_a_floor(dtype, creep, jitter):
-    check_resting_sphere(dtype, creep, jitter, 20_000)
-
-
-@pytest.mark.parametrize("dtype, creep, jitter", RESTING_CASES)
-def test_sphere_resting_on_a_floor_for_1e5_steps(dtype, creep, jitter):
-    check_resting_sphere(dtype, creep, jitter, 100_000)
+    for frame in (19, -1):  # no energy gain, after 20000 steps and at the end
+        assert total_energy(RESTING, traj_state(state, traj, frame), REST) <= e0 + 10 * np.finfo(dtype).eps * abs(e0)
 
 
 def traj_state(state, traj, frame=-1):
@@ -83,27 +71,17 @@ def settled_pile():
     return jaxrot.run(PILE, state, REST, 4_000, chunk_steps=4_000)  # settles in a few hundred steps
 
 
-def check_pile_stays(n_steps):
+def test_dense_pile_under_gravity_stays_at_rest_for_1e5_steps():
     state = settled_pile()
-    e0 = total_energy(PILE, state, REST)
-    _, traj = jaxrot.run(PILE, state, REST, n_steps, record_every=n_steps // 10, chunk_steps=n_steps // 2)
-    drift = np.abs(np.asarray(traj.x) - np.asarray(state.x)).max()
-    energies = [total_energy(PILE, traj_state(state, traj, k), REST) for k in range(len(traj))]
-    return state, drift, np.abs(np.asarray(traj.v)).max(), np.abs(np.asarray(traj.omega)).max(), e0, energies
-
-
-def test_dense_pile_under_gravity_stays_at_rest():
-    state, drift, v_max, omega_max, e0, energies = check_pile_stays(10_000)
     # it is a real pile: the top sphere is held by the four below it, 14 + 16 + 4 + 5 ... contacts
     assert float(jaxrot.contacts_per_sphere(PILE, state)) > 2.5
-    assert drift < 1e-12 and v_max < 1e-11 and omega_max < 1e-10
-    assert max(energies) <= e0 + 1e-12 * abs(e0)
-
-
-def test_dense_pile_under_gravity_stays_at_rest_for_1e5_steps():
-    _, drift, v_max, omega_max, e0, energies = check_pile_stays(100_000)
-    assert drift < 1e-12 and v_max < 1e-11 and omega_max < 1e-10
-    assert max(energies) <= e0 + 1e-12 * abs(e0)
+    e0 = total_energy(PILE, state, REST)
+    # frames every 1000 steps for the first 10000, every 10000 after
+    _, traj = jaxrot.run(PILE, state, REST, 100_000, record_every=1000, chunk_steps=50_000)
+    frames = list(range(10)) + list(range(19, len(traj), 10))
+    drift = np.abs(np.asarray(traj.x) - np.asarray(state.x)).max()
+    assert drift < 1e-12 and np.abs(np.asarray(traj.v)).max() < 1e-11 and np.abs(np.asarray(traj.omega)).max() < 1e-10
+    assert max(total_energy(PILE, traj_state(state, traj, k), REST) for k in frames) <= e0 + 1e-12 * abs(e0)
 
 
 # ---- an undamped dense packing, long -----------------------------------------------

@@ -40,7 +40,7 @@ def test_notebook_runs(path, tmp_path):
     # (a slow notebook whose run is one cell declares its own: "jaxrot": {"cell_timeout": seconds})
     timeout = nb.metadata.get("jaxrot", {}).get("cell_timeout", 180)
     # the kernel runs with the XLA flags the run was given, not the tests' (tests/conftest.py): as users run it
-    env = {**os.environ, "XLA_FLAGS": os.environ.get("JAXROT_NOTEBOOK_XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))}
+    env = {**os.environ, "XLA_FLAGS": os.environ["JAXROT_NOTEBOOK_XLA_FLAGS"]}
     NotebookClient(nb, timeout=timeout, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}).execute(
         env=env)
     elapsed = time.perf_counter() - t0
