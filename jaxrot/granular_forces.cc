@@ -9,8 +9,9 @@
 // candidates in jaxrot.forces compute (the pure-JAX reference, jaxrot.forces.reference_pair_sums;
 // GranularBlock's is reference_block_sums), to roundoff, slot by slot: row i evaluates each of its
 // slots (i, j) and adds the force on i only, so the rows own their outputs (no scatter, no per-thread
-// sums) and every slot's history is updated where it lies, as the reference does. Empty slots and
-// slots not in contact get a zero history (forget).
+// sums) and every slot's history is updated where it lies, as the reference does. Slots not in
+// contact get a zero history (forget); a row's empty slots are not visited: their history is zero
+// on input (the remap's and this loop's invariant) and stays so, as the reference writes it.
 //
 // The sub-models it takes (the rest stay in pure JAX: jaxrot.compiled_granular.unsupported says which):
 //   normal: hooke, hertz, hertz/material, dmt; damping: velocity, mass_velocity, viscoelastic, tsuji;
@@ -338,8 +339,12 @@ int rows(const Pairs<T>& in, int64_t begin, int64_t end, T* force, T* torque) {
     for (int64_t k = 0; k < K; ++k) {
       const int64_t slot = i * K + k;
       const int32_t j = in.idx[slot];
+      // the rest of the row is empty (rows are front-packed), and an empty slot's history is zero
+      // already: the remap starts every slot a rebuild fills from zero, and this loop leaves the empty
+      // ones as they came (a history updated in place keeps them; else it starts as the input's copy)
+      if (j >= n) break;
       Memory<T> h;  // forgotten unless the slot touches
-      if (j < n) {
+      {
         T x_ij[3];
         // (offset + d_i) - d_j, the reference's order: float32's overlap cancels in R_i + R_j - r
         for (int c = 0; c < 3; ++c) x_ij[c] = (in.offset[c * plane + slot] + in.x[3 * i + c]) - in.x[3 * j + c];

@@ -68,9 +68,12 @@ def _scene(name, kernel, dtype="float64", walls=()):
 
 
 def _random_history(law, idx, dtype, seed=2):
-    """The law's pair history with random values in every slot (the kernel must read, not assume, them);
-    a_prev near the contacts' a, so that both of mindlin_rescale's branches are taken."""
+    """The law's pair history with random values in every listed slot (the kernel must read, not assume,
+    them) and zero in the empty ones, as every list's history holds them (the remap starts a slot a
+    rebuild fills from zero; the kernel does not visit empty slots); a_prev near the contacts' a, so that
+    both of mindlin_rescale's branches are taken."""
     rng = np.random.default_rng(seed)
+    listed = np.asarray(idx) < idx.shape[0]
     history = law.init_history(idx.shape, dtype)
     if isinstance(history, Vec3):  # GranHistory's: the shear displacement alone
         return _random_history(type("Shear", (), {"init_history": lambda self, *a: {"shear": history}})(), idx,
@@ -78,7 +81,7 @@ def _random_history(law, idx, dtype, seed=2):
     out = {}
     for key, value in history.items():
         scale = {"shear": 3e-3, "roll": 3e-3, "twist": 1e-2, "a_prev": 0.05}[key]
-        draw = lambda: jnp.asarray(rng.uniform(0, 2, idx.shape) * scale, dtype)  # noqa: E731
+        draw = lambda: jnp.asarray(np.where(listed, rng.uniform(0, 2, idx.shape) * scale, 0), dtype)  # noqa: E731
         out[key] = Vec3(draw(), draw(), draw()) if isinstance(value, Vec3) else draw()
     return out
 
@@ -169,6 +172,11 @@ def test_a_run_with_contacts_forming_breaking_and_rebuilds_is_the_reference_run(
         assert len(np.unique(np.asarray(built_at))) >= 3  # the list was rebuilt (measured: 5 lists)
         touching = [set(zip(*np.nonzero(np.asarray(_mask(scene, s))))) for s in (state, end)]
         assert touching[0] - touching[1] and touching[1] - touching[0]  # contacts broke and formed
+        # what the kernel takes for granted and does not visit: the empty slots hold no history
+        empty = np.asarray(end.neighbors.idx) >= scene.n
+        assert empty.any()
+        for h in jax.tree_util.tree_leaves(end.history[0]):
+            assert np.all(np.asarray(h)[empty] == 0)
     a, b = runs["jax"], runs["cpu"]
     np.testing.assert_allclose(np.asarray(b.x), np.asarray(a.x), rtol=0, atol=1e-12)
     np.testing.assert_allclose(np.asarray(b.omega), np.asarray(a.omega), rtol=0, atol=1e-10)
