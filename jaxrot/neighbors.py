@@ -147,12 +147,17 @@ class NeighborList(partition.NeighborList):
       measures to (-1, 0, 1); None otherwise.
     built_at: int32 scalar, with Lees-Edwards boundaries: the step the list was
       built at (how far the images have slid since); None otherwise.
+    rebuilds: int32 scalar, the rebuilds this list has taken (`rebuild`): a
+      step moves the law's history to new slots only when it changed, which
+      costs a scalar, not a pass over the (N, K) slots (None in a list made
+      elsewhere: the slots are compared).
     """
 
     offset: jax.Array = None
     active: jax.Array = None
     image: jax.Array = None
     built_at: jax.Array = None
+    rebuilds: jax.Array = None
 
 
 def pair_offsets(x, idx, box, slide=None):
@@ -343,6 +348,7 @@ def _empty(scene, x, k, c, like=None, active=None):
         active=None if active is None else jnp.asarray(active),
         image=jnp.zeros((n, k), jnp.int8) if sheared else None,
         built_at=jnp.int32(0) if sheared else None,
+        rebuilds=jnp.int32(0),
         reference_position=x,
         error=partition.PartitionError(jnp.zeros((), jnp.uint8)),
         cell_list_capacity=c if grid is not None else None,
@@ -452,6 +458,8 @@ def rebuild(neighbors, x, box, reach, active=None, shear=None, step=None, kernel
         pairs and offsets, rows in another order, cells without a capacity).
     """
     grid = neighbors.cell_list_fn
+    if neighbors.rebuilds is not None:
+        neighbors = dataclasses.replace(neighbors, rebuilds=neighbors.rebuilds + 1)
     if kernel == "cpu" and grid is not None and shear is None:
         idx, offset, most = compiled.neighbor_rows(grid, x, active, box, reach, neighbors.max_occupancy)
         error = neighbors.error.update(partition.PEC.NEIGHBOR_LIST_OVERFLOW, most > neighbors.max_occupancy)
@@ -536,7 +544,9 @@ def _updater(scene):
         taken = lambda new, old: None if new is None else jnp.where(took, new, old)  # noqa: E731
         return dataclasses.replace(neighbors, idx=idx, offset=offset, error=error,
                                    reference_position=taken(x, neighbors.reference_position),
-                                   active=taken(active, neighbors.active))
+                                   active=taken(active, neighbors.active),
+                                   rebuilds=None if neighbors.rebuilds is None else
+                                   neighbors.rebuilds + took.astype(jnp.int32))
 
     def batched(neighbors, x, active, step):  # off the CPU: rebuild all members when any needs it, keep the others'
         need = jax.vmap(needs_rebuild)(neighbors, x, active, step)

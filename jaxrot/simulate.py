@@ -28,21 +28,28 @@ from jaxrot.integrate import drift, half_kick
 from jaxrot.state import State
 
 
-def _remap_history(scene, history, old_idx, new_idx):
+def _remap_history(scene, history, old_idx, new_idx, changed=None):
     """Histories are (pair_history, wall_history); only pair slots move (as the law carries them).
 
-    The remap (O(N K^2)) runs only on steps whose list changed: it maps an
-    unchanged list's history onto itself, so under `vmap` it may run for all
-    members when any member's list changed (`batching.any_member`).
+    The remap (O(N K^2)) runs only on steps whose list changed (`changed`, a bool scalar: the list
+    was rebuilt; None: the slots differ): it maps an unchanged list's history onto itself, so under
+    `vmap` it may run for all members when any member's list changed (`batching.any_member`).
     """
     pair_history, wall_history = history
     if not jax.tree_util.tree_leaves(pair_history):
         return history
     if old_idx.shape != new_idx.shape:  # a list reallocated to another capacity (on the host)
         return scene.law.remap_history(pair_history, old_idx, new_idx), wall_history
-    changed = batching.any_member(jnp.any(old_idx != new_idx))
+    changed = batching.any_member(jnp.any(old_idx != new_idx) if changed is None else changed)
     remap = lambda h: scene.law.remap_history(h, old_idx, new_idx)  # noqa: E731
     return jax.lax.cond(changed, remap, lambda h: h, pair_history), wall_history
+
+
+def _rebuilt(old, new):
+    """Whether list `new` is `old` rebuilt since (a bool scalar), or None where a list keeps no count."""
+    if old.rebuilds is None or new.rebuilds is None:
+        return None
+    return old.rebuilds != new.rebuilds
 
 
 def kick_drift(scene, state: State) -> State:
@@ -87,7 +94,7 @@ def finish_step(scene, old: State, half: State, neighbors, params) -> State:
     mass = jnp.asarray(scene.mass, dtype)
     inertia = jnp.asarray(scene.inertia, dtype)
     x, v, omega = half.x, half.v, half.omega
-    history = _remap_history(scene, old.history, old.neighbors.idx, neighbors.idx)
+    history = _remap_history(scene, old.history, old.neighbors.idx, neighbors.idx, _rebuilt(old.neighbors, neighbors))
     step = old.step + 1
     # a mesh's columns follow the spheres, and so does their history (nothing to do without meshes)
     history = history[0], walls.remap_history(scene.walls, history[1], old.x, x, old.step.astype(dtype) * dt,
@@ -201,14 +208,18 @@ def keep_if_flagged(scene, new: State, old: State) -> State:
     """
     good = ~errors.is_fatal(new.error)
     pick = lambda a, b: jnp.where(good, a, b)  # noqa: E731
-    history = old.history
-    if jax.tree_util.tree_leaves(history):  # laid out for old's slots: move it to new's
-        history = _remap_history(scene, history, old.neighbors.idx, new.neighbors.idx)
+    history = new.history
+    if jax.tree_util.tree_leaves(history):
+        # old's is laid out for old's slots: move it to new's. A cond, not a pick: one member's step
+        # passes new's history on without a pass over its (N, K) slots (under vmap it is a pick again)
+        history = jax.lax.cond(good, lambda: new.history,
+                               lambda: _remap_history(scene, old.history, old.neighbors.idx, new.neighbors.idx,
+                                                      _rebuilt(old.neighbors, new.neighbors)))
     return new.replace(
         x=pick(new.x, old.x), v=pick(new.v, old.v), q=pick(new.q, old.q), omega=pick(new.omega, old.omega),
         force=pick(new.force, old.force), torque=pick(new.torque, old.torque), step=pick(new.step, old.step),
         x_lo=None if new.x_lo is None else pick(new.x_lo, old.x_lo),
-        history=jax.tree_util.tree_map(pick, new.history, history),
+        history=history,
         pool=jax.tree_util.tree_map(pick, new.pool, old.pool),
     )
 
