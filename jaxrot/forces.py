@@ -214,13 +214,15 @@ def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None, dt=N
         return force, torque, history, jnp.int32(0)
 
     pair_history, wall_history = history
-    walls = contacts.scene_wall_contacts(scene, x, v, omega, x_lo, t, wall_args, active)
-    wall_history = primitives.carry_history(scene.walls, wall_history, walls.mask)
     kernel = scene.pair_kernel == "cpu" and isinstance(dt, (int, float))  # the law's compiled kernel
-    wall = compiled.law_block_sums(scene, walls, params, wall_history, dt) if kernel and scene.walls else None
-    if wall is None:
-        wall = reference_block_sums(scene, walls, params, wall_history, dt, contacts.active_rows(active))
-    *wall, wall_history = wall
+    wall = None  # a scene without walls adds no wall sums (zeros: a pass over (N, 3) each to add)
+    if scene.walls:
+        walls = contacts.scene_wall_contacts(scene, x, v, omega, x_lo, t, wall_args, active)
+        wall_history = primitives.carry_history(scene.walls, wall_history, walls.mask)
+        wall = compiled.law_block_sums(scene, walls, params, wall_history, dt) if kernel else None
+        if wall is None:
+            wall = reference_block_sums(scene, walls, params, wall_history, dt, contacts.active_rows(active))
+        *wall, wall_history = wall
     d, offset, image_velocity = pair_geometry(scene, x, x_lo, neighbors, step)
     if kernel:  # the pairs by the law's compiled kernel
         *pair, pair_history = compiled.law_pair_sums(scene, d, v, omega, neighbors.idx, offset, params, pair_history,
@@ -229,8 +231,11 @@ def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None, dt=N
         *pair, pair_history = pair_sums(scene, d, v, omega, neighbors.idx, offset, params, pair_history, dt=dt,
                                         image_velocity=image_velocity)
 
-    force = force + pair[0] + wall[0]
-    for block_torque in (pair[1], wall[1]):
+    flags = pair[2]
+    force = force + pair[0]
+    for block_torque in (pair[1], None if wall is None else wall[1]):
         if block_torque is not None:
             torque = torque + block_torque
-    return force, torque, (pair_history, wall_history), pair[2] | wall[2]
+    if wall is not None:
+        force, flags = force + wall[0], flags | wall[2]
+    return force, torque, (pair_history, wall_history), flags
