@@ -261,21 +261,28 @@ def _grid_attrs(grid, box, reach):
                 box=np.zeros(3) if box is None else np.asarray(box, np.float64), reach=np.float64(reach))
 
 
-def neighbor_update(grid, x, active, need, idx, offset, box, reach):
-    """The list's rows (idx (N, K), offset (3, N, K)) rebuilt at x where `need`
-    (a bool scalar) is set and they fit, else left as they were, updated in place
-    (`neighbor_rows.cc`, NeighborUpdate): no conditional and no copy of the list on
-    the steps that need no rebuild. Returns (idx, offset, the rebuilt rows' most
-    neighbours (0 when not needed; above K the rows were not taken)). Under vmap,
-    one call, each member by its own `need`. No derivative (as `neighbor_rows`)."""
+def neighbor_update(grid, x, active, forced, reference, idx, offset, box, reach, skin):
+    """The list's rows (idx (N, K), offset (3, N, K)) and reference positions (N, 3) rebuilt at x
+    where a sphere has moved more than skin/2 from its reference position (nearest image:
+    `jaxrot.neighbors.needs_rebuild`'s test, computed in the kernel) or `forced` (a bool scalar) is
+    set, and they fit; else left as they were, updated in place (`neighbor_rows.cc`,
+    NeighborUpdate): no conditional and no copy of the list on the steps that need no rebuild.
+    Returns (idx, offset, reference, the rebuilt rows' most neighbours (0 when not needed; above K
+    the rows and reference were not taken), need (bool)). Under vmap, one call, each member by its
+    own test. No derivative (as `neighbor_rows`)."""
     call = jax.ffi.ffi_call(
         UPDATE_TARGETS[np.dtype(x.dtype)],
         (jax.ShapeDtypeStruct(idx.shape, jnp.int32), jax.ShapeDtypeStruct(offset.shape, x.dtype),
+         jax.ShapeDtypeStruct(x.shape, x.dtype), jax.ShapeDtypeStruct((), jnp.int32),
          jax.ShapeDtypeStruct((), jnp.int32)),
-        vmap_method="broadcast_all", input_output_aliases={3: 0, 4: 1},
+        vmap_method="broadcast_all", input_output_aliases={4: 0, 5: 1, 3: 2},
     )
-    return call(*_positions_and_active(x, active), jnp.asarray(need).astype(jnp.int32), idx.astype(jnp.int32),
-                jax.lax.stop_gradient(offset).astype(x.dtype), **_grid_attrs(grid, box, reach))
+    idx, offset, reference, most, need = call(
+        *_positions_and_active(x, active), jnp.asarray(forced).astype(jnp.int32),
+        jax.lax.stop_gradient(reference).astype(x.dtype), idx.astype(jnp.int32),
+        jax.lax.stop_gradient(offset).astype(x.dtype), **_grid_attrs(grid, box, reach),
+        moved2=np.float64((0.5 * skin) ** 2))
+    return idx, offset, reference, most, need.astype(bool)
 
 
 def pair_sums(reference, scene, d, v, omega, idx, offset, params):

@@ -204,18 +204,23 @@ ffi::Error NeighborRows(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<ffi
   return ffi::Error::Success();
 }
 
-// The list's update in place: for each member whose `need` is set, its rows rebuilt (as
-// NeighborRows) into scratch and copied over idx and offset if they fit (most <= K); the other
-// members', and an overflowing member's, rows are left as they were. idx and offset are the
-// inputs idx_in and offset_in themselves (the call aliases them), so a step that needs no rebuild
-// touches nothing: no conditional, no copy of the (N, K) list. most: the rebuilt rows' most
-// neighbours (0 where not needed).
+// The list's update in place, each member on its own: it needs a rebuild when a sphere has moved
+// more than the half skin since the rows were built (the largest |x - reference|^2, nearest image,
+// above `moved2`, neighbors.needs_rebuild's test) or `forced` is set (its pool's active spheres
+// changed); then its rows are rebuilt (as NeighborRows) into scratch and copied over idx and offset
+// if they fit (most <= K), and its reference positions become x. The other members', and an
+// overflowing member's, rows and reference positions are left as they were. idx, offset and
+// reference are the inputs idx_in, offset_in and reference_in themselves (the call aliases them), so
+// a step that needs no rebuild writes nothing: no conditional, no copy of the (N, K) list, and the
+// test costs one pass over x here rather than a pass of XLA's. most: the rebuilt rows' most
+// neighbours (0 where not needed); need: 1 where a rebuild was needed.
 template <ffi::DataType DT>
 ffi::Error NeighborUpdate(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<ffi::S32> active,
-                          ffi::Buffer<ffi::S32> need, ffi::Buffer<ffi::S32> idx_in, ffi::Buffer<DT> offset_in,
-                          ffi::ResultBuffer<ffi::S32> idx, ffi::ResultBuffer<DT> offset, ffi::ResultBuffer<ffi::S32> most,
-                          ffi::Span<const int64_t> per_side, ffi::Span<const double> side, ffi::Span<const double> box,
-                          double reach) {
+                          ffi::Buffer<ffi::S32> forced, ffi::Buffer<DT> reference_in, ffi::Buffer<ffi::S32> idx_in,
+                          ffi::Buffer<DT> offset_in, ffi::ResultBuffer<ffi::S32> idx, ffi::ResultBuffer<DT> offset,
+                          ffi::ResultBuffer<DT> reference, ffi::ResultBuffer<ffi::S32> most,
+                          ffi::ResultBuffer<ffi::S32> need, ffi::Span<const int64_t> per_side,
+                          ffi::Span<const double> side, ffi::Span<const double> box, double reach, double moved2) {
   using T = ffi::NativeType<DT>;
   const int64_t members = static_cast<int64_t>(most->element_count());
   int64_t n, K;
@@ -224,27 +229,48 @@ ffi::Error NeighborUpdate(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<f
                                       active.element_count(), idx->dimensions(), members, per_side, side, box, reach,
                                       n, K, g);
   if (shapes.failure()) return shapes;
-  if (static_cast<int64_t>(need.element_count()) != members) {
-    return ffi::Error::InvalidArgument("jaxrot neighbour update: need and the outputs have different members");
+  if (static_cast<int64_t>(forced.element_count()) != members ||
+      static_cast<int64_t>(need->element_count()) != members ||
+      static_cast<int64_t>(reference_in.element_count()) != members * 3 * n) {
+    return ffi::Error::InvalidArgument(
+        "jaxrot neighbour update: forced, need, the reference positions and the outputs have different members");
   }
   int32_t* rows = idx->typed_data();
   T* offsets = offset->typed_data();
+  T* ref = reference->typed_data();
   if (rows != idx_in.typed_data()) std::copy(idx_in.typed_data(), idx_in.typed_data() + members * n * K, rows);
   if (offsets != offset_in.typed_data())
     std::copy(offset_in.typed_data(), offset_in.typed_data() + members * 3 * n * K, offsets);
+  if (ref != reference_in.typed_data())
+    std::copy(reference_in.typed_data(), reference_in.typed_data() + members * 3 * n, ref);
+  const T limit = T(moved2);
   std::vector<int32_t> new_rows;
   std::vector<T> new_offsets;
   for (int64_t b = 0; b < members; ++b) {
+    const T* xb = x.typed_data() + b * 3 * n;
+    T* rb = ref + b * 3 * n;
+    T most_moved = T(0);
+    for (int64_t i = 0; i < n; ++i) {
+      T d2 = T(0);
+      for (int c = 0; c < 3; ++c) {
+        const T d = nearest(xb[3 * i + c] - rb[3 * i + c], g.box[c], g.half[c]);
+        d2 += d * d;
+      }
+      most_moved = std::max(most_moved, d2);
+    }
+    const bool needed = forced.typed_data()[b] != 0 || most_moved > limit;
+    need->typed_data()[b] = needed ? 1 : 0;
     most->typed_data()[b] = 0;
-    if (!need.typed_data()[b]) continue;
+    if (!needed) continue;
     new_rows.resize(n * K);
     new_offsets.resize(3 * n * K);
-    const int64_t found = member_rows<T>(pool, g, x.typed_data() + b * 3 * n, active.typed_data() + b * n, n, K,
-                                         new_rows.data(), new_offsets.data());
+    const int64_t found = member_rows<T>(pool, g, xb, active.typed_data() + b * n, n, K, new_rows.data(),
+                                         new_offsets.data());
     most->typed_data()[b] = static_cast<int32_t>(std::min<int64_t>(found, INT32_MAX));
     if (found > K) continue;  // no longer fits: the old rows stay (the step is flagged)
     std::copy(new_rows.begin(), new_rows.end(), rows + b * n * K);
     std::copy(new_offsets.begin(), new_offsets.end(), offsets + b * 3 * n * K);
+    std::copy(xb, xb + 3 * n, rb);
   }
   return ffi::Error::Success();
 }
@@ -256,16 +282,20 @@ ffi::Error NeighborUpdate(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<f
       .Ctx<ffi::ThreadPool>()                        \
       .Arg<ffi::Buffer<DT>>()         /* x */        \
       .Arg<ffi::Buffer<ffi::S32>>()   /* active */   \
-      .Arg<ffi::Buffer<ffi::S32>>()   /* need */     \
+      .Arg<ffi::Buffer<ffi::S32>>()   /* forced */   \
+      .Arg<ffi::Buffer<DT>>()         /* reference_in */ \
       .Arg<ffi::Buffer<ffi::S32>>()   /* idx_in */   \
       .Arg<ffi::Buffer<DT>>()         /* offset_in */ \
       .Ret<ffi::Buffer<ffi::S32>>()   /* idx */      \
       .Ret<ffi::Buffer<DT>>()         /* offset */   \
+      .Ret<ffi::Buffer<DT>>()         /* reference */ \
       .Ret<ffi::Buffer<ffi::S32>>()   /* most */     \
+      .Ret<ffi::Buffer<ffi::S32>>()   /* need */     \
       .Attr<ffi::Span<const int64_t>>("per_side")    \
       .Attr<ffi::Span<const double>>("side")         \
       .Attr<ffi::Span<const double>>("box")          \
-      .Attr<double>("reach")
+      .Attr<double>("reach")                         \
+      .Attr<double>("moved2")
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxrotNeighborUpdateF32, NeighborUpdate<ffi::F32>, JAXROT_NEIGHBOR_UPDATE_BINDING(ffi::F32));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxrotNeighborUpdateF64, NeighborUpdate<ffi::F64>, JAXROT_NEIGHBOR_UPDATE_BINDING(ffi::F64));

@@ -535,16 +535,16 @@ def _updater(scene):
     def in_place(neighbors, x, active, step):
         """The compiled update of a list on a cell grid: each member's own decision, no conditional (a
         cond copied the (N, K) list every step), and under vmap one call for all members."""
-        need = needs_rebuild(neighbors, x, active, step)
-        idx, offset, most = compiled.neighbor_update(neighbors.cell_list_fn, x, active, need, neighbors.idx,
-                                                     neighbors.offset, box, reach)
+        # the kernel tests the moves itself (a pass of XLA's over x cost more than the rest of it)
+        forced = False if active is None else jnp.any(active != neighbors.active)
+        idx, offset, reference, most, need = compiled.neighbor_update(
+            neighbors.cell_list_fn, x, active, forced, neighbors.reference_position, neighbors.idx, neighbors.offset,
+            box, reach, skin)
         overflow = need & (most > neighbors.max_occupancy)
         took = need & ~overflow  # an overflowing rebuild is not taken: the step is flagged (see `rebuilt`)
         error = neighbors.error.update(partition.PEC.NEIGHBOR_LIST_OVERFLOW, overflow)
-        taken = lambda new, old: None if new is None else jnp.where(took, new, old)  # noqa: E731
-        return dataclasses.replace(neighbors, idx=idx, offset=offset, error=error,
-                                   reference_position=taken(x, neighbors.reference_position),
-                                   active=taken(active, neighbors.active),
+        return dataclasses.replace(neighbors, idx=idx, offset=offset, error=error, reference_position=reference,
+                                   active=None if active is None else jnp.where(took, active, neighbors.active),
                                    rebuilds=None if neighbors.rebuilds is None else
                                    neighbors.rebuilds + took.astype(jnp.int32))
 

@@ -287,6 +287,58 @@ def test_compiled_rebuild_lists_the_reference_pairs_and_offsets(dtype, box):
 
 
 @needs_compiler
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_the_compiled_update_rebuilds_exactly_when_the_test_says_and_counts_its_rebuilds(dtype):
+    """The kernel's in-step update (its own half-skin test, `neighbors.update` on the CPU) against
+    `neighbors.needs_rebuild` and an unconditional rebuild: a sphere moved just under skin/2 (across the
+    periodic edge) keeps the list; just over, rebuilds it (reference positions x, the rebuild's rows,
+    `rebuilds` one more); a pool's changed mask rebuilds it; under vmap each member decides alone."""
+    rng = np.random.default_rng(4)
+    n, skin, side = 200, 0.2, 7.0
+    x = jnp.asarray(rng.uniform(0.0, side, (n, 3)), dtype)
+    scene = jaxrot.Scene(np.full(n, 0.5), np.ones(n), box=[side] * 3, dt=1e-3, skin=skin, pair_kernel="cpu")
+    nb = scene.init(x).neighbors
+    assert nb.cell_list_fn is not None
+    update = jax.jit(lambda nb, x: jaxrot.neighbors.update(scene, nb, x))
+
+    def moved(by):  # sphere 0 at the box's edge, then `by` further on across it (wrapped: side - by/2 -> by/2)
+        y = np.asarray(nb.reference_position).copy()
+        y[0] = [side - 0.5 * by, 1.0, 1.0]
+        start = jnp.asarray(y, dtype)
+        return start, start.at[0, 0].set(0.5 * by)
+
+    for by, rebuilt in ((0.99 * skin / 2, False), (1.01 * skin / 2, True)):
+        start, end = moved(by)
+        base = jaxrot.neighbors.rebuild_now(scene, nb, start)
+        assert bool(jaxrot.neighbors.needs_rebuild(scene, base, end)) is rebuilt
+        new = update(base, end)
+        assert int(new.rebuilds) == int(base.rebuilds) + rebuilt
+        if rebuilt:
+            want = jaxrot.neighbors.rebuild_now(scene, base, end)
+            np.testing.assert_array_equal(np.asarray(new.reference_position), np.asarray(end))
+            np.testing.assert_array_equal(np.asarray(new.idx), np.asarray(want.idx))
+            np.testing.assert_array_equal(np.asarray(new.offset), np.asarray(want.offset))
+        else:
+            for a, b in ((new.reference_position, base.reference_position), (new.idx, base.idx)):
+                np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # under vmap: member 0 moved past skin/2, member 1 not
+    start, end = moved(1.01 * skin / 2)
+    base = jaxrot.neighbors.rebuild_now(scene, nb, start)
+    pair = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), base)
+    still = jnp.stack([end, start])
+    new = jax.jit(jax.vmap(lambda nb, x: jaxrot.neighbors.update(scene, nb, x)))(pair, still)
+    assert np.asarray(new.rebuilds).tolist() == [int(base.rebuilds) + 1, int(base.rebuilds)]
+    np.testing.assert_array_equal(np.asarray(new.reference_position[1]), np.asarray(start))
+    # a pool's mask that changed rebuilds the list though nothing moved
+    active = jnp.arange(n) < n - 10
+    listed = jaxrot.neighbors.rebuild_now(scene, nb, x, active)
+    again = jax.jit(lambda nb, x, a: jaxrot.neighbors.update(scene, nb, x, a))
+    assert int(again(listed, x, active).rebuilds) == int(listed.rebuilds)
+    grown = again(listed, x, jnp.ones(n, bool))
+    assert int(grown.rebuilds) == int(listed.rebuilds) + 1 and bool(jnp.all(grown.active))
+
+
+@needs_compiler
 def test_auto_takes_the_kernel_where_it_computes_the_scene(monkeypatch):
     def kernel(**kw):
         return jaxrot.Scene([0.5, 0.5], [1.0, 1.0], dt=1e-3, box=[4.0, 4.0, 4.0], **kw).pair_kernel
