@@ -185,9 +185,11 @@ def run_child(config, n_side, n_steps, reps, dtype, cap_mb, pair_kernel="jax"):
         time.sleep(0.1)
     stdout, stderr = proc.communicate()
     if killed:
-        return {"config": config, "n_steps": n_steps, "dtype": dtype, "failed": f"killed at RSS {peak:.0f} MB > cap {cap_mb} MB"}
+        return {"config": config, "n_steps": n_steps, "dtype": dtype, "pair_kernel": pair_kernel,
+                "failed": f"killed at RSS {peak:.0f} MB > cap {cap_mb} MB"}
     if proc.returncode:
-        return {"config": config, "n_steps": n_steps, "dtype": dtype, "failed": stderr[-2000:]}
+        return {"config": config, "n_steps": n_steps, "dtype": dtype, "pair_kernel": pair_kernel,
+                "failed": stderr[-2000:]}
     return json.loads(stdout.strip().splitlines()[-1])
 
 

@@ -740,12 +740,18 @@ class EnsembleFitResult:
         "error" message, where a trial step's run raised a flag or its values were refused: the
         step is rejected) and seconds.
       reason: why it stopped ("rtol": the last accepted step changed every value by less than
-        rtol, relative; "max_iter"; "stalled": no step lowered the loss).
-      converged: reason == "rtol".
+        rtol, relative; "noise": by less than `noise_stop` of its noise; "max_iter"; "stalled": no
+        step lowered the loss).
+      converged: reason is "rtol" or "noise".
       forward_runs, jacobians: how many of each it took.
       steps: the window boundaries [steps]; the residuals are taken at the link ends among them
         ("windowed"), at all of them ("fd") or at the last ("ad").
       mean: the ensemble mean at every boundary, at params.
+      params_se: dict name -> the standard error of the fitted value from the noise of the model's
+        and the data's means (see `fit_ensemble_mean`), linearised with the last Jacobian the fit
+        took: the guess's unless a step failed, so a rough figure when the fit went far (measured
+        1.8x apart between a fit ended on the guess's Jacobian and one on a fresh one); fit again
+        from the result for one at the end.
     """
 
     params: dict
@@ -758,11 +764,12 @@ class EnsembleFitResult:
     jacobians: int
     steps: np.ndarray
     mean: np.ndarray
+    params_se: dict
 
 
 def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, scale=None, window=100,
                       gradient_states=None, links=1, age=3, max_iter=12, rtol=2e-3, damping=1e-3,
-                      method="windowed", fd_step=0.05):
+                      method="windowed", fd_step=0.05, target_se=None, noise_stop=1.0):
     """Fit parameters so that an ensemble mean along the run, <O(s_k)>(p), matches `target`.
 
     Past the gradient horizon (`jaxrot.sensitivity.gradient_horizon`) a per-trajectory gradient
@@ -778,6 +785,16 @@ def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, s
     at the minimum (the two ensembles' noise, a model that cannot match the data) that point
     differs from the loss's minimum by about J's relative error times the parameters' error
     that r stands for, small next to that error; where r -> 0 both are the same point.
+
+    Noise. The fitted values carry the noise of the two means: the model's B members (their
+    covariance across the boundaries, from the members' values) and the data's (`target_se`,
+    taken independent from boundary to boundary). Linearised, the fitted log p has covariance
+    C = A J^T (S_model + S_data) J A, A = (J^T J)^-1, S the residuals' covariances: the result's
+    `params_se`. A step smaller than that noise only follows it, so the fit stops ("noise") once
+    a nearly undamped accepted step moved every fitted log value by at most `noise_stop` of its
+    standard deviation (the pile of benchmarks/results/calibrate_pile.md went on for five more
+    runs at its noise floor). With the data's own members (common random numbers, a synthetic
+    check) the two noises are one and cancel: pass noise_stop=0 to converge to the truth.
 
     Args:
       scene, states: the scene and a batched State of its members (`ensemble.stack_states`):
@@ -804,6 +821,10 @@ def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, s
         the response, e.g. a pile at rest, given many members), or "ad" (within the horizon; it
         gives the gradient at n_steps only: one residual per observable, at n_steps).
       fd_step: for "fd", the relative step h / p.
+      target_se: the standard error of `target` (its shape, or broadcastable to it), e.g. the data
+        ensemble's spread / sqrt(its members); None: exact data.
+      noise_stop: stop once a nearly undamped accepted step is within this many standard deviations
+        of the fit's noise in every fitted value (0: never; see Noise above).
     Returns:
       An `EnsembleFitResult`.
     """
@@ -833,6 +854,9 @@ def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, s
         if isinstance(value, bool) or not isinstance(value, (int, float, np.floating)) or not (
                 math.isfinite(value) and value > 0):
             raise ValueError(f"{name} = {value!r}; give a finite value > 0.")
+    if isinstance(noise_stop, bool) or not isinstance(noise_stop, (int, float, np.floating)) or not (
+            math.isfinite(noise_stop) and noise_stop >= 0):
+        raise ValueError(f"noise_stop = {noise_stop!r}; give a finite number >= 0 (0: no stop at the noise).")
     if n_steps % window:
         raise ValueError(f"n_steps = {n_steps} is not a multiple of window = {window}.")
     if method not in sensitivity.METHODS:
@@ -857,6 +881,14 @@ def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, s
                          "broadcasts to it (e.g. one scale per observable).") from None
     if not np.all(np.isfinite(target)) or not np.all(np.isfinite(scale) & (scale > 0)):
         raise ValueError("target and scale must be finite and the scales > 0 (a zero target needs an explicit scale).")
+    try:
+        target_se = np.zeros(target.shape) if target_se is None else np.broadcast_to(
+            np.asarray(target_se, float), target.shape)
+    except ValueError:
+        raise ValueError(f"target_se has shape {np.shape(target_se)}; give target's shape {target.shape} or one "
+                         "that broadcasts to it.") from None
+    if not np.all(np.isfinite(target_se) & (target_se >= 0)):
+        raise ValueError("target_se must be finite and >= 0 (the data's standard errors).")
     fitted = tuple(guess)
     # the residuals' boundaries: the windowed estimate's link ends; every boundary for "fd", the last for "ad"
     if method == "windowed":
@@ -877,15 +909,16 @@ def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, s
         t = time.perf_counter()
         entry = {"kind": "forward", "params": dict(zip(fitted, map(float, values)))}
         try:
-            steps, mean, _ = sensitivity.ensemble_mean(scene, states, full(values), n_steps, observable, window)
+            _, members = sensitivity.member_values(scene, states, full(values), n_steps, observable, window)
+            mean = members.mean(axis=1)
             loss = float(np.mean(((mean - target) / scale)[at] ** 2))
         except (errors.SimulationError, ValueError) as e:  # a flag raised, or the law refused the values
             if first:
                 raise
-            mean, loss = None, math.inf  # a rejected step: the damping grows and the step shrinks
+            members, loss = None, math.inf  # a rejected step: the damping grows and the step shrinks
             entry["error"] = str(e)
         history.append({**entry, "loss": loss, "seconds": time.perf_counter() - t})
-        return mean, loss
+        return members, loss
 
     def jacobian(values):
         t = time.perf_counter()
@@ -915,24 +948,38 @@ def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, s
                 "frictionless or contact-free run); fit other fields, or an observable they change.")
         return jac
 
-    def residuals(mean):
-        return ((mean - target) / scale)[at].reshape(-1)
+    def residuals(members):
+        return ((members.mean(axis=1) - target) / scale)[at].reshape(-1)
+
+    def log_sd(jac, members):
+        """The fitted log values' standard deviations from the two means' noise (Noise above)."""
+        a = np.linalg.pinv(jac.T @ jac)
+        # each member's deviation from the mean, as residuals (B, rows), projected on J: (B, P)
+        b = members.shape[1]
+        dev = np.moveaxis(((members - members.mean(axis=1, keepdims=True)) / scale[:, None])[at], 1, 0)
+        g = dev.reshape(b, -1) @ jac
+        noise = g.T @ g / (b - 1) / b + jac.T @ ((target_se / scale)[at].reshape(-1, 1) ** 2 * jac)
+        return np.sqrt(np.maximum(np.diag(a @ noise @ a), 0.0))
 
     values = np.array([float(guess[k]) for k in fitted])
-    mean, loss = forward(values, first=True)
+    members, loss = forward(values, first=True)
     jac = checked(jacobian(values), values)
     fresh, lam, reason = True, damping, "max_iter"
     for _ in range(max_iter):
         jtj = jac.T @ jac
-        step = np.linalg.solve(jtj + lam * np.diag(np.diag(jtj)), -jac.T @ residuals(mean))
+        step = np.linalg.solve(jtj + lam * np.diag(np.diag(jtj)), -jac.T @ residuals(members))
         trial = values * np.exp(step)
-        trial_mean, trial_loss = forward(trial)
+        trial_members, trial_loss = forward(trial)
         if trial_loss < loss:
-            values, mean, loss, fresh = trial, trial_mean, trial_loss, False
+            values, members, loss, fresh = trial, trial_members, trial_loss, False
             # converged when a step that was nearly undamped (lam <= 1e-2: within about 1 % of the
-            # Gauss-Newton step) is below rtol; a heavily damped step is short far from the minimum too
+            # Gauss-Newton step) is below rtol, or within the noise; a heavily damped step is short
+            # far from the minimum too
             if lam <= 1e-2 and np.max(np.abs(np.expm1(step))) < rtol:
                 reason = "rtol"
+                break
+            if lam <= 1e-2 and noise_stop > 0 and np.all(np.abs(step) <= noise_stop * log_sd(jac, members)):
+                reason = "noise"
                 break
             lam = max(lam / 10, 1e-12)
         elif not fresh and "error" not in history[-1]:  # the chord's Jacobian is from elsewhere: take it here
@@ -945,9 +992,11 @@ def fit_ensemble_mean(scene, states, base, n_steps, observable, target, guess, s
                 break
     return EnsembleFitResult(
         params=dict(zip(fitted, map(float, values))), full_params=full(values), loss=loss, history=history,
-        reason=reason, converged=reason == "rtol", forward_runs=sum(h["kind"] == "forward" for h in history),
+        reason=reason, converged=reason in ("rtol", "noise"),
+        forward_runs=sum(h["kind"] == "forward" for h in history),
         jacobians=sum(h["kind"] == "jacobian" for h in history), steps=window * np.arange(1, n_windows + 1),
-        mean=mean,
+        mean=members.mean(axis=1),
+        params_se=dict(zip(fitted, map(float, values * log_sd(jac, members)))),
     )
 
 

@@ -461,6 +461,9 @@ void set_law(Law<ffi::NativeType<DT>>& in, const Options& o, const ffi::Buffer<D
     const bool used = hist[h]->element_count() > 0;
     in.hist[h] = used ? hist[h]->typed_data() + b * per : nullptr;
     in.out_hist[h] = used ? (*outs[h])->typed_data() + b * per : nullptr;
+    // the rows leave their empty slots unwritten: where XLA did not alias the output to the input,
+    // the output starts as the input's copy (it always does through input_output_aliases)
+    if (used && in.out_hist[h] != in.hist[h]) std::copy(in.hist[h], in.hist[h] + per, in.out_hist[h]);
   }
   in.dt = dt.typed_data()[b];
   in.o = o;

@@ -256,7 +256,9 @@ ffi::Error NeighborUpdate(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<f
         const T d = nearest(xb[3 * i + c] - rb[3 * i + c], g.box[c], g.half[c]);
         d2 += d * d;
       }
-      most_moved = std::max(most_moved, d2);
+      // a NaN move stays NaN (as jnp.max keeps it): no rebuild at positions that are not finite
+      if (std::isnan(d2) || d2 > most_moved) most_moved = d2;
+      if (std::isnan(most_moved)) break;
     }
     const bool needed = forced.typed_data()[b] != 0 || most_moved > limit;
     need->typed_data()[b] = needed ? 1 : 0;

@@ -28,7 +28,9 @@ across has no cell list: every sphere is a candidate.
 
 Policy. A list is rebuilt when a sphere has moved more than skin/2 since the
 last rebuild (`needs_rebuild`); `update` decides it with a `lax.cond` that
-stays a decision per member under `jax.vmap` (`jaxrot.batching.per_member`).
+stays a decision per member under `jax.vmap` (`jaxrot.batching.per_member`),
+or, with the compiled kernels on a cell grid, in the update kernel itself,
+member by member and with no conditional (`jaxrot.compiled.neighbor_update`).
 """
 
 import dataclasses
@@ -147,10 +149,12 @@ class NeighborList(partition.NeighborList):
       measures to (-1, 0, 1); None otherwise.
     built_at: int32 scalar, with Lees-Edwards boundaries: the step the list was
       built at (how far the images have slid since); None otherwise.
-    rebuilds: int32 scalar, the rebuilds this list has taken (`rebuild`): a
-      step moves the law's history to new slots only when it changed, which
-      costs a scalar, not a pass over the (N, K) slots (None in a list made
-      elsewhere: the slots are compared).
+    rebuilds: int32 scalar, the rebuilds this list has taken (`rebuild`, and
+      the compiled update's in place): a step moves the law's history to new
+      slots only when it changed, which costs a scalar, not a pass over the
+      (N, K) slots (None in a list made elsewhere: the slots are compared). It
+      counts from the list's allocation (a restart's list counts afresh): only
+      a step's two lists are compared.
     """
 
     offset: jax.Array = None
@@ -541,7 +545,9 @@ def _updater(scene):
             neighbors.cell_list_fn, x, active, forced, neighbors.reference_position, neighbors.idx, neighbors.offset,
             box, reach, skin)
         overflow = need & (most > neighbors.max_occupancy)
-        took = need & ~overflow  # an overflowing rebuild is not taken: the step is flagged (see `rebuilt`)
+        # an overflowing rebuild is not taken: the step is flagged (see `rebuilt`); the kernel's own
+        # rule (the rows fit the list's slots) says what it took
+        took = need & (most <= neighbors.idx.shape[-1])
         error = neighbors.error.update(partition.PEC.NEIGHBOR_LIST_OVERFLOW, overflow)
         return dataclasses.replace(neighbors, idx=idx, offset=offset, error=error, reference_position=reference,
                                    active=None if active is None else jnp.where(took, active, neighbors.active),

@@ -106,7 +106,9 @@ Functions:
   (`GradientHorizon`).
 - `ensemble_mean(scene, states, params, n_steps, observable, window)`: the
   ensemble mean <O> and its standard error at every window boundary (the
-  forward run alone; what `jaxrot.calibrate.fit_ensemble_mean` fits).
+  forward run alone; what `jaxrot.calibrate.fit_ensemble_mean` fits), and
+  `member_values(...)`: each member's O there (whose covariance gives the
+  fit's standard errors).
 
 Everything differentiates with respect to all the law's parameter leaves in
 reverse mode (their cotangents cost nothing more); "fd" computes the leaves
@@ -870,13 +872,19 @@ def ensemble_mean(scene, states, params, n_steps: int, observable, window: int =
       (steps (K,), mean, se): the boundaries [steps], the members' mean and its standard error
       (spread / sqrt(B)), (K,) each, or (K, q) for an observable of q values.
     """
+    steps, members = member_values(scene, states, params, n_steps, observable, window, group_size)
+    mean, se = _mean_se(members, axis=1)
+    return steps, mean, se
+
+
+def member_values(scene, states, params, n_steps: int, observable, window: int = 100, group_size=None):
+    """Each member's observable at every window boundary: (steps (K,), values (K, B) or (K, B, q)), what
+    `ensemble_mean` averages (the forward run alone; the same compiled programs)."""
     b, n_steps, window, q = _check_inputs(scene, states, params, n_steps, window, observable)
     runner = _Runner(scene, states, params, window, observable, None, group_size, None)
     _, values = runner.trajectory(n_steps // window, keep_states=False)
-    mean, se = _mean_se(values[1:, :, runner.m:], axis=1)  # (K, q)
-    if q is None:
-        mean, se = mean[:, 0], se[:, 0]
-    return window * np.arange(1, n_steps // window + 1), mean, se
+    values = np.asarray(values[1:, :, runner.m:])  # (K, B, q)
+    return window * np.arange(1, n_steps // window + 1), values[..., 0] if q is None else values
 
 
 def gradient_horizon(

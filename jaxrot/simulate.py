@@ -208,18 +208,17 @@ def keep_if_flagged(scene, new: State, old: State) -> State:
     """
     good = ~errors.is_fatal(new.error)
     pick = lambda a, b: jnp.where(good, a, b)  # noqa: E731
-    history = new.history
+    history = old.history
     if jax.tree_util.tree_leaves(history):
-        # old's is laid out for old's slots: move it to new's. A cond, not a pick: one member's step
-        # passes new's history on without a pass over its (N, K) slots (under vmap it is a pick again)
-        history = jax.lax.cond(good, lambda: new.history,
-                               lambda: _remap_history(scene, old.history, old.neighbors.idx, new.neighbors.idx,
-                                                      _rebuilt(old.neighbors, new.neighbors)))
+        # laid out for old's slots: move it to new's (the step's own remap, the same computation). A
+        # lax.cond on the flag instead of the pick put copies in the selects' place: no faster
+        history = _remap_history(scene, history, old.neighbors.idx, new.neighbors.idx,
+                                 _rebuilt(old.neighbors, new.neighbors))
     return new.replace(
         x=pick(new.x, old.x), v=pick(new.v, old.v), q=pick(new.q, old.q), omega=pick(new.omega, old.omega),
         force=pick(new.force, old.force), torque=pick(new.torque, old.torque), step=pick(new.step, old.step),
         x_lo=None if new.x_lo is None else pick(new.x_lo, old.x_lo),
-        history=history,
+        history=jax.tree_util.tree_map(pick, new.history, history),
         pool=jax.tree_util.tree_map(pick, new.pool, old.pool),
     )
 

@@ -329,6 +329,32 @@ def test_the_compiled_update_rebuilds_exactly_when_the_test_says_and_counts_its_
     new = jax.jit(jax.vmap(lambda nb, x: jaxrot.neighbors.update(scene, nb, x)))(pair, still)
     assert np.asarray(new.rebuilds).tolist() == [int(base.rebuilds) + 1, int(base.rebuilds)]
     np.testing.assert_array_equal(np.asarray(new.reference_position[1]), np.asarray(start))
+    # positions that are not finite rebuild nothing (as needs_rebuild says), though another sphere moved far
+    start, end = moved(1.01 * skin / 2)
+    base = jaxrot.neighbors.rebuild_now(scene, nb, start)
+    broken = end.at[1, 2].set(jnp.nan)
+    assert not bool(jaxrot.neighbors.needs_rebuild(scene, base, broken))
+    kept = update(base, broken)
+    assert int(kept.rebuilds) == int(base.rebuilds)
+    np.testing.assert_array_equal(np.asarray(kept.idx), np.asarray(base.idx))
+    # free space: the same test without images
+    free = jaxrot.Scene(np.full(n, 0.5), np.ones(n), dt=1e-3, skin=skin, pair_kernel="cpu")
+    listed = free.init(x).neighbors
+    assert listed.cell_list_fn is not None
+    near, far = (jnp.asarray(listed.reference_position).at[0, 0].add(by) for by in (0.99 * skin / 2, 1.01 * skin / 2))
+    step = jax.jit(lambda nb, x: jaxrot.neighbors.update(free, nb, x))
+    assert int(step(listed, near).rebuilds) == int(listed.rebuilds)
+    assert int(step(listed, far).rebuilds) == int(listed.rebuilds) + 1
+    # the pure-JAX rebuild counts too; a rebuild that overflows is not taken, and not counted
+    plain = jaxrot.Scene(np.full(n, 0.5), np.ones(n), box=[side] * 3, dt=1e-3, skin=skin, pair_kernel="jax")
+    assert int(jaxrot.neighbors.rebuild_now(plain, nb, end).rebuilds) == int(nb.rebuilds) + 1
+    tight = jaxrot.Scene(np.full(n, 0.5), np.ones(n), box=[side] * 3, dt=1e-3, skin=skin, capacity=4,
+                         pair_kernel="cpu")
+    small = tight.init(x).neighbors
+    clumped = jnp.asarray(side / 2 + 0.4 * (np.asarray(x) - side / 2), dtype)
+    over = jax.jit(lambda nb, x: jaxrot.neighbors.update(tight, nb, x))(small, clumped)
+    assert bool(over.did_buffer_overflow) and int(over.rebuilds) == int(small.rebuilds)
+    np.testing.assert_array_equal(np.asarray(over.idx), np.asarray(small.idx))
     # a pool's mask that changed rebuilds the list though nothing moved
     active = jnp.arange(n) < n - 10
     listed = jaxrot.neighbors.rebuild_now(scene, nb, x, active)

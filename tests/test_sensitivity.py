@@ -11,6 +11,7 @@ number of members).
 """
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -283,7 +284,7 @@ def test_fit_ensemble_mean_recovers_restitution_damping_and_friction_from_coolin
     truth = {"gamma_n": float(PARAMS.gamma_n), "mu": float(PARAMS.mu)}
     guess = {"gamma_n": 1.3 * truth["gamma_n"], "mu": 0.7 * truth["mu"]}
     result = calibrate.fit_ensemble_mean(SCENE, STATES, PARAMS, 400, kinetic_energies, target, guess,
-                                         window=W, gradient_states=FIRST[8])
+                                         window=W, gradient_states=FIRST[8], noise_stop=0.0)
     assert result.converged, result.reason
     for name in truth:  # measured: 1.1e-4 and 1.4e-4 off
         assert result.params[name] == pytest.approx(truth[name], rel=1e-3), (name, result.params)
@@ -302,11 +303,62 @@ def test_fit_ensemble_mean_recovers_restitution_damping_and_friction_from_coolin
                           (dict(rtol=-1.0), r"rtol = -1.0; give a finite value > 0"),
                           (dict(age=0), r"age = 0; give an int >= 1"),
                           (dict(method="lss"), r"method = 'lss'; choose one of"),
-                          (dict(scale=np.ones(3)), r"scale has shape \(3,\); give target's shape \(4, 2\)")):
+                          (dict(scale=np.ones(3)), r"scale has shape \(3,\); give target's shape \(4, 2\)"),
+                          (dict(noise_stop=-1.0), r"noise_stop = -1.0; give a finite number >= 0"),
+                          (dict(target_se=np.ones(3)), r"target_se has shape \(3,\); give target's shape"),
+                          (dict(target_se=-1.0), "target_se must be finite and >= 0")):
         kw = dict(n_steps=400, window=W) | change
         with pytest.raises(ValueError, match=match):
             calibrate.fit_ensemble_mean(SCENE, STATES, PARAMS, observable=kinetic_energies, target=target,
                                         guess=guess, **kw)
+
+
+def _noisy_fit_data():
+    """The data of the two noise tests: the cooling curves of 64 members (seeds 1000..1063), their mean and
+    its standard error, the guess (30 % off) and the fit (method "fd", max_iter 30) for a model ensemble."""
+    from jaxrot import calibrate
+
+    data = ensemble.stack_states(SCENE, [member(seed) for seed in range(1000, 1064)])
+    _, values = sensitivity.member_values(SCENE, data, PARAMS, 400, kinetic_energies, window=W)
+    target, target_se = values.mean(axis=1), values.std(axis=1, ddof=1) / math.sqrt(64)
+    guess = {"gamma_n": 1.3 * float(PARAMS.gamma_n), "mu": 1.3 * float(PARAMS.mu)}
+    fit = functools.partial(calibrate.fit_ensemble_mean, SCENE, base=PARAMS, n_steps=400, observable=kinetic_energies,
+                            target=target, guess=guess, window=W, method="fd", max_iter=30)
+    return target_se, guess, fit
+
+
+def test_fit_ensemble_mean_stops_at_the_noise_of_the_model_s_and_the_data_s_means():
+    """gamma_n and mu from the cooling curves (translational and rotational) of 64 members, fitted to data
+    from 64 others: with the data's standard error and the default noise_stop the fit stops at the noise in
+    fewer runs than without the stop (measured 7 against 13), with a larger standard error than the model's
+    noise alone gives, and the truth within 4 of them (measured 2.8 for mu: this data ensemble's rotational
+    energy lies about 2 of its standard errors low). That the standard errors are the fits' scatter: the
+    slow test below."""
+    target_se, guess, fit = _noisy_fit_data()
+    model = ensemble.stack_states(SCENE, [member(100 + i) for i in range(64)])
+    exact = fit(model, target_se=target_se, noise_stop=0.0, max_iter=12)  # measured: 13 runs, max_iter
+    noisy = fit(model, target_se=target_se)
+    alone = fit(model)
+    assert noisy.reason == "noise" and noisy.converged and noisy.forward_runs < exact.forward_runs
+    for name in guess:
+        assert noisy.params_se[name] > alone.params_se[name] > 0  # the data's noise adds to the model's
+        assert abs(noisy.params[name] - getattr(PARAMS, name)) < 4 * noisy.params_se[name], (name, noisy.params)
+
+
+@pytest.mark.slow
+def test_fit_ensemble_mean_s_standard_errors_are_the_scatter_of_independent_fits():
+    """Eight model ensembles of 64 members (seeds 100 + 64 k + i) each fitted to the same data (target_se 0,
+    noise_stop 0.25: each to within a quarter of its noise of its own ensemble's minimum): their fitted
+    values scatter as the reported params_se says, std / mean se measured 1.08 (gamma_n) and 0.80 (mu); for
+    eight fits 98 % of such ratios lie in 0.42-1.62 if the standard error is right, asserted 0.4-1.8.
+    75 s on one core: slow."""
+    _, guess, fit = _noisy_fit_data()
+    fits = [fit(ensemble.stack_states(SCENE, [member(100 + 64 * k + i) for i in range(64)]), noise_stop=0.25)
+            for k in range(8)]
+    for name in guess:
+        values, ses = (np.array([getattr(r, what)[name] for r in fits]) for what in ("params", "params_se"))
+        ratio = values.std(ddof=1) / ses.mean()
+        assert 0.4 < ratio < 1.8, (name, ratio, values, ses)
 
 
 @pytest.mark.parametrize("method", ["fd", "ad"])
@@ -320,7 +372,7 @@ def test_fit_ensemble_mean_with_other_jacobians_recovers_the_same_values(method)
     truth = {"gamma_n": float(PARAMS.gamma_n), "mu": float(PARAMS.mu)}
     guess = {"gamma_n": 1.3 * truth["gamma_n"], "mu": 0.7 * truth["mu"]}
     result = calibrate.fit_ensemble_mean(SCENE, STATES, PARAMS, 400, kinetic_energies, target, guess,
-                                         window=W, gradient_states=FIRST[8], method=method)
+                                         window=W, gradient_states=FIRST[8], method=method, noise_stop=0.0)
     assert result.converged, result.reason
     for name in truth:
         assert result.params[name] == pytest.approx(truth[name], rel=1e-3), (name, result.params)
@@ -380,8 +432,8 @@ def test_fit_ensemble_mean_shortens_a_step_whose_run_fails_and_stalls_when_every
     at its guess."""
     from jaxrot import calibrate
 
-    real = sensitivity.ensemble_mean
-    _, target, _ = real(SCENE, FIRST[4], PARAMS, 2 * W, kinetic_energies, window=W)
+    real = sensitivity.member_values
+    _, target, _ = sensitivity.ensemble_mean(SCENE, FIRST[4], PARAMS, 2 * W, kinetic_energies, window=W)
     truth = {"gamma_n": float(PARAMS.gamma_n), "mu": float(PARAMS.mu)}
     guess = {"gamma_n": 1.3 * truth["gamma_n"], "mu": 0.7 * truth["mu"]}
 
@@ -397,8 +449,8 @@ def test_fit_ensemble_mean_shortens_a_step_whose_run_fails_and_stalls_when_every
         return run
 
     fit = lambda: calibrate.fit_ensemble_mean(SCENE, FIRST[4], PARAMS, 2 * W, kinetic_energies,  # noqa: E731
-                                              target, guess, window=W)
-    monkeypatch.setattr(sensitivity, "ensemble_mean", failing({1}))
+                                              target, guess, window=W, noise_stop=0.0)
+    monkeypatch.setattr(sensitivity, "member_values", failing({1}))
     result = fit()
     trials = [h for h in result.history if h["kind"] == "forward"]
     assert "error" in trials[1] and trials[1]["loss"] == math.inf and "refused" in trials[1]["error"]
@@ -409,7 +461,7 @@ def test_fit_ensemble_mean_shortens_a_step_whose_run_fails_and_stalls_when_every
     for name in truth:
         assert result.params[name] == pytest.approx(truth[name], rel=1e-3), (name, result.params)
 
-    monkeypatch.setattr(sensitivity, "ensemble_mean", failing(set(range(1, 100))))
+    monkeypatch.setattr(sensitivity, "member_values", failing(set(range(1, 100))))
     result = fit()
     assert result.reason == "stalled" and not result.converged and result.params == guess
     assert result.jacobians == 1 and all("error" in h for h in result.history[2:])
