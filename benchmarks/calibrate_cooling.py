@@ -102,6 +102,8 @@ def parse_args(argv=None):
     ap.add_argument("--name", default="calibrate_cooling", help="the results' file name (no suffix)")
     ap.add_argument("--out", default=None)
     ap.add_argument("--render", metavar="JSON", help="rewrite the .md beside a results JSON, running nothing")
+    ap.add_argument("--cma-from", metavar="JSON", help="take CMA-ES's run from this earlier results JSON (same "
+                                                       "arguments) instead of running it again")
     args = ap.parse_args(argv)
     if args.budget < 0:
         ap.error(f"--budget {args.budget}: give a number of evaluations > 0, or 0 for the gradient fit's cost")
@@ -147,18 +149,45 @@ def main(argv=None):
     # ---- gradients ----
     sensitivity.sensitivity(scene, gradient_states, params, 2 * W, energies, method="windowed", window=W)  # compile
     t = time.perf_counter()
+    # the data's standard error goes in: the fit stops at the two means' noise and says its standard errors
     fit = calibrate.fit_ensemble_mean(scene, states, params, args.steps, energies, target, guess, window=W,
-                                      gradient_states=gradient_states, age=age, max_iter=args.max_iter)
+                                      gradient_states=gradient_states, age=age, max_iter=args.max_iter,
+                                      target_se=target_se)
     ours_seconds = time.perf_counter() - t
     trace, cost = fit_trace(fit, forward, error)
     ours = {"params": fit.params, "error": error(fit.params), "loss": fit.loss, "reason": fit.reason,
             "forward_runs": fit.forward_runs, "jacobians": fit.jacobians, "cost": cost, "reached_2pct": reached(trace, "cost"),
+            "params_se": fit.params_se,
             "jacobian_cost": [h["seconds"] / forward for h in fit.history if h["kind"] == "jacobian"],
             "seconds": ours_seconds, "trace": trace}
     print(f"gradients: {fit.params} (error {ours['error']:.2%}), {fit.forward_runs} forward runs + "
           f"{fit.jacobians} Jacobians = {cost:.1f} forward runs; reached 2 % after {ours['reached_2pct']}", flush=True)
 
     # ---- CMA-ES ----
+    if args.cma_from:
+        earlier = json.loads(pathlib.Path(args.cma_from).read_text())
+        baseline = dict(earlier["cma"])  # where it was run: kept through further --cma-from runs
+        baseline.setdefault("taken_from", f"the run of {earlier['machine']['date']} ({args.cma_from})")
+        args.budget = earlier["args"]["budget"]
+    else:
+        baseline = run_cma(args, scene, states, params, target, energies, guess, names, error, forward, cost)
+    results = {
+        "command": " ".join(["python benchmarks/calibrate_cooling.py"] + list(sys.argv[1:] if argv is None else argv)),
+        "args": vars(args), "truth": truth, "guess": guess, "forward_seconds": forward,
+        "target_rel_se": np.atleast_1d((target_se / np.abs(target)).max(axis=0)).tolist(),
+        "machine": {"cpu_count": os.cpu_count(), "load_at_start": os.getloadavg()[0], "jax": jax.__version__,
+                    "python": platform.python_version(),
+                    "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")},
+        "gradients": ours, "cma": baseline,
+    }
+    results["age"] = age
+    (out_dir / f"{args.name}.json").write_text(json.dumps(results, indent=1, default=float))
+    write_md(results, out_dir / f"{args.name}.md")
+    print(f"wrote {out_dir / args.name}.md", flush=True)
+
+
+def run_cma(args, scene, states, params, target, energies, guess, names, error, forward, cost):
+    """CMA-ES on the same loss from the same guess, each evaluation one forward run of the model members."""
     import cma
 
     evals, best, cma_trace = 0, (math.inf, None), []
@@ -198,20 +227,7 @@ def main(argv=None):
                 "trace": cma_trace}
     print(f"CMA-ES: {best[1]} (error {baseline['error']:.2%}), {evals} evaluations; reached 2 % after "
           f"{reached_cma}", flush=True)
-
-    results = {
-        "command": " ".join(["python benchmarks/calibrate_cooling.py"] + list(sys.argv[1:] if argv is None else argv)),
-        "args": vars(args), "truth": truth, "guess": guess, "forward_seconds": forward,
-        "target_rel_se": np.atleast_1d((target_se / np.abs(target)).max(axis=0)).tolist(),
-        "machine": {"cpu_count": os.cpu_count(), "load_at_start": os.getloadavg()[0], "jax": jax.__version__,
-                    "python": platform.python_version(),
-                    "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")},
-        "gradients": ours, "cma": baseline,
-    }
-    results["age"] = age
-    (out_dir / f"{args.name}.json").write_text(json.dumps(results, indent=1, default=float))
-    write_md(results, out_dir / f"{args.name}.md")
-    print(f"wrote {out_dir / args.name}.md", flush=True)
+    return baseline
 
 
 def write_md(res, path):
@@ -238,7 +254,9 @@ def write_md(res, path):
         f"({res['forward_seconds']:.1f} s here, after compilation).", "",
         "| method | result | max error vs truth | cost to reach 2 % [forward runs] | total cost [forward runs] | what it ran |",
         "|---|---|---:|---:|---:|---|",
-        f"| gradients (`fit_ensemble_mean`, {jacobian}) | {fmt(g['params'])} | "
+        f"| gradients (`fit_ensemble_mean`, {jacobian}) | {fmt(g['params'])}"
+        + ("" if "params_se" not in g else " (standard errors " + ", ".join(
+            f"{v:.2g}" for v in g["params_se"].values()) + ")") + " | "
         f"{g['error']:.2%} | {reached_text(g['trace'], 'cost')} | {g['cost']:.1f} | {g['forward_runs']} forward runs, "
         f"{g['jacobians']} Jacobian(s) of {', '.join(f'{x:.1f}' for x in g['jacobian_cost'])} forward runs each; "
         f"stopped: {g['reason']} |",
@@ -248,7 +266,11 @@ def write_md(res, path):
         "CMA-ES's cost is its evaluations, each one forward run of the model members (counted, not timed); the "
         "gradient fit's is timed, its Jacobians in units of the forward run measured before it. 'Reach 2 %': the first point from which on the "
         "method's current estimate (the accepted iterate; CMA-ES's best so far) has "
-        + ("both values" if len(names) > 1 else "its value") + " within 2 % of the truth.",
+        + ("both values" if len(names) > 1 else "its value") + " within 2 % of the truth."
+        + ("" if "params_se" not in g else " The gradient fit is given the data's standard errors (target_se): it "
+           "stops ('noise') once a step is within the two means' noise, and its standard errors are that noise's.")
+        + ("" if "taken_from" not in c else f" CMA-ES's run is taken from {c['taken_from']} (--cma-from): the "
+           "same data, model members and loss, not run again."),
         "",
         "## The gradient fit, evaluation by evaluation", "",
         "| kind | cost so far | " + " | ".join(names) + " | loss | max error of the current iterate |",
