@@ -72,6 +72,8 @@ def parse_args(argv=None):
     ap.add_argument("--max-iter", type=int, default=6, help="Levenberg-Marquardt steps at most")
     ap.add_argument("--out", default=None)
     ap.add_argument("--render", metavar="JSON", help="rewrite the .md beside a results JSON, running nothing")
+    ap.add_argument("--brent-from", metavar="JSON", help="take Brent's run from this earlier results JSON (same "
+                                                         "arguments) instead of running it again")
     args = ap.parse_args(argv)
     if args.budget < 0:
         ap.error(f"--budget {args.budget}: give a number of evaluations > 0, or 0 for the gradient fit's cost")
@@ -128,12 +130,15 @@ def main(argv=None):
 
     # ---- gradients ----
     t = time.perf_counter()
+    # the data's standard error goes in: the fit stops at the two means' noise and says its standard error
     fit = calibrate.fit_ensemble_mean(scene, states, params, n, height, target, {"mu": guess}, window=n,
-                                      gradient_states=gradient_states, method="fd", max_iter=args.max_iter)
+                                      gradient_states=gradient_states, method="fd", max_iter=args.max_iter,
+                                      target_se=target_se)
     ours_seconds = time.perf_counter() - t
     trace, cost = fit_trace(fit, forward, lambda p: error(p["mu"]))
     ours = {"mu": fit.params["mu"], "error": error(fit.params["mu"]), "loss": fit.loss, "reason": fit.reason,
             "forward_runs": fit.forward_runs, "jacobians": fit.jacobians, "cost": cost, "reached_2pct": reached(trace, "cost"),
+            "mu_se": fit.params_se["mu"],
             "jacobian_cost": [h["seconds"] / forward for h in fit.history if h["kind"] == "jacobian"],
             "seconds": ours_seconds, "trace": trace}
     print(f"gradients: mu = {fit.params['mu']:.5g} (error {ours['error']:.2%}), {fit.forward_runs} forward runs + "
@@ -141,6 +146,30 @@ def main(argv=None):
     runs = sorted((h["params"]["mu"], h["loss"]) for h in fit.history if h["kind"] == "forward" and h["loss"] < math.inf)
 
     # ---- Brent ----
+    if args.brent_from:
+        earlier = json.loads(pathlib.Path(args.brent_from).read_text())
+        baseline = dict(earlier["brent"])  # where it was run: kept through further --brent-from runs
+        baseline.setdefault("taken_from", f"the run of {earlier['machine']['date']} ({args.brent_from})")
+    else:
+        baseline = run_brent(args, scene, states, params, n, height, target, guess, error, cost)
+    results = {
+        "command": " ".join(["python benchmarks/calibrate_pile.py"] + list(sys.argv[1:] if argv is None else argv)),
+        "args": vars(args), "truth": truth, "guess": guess, "forward_seconds": forward,
+        "target": float(target[0]), "target_se": float(target_se[0]),
+        "model_at_truth": float(at_truth[0]), "model_at_truth_se": float(at_truth_se[0]), "member_spread": spread,
+        "reference_slope": slope,
+        "machine": {"cpu_count": os.cpu_count(), "load_at_start": load, "jax": jax.__version__,
+                    "python": platform.python_version(),
+                    "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")},
+        "gradients": ours, "brent": baseline, "forward_points": runs,
+    }
+    (out_dir / "calibrate_pile.json").write_text(json.dumps(results, indent=1, default=float))
+    write_md(results, out_dir / "calibrate_pile.md")
+    print(f"wrote {out_dir / 'calibrate_pile.md'}", flush=True)
+
+
+def run_brent(args, scene, states, params, n, height, target, guess, error, cost):
+    """Brent's bounded search on the same loss in log mu, each evaluation one forward run of the model members."""
     from scipy.optimize import minimize_scalar
 
     budget = args.budget or math.ceil(cost)
@@ -177,21 +206,7 @@ def main(argv=None):
                 "reached_2pct": reached_brent, "seconds": brent_seconds, "trace": brent_trace}
     print(f"Brent: mu = {best[1]:.5g} (error {baseline['error']:.2%}), {evals} evaluations; reached 2 % after "
           f"{reached_brent}", flush=True)
-
-    results = {
-        "command": " ".join(["python benchmarks/calibrate_pile.py"] + list(sys.argv[1:] if argv is None else argv)),
-        "args": vars(args), "truth": truth, "guess": guess, "forward_seconds": forward,
-        "target": float(target[0]), "target_se": float(target_se[0]),
-        "model_at_truth": float(at_truth[0]), "model_at_truth_se": float(at_truth_se[0]), "member_spread": spread,
-        "reference_slope": slope,
-        "machine": {"cpu_count": os.cpu_count(), "load_at_start": load, "jax": jax.__version__,
-                    "python": platform.python_version(),
-                    "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")},
-        "gradients": ours, "brent": baseline, "forward_points": runs,
-    }
-    (out_dir / "calibrate_pile.json").write_text(json.dumps(results, indent=1, default=float))
-    write_md(results, out_dir / "calibrate_pile.md")
-    print(f"wrote {out_dir / 'calibrate_pile.md'}", flush=True)
+    return baseline
 
 
 def write_md(res, path):
@@ -213,7 +228,8 @@ def write_md(res, path):
         "| method | mu | error vs truth | cost to reach 2 % [forward runs] | total cost [forward runs] | what it ran |",
         "|---|---:|---:|---:|---:|---|",
         f"| gradients (`fit_ensemble_mean(method=\"fd\")`, h = 0.05 mu, {a['gradient_members']} members) | "
-        f"{g['mu']:.5g} | {g['error']:.2%} | {reached_text(g['trace'], 'cost')} | {g['cost']:.1f} | "
+        f"{g['mu']:.5g}" + ("" if "mu_se" not in g else f" +- {g['mu_se']:.2g}")
+        + f" | {g['error']:.2%} | {reached_text(g['trace'], 'cost')} | {g['cost']:.1f} | "
         f"{g['forward_runs']} forward runs, {g['jacobians']} Jacobian(s) of "
         f"{', '.join(f'{x:.1f}' for x in g['jacobian_cost'])} forward runs each; stopped: {g['reason']} |",
         f"| Brent (`scipy.optimize.minimize_scalar`, bounded, log mu in [guess/2, 2 guess]) | {b['mu']:.5g} | "
@@ -228,7 +244,11 @@ def write_md(res, path):
            f"{res['truth'] + (res['target'] - res['model_at_truth']) / res['reference_slope']:.4g}, "
            f"{abs((res['target'] - res['model_at_truth']) / res['reference_slope'] / res['truth']):.1%} from the "
            f"truth, and +- {res['member_spread'] * math.sqrt(2 / a['members']) / res['reference_slope'] / res['truth']:.1%} "
-           "(one standard deviation) is where N members on each side leave it."),
+           "(one standard deviation) is where N members on each side leave it.")
+        + ("" if "mu_se" not in g else " The gradient fit is given the data's standard error (target_se): it stops "
+           "('noise') once a step is within the two means' noise, and its +- is that noise's standard error.")
+        + ("" if "taken_from" not in b else f" Brent's run is taken from {b['taken_from']} (--brent-from): the same "
+           "data, model members and loss, not run again."),
         "",
         "## The gradient fit, evaluation by evaluation", "",
         "| kind | cost so far | mu | loss | error of the current iterate |",
