@@ -231,11 +231,11 @@ def total_forces(scene, x, v, omega, neighbors, history, params, x_lo=None, dt=N
         *pair, pair_history = pair_sums(scene, d, v, omega, neighbors.idx, offset, params, pair_history, dt=dt,
                                         image_velocity=image_velocity)
 
-    flags = pair[2]
-    force = force + pair[0]
-    for block_torque in (pair[1], None if wall is None else wall[1]):
-        if block_torque is not None:
-            torque = torque + block_torque
-    if wall is not None:
+    force, flags = force + pair[0], pair[2]
+    if pair[1] is not None:
+        torque = torque + pair[1]
+    if wall is not None:  # added after the pairs', in the order the sums always had
         force, flags = force + wall[0], flags | wall[2]
+        if wall[1] is not None:
+            torque = torque + wall[1]
     return force, torque, (pair_history, wall_history), flags

@@ -344,31 +344,29 @@ int rows(const Pairs<T>& in, int64_t begin, int64_t end, T* force, T* torque) {
       // ones as they came (a history updated in place keeps them; else it starts as the input's copy)
       if (j >= n) break;
       Memory<T> h;  // forgotten unless the slot touches
-      {
-        T x_ij[3];
-        // (offset + d_i) - d_j, the reference's order: float32's overlap cancels in R_i + R_j - r
-        for (int c = 0; c < 3; ++c) x_ij[c] = (in.offset[c * plane + slot] + in.x[3 * i + c]) - in.x[3 * j + c];
-        const T r = safe_sqrt(dot3(x_ij, x_ij));
-        const T r_i = in.radius[i], r_j = in.radius[j];
-        const T delta = r_i + r_j - r;
-        if (delta > T(0)) {
-          const T inv = r > T(0) ? T(1) / r : T(0);
-          T nn[3], v_ij[3], w_ij[3], spin[3];
-          const T arm_i = o.contact_point ? r_i - T(0.5) * delta : r_i;
-          const T arm_j = o.contact_point ? r_j - T(0.5) * delta : r_j;
-          for (int c = 0; c < 3; ++c) {
-            nn[c] = x_ij[c] * inv;
-            v_ij[c] = in.v[3 * i + c] - in.v[3 * j + c];
-            w_ij[c] = in.w[3 * i + c] - in.w[3 * j + c];
-            spin[c] = in.w[3 * i + c] * arm_i + in.w[3 * j + c] * arm_j;
-          }
-          const T r_eff = r_i * r_j / (r_i + r_j);
-          const T m_i = in.mass[i], m_j = in.mass[j];
-          const T m = m_i * m_j / (m_i + m_j);
-          const T v_n = dot3(nn, v_ij);
-          flags |= overlap_bits(o, delta, std::min(r_i, r_j), v_n);
-          touch(in, slot, delta, r_eff, m, nn, v_ij, w_ij, spin, v_n, arm_i, r_i - T(0.5) * delta, f_i, t_i, h);
+      T x_ij[3];
+      // (offset + d_i) - d_j, the reference's order: float32's overlap cancels in R_i + R_j - r
+      for (int c = 0; c < 3; ++c) x_ij[c] = (in.offset[c * plane + slot] + in.x[3 * i + c]) - in.x[3 * j + c];
+      const T r = safe_sqrt(dot3(x_ij, x_ij));
+      const T r_i = in.radius[i], r_j = in.radius[j];
+      const T delta = r_i + r_j - r;
+      if (delta > T(0)) {
+        const T inv = r > T(0) ? T(1) / r : T(0);
+        T nn[3], v_ij[3], w_ij[3], spin[3];
+        const T arm_i = o.contact_point ? r_i - T(0.5) * delta : r_i;
+        const T arm_j = o.contact_point ? r_j - T(0.5) * delta : r_j;
+        for (int c = 0; c < 3; ++c) {
+          nn[c] = x_ij[c] * inv;
+          v_ij[c] = in.v[3 * i + c] - in.v[3 * j + c];
+          w_ij[c] = in.w[3 * i + c] - in.w[3 * j + c];
+          spin[c] = in.w[3 * i + c] * arm_i + in.w[3 * j + c] * arm_j;
         }
+        const T r_eff = r_i * r_j / (r_i + r_j);
+        const T m_i = in.mass[i], m_j = in.mass[j];
+        const T m = m_i * m_j / (m_i + m_j);
+        const T v_n = dot3(nn, v_ij);
+        flags |= overlap_bits(o, delta, std::min(r_i, r_j), v_n);
+        touch(in, slot, delta, r_eff, m, nn, v_ij, w_ij, spin, v_n, arm_i, r_i - T(0.5) * delta, f_i, t_i, h);
       }
       store(in, slot, h);
     }

@@ -292,7 +292,9 @@ def test_the_compiled_update_rebuilds_exactly_when_the_test_says_and_counts_its_
     """The kernel's in-step update (its own half-skin test, `neighbors.update` on the CPU) against
     `neighbors.needs_rebuild` and an unconditional rebuild: a sphere moved just under skin/2 (across the
     periodic edge) keeps the list; just over, rebuilds it (reference positions x, the rebuild's rows,
-    `rebuilds` one more); a pool's changed mask rebuilds it; under vmap each member decides alone."""
+    `rebuilds` one more); under vmap each member decides alone; non-finite positions rebuild nothing (as
+    `needs_rebuild`); free space; the pure-JAX rebuild counts too, an overflowing one is neither taken nor
+    counted; a pool's changed mask rebuilds it."""
     rng = np.random.default_rng(4)
     n, skin, side = 200, 0.2, 7.0
     x = jnp.asarray(rng.uniform(0.0, side, (n, 3)), dtype)
